@@ -1,0 +1,186 @@
+"""The virtual platform: base motion, three position servos, and the gimbal's kinematics.
+
+Axes are the AHRS's (protocols.md §1.7): +X right, +Y up, +Z forward; pitch about X, yaw about Y,
+roll about Z. The gimbal stacks yaw → roll → pitch (design.md): R_gimbal = Ry(ψ)·Rz(φ)·Rx(θ). The
+base carries it: R_platform = R_base·R_gimbal, R_base = Ry(yaw)·Rx(pitch)·Rz(roll) (the YEI's YXZ
+decomposition, so a still gimbal reads the base's own Euler angles). Radians and seconds throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .scenario import AXES, Scenario
+
+_UNIT = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]), "Z": np.array([0.0, 0.0, 1.0])}
+AXIS_LETTER = {"pitch": "X", "yaw": "Y", "roll": "Z"}
+BASE_SEQ = "YXZ"  # base angles (yaw, pitch, roll)
+GIMBAL_SEQ = "YZX"  # gimbal joints (yaw, roll, pitch)
+
+
+def _rot(axis: str, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    if axis == "X":
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    if axis == "Y":
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def euler_body_rates(seq: str, angles: tuple[float, float, float], rates: tuple[float, float, float]) -> np.ndarray:
+    """Body angular velocity of R = R_a(α)·R_b(β)·R_c(γ) (intrinsic `seq`) from the angle rates."""
+    a, b, c = seq
+    rc_t = _rot(c, angles[2]).T
+    rb_t = _rot(b, angles[1]).T
+    return rc_t @ rb_t @ _UNIT[a] * rates[0] + rc_t @ _UNIT[b] * rates[1] + _UNIT[c] * rates[2]
+
+
+class BaseMotion:
+    """The disturbance: base rotation per axis from sinusoids, filtered noise and smooth steps."""
+
+    def __init__(self, base: dict, rng: np.random.Generator):
+        self._sin = [(AXES.index(s["axis"]), math.radians(s["amplitude_deg"]), 2 * math.pi * s["frequency_hz"], math.radians(s["phase_deg"])) for s in base["sinusoid"]]
+        self._steps = [(AXES.index(s["axis"]), s["at"], math.radians(s["amplitude_deg"]), s["rise_s"]) for s in base["step"]]
+        # Noise: an Ornstein–Uhlenbeck state x1 low-passed once more into x2, so the angle has a rate.
+        # Two equal first-order poles halve the variance, hence the √2 on x1 (stationary std of x2 = std).
+        self._noise = [(AXES.index(n["axis"]), math.radians(n["std_deg"]) * math.sqrt(2.0), 2 * math.pi * n["cutoff_hz"]) for n in base["noise"]]
+        self._x1 = [0.0] * len(self._noise)
+        self._x2 = [0.0] * len(self._noise)
+        self._rng = rng
+
+    def step(self, dt: float) -> None:
+        if not self._noise:
+            return
+        w = self._rng.standard_normal(len(self._noise))
+        for i, (_, sigma1, wc) in enumerate(self._noise):
+            a = math.exp(-wc * dt)
+            self._x1[i] = a * self._x1[i] + sigma1 * math.sqrt(1.0 - a * a) * w[i]
+            self._x2[i] += (1.0 - a) * (self._x1[i] - self._x2[i])
+
+    def state(self, t: float) -> tuple[list[float], list[float]]:
+        """(angles, angle rates) in AXES order (pitch, yaw, roll), rad and rad/s."""
+        ang = [0.0, 0.0, 0.0]
+        rate = [0.0, 0.0, 0.0]
+        for k, amp, w, ph in self._sin:
+            ang[k] += amp * math.sin(w * t + ph)
+            rate[k] += amp * w * math.cos(w * t + ph)
+        for k, at, amp, rise in self._steps:
+            if t >= at + rise:
+                ang[k] += amp
+            elif t > at:
+                x = (t - at) / rise
+                ang[k] += amp * 0.5 * (1.0 - math.cos(math.pi * x))
+                rate[k] += amp * 0.5 * math.pi / rise * math.sin(math.pi * x)
+        for i, (k, _, wc) in enumerate(self._noise):
+            ang[k] += self._x2[i]
+            rate[k] += wc * (self._x1[i] - self._x2[i])
+        return ang, rate
+
+
+@dataclass
+class ServoParams:
+    channel: int
+    slew: float  # rad/s
+    wn: float  # rad/s
+    zeta: float
+    deadband_us: float
+    center_us: float
+    us_per_rad: float
+    direction: int
+    travel: float  # rad
+
+    @classmethod
+    def from_table(cls, t: dict) -> "ServoParams":
+        return cls(
+            channel=t["channel"],
+            slew=math.radians(t["slew_deg_s"]),
+            wn=2 * math.pi * t["natural_freq_hz"],
+            zeta=t["damping"],
+            deadband_us=t["deadband_us"],
+            center_us=t["center_us"],
+            us_per_rad=t["us_per_rad"],
+            direction=t["direction"],
+            travel=math.radians(t["travel_deg"]),
+        )
+
+    def angle_of(self, pulse_us: float) -> float:
+        return self.direction * (pulse_us - self.center_us) / self.us_per_rad
+
+    def pulse_of(self, angle: float) -> float:
+        return self.center_us + self.direction * angle * self.us_per_rad
+
+
+class Plant:
+    """Three servos on a moving base; stepped at a fixed rate by the rig."""
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator):
+        self.dt = 1.0 / scenario["plant"]["rate_hz"]
+        self.params = [ServoParams.from_table(scenario["servos"][a]) for a in AXES]
+        self.base = BaseMotion(scenario["base"], rng)
+        self.t = 0.0
+        self.angle = [0.0, 0.0, 0.0]  # servo angles in AXES order, rad
+        self.rate = [0.0, 0.0, 0.0]
+        self.target = [0.0, 0.0, 0.0]
+        self.powered = [False, False, False]  # no pulses yet: the servo is limp
+        self.pulse_in = [0.0, 0.0, 0.0]  # last pulse width seen per axis, µs (0 = off)
+
+    def set_pulse(self, axis: int, pulse_us: float) -> None:
+        """A pulse reached servo `axis` (the SSC-32 frame); 0 means no pulses: the servo goes limp."""
+        self.pulse_in[axis] = pulse_us
+        if pulse_us <= 0:
+            self.powered[axis] = False
+            return
+        p = self.params[axis]
+        goal = max(-p.travel, min(p.travel, p.angle_of(pulse_us)))
+        if not self.powered[axis] or abs(goal - self.target[axis]) * p.us_per_rad > p.deadband_us:
+            self.target[axis] = goal
+        self.powered[axis] = True
+
+    def step(self) -> None:
+        """One integration step: θ̈ = ωn²(u − θ) − 2ζωn θ̇, |θ̇| ≤ slew (semi-implicit Euler)."""
+        dt = self.dt
+        for i, p in enumerate(self.params):
+            if not self.powered[i]:
+                self.rate[i] = 0.0
+                continue
+            acc = p.wn * p.wn * (self.target[i] - self.angle[i]) - 2.0 * p.zeta * p.wn * self.rate[i]
+            r = self.rate[i] + acc * dt
+            r = max(-p.slew, min(p.slew, r))
+            a = self.angle[i] + r * dt
+            if a > p.travel or a < -p.travel:
+                a, r = max(-p.travel, min(p.travel, a)), 0.0
+            self.angle[i], self.rate[i] = a, r
+        self.base.step(dt)
+        self.t += dt
+
+    def base_state(self) -> tuple[list[float], list[float]]:
+        return self.base.state(self.t)
+
+    def platform_matrix(self) -> tuple[np.ndarray, np.ndarray]:
+        """True platform attitude as a rotation matrix (world from body) and body rate, rad/s.
+
+        Matrices rather than Rotation objects here: this runs at the AHRS filter rate inside the
+        lockstep loop, where scipy's per-call overhead would dominate.
+        """
+        (bp, by, br), (dbp, dby, dbr) = self.base_state()
+        (gp, gy, gr), (dgp, dgy, dgr) = self.angle, self.rate
+        base = _rot("Y", by) @ _rot("X", bp) @ _rot("Z", br)
+        gimbal = _rot("Y", gy) @ _rot("Z", gr) @ _rot("X", gp)
+        w_base = euler_body_rates(BASE_SEQ, (by, bp, br), (dby, dbp, dbr))
+        w_gimbal = euler_body_rates(GIMBAL_SEQ, (gy, gr, gp), (dgy, dgr, dgp))
+        return base @ gimbal, gimbal.T @ w_base + w_gimbal
+
+    def platform(self) -> tuple[Rotation, np.ndarray]:
+        """True platform attitude (world from body) and body angular rate, rad/s."""
+        m, w = self.platform_matrix()
+        return Rotation.from_matrix(m), w
+
+    def platform_euler(self) -> np.ndarray:
+        """True platform Euler angles (pitch, yaw, roll) by the YXZ decomposition, rad."""
+        rot, _ = self.platform()
+        yaw, pitch, roll = rot.as_euler(BASE_SEQ)
+        return np.array([pitch, yaw, roll])

@@ -1,0 +1,218 @@
+"""Scenario files: the virtual rig's parameters, base motion and fault schedule, as TOML data.
+
+Defaults model the paper's KNTU rig (seed 003, Tables 2–3) and the devices' documented behaviour
+(protocols.md). Anything protocols.md marks [UNCONFIRMED] is a knob here with the documented default.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
+
+AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
+FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset")
+DEVICES = ("ahrs", "servo")
+BAUDS = (1200, 2400, 4800, 9600, 19200, 28800, 38400, 57600, 115200, 230400, 460800, 921600)
+
+
+def _servo(channel: int, slew_deg_s: float, doc: str) -> Table:
+    return Table(
+        {
+            "channel": Field(int, channel, 0, 31, doc="SSC-32 channel driving this axis"),
+            "slew_deg_s": Field(float, slew_deg_s, 1.0, 5000.0, doc=doc),
+            "natural_freq_hz": Field(float, 9.0, 0.5, 100.0, doc="servo position loop bandwidth (assumed; not in the paper)"),
+            "damping": Field(float, 0.8, 0.05, 5.0, doc="servo position loop damping ratio (assumed)"),
+            "deadband_us": Field(float, 4.0, 0.0, 50.0, doc="servo dead band (Hitec: a few µs)"),
+            "center_us": Field(float, 1500.0, 900.0, 2100.0, doc="pulse width at 0 rad"),
+            "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos"),
+            "direction": Field(int, 1, -1, 1, choices=(-1, 1), doc="+1 or -1: sign of angle per µs"),
+            "travel_deg": Field(float, 90.0, 5.0, 180.0, doc="mechanical travel either side of centre"),
+        }
+    )
+
+
+SCENARIO = Table(
+    {
+        "name": Field(str, "default", doc="scenario name"),
+        "seed": Field(int, 1, 0, 2**32 - 1, doc="seed of every random stream (noise, faults)"),
+        "duration": Field(float, 0.0, 0.0, 1e6, doc="default run length in s for `gspd sim` (0 = until Ctrl-C)"),
+        "plant": Table({"rate_hz": Field(float, 1000.0, 500.0, 20000.0, doc="plant integration rate")}),
+        "servos": Table(
+            {
+                # Seed 003 Table 2: pitch 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (Hitec, 4.8 V).
+                "pitch": _servo(0, 857.0, "slew limit (seed 003 Table 2: 857°/s)"),
+                "yaw": _servo(1, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
+                "roll": _servo(2, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
+            }
+        ),
+        "ahrs": Table(
+            {
+                "baud": Field(int, 115200, choices=BAUDS, doc="line rate used for byte pacing (protocols.md §1.1)"),
+                "filter_rate_hz": Field(float, 250.0, 10.0, 1300.0, doc="Kalman filter update rate (≤ 250 Hz, §1.8); quantizes timestamps"),
+                "latency_s": Field(float, 0.004, 0.0, 0.1, doc="sample-to-output latency [UNCONFIRMED; one filter period]"),
+                "euler_noise_deg": Field(float, 0.08, 0.0, 10.0, doc="orientation noise std (seed 003 Table 3: accuracy < 0.08°)"),
+                "gyro_noise_dps_rthz": Field(float, 0.03, 0.0, 10.0, doc="gyro noise density (seed 003 Table 3: 0.03 °/s/√Hz)"),
+                "gyro_bias_dph": Field(float, 11.0, 0.0, 3600.0, doc="gyro bias std (seed 003 Table 3: 11 °/h)"),
+                "committed_header": Field(int, 0, 0, 0x7F, doc="header bitfield committed by earlier software (§1.11)"),
+                "committed_slots": Field(str, "", doc="comma-separated slot numbers committed earlier, '' = all empty"),
+                "committed_interval_us": Field(int, 10000, 0, 2**32 - 1, doc="committed streaming interval (default 10 ms)"),
+                "streaming_at_connect": Field(bool, False, doc="a previous session left it streaming (§1.11)"),
+                "stream_with_header_at_connect": Field(bool, True, doc="that leftover stream was started with 0xF9"),
+                "timestamp_start_us": Field(int, 0, 0, 2**32 - 1, doc="initial µs timestamp; near 2**32 tests the wrap"),
+                "ascii_stream": Field(str, "binary", choices=("binary", "ascii"), doc="what an ASCII-started stream emits (§1.5 [UNCONFIRMED])"),
+                "ascii_empty_reply": Field(bool, False, doc="commands with no output print an empty CRLF line in ASCII [UNCONFIRMED]"),
+                "reply_delay_s": Field(float, 0.001, 0.0, 0.5, doc="command-to-reply delay [UNCONFIRMED; drivers assume 1–12 ms round trips]"),
+                "overflow_bytes": Field(int, 16384, 256, 2**24, doc="unread bytes at which the firmware stops the stream (§1.8)"),
+                "serial_number": Field(int, 0x12345678, 0, 2**32 - 1, doc="reported by command 237"),
+                "firmware": Field(str, "08Jan2013K25", doc="12-character firmware string (command 223)"),
+                "hardware": Field(str, "TSS-USB 3-Space Sensor   v2.0.0", doc="hardware string (command 230), padded to 32"),
+            }
+        ),
+        "servo": Table(
+            {
+                "baud": Field(int, 115200, choices=(2400, 9600, 38400, 115200), doc="SSC-32 line rate (§2.1)"),
+                "version": Field(str, "SSC32-V2.50USB", doc="VER reply (§2.11)"),
+                "tx_delay_us": Field(float, 600.0, 0.0, 5000.0, doc="delay before a reply (Guide p.37 default 600 µs)"),
+                "tx_pacing_us": Field(float, 70.0, 0.0, 1000.0, doc="gap between reply bytes (Guide p.37 default 70 µs)"),
+                "frame_ms": Field(float, 20.0, 5.0, 50.0, doc="servo output frame (Guide p.5: 20 ms)"),
+                "high_channels": Field(str, "alias", choices=("alias", "ignore"), doc="channels > 31 [UNCONFIRMED]"),
+                "mixed_groups": Field(str, "ignore", choices=("ignore", "first"), doc="lines mixing command types [UNCONFIRMED]"),
+                "offset_mode": Field(str, "set", choices=("set", "additive"), doc="repeated PO [UNCONFIRMED]"),
+                "analog_volts": Field(float, 0.0, 0.0, 4.98, doc="voltage the analog inputs VA–VH read"),
+            }
+        ),
+        "base": Table(
+            {
+                "sinusoid": ArrayOf(
+                    Table(
+                        {
+                            "axis": Field(str, choices=AXES),
+                            "amplitude_deg": Field(float, lo=0.0, hi=90.0),
+                            "frequency_hz": Field(float, lo=0.0, hi=50.0),
+                            "phase_deg": Field(float, 0.0, -360.0, 360.0),
+                        }
+                    ),
+                    doc="base rotation A·sin(2πft+φ) about one axis",
+                ),
+                "noise": ArrayOf(
+                    Table(
+                        {
+                            "axis": Field(str, choices=AXES),
+                            "std_deg": Field(float, lo=0.0, hi=45.0),
+                            "cutoff_hz": Field(float, 1.0, 0.01, 100.0),
+                        }
+                    ),
+                    doc="base rotation as first-order filtered white noise (stationary std, cutoff)",
+                ),
+                "step": ArrayOf(
+                    Table(
+                        {
+                            "axis": Field(str, choices=AXES),
+                            "at": Field(float, lo=0.0),
+                            "amplitude_deg": Field(float, lo=-90.0, hi=90.0),
+                            "rise_s": Field(float, 0.05, 0.001, 10.0),
+                        }
+                    ),
+                    doc="base step, raised-cosine over rise_s (a real base cannot jump)",
+                ),
+            }
+        ),
+        "faults": ArrayOf(
+            Table(
+                {
+                    "at": Field(float, lo=0.0, doc="start, s"),
+                    "duration": Field(float, lo=0.0, hi=1e6, doc="length, s"),
+                    "device": Field(str, choices=DEVICES),
+                    "kind": Field(str, choices=FAULT_KINDS),
+                    "probability": Field(float, 0.01, 0.0, 1.0, doc="bitflip/drop: probability per byte"),
+                    "bytes_per_s": Field(float, 500.0, 0.0, 1e6, doc="garbage: random bytes injected per second"),
+                    "direction": Field(str, "to_host", choices=("to_host", "to_device", "both"), doc="which way bitflip/drop/garbage act"),
+                }
+            ),
+            doc="fault schedule",
+        ),
+    }
+)
+
+
+@dataclass(frozen=True)
+class Fault:
+    at: float
+    duration: float
+    device: str
+    kind: str
+    probability: float
+    bytes_per_s: float
+    direction: str
+
+    def active(self, t: float) -> bool:
+        return self.at <= t < self.at + self.duration
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario; `raw` holds every table with defaults filled in."""
+
+    raw: dict[str, Any]
+    source: str = "<defaults>"
+
+    @property
+    def seed(self) -> int:
+        return self.raw["seed"]
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        return tuple(Fault(**f) for f in self.raw["faults"])
+
+    def __getitem__(self, key: str) -> Any:
+        return self.raw[key]
+
+    def with_overrides(self, **tables: dict[str, Any]) -> "Scenario":
+        """A copy with some tables' keys replaced (tests and benches), validated again."""
+        raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.raw.items()}
+        for name, values in tables.items():
+            if isinstance(raw.get(name), dict) and isinstance(values, dict):
+                raw[name].update(values)
+            else:
+                raw[name] = values
+        return Scenario(validate(raw, SCENARIO, self.source), self.source)
+
+
+def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
+    slots = raw["ahrs"]["committed_slots"]
+    if slots:
+        try:
+            vals = [int(s, 0) for s in slots.split(",")]
+        except ValueError:
+            raise ConfigError(source, "ahrs.committed_slots", f"must be comma-separated integers, got {slots!r}") from None
+        if len(vals) > 8 or any(not 0 <= v <= 255 for v in vals):
+            raise ConfigError(source, "ahrs.committed_slots", "at most 8 command numbers in 0..255")
+    if raw["ahrs"]["streaming_at_connect"] and not slots:
+        raise ConfigError(source, "ahrs.committed_slots", "streaming_at_connect needs the slots that stream (e.g. '1,38')")
+    chans = [raw["servos"][a]["channel"] for a in AXES]
+    if len(set(chans)) != len(chans):
+        raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")
+    if len(raw["ahrs"]["firmware"]) != 12:
+        raise ConfigError(source, "ahrs.firmware", "must be exactly 12 characters (command 223 returns 12 bytes)")
+    if len(raw["ahrs"]["hardware"]) > 32:
+        raise ConfigError(source, "ahrs.hardware", "at most 32 characters (command 230 returns 32 bytes)")
+    return raw
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """The scenario at `path`, or the defaults when None."""
+    if path is None:
+        return Scenario(_check(validate({}, SCENARIO, "<defaults>"), "<defaults>"))
+    raw = load(path, SCENARIO)
+    return Scenario(_check(raw, str(path)), str(path))
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    return Scenario(_check(validate(data, SCENARIO, source), source), source)
+
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
