@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/gspd sim $(ARGS)
+	$(VENV)/bin/gspd sim --scenario sim/scenarios/demo.toml $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

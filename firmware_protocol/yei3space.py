@@ -11,6 +11,7 @@ command, ``;`` ASCII command with response header (Manual §4.2).
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass, field
@@ -251,8 +252,10 @@ class ResponseHeader:
     length: int | None = None
 
 
+@functools.cache
 def header_fields(flags: int) -> tuple[tuple[str, str], ...]:
     """(name, struct code) of the fields present for `flags`, in wire order."""
+    flags = int(flags)
     if flags & ~0x7F:
         raise LocalProtocolError(f"response-header bitfield 0x{flags:X} sets bits above bit 6")
     return tuple((name, code) for bit, name, code in _HEADER_FIELDS if flags & bit)
@@ -307,14 +310,15 @@ def make_header(
     serial: int = 0,
 ) -> ResponseHeader:
     """Header for a reply carrying `payload`, with checksum and length derived from it."""
+    f = int(flags)  # plain int: IntFlag arithmetic is slow on the streaming path
     return ResponseHeader(
-        success=success if flags & HeaderFlags.SUCCESS else None,
-        timestamp_us=timestamp_us % TIMESTAMP_MODULUS if flags & HeaderFlags.TIMESTAMP else None,
-        echo=echo if flags & HeaderFlags.ECHO else None,
-        checksum=checksum(payload) if flags & HeaderFlags.CHECKSUM else None,
-        logical_id=WIRED_LOGICAL_ID if flags & HeaderFlags.LOGICAL_ID else None,
-        serial=serial if flags & HeaderFlags.SERIAL else None,
-        length=len(payload) if flags & HeaderFlags.LENGTH else None,
+        success=success if f & 0x01 else None,
+        timestamp_us=timestamp_us % TIMESTAMP_MODULUS if f & 0x02 else None,
+        echo=echo if f & 0x04 else None,
+        checksum=checksum(payload) if f & 0x08 else None,
+        logical_id=WIRED_LOGICAL_ID if f & 0x10 else None,
+        serial=serial if f & 0x20 else None,
+        length=len(payload) if f & 0x40 else None,
     )
 
 
@@ -367,8 +371,13 @@ def parse_ascii_values(fmt: str, text: str) -> tuple[Value, ...]:
 
 
 def _ascii_number(value: Value) -> str:
+    """Fixed point: the sensor's ASCII alphabet has no 'e', 'inf' or 'nan' (Manual §4.2.2)."""
     if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else "0"
+        if not math.isfinite(value):
+            raise LocalProtocolError(f"ASCII commands cannot carry {value!r}")
+        decimals = 1 if value == 0 else max(1, 8 - math.floor(math.log10(abs(value))))  # 9 significant digits
+        text = f"{value:.{decimals}f}".rstrip("0")
+        return text + "0" if text.endswith(".") else text
     return str(int(value))
 
 

@@ -111,7 +111,8 @@ class VirtualYEI3Space:
         self._stream_ascii = False
         self._next_packet = math.inf
         self._stream_end = math.inf
-        self._next_filter = math.ceil(t / self.period) * self.period
+        self._filter_index = math.ceil(t / self.period - 1e-9)  # filter ticks at multiples of the period
+        self._next_filter = self._filter_index * self.period
         self._samples: deque = deque()
         self._current = None
         self._previous = None
@@ -128,7 +129,8 @@ class VirtualYEI3Space:
     def tick(self, t: float) -> None:
         while self._next_filter <= t:
             self._filter_step(self._next_filter)
-            self._next_filter += self.period
+            self._filter_index += 1
+            self._next_filter = self._filter_index * self.period
         while self._samples and self._samples[0][0] <= t:
             if self._current is not None:
                 self._previous = self._current[2]
@@ -172,7 +174,7 @@ class VirtualYEI3Space:
 
     def _euler(self, m: np.ndarray) -> tuple[float, float, float]:
         seq = yei.EULER_ORDERS[self.settings["euler_order"]]
-        angles = Rotation.from_matrix(m).as_euler(seq)
+        angles = Rotation.from_matrix(m, assume_valid=True).as_euler(seq)
         by_axis = dict(zip(seq, angles))
         return (float(by_axis["X"]), float(by_axis["Y"]), float(by_axis["Z"]))  # pitch, yaw, roll (§4.5.1)
 
@@ -192,13 +194,13 @@ class VirtualYEI3Space:
         _, _, untared, gyro = self._sample()
         m = self._tared(untared) if number in (0, 1, 2, 3, 4, 11) else untared
         if number in (0, 6):
-            return tuple(float(x) for x in Rotation.from_matrix(m).as_quat())
+            return tuple(float(x) for x in Rotation.from_matrix(m, assume_valid=True).as_quat())
         if number in (1, 7):
             return self._euler(m)
         if number in (2, 8):
             return tuple(float(x) for x in m.ravel())
         if number in (3, 9):
-            rv = Rotation.from_matrix(m).as_rotvec()
+            rv = Rotation.from_matrix(m, assume_valid=True).as_rotvec()
             angle = float(np.linalg.norm(rv))
             axis = rv / angle if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
             return (*map(float, axis), angle)
@@ -208,7 +210,7 @@ class VirtualYEI3Space:
             return (*map(float, m.T @ _NORTH), *map(float, m.T @ _DOWN))
         if number == 5:
             prev = self._previous if self._previous is not None else m
-            return tuple(float(x) for x in Rotation.from_matrix(prev.T @ m).as_quat())
+            return tuple(float(x) for x in Rotation.from_matrix(prev.T @ m, assume_valid=True).as_quat())
         accel = m.T @ _UP  # specific force at rest: +1 g up, in the sensor frame
         north = m.T @ _NORTH
         if number in (0x21, 0x26):
@@ -337,7 +339,7 @@ class VirtualYEI3Space:
     def _cmd_tare(self, req: Request, t: float) -> None:
         n = req.command.number
         if n == 0x60:
-            q = Rotation.from_matrix(self._sample()[2]).as_quat()
+            q = Rotation.from_matrix(self._sample()[2], assume_valid=True).as_quat()
         elif n == 0x61:
             q = req.args
         else:
@@ -356,7 +358,7 @@ class VirtualYEI3Space:
             q = np.array(req.args, dtype=float)
             self.settings["offset"] = tuple(q / np.linalg.norm(q)) if np.linalg.norm(q) > 1e-9 else (0.0, 0.0, 0.0, 1.0)
         else:  # 0x13 / 0x16: the current orientation becomes the mounting offset
-            self.settings["offset"] = tuple(float(x) for x in Rotation.from_matrix(self._sample()[2].T).as_quat())
+            self.settings["offset"] = tuple(float(x) for x in Rotation.from_matrix(self._sample()[2].T, assume_valid=True).as_quat())
         self._reply(req, t)
 
     def _cmd_config_read(self, req: Request, t: float) -> None:
@@ -444,7 +446,8 @@ class VirtualSSC32:
         self.channels = [_Channel() for _ in range(ssc32.CHANNELS)]
         self._pending: list[ssc32.DeviceCommand] = []
         self._group_end = 0.0
-        self._next_frame = (math.floor(t / self.frame) + 1) * self.frame
+        self._frame_index = math.floor(t / self.frame + 1e-9) + 1  # frames at integer multiples of 20 ms
+        self._next_frame = self._frame_index * self.frame
         self._analog_read: set[str] = set()
         self.registers = {4: self.cfg["baud"] // 10}
 
@@ -482,7 +485,8 @@ class VirtualSSC32:
             self.frames += 1
             if self.on_frame is not None:
                 self.on_frame(tf, self.pulses())
-            self._next_frame += self.frame
+            self._frame_index += 1
+            self._next_frame = self._frame_index * self.frame
 
     def _apply(self, ev: ssc32.DeviceCommand, tf: float) -> None:
         if isinstance(ev, ssc32.GroupMove):

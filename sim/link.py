@@ -8,6 +8,7 @@ dropped bytes, injected garbage, a port that vanishes (unplug), a device that go
 from __future__ import annotations
 
 from collections import deque
+from typing import Callable
 
 import numpy as np
 
@@ -80,6 +81,7 @@ class Link:
         self.unread = bytearray()  # delivered to the host's input buffer, not yet read
         self.corrupt: dict[str, tuple[float, float]] = {}  # direction -> (flip probability, drop probability)
         self.garbage_rate = 0.0  # bytes/s injected towards the host
+        self.extra_backlog: Callable[[], int] = lambda: 0  # bytes buffered outside the rig (the pty)
         self.counts = {"flipped": 0, "dropped": 0, "garbage": 0, "lost_unplugged": 0, "lost_stalled": 0}
 
     def _filter(self, direction: str, data: bytes) -> bytes:
@@ -135,7 +137,7 @@ class Link:
 
     def backlog(self) -> int:
         """Bytes the host has not taken yet (in flight or buffered): what overflows a device's buffer."""
-        return len(self.unread) + self.to_host.in_flight()
+        return len(self.unread) + self.to_host.in_flight() + self.extra_backlog()
 
     def unplug(self, t: float) -> None:
         self.connected = False

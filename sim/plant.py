@@ -51,15 +51,25 @@ class BaseMotion:
         self._x1 = [0.0] * len(self._noise)
         self._x2 = [0.0] * len(self._noise)
         self._rng = rng
+        self._draws: list = []
+        self._coef_dt = 0.0
+        self._coef: list[tuple[float, float]] = []
+        self._k = 0
 
     def step(self, dt: float) -> None:
         if not self._noise:
             return
-        w = self._rng.standard_normal(len(self._noise))
-        for i, (_, sigma1, wc) in enumerate(self._noise):
-            a = math.exp(-wc * dt)
-            self._x1[i] = a * self._x1[i] + sigma1 * math.sqrt(1.0 - a * a) * w[i]
-            self._x2[i] += (1.0 - a) * (self._x1[i] - self._x2[i])
+        if self._k >= len(self._draws):  # draw noise in blocks: one rng call per 1024 steps
+            self._draws, self._k = self._rng.standard_normal((1024, len(self._noise))).tolist(), 0
+        w = self._draws[self._k]
+        self._k += 1
+        if self._coef_dt != dt:
+            self._coef_dt = dt
+            self._coef = [(math.exp(-wc * dt), s1 * math.sqrt(1.0 - math.exp(-2 * wc * dt))) for _, s1, wc in self._noise]
+        x1, x2 = self._x1, self._x2
+        for i, (a, b) in enumerate(self._coef):
+            x1[i] = a * x1[i] + b * w[i]
+            x2[i] += (1.0 - a) * (x1[i] - x2[i])
 
     def state(self, t: float) -> tuple[list[float], list[float]]:
         """(angles, angle rates) in AXES order (pitch, yaw, roll), rad and rad/s."""
