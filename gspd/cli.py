@@ -27,6 +27,57 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_DESIGN = 65  # sysexits.h EX_DATAERR: the design problem has no solution as posed
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    import time
+    import warnings
+
+    from .config import load_config
+    from .design.artifact import write_artifact
+    from .design.lmi import SynthesisError
+    from .design.rig import design_rig
+
+    cfg = load_config(args.config)
+    t0 = time.perf_counter()
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")  # statuses are checked and logged
+    try:
+        rd = design_rig(cfg, progress=lambda s: print(f"gspd design: {s}", file=sys.stderr, flush=True))
+        front = None
+        if args.pareto:
+            from .design import pareto
+
+            front = pareto.sweep(cfg, axis="pitch", n=args.pareto_points)
+    except SynthesisError as exc:
+        print(f"gspd: design failed: {exc}", file=sys.stderr)
+        return EXIT_DESIGN
+    summary = rd.summary()
+    summary["design_time_s"] = time.perf_counter() - t0
+    out = Path(args.out)
+    write_artifact(out, rd.K, fingerprint=cfg.design_fingerprint(), rig=cfg["rig"]["name"], kind=cfg["design"]["kind"], summary=summary)
+    for a in rd.axes:
+        s = a.design.summary()
+        print(f"{a.axis:5s}: gamma bound {s['gamma_bound'] if s['gamma_bound'] is None else round(s['gamma_bound'], 5)} "
+              f"actual {s['gamma_actual'] if s['gamma_actual'] is None else round(s['gamma_actual'], 5)}; "
+              f"H2 bound {s['h2_bound'] if s['h2_bound'] is None else round(s['h2_bound'], 5)} "
+              f"actual {s['h2_actual'] if s['h2_actual'] is None else round(s['h2_actual'], 6)}; "
+              f"order {s['controller_order']}, cond(I-XY) {s['cond_I_minus_XY']:.3g}")
+    vd = rd.discrete
+    print(f"discrete closed loop at {cfg['loop']['rate_hz']:g} Hz: max |z| {vd.abscissa:.5f}, H-inf {vd.hinf:.5g}, H2 {vd.h2:.5g}")
+    bad = [r for r in rd.robustness if not r["stable"]]
+    print(f"robustness (bandwidth ±30 %, delay ±50 %): {len(rd.robustness) - len(bad)}/{len(rd.robustness)} stable")
+    if front is not None:
+        from .design import pareto
+
+        data = pareto.save(front, Path(args.pareto))
+        k = front.points[front.knee]
+        print(f"Pareto front: {len(front.points)} designs, knee at gamma {k.gamma_bound:.5g} "
+              f"({k.gamma_bound / front.gamma_opt:.2f} x gamma_opt); {args.pareto}, {data}")
+    print(f"wrote {out} (fingerprint {cfg.design_fingerprint()}) in {summary['design_time_s']:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -35,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run-dir", default="run", help="directory for the device symlinks (default: ./run)")
     s.add_argument("--duration", type=float, default=None, help="seconds to run (default: the scenario's; 0 = until Ctrl-C)")
     s.set_defaults(func=_cmd_sim)
+    d = sub.add_parser("design", help="design the inner-loop controller and write the artifact")
+    d.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
+    d.add_argument("--out", default="controller.json", help="artifact path (default: controller.json)")
+    d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
+    d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep (default 20)")
+    d.set_defaults(func=_cmd_design)
     return p
 
 

@@ -6,33 +6,15 @@ Defaults model the paper's KNTU rig (seed 003, Tables 2–3) and the devices' do
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gspd.config import AXES, SERVOS
 from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
-
-AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
 FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset")
 DEVICES = ("ahrs", "servo")
 BAUDS = (1200, 2400, 4800, 9600, 19200, 28800, 38400, 57600, 115200, 230400, 460800, 921600)
-
-
-def _servo(channel: int, slew_deg_s: float, doc: str) -> Table:
-    return Table(
-        {
-            "channel": Field(int, channel, 0, 31, doc="SSC-32 channel driving this axis"),
-            "slew_deg_s": Field(float, slew_deg_s, 1.0, 5000.0, doc=doc),
-            "natural_freq_hz": Field(float, 9.0, 0.5, 100.0, doc="servo position loop bandwidth (assumed; not in the paper)"),
-            "damping": Field(float, 0.8, 0.05, 5.0, doc="servo position loop damping ratio (assumed)"),
-            "deadband_us": Field(float, 4.0, 0.0, 50.0, doc="servo dead band (Hitec: a few µs)"),
-            "center_us": Field(float, 1500.0, 900.0, 2100.0, doc="pulse width at 0 rad"),
-            "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos"),
-            "direction": Field(int, 1, -1, 1, choices=(-1, 1), doc="+1 or -1: sign of angle per µs"),
-            "travel_deg": Field(float, 90.0, 5.0, 180.0, doc="mechanical travel either side of centre"),
-        }
-    )
 
 
 SCENARIO = Table(
@@ -41,14 +23,7 @@ SCENARIO = Table(
         "seed": Field(int, 1, 0, 2**32 - 1, doc="seed of every random stream (noise, faults)"),
         "duration": Field(float, 0.0, 0.0, 1e6, doc="default run length in s for `gspd sim` (0 = until Ctrl-C)"),
         "plant": Table({"rate_hz": Field(float, 1000.0, 500.0, 20000.0, doc="plant integration rate")}),
-        "servos": Table(
-            {
-                # Seed 003 Table 2: pitch 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (Hitec, 4.8 V).
-                "pitch": _servo(0, 857.0, "slew limit (seed 003 Table 2: 857°/s)"),
-                "yaw": _servo(1, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
-                "roll": _servo(2, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
-            }
-        ),
+        "servos": SERVOS,  # the same servo keys the daemon's design model uses
         "ahrs": Table(
             {
                 "baud": Field(int, 115200, choices=BAUDS, doc="line rate used for byte pacing (protocols.md §1.1)"),

@@ -131,7 +131,7 @@ class Verification:
 
 
 def verify_closed_loop(P, K, nmeas, ncon, *, z_inf=None, w_inf=None, z_2=None, w_2=None) -> Verification:
-    cl = P.lft(K, nmeas, ncon)
+    cl = P.lft(K, nu=ncon, ny=nmeas)  # python-control: nu = controls, ny = measurements
     poles = np.linalg.eigvals(np.asarray(cl.A, dtype=float)) if cl.nstates else np.array([])
     stable = is_stable(cl)
     hinf = hinf_norm(channel(cl, z_inf, w_inf)) if z_inf is not None else None

@@ -1,0 +1,139 @@
+"""The gspd config file (TOML): the rig, its devices, the loop, the controller design, as data.
+
+`load_config(path)` validates against `CONFIG`; every error names the file, the key and the allowed
+range (exit code 78, EX_CONFIG). The servo table is shared with the virtual rig's scenarios, so the
+design model and the simulated rig describe a servo with the same keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .tomlschema import ConfigError, Field, Table, load, validate
+
+AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
+
+
+def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
+    """One servo: channel, slew (seed 003 Table 2), assumed bandwidth/damping, pulse mapping."""
+    return Table(
+        {
+            "channel": Field(int, channel, 0, 31, doc="SSC-32 channel driving this axis"),
+            "slew_deg_s": Field(float, slew_deg_s, 1.0, 5000.0, doc=doc),
+            "natural_freq_hz": Field(float, 9.0, 0.5, 100.0, doc="servo position loop bandwidth (assumed; not in the paper)"),
+            "damping": Field(float, 0.8, 0.05, 5.0, doc="servo position loop damping ratio (assumed)"),
+            "deadband_us": Field(float, 4.0, 0.0, 50.0, doc="servo dead band (Hitec: a few µs)"),
+            "center_us": Field(float, 1500.0, 900.0, 2100.0, doc="pulse width at 0 rad"),
+            "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos"),
+            "direction": Field(int, 1, -1, 1, choices=(-1, 1), doc="+1 or -1: sign of angle per µs"),
+            "travel_deg": Field(float, 90.0, 5.0, 180.0, doc="mechanical travel either side of centre"),
+        }
+    )
+
+
+# Seed 003 Table 2: pitch Hitec 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (4.8 V).
+SERVOS = Table(
+    {
+        "pitch": servo_table(0, 857.0, "slew limit (seed 003 Table 2: 857°/s)"),
+        "yaw": servo_table(1, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
+        "roll": servo_table(2, 375.0, "slew limit (seed 003 Table 2: 375°/s)"),
+    }
+)
+
+CONFIG = Table(
+    {
+        "rig": Table({"name": Field(str, "kntu", doc="rig name: zenoh keys are gspd/<name>/...")}),
+        "servos": SERVOS,
+        "ahrs": Table(
+            {
+                "port": Field(str, "/dev/gspd-imu", doc="AHRS serial device path"),
+                "baud": Field(int, 115200, choices=(9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600), doc="AHRS baud rate"),
+                "filter_rate_hz": Field(float, 250.0, 10.0, 1300.0, doc="AHRS filter rate (≤ 250 Hz Kalman)"),
+                "latency_s": Field(float, 0.004, 0.0, 0.1, doc="AHRS sample-to-output latency, for the design model"),
+            }
+        ),
+        "servo": Table(
+            {
+                "port": Field(str, "/dev/gspd-ssc32", doc="SSC-32 serial device path"),
+                "baud": Field(int, 115200, choices=(2400, 9600, 38400, 115200), doc="SSC-32 baud rate"),
+                "frame_ms": Field(float, 20.0, 5.0, 50.0, doc="SSC-32 output frame (Guide p.5: 20 ms)"),
+            }
+        ),
+        "loop": Table(
+            {
+                "rate_hz": Field(float, 200.0, 20.0, 1000.0, doc="inner loop rate"),
+                "outer_every": Field(int, 4, 1, 100, doc="outer loop (MPC) every k-th tick"),
+            }
+        ),
+        "model": Table(
+            {
+                "operating_pitch_deg": Field(float, 0.0, -80.0, 80.0, doc="pitch angle the axis coupling is linearized at"),
+                "pade_order": Field(int, 2, 1, 6, doc="order of the Padé approximant of the loop delay"),
+                "disturbance_hz": Field(float, 2.0, 0.05, 50.0, doc="bandwidth of the base-motion disturbance model"),
+            }
+        ),
+        "design": Table(
+            {
+                "kind": Field(str, "mixed", choices=("mixed", "hinf", "h2"), doc="inner-loop synthesis"),
+                "gamma": Field(float, 0.0, 0.0, 1e6, doc="H∞ bound for mixed designs; 0 = gamma_factor × the pure H∞ optimum"),
+                "gamma_factor": Field(float, 1.5, 1.0, 100.0, doc="γ = factor × γ_opt(H∞) when gamma = 0 (the knee of the Pareto front)"),
+                "backoff": Field(float, 0.02, 0.001, 0.5, doc="relative back-off from each LMI optimum (conditioning)"),
+                "pole_radius_hz": Field(float, 25.0, 0.5, 500.0, doc="closed-loop poles inside |s| < 2π·this (realizable at the loop rate)"),
+                "w_error": Field(float, 1.0, 0.0, 1e6, doc="H∞ weight on attitude error (per rad)"),
+                "w_effort": Field(float, 0.5, 0.0, 1e6, doc="H∞ weight on servo command (per rad); 0.5 keeps the default rig stable under ±30 % bandwidth, ±50 % delay"),
+                "q_error": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on attitude error"),
+                "q_integral": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on the error integral"),
+                "r_effort": Field(float, 0.3, 1e-6, 1e6, doc="H2 weight on servo command (effort)"),
+                "disturbance_deg": Field(float, 5.0, 0.0, 90.0, doc="scale of the base disturbance input w∞"),
+                "noise_deg": Field(float, 0.08, 1e-6, 10.0, doc="AHRS angle noise scale (seed 003 Table 3: 0.08°)"),
+                "gyro_noise_dps": Field(float, 0.34, 1e-6, 100.0, doc="gyro noise scale (0.03 °/s/√Hz at 250 Hz ≈ 0.34 °/s)"),
+            }
+        ),
+        "controller": Table({"artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)")}),
+    }
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    raw: dict[str, Any]
+    source: str
+
+    def __getitem__(self, key: str) -> Any:
+        return self.raw[key]
+
+    def path_of(self, value: str) -> Path:
+        """A path from the config, relative to the config file's directory."""
+        p = Path(value)
+        return p if p.is_absolute() or self.source.startswith("<") else Path(self.source).parent / p
+
+    def design_fingerprint(self) -> str:
+        """Hash of every parameter the design model and synthesis are built from."""
+        keys = ("servos", "ahrs", "servo", "loop", "model", "design")
+        blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk != "port"} for k in keys}  # paths do not shape K
+        return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
+    chans = [raw["servos"][a]["channel"] for a in AXES]
+    if len(set(chans)) != len(chans):
+        raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")
+    nyquist = raw["loop"]["rate_hz"] / 2
+    if raw["design"]["pole_radius_hz"] >= nyquist:
+        raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")
+    return raw
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    if path is None:
+        return Config(_check(validate({}, CONFIG, "<defaults>"), "<defaults>"), "<defaults>")
+    return Config(_check(load(path, CONFIG), str(path)), str(path))
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
+    return Config(_check(validate(data, CONFIG, source), source), source)

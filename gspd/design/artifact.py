@@ -1,0 +1,131 @@
+"""The controller artifact: one JSON file carrying the designed discrete controller to the daemon.
+
+It holds K = (Ak, Bk, Ck, Dk), its sample time, the design model's fingerprint (a hash of the config
+sections the model and synthesis are built from), bounds and actuals, the solver and package
+versions and the date. Loading needs only json and numpy: the daemon's run path never imports cvxpy.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import platform
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "gspd-controller"
+VERSION = 1
+INPUTS = ["e_pitch", "e_yaw", "e_roll", "edot_pitch", "edot_yaw", "edot_roll", "xi_pitch", "xi_yaw", "xi_roll"]
+OUTPUTS = ["u_pitch", "u_yaw", "u_roll"]
+
+
+class ArtifactError(ValueError):
+    """The artifact is unreadable, malformed, or was designed for another config."""
+
+
+@dataclass(frozen=True)
+class Artifact:
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt: float
+    fingerprint: str
+    meta: dict[str, Any]
+
+    @property
+    def order(self) -> int:
+        return self.A.shape[0]
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("numpy", "scipy", "control", "cvxpy", "clarabel"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe copy: numpy scalars and arrays to Python, inf/nan to strings."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if np.isfinite(f) else str(f)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    return obj
+
+
+def write_artifact(path: str | Path, K, *, fingerprint: str, rig: str, kind: str, summary: dict) -> dict:
+    if not K.dt:
+        raise ArtifactError("the artifact carries a discrete controller; got a continuous one")
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "rig": rig,
+        "kind": kind,
+        "fingerprint": fingerprint,
+        "dt": float(K.dt),
+        "inputs": INPUTS,
+        "outputs": OUTPUTS,
+        "units": "inputs rad and rad/s and rad·s; outputs rad (servo angle corrections)",
+        "K": {name: np.asarray(M, dtype=float).tolist() for name, M in zip("ABCD", (K.A, K.B, K.C, K.D))},
+        "design": _clean(summary),
+        "software": _versions(),
+    }
+    Path(path).write_text(json.dumps(doc, indent=1))
+    return doc
+
+
+def load_artifact(path: str | Path) -> Artifact:
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ArtifactError(f"{path}: no such controller artifact (run `gspd design`)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: not a readable controller artifact: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ArtifactError(f"{path}: not a gspd controller artifact (format {doc.get('format') if isinstance(doc, dict) else None!r})")
+    if doc.get("version") != VERSION:
+        raise ArtifactError(f"{path}: artifact version {doc.get('version')!r}, this gspd reads {VERSION}")
+    try:
+        A, B, C, D = (np.array(doc["K"][k], dtype=float).reshape(len(doc["K"][k]), -1) if doc["K"][k] else np.zeros((0, 0)) for k in "ABCD")
+        dt = float(doc["dt"])
+        fp = str(doc["fingerprint"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: malformed artifact: {exc}") from None
+    n = A.shape[0]
+    if A.shape != (n, n) or B.shape != (n, len(INPUTS)) or C.shape != (len(OUTPUTS), n) or D.shape != (len(OUTPUTS), len(INPUTS)):
+        raise ArtifactError(f"{path}: K has shapes A{A.shape} B{B.shape} C{C.shape} D{D.shape}, expected "
+                            f"{len(INPUTS)} inputs and {len(OUTPUTS)} outputs")
+    if not all(np.all(np.isfinite(M)) for M in (A, B, C, D)) or not dt > 0:
+        raise ArtifactError(f"{path}: K has non-finite entries or a non-positive sample time")
+    return Artifact(A, B, C, D, dt, fp, doc)
+
+
+def check_fingerprint(artifact: Artifact, cfg) -> None:
+    """Refuse an artifact designed from other model parameters than `cfg`'s."""
+    want = cfg.design_fingerprint()
+    if artifact.fingerprint != want:
+        raise ArtifactError(
+            f"controller artifact fingerprint {artifact.fingerprint} does not match the config's {want}: "
+            "the rig, loop, model or design parameters changed since it was designed; run `gspd design` again")
+    rate = cfg["loop"]["rate_hz"]
+    if abs(artifact.dt * rate - 1.0) > 1e-9:
+        raise ArtifactError(f"artifact sample time {artifact.dt} s does not match loop.rate_hz = {rate}")

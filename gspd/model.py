@@ -1,0 +1,197 @@
+"""Design models as python-control StateSpace objects: the lab rig's servo gimbal and the paper's gyro GSP.
+
+Radians and seconds throughout. Axis order is (pitch, yaw, roll), the AHRS's Euler order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .config import AXES, Config
+
+SSC32_STRING_BYTES = 34  # "#0P1500T500#1P1500T500#2P1500T500\r", protocols.md §2.3 (gspd sends fewer)
+
+
+@dataclass(frozen=True)
+class LoopDelay:
+    """Where the loop's delay comes from, in seconds."""
+
+    frame_hold: float  # SSC-32 20 ms sample-and-hold: half a frame on average
+    serial: float  # the three-servo string at the SSC-32 baud (10 bits a byte)
+    ahrs: float  # AHRS filter latency
+    sample: float  # half a control period (the zero-order hold of the loop itself)
+
+    @property
+    def total(self) -> float:
+        return self.frame_hold + self.serial + self.ahrs + self.sample
+
+
+def loop_delay(cfg: Config) -> LoopDelay:
+    return LoopDelay(
+        frame_hold=cfg["servo"]["frame_ms"] * 1e-3 / 2,
+        serial=SSC32_STRING_BYTES * 10 / cfg["servo"]["baud"],
+        ahrs=cfg["ahrs"]["latency_s"],
+        sample=0.5 / cfg["loop"]["rate_hz"],
+    )
+
+
+def coupling(pitch0: float) -> np.ndarray:
+    """∂(platform Euler pitch, yaw, roll)/∂(gimbal pitch, yaw, roll) at gimbal pitch `pitch0`.
+
+    The gimbal stacks yaw → roll → pitch (R = Ry(ψ)·Rz(φ)·Rx(θ)); the AHRS decomposes YXZ. At zero
+    pitch the matrix is the identity; at large pitch yaw and roll mix (central differences).
+    """
+    def euler(j: np.ndarray) -> np.ndarray:
+        yaw, pitch, roll = Rotation.from_euler("YZX", [j[1], j[2], j[0]]).as_euler("YXZ")
+        return np.array([pitch, yaw, roll])
+
+    h = 1e-6
+    j0 = np.array([pitch0, 0.0, 0.0])
+    return np.column_stack([(euler(j0 + h * e) - euler(j0 - h * e)) / (2 * h) for e in np.eye(3)])
+
+
+def servo_axis(natural_freq_hz: float, damping: float) -> control.StateSpace:
+    """θ̈ = ωn²(u − θ) − 2ζωn θ̇; states (θ, θ̇), input u (commanded angle), outputs (θ, θ̇)."""
+    wn = 2 * math.pi * natural_freq_hz
+    A = np.array([[0.0, 1.0], [-wn * wn, -2 * damping * wn]])
+    return control.ss(A, [[0.0], [wn * wn]], np.eye(2), np.zeros((2, 1)))
+
+
+def delay(tau: float, order: int) -> control.StateSpace:
+    """Padé approximant of e^{−sτ} (unit gain, order `order`)."""
+    num, den = control.pade(tau, order)
+    return control.ss(control.tf(num, den))
+
+
+def rig_servos(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0) -> control.StateSpace:
+    """The delayed servos of `axes`: input u (commands, rad), outputs (θ…, θ̇…) in `axes` order."""
+    tau = loop_delay(cfg).total * delay_scale
+    blocks = []
+    for axis in axes:
+        s = cfg["servos"][axis]
+        blocks.append(servo_axis(s["natural_freq_hz"] * bandwidth_scale, s["damping"]) * delay(tau, cfg["model"]["pade_order"]))
+    sys = control.append(*blocks)  # outputs interleaved (θ_a, θ̇_a, θ_b, θ̇_b, …)
+    k = len(axes)
+    order = [2 * i for i in range(k)] + [2 * i + 1 for i in range(k)]
+    return control.ss(sys.A, sys.B, np.asarray(sys.C)[order], np.asarray(sys.D)[order])
+
+
+@dataclass(frozen=True)
+class InnerPlant:
+    """The generalized plant of the inner loop and the index lists of its channels."""
+
+    P: control.StateSpace
+    nmeas: int
+    ncon: int
+    z_inf: list[int]
+    w_inf: list[int]
+    z_2: list[int]
+    w_2: list[int]
+
+
+def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0) -> InnerPlant:
+    """Generalized plant of control.md §4 for the rig (continuous time).
+
+    States: delayed servos, base disturbance d (first-order filtered w∞), error integral ξ.
+    e = J·θ + d (attitude error against the outer loop's trajectory; J the axis coupling),
+    ė = J·θ̇ + ḋ, ξ̇ = e.
+    Inputs: w∞ = base disturbance drive (k), w2 = AHRS angle and gyro noise (2k), u = servo commands (k).
+    Outputs: z∞ = [w_e·e, w_u·u], z2 = [q_e·e, q_ξ·ξ, r_u·u], y = [e + n_e, ė + n_ω, ξ] (3k).
+    One axis (k = 1) or all three (k = 3, coupled through J at the operating pitch).
+    """
+    d = cfg["design"]
+    k = len(axes)
+    servos = rig_servos(cfg, axes, bandwidth_scale=bandwidth_scale, delay_scale=delay_scale)
+    idx = [AXES.index(a) for a in axes]
+    J = coupling(math.radians(cfg["model"]["operating_pitch_deg"]))[np.ix_(idx, idx)] if k == 3 else np.eye(k)
+    wd = 2 * math.pi * cfg["model"]["disturbance_hz"]
+    ns = servos.nstates
+    As, Bs, Cs = (np.asarray(M) for M in (servos.A, servos.B, servos.C))
+    Cth, Cdth = Cs[:k], Cs[k:]
+    n = ns + 2 * k  # servos, disturbance, integral
+    i_d, i_xi = slice(ns, ns + k), slice(ns + k, ns + 2 * k)
+    dist = math.radians(d["disturbance_deg"])
+    Ik, zk = np.eye(k), np.zeros((k, k))
+    A = np.zeros((n, n))
+    A[:ns, :ns] = As
+    A[i_d, i_d] = -wd * Ik
+    E_x = np.zeros((k, n))  # e = E_x x
+    E_x[:, :ns] = J @ Cth
+    E_x[:, i_d] = Ik
+    A[i_xi, :] = E_x
+    Edot_x = np.zeros((k, n))  # ė = Edot_x x + Edot_w w∞
+    Edot_x[:, :ns] = J @ Cdth
+    Edot_x[:, i_d] = -wd * Ik
+    Bw_inf = np.zeros((n, k))
+    Bw_inf[i_d, :] = wd * dist * Ik
+    Edot_w = wd * dist * Ik
+    Bu = np.zeros((n, k))
+    Bu[:ns, :] = Bs
+    Xi = np.zeros((k, n))
+    Xi[:, i_xi] = Ik
+    ne, nw = math.radians(d["noise_deg"]), math.radians(d["gyro_noise_dps"])
+    # Rows: z∞ (2k), z2 (3k), y (3k). Columns: w∞ (k), w2 (2k), u (k).
+    C = np.vstack([d["w_error"] * E_x, np.zeros((k, n)), d["q_error"] * E_x, d["q_integral"] * Xi, np.zeros((k, n)),
+                   E_x, Edot_x, Xi])
+    D = np.block([
+        [zk, zk, zk, zk],
+        [zk, zk, zk, d["w_effort"] * Ik],
+        [zk, zk, zk, zk],
+        [zk, zk, zk, zk],
+        [zk, zk, zk, d["r_effort"] * Ik],
+        [zk, ne * Ik, zk, zk],
+        [Edot_w, zk, nw * Ik, zk],
+        [zk, zk, zk, zk],
+    ])
+    B = np.hstack([Bw_inf, np.zeros((n, 2 * k)), Bu])
+    P = control.ss(A, B, C, D)
+    r = lambda a, b: list(range(a, b))  # noqa: E731
+    return InnerPlant(P, nmeas=3 * k, ncon=k, z_inf=r(0, 2 * k), w_inf=r(0, k), z_2=r(2 * k, 5 * k), w_2=r(k, 3 * k))
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's gyro-stabilized platform, eqs. (2)–(16) (seed 003), per channel and cross-coupled.
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GyroParams:
+    """Defaults: physically plausible for a 250 g platform with a small control-moment gyro.
+
+    The paper gives no numbers (control.md §2); these are documented choices, kept in one place.
+    """
+
+    J: float = 2.0e-3  # platform inertia about each axis, kg·m² (250 g at ~9 cm radius of gyration)
+    I: float = 1.0e-4  # gimbal (precession) inertia, kg·m²
+    D: float = 5.0e-3  # precession damping, N·m·s/rad
+    K: float = 2.0e-2  # precession stiffness, N·m/rad
+    H: float = 2.0e-2  # rotor angular momentum, N·m·s (≈ 1e-5 kg·m² at 2000 rad/s)
+
+
+def gyro_gsp(p: GyroParams = GyroParams()) -> control.StateSpace:
+    """Three channels of (2)–(10): J f̈ = T_d − H q̇ (T_n = T_d − T_s, T_s = H q̇, eq. 11),
+    (I s² + D s + K) q = H s f + U_p; outputs s_x = q_z + f_z, s_y = q_x + f_x, s_z = q_y + f_y (8)–(10).
+
+    States per channel (f, ḟ, q, q̇), channels x, y, z. Inputs [U_p (x, y, z), T_d (x, y, z)];
+    outputs [s_x, s_y, s_z].
+    """
+    A1 = np.array([
+        [0, 1, 0, 0],
+        [0, 0, 0, -p.H / p.J],
+        [0, 0, 0, 1],
+        [0, p.H / p.I, -p.K / p.I, -p.D / p.I],
+    ])
+    Bu1 = np.array([[0], [0], [0], [1 / p.I]])
+    Bd1 = np.array([[0], [1 / p.J], [0], [0]])
+    A = np.kron(np.eye(3), A1)
+    B = np.hstack([np.kron(np.eye(3), Bu1), np.kron(np.eye(3), Bd1)])
+    f = lambda ch: np.eye(12)[4 * ch]  # noqa: E731  f of channel ch
+    q = lambda ch: np.eye(12)[4 * ch + 2]  # noqa: E731
+    x, y, z = 0, 1, 2
+    C = np.vstack([q(z) + f(z), q(x) + f(x), q(y) + f(y)])
+    return control.ss(A, B, C, np.zeros((3, 6)))
