@@ -25,6 +25,7 @@ soak: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_decoder.py
 	$(PY) bench/bench_lockstep.py
+	$(PY) bench/bench_design.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

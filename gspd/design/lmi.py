@@ -14,6 +14,7 @@ A solver status other than optimal, or a failed verification, raises `SynthesisE
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -253,7 +254,9 @@ def _solve(objective, constraints, stage: str, info: SolveInfo, solver_opts: dic
     for name, opts in attempts:
         t0 = time.perf_counter()
         try:
-            prob.solve(solver=name, **opts)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")  # the status says so
+                prob.solve(solver=name, **opts)
             status = prob.status
         except cp.SolverError:
             status = "solver_error"
