@@ -1,0 +1,165 @@
+"""Delay-augmented discrete H∞ filter (control.md §5, seed 000), with the Kalman filter as its γ → ∞ limit.
+
+The target model (default: the thesis's double integrator, its eq. 2.26 with ε = 0) is observed
+through a delay of h s: y_k = θ_{k−N} + v_k, N = round(h/T). The state is augmented with the
+delayed samples, ξ_k = [x_k, θ_{k−1}, …, θ_{k−N}], and the a-posteriori H∞ filter comes from the
+Krein-space Riccati recursion (seed000.md §5.2 A), iterated to steady state offline. γ_min is found
+by bisection on the recursion's existence condition; the filter is built at γ = κ·γ_min (κ > 1 moves
+it toward Kalman and away from passing AHRS noise through with gain γ/ρ).
+
+Normalization (scale-free, seed000.md §1.4): unit disturbance w (acceleration density) and
+measurement noise ρ·v, so ρ is the noise-to-disturbance ratio in s².
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+
+@dataclass(frozen=True)
+class TargetModel:
+    """Continuous target: ẋ = A x + B w, measured position θ = C x."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+
+    @classmethod
+    def double_integrator(cls) -> "TargetModel":
+        return cls(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]), np.array([[1.0, 0.0]]))
+
+
+@dataclass
+class DelayFilter:
+    """Steady-state gains of x̂⁺ = F x̂ + K (y − H x̂), ẑ = L x̂ + M (y − H x̂) (physical units)."""
+
+    h: float
+    rho: float
+    dt: float
+    N: int
+    gamma: float  # the γ the gains were built with (inf: Kalman)
+    gamma_min: float | None
+    F: np.ndarray
+    H: np.ndarray
+    L: np.ndarray
+    K: np.ndarray
+    M: np.ndarray
+    P: np.ndarray
+
+    def as_statespace(self) -> control.StateSpace:
+        """The filter as a discrete system y → ẑ (estimate of the current position)."""
+        return control.ss(self.F - self.K @ self.H, self.K, self.L - self.M @ self.H, self.M, self.dt)
+
+    def error_response(self, w: np.ndarray) -> np.ndarray:
+        """|H_Q(jω)| = |W1(jω)(1 − e^{−jωh} Q(e^{jωT}))|, W1 = 1/s²: position error per unit acceleration."""
+        q = self.as_statespace().frequency_response(w).complex.ravel()
+        return np.abs((1.0 - np.exp(-1j * w * self.h) * q) / (1j * w) ** 2)
+
+    def noise_gain(self, w: np.ndarray) -> np.ndarray:
+        """|Q(e^{jωT})|: how measurement noise passes to the estimate."""
+        return np.abs(self.as_statespace().frequency_response(w).complex.ravel())
+
+
+def _augment(model: TargetModel, h: float, rho: float, dt: float):
+    n = model.A.shape[0]
+    N = max(1, int(round(h / dt)))
+    Phi = scipy.linalg.expm(model.A * dt)
+    # Γ = ∫_0^T e^{Aτ} B dτ via the block exponential.
+    blk = scipy.linalg.expm(np.block([[model.A, model.B], [np.zeros((model.B.shape[1], n + model.B.shape[1]))]]) * dt)
+    Gamma = blk[:n, n:]
+    m = n + N
+    F = np.zeros((m, m))
+    F[:n, :n] = Phi
+    F[n, :n] = model.C  # θ_{k−1} ← θ_k
+    for i in range(1, N):
+        F[n + i, n + i - 1] = 1.0
+    G = np.zeros((m, model.B.shape[1]))
+    G[:n] = Gamma / math.sqrt(dt)
+    H = np.zeros((1, m))
+    H[0, -1] = 1.0
+    L = np.zeros((1, m))
+    L[0, :n] = model.C * math.sqrt(dt)
+    R = np.array([[rho * rho / dt]])
+    return N, F, G, H, L, R
+
+
+def _riccati(F, G, H, L, R, gamma: float, tol: float = 1e-9, max_iter: int = 20000):
+    """Steady-state P of the a-posteriori H∞ recursion; None when γ² I − L P_f Lᵀ > 0 fails at a step."""
+    m = F.shape[0]
+    P = np.zeros((m, m))
+    HL = np.vstack([H, L]) if math.isfinite(gamma) else H
+    for _ in range(max_iter):
+        S = R + H @ P @ H.T
+        Pf = P - P @ H.T @ np.linalg.solve(S, H @ P)
+        if math.isfinite(gamma) and not np.all(np.linalg.eigvalsh(gamma * gamma * np.eye(L.shape[0]) - L @ Pf @ L.T) > 0):
+            return None
+        Re = HL @ P @ HL.T
+        Re[: R.shape[0], : R.shape[0]] += R
+        if math.isfinite(gamma):
+            Re[R.shape[0]:, R.shape[0]:] -= gamma * gamma * np.eye(L.shape[0])
+        Pn = F @ P @ F.T + G @ G.T - F @ P @ HL.T @ np.linalg.solve(Re, HL @ P @ F.T)
+        Pn = 0.5 * (Pn + Pn.T)
+        if not np.all(np.isfinite(Pn)) or np.max(np.abs(Pn)) > 1e12:
+            return None
+        if np.max(np.abs(Pn - P)) <= tol * max(1.0, np.max(np.abs(Pn))):
+            return Pn
+        P = Pn
+    return None
+
+
+def hinf_delay_filter(h: float, rho: float, dt: float, model: TargetModel | None = None, *, gamma: float | None = None,
+                      kappa: float = 1.05, rtol: float = 1e-3) -> DelayFilter:
+    """H∞ filter for a target seen through delay h; gamma=None bisects γ_min and uses κ·γ_min,
+    gamma=math.inf gives the Kalman (H2) filter from the same recursion."""
+    if not (h > 0 and rho > 0 and dt > 0 and h >= dt):
+        raise ValueError(f"need h >= dt > 0 and rho > 0, got h={h}, rho={rho}, dt={dt}")
+    model = model or TargetModel.double_integrator()
+    N, F, G, H, L, R = _augment(model, h, rho, dt)
+    gamma_min = None
+    if gamma is None:
+        lo, hi = 0.0, max(rho, 1e-12)
+        while _riccati(F, G, H, L, R, hi) is None:
+            lo, hi = hi, hi * 2.0
+            if hi > 1e12:
+                raise ValueError("no finite γ admits a filter: the delay-augmented model is not detectable")
+        while hi - lo > rtol * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if _riccati(F, G, H, L, R, mid) is not None else (mid, hi)
+        gamma_min = hi
+        gamma = kappa * gamma_min
+    P = _riccati(F, G, H, L, R, gamma)
+    if P is None:
+        raise ValueError(f"γ = {gamma:.6g} is below γ_min: no H∞ filter exists")
+    S = R + H @ P @ H.T
+    K = F @ P @ H.T @ np.linalg.inv(S)
+    M = L @ P @ H.T @ np.linalg.inv(S)
+    s = math.sqrt(dt)
+    return DelayFilter(h, rho, dt, N, float(gamma), gamma_min, F, H, L / s, K, M / s, P)
+
+
+def thesis_gamma_opt(h: float, rho: float) -> tuple[float, float]:
+    """Closed form of seed000.md §2 (the thesis's scalar equation), as an oracle: (x*, γ_opt = ρ/x*)."""
+    hr = h / math.sqrt(rho)
+
+    def f(x: float, sign: int) -> float:
+        c = math.sqrt(1 - x * x)
+        r = math.exp(-hr * math.sqrt(x)) / (x + c + math.sqrt(2 * x * c))
+        theta = -hr * math.sqrt(x) - np.angle(x - c - 1j * math.sqrt(2 * x * c))
+        return (1 - r) / (1 + r) - sign * math.tan(theta / 2)
+
+    xs = np.linspace(1e-4, 1 - 1e-4, 20000)
+    roots = []
+    for sign in (1, -1):
+        vals = np.array([f(x, sign) for x in xs])
+        for i in np.nonzero(np.sign(vals[:-1]) != np.sign(vals[1:]))[0]:
+            if abs(vals[i]) < 1 and abs(vals[i + 1]) < 1:  # a sign change, not a tan() pole
+                roots.append(scipy.optimize.brentq(f, xs[i], xs[i + 1], args=(sign,)))
+    x = min(roots)
+    return x, rho / x
+
