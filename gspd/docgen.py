@@ -19,7 +19,9 @@ HEADER = "| key | type / allowed | default | meaning |\n|---|---|---|---|\n"
 def blocks() -> dict[str, tuple[Path, Table]]:
     from sim.scenario import SCENARIO
 
-    return {"scenario-reference": (DOCS / "scenario.md", SCENARIO)}
+    from .config import CONFIG
+
+    return {"scenario-reference": (DOCS / "scenario.md", SCENARIO), "config-reference": (DOCS / "config.md", CONFIG)}
 
 
 def render(spec: Table) -> str:

@@ -251,3 +251,14 @@ def test_cli_config_error_and_design_error_codes(tmp_path):
     r = _gspd("design", "--config", str(tight), "--out", str(tmp_path / "c.json"), cwd=tmp_path)
     assert r.returncode == 65 and "infeasible" in r.stderr
     assert not (tmp_path / "c.json").exists()
+
+
+def test_cli_design_writes_a_matching_artifact(tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[rig]\nname = 'bench'\n[ahrs]\nport = '/tmp/x'\n")
+    r = _gspd("design", "--config", str(cfg), "--out", str(tmp_path / "c.json"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "9/9 stable" in r.stdout
+    art = load_artifact(tmp_path / "c.json")
+    check_fingerprint(art, load_config(cfg))
+    assert art.meta["rig"] == "bench" and art.meta["design"]["closed_loop_discrete"]["stable"] is True

@@ -361,21 +361,24 @@ def _certify(build, p: Plant, region, gamma_bound, h2_cap, info: SolveInfo, opts
     First as a margin maximization (MATLAB's feasp form: every strict LMI ⪰ t·I, max t ≤ 1), which
     lands near the analytic centre, well away from the singular I − XY of the optimum; if the solver
     cannot finish that one, as a plain feasibility problem with the fixed strictness `eps`.
-    Returns the builder holding the solution, or None when neither form is certified.
+    Returns the builder holding the solution (its `trace`: the H2 certificate trace(Q), or None),
+    or None when neither form is certified.
     """
     t = cp.Variable(name="margin")
-    b, _, _ = build(p, region, gamma_bound, h2_cap, margin=t)
+    b, tr, _ = build(p, region, gamma_bound, h2_cap, margin=t)
     try:
         _solve(cp.Maximize(t), b.constraints + [t <= 1.0], "max-margin at backed-off bounds", info, opts)
         if t.value is not None and t.value > 0:
+            b.trace = tr
             return b
         info.stages[-1] += f" (margin {float(t.value):.3g} <= 0: infeasible)"
         return None
     except SynthesisError:
         pass
-    b, _, _ = build(p, region, gamma_bound, h2_cap)
+    b, tr, _ = build(p, region, gamma_bound, h2_cap)
     try:
         _solve(cp.Minimize(0), b.constraints, f"feasibility (eps={eps:g}) at backed-off bounds", info, opts)
+        b.trace = tr
         return b
     except SynthesisError:
         return None
@@ -488,7 +491,8 @@ def _run(
             h2_cap *= 1.5  # an SCS estimate can be well below the certified optimum
         b = _certify(build, p, region, gamma_bound, h2_cap, info, opts, eps)
     if want_2:
-        h2_bound = float(np.sqrt(max(h2_cap, 0.0)))
+        # trace(Q) at the certified point bounds ‖T‖₂² and is often far below the cap it had to meet.
+        h2_bound = float(np.sqrt(max(min(h2_cap, float(b.trace.value)), 0.0)))
     K, cond = _reconstruct(p, b.v)
     channels = {"z_inf": list(z_inf) if want_inf else None, "w_inf": list(w_inf) if want_inf else None,
                 "z_2": list(z_2) if want_2 else None, "w_2": list(w_2) if want_2 else None}
