@@ -12,7 +12,7 @@ import numpy as np
 from ..config import Config
 from ..model import inner_plant
 from .lmi import Disk, SynthesisError, hinf_lmi, mixed_h2hinf
-from .rig import hinf_subplant
+from .rig import subplant
 
 
 @dataclass
@@ -52,7 +52,7 @@ def sweep(cfg: Config, axis: str = "pitch", n: int = 20, max_factor: float = 20.
     d = cfg["design"]
     ip = inner_plant(cfg, (axis,))
     region = [Disk(2 * math.pi * d["pole_radius_hz"])]
-    sub = hinf_subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
+    sub = subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
     g_opt = hinf_lmi(sub, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True).gamma_bound
     gammas = g_opt * np.geomspace(1.0 + 2 * d["backoff"], max_factor, n)
     points, failed = [], []

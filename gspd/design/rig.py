@@ -25,10 +25,10 @@ from .verify import Verification, verify_closed_loop
 ROBUSTNESS_GRID = [(bw, dl) for bw in (0.7, 1.0, 1.3) for dl in (0.5, 1.0, 1.5)]  # ±30 % bandwidth, ±50 % delay
 
 
-def hinf_subplant(P: control.StateSpace, z_inf, w_inf, nmeas: int, ncon: int) -> control.StateSpace:
-    """P restricted to the H∞ channel (w∞, u) → (z∞, y)."""
-    cols = list(w_inf) + list(range(P.ninputs - ncon, P.ninputs))
-    rows = list(z_inf) + list(range(P.noutputs - nmeas, P.noutputs))
+def subplant(P: control.StateSpace, z, w, nmeas: int, ncon: int) -> control.StateSpace:
+    """P restricted to one performance channel: (w, u) → (z, y)."""
+    cols = list(w) + list(range(P.ninputs - ncon, P.ninputs))
+    rows = list(z) + list(range(P.noutputs - nmeas, P.noutputs))
     return control.ss(P.A, np.asarray(P.B)[:, cols], np.asarray(P.C)[rows], np.asarray(P.D)[np.ix_(rows, cols)])
 
 
@@ -63,18 +63,15 @@ def design_axis(cfg: Config, axis: str) -> AxisDesign:
     d = cfg["design"]
     ip = inner_plant(cfg, (axis,))
     region = [Disk(2 * math.pi * d["pole_radius_hz"])]
+    hinf_part = subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
     if d["kind"] == "hinf":
-        sub = hinf_subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
-        return AxisDesign(axis, hinf_lmi(sub, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True), None)
+        return AxisDesign(axis, hinf_lmi(hinf_part, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True), None)
     if d["kind"] == "h2":
-        rows = ip.z_2 + list(range(ip.P.noutputs - ip.nmeas, ip.P.noutputs))
-        cols = ip.w_2 + list(range(ip.P.ninputs - ip.ncon, ip.P.ninputs))
-        P = ip.P
-        sub = control.ss(P.A, np.asarray(P.B)[:, cols], np.asarray(P.C)[rows], np.asarray(P.D)[np.ix_(rows, cols)])
+        sub = subplant(ip.P, ip.z_2, ip.w_2, ip.nmeas, ip.ncon)
         return AxisDesign(axis, h2_lmi(sub, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True), None)
     gamma, gamma_opt = d["gamma"], None
     if gamma == 0:
-        sub = hinf_subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
+        sub = hinf_part
         gamma_opt = hinf_lmi(sub, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True).gamma_bound
         gamma = d["gamma_factor"] * gamma_opt
     m = mixed_h2hinf(ip.P, ip.nmeas, ip.ncon, z_inf=ip.z_inf, w_inf=ip.w_inf, z_2=ip.z_2, w_2=ip.w_2,
