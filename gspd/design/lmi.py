@@ -384,18 +384,17 @@ def _certify(build, p: Plant, region, gamma_bound, h2_cap, info: SolveInfo, opts
         return None
 
 
-def _bisect_gamma(build, p: Plant, p0: Plant, region, info: SolveInfo, opts: dict, eps: float, backoff: float) -> float:
+def _bisect_gamma(build, p: Plant, region, info: SolveInfo, opts: dict, eps: float, backoff: float) -> float:
     """Smallest γ (to within `backoff`) at which the H∞ and H2 LMIs share a Lyapunov matrix.
 
     Direct minimization of γ with the H2 LMIs present is numerically fragile (Clarabel fails near the
     optimum on Scherer Ex. 7), so bisect on certified feasibility problems, starting from the pure
-    H∞ optimum (a lower bound: the common Lyapunov matrix can only raise γ).
+    H∞ optimum (a lower bound: the common Lyapunov matrix can only raise γ). Continuous time only.
     """
-    # pure H∞ lower bound: drop the H2 LMIs by building without them
-    lo_b = _Builder(_balance(_tustin_plant(p0)) if p.discrete else p, eps)
+    lo_b = _Builder(p, eps)  # the pure H∞ problem: the same channel without the H2 LMIs
     gv = cp.Variable(name="gamma")
     lo_b.hinf(build.z_inf, build.w_inf, gv)
-    lo_b.region(_tustin_region(region, p.dt) if p.discrete else region)
+    lo_b.region(region)
     n = lo_b.p.n
     lo_b.constraints += [lo_b.v.X << build.bound * np.eye(n), lo_b.v.Y << build.bound * np.eye(n)]
     lo = _solve(cp.Minimize(gv), lo_b.constraints, "minimize pure H-inf gamma (lower bound)", info, opts, guess=True)
@@ -458,7 +457,7 @@ def _run(
             "feasibility problems are too ill-conditioned at fast sampling; give gamma (a Pareto sweep "
             "over gamma shows the trade-off)")
     if want_inf and gamma is None and want_2:
-        gamma_bound = _bisect_gamma(build, p, p0, region, info, opts, eps, backoff)
+        gamma_bound = _bisect_gamma(build, p, region, info, opts, eps, backoff)
     elif want_inf and gamma is None:
         if p.discrete:
             b, _, g = build(_balance(_tustin_plant(p0)), _tustin_region(region, p.dt))
