@@ -92,6 +92,22 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
     d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep (default 20)")
     d.set_defaults(func=_cmd_design)
+    b = sub.add_parser("bench", help="controller benchmarks on the lockstep rig")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    c = bsub.add_parser("compare", help="every configuration on one scenario: the paper's Table 1 on our rig")
+    c.add_argument("--config", type=Path, default=None)
+    c.add_argument("--scenario", type=Path, default=None, help="default: sim/scenarios/compare.toml")
+    c.add_argument("--duration", type=float, default=None)
+    c.add_argument("--json", type=Path, default=None)
+    c.add_argument("--plot", type=Path, default=None)
+    c.add_argument("--workdir", default=".", help="where the designed controllers are written")
+    c.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_compare(a))
+    t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")
+    t.add_argument("--config", type=Path, default=None)
+    t.add_argument("--seconds", type=float, default=20.0)
+    t.add_argument("--json", type=Path, default=None)
+    t.add_argument("--workdir", default=".")
+    t.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_tick(a))
     return p
 
 

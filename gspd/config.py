@@ -32,6 +32,8 @@ def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
             "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos"),
             "direction": Field(int, 1, -1, 1, choices=(-1, 1), doc="+1 or -1: sign of angle per µs"),
             "travel_deg": Field(float, 90.0, 5.0, 180.0, doc="mechanical travel either side of centre"),
+            "pulse_min_us": Field(float, 900.0, 500.0, 2500.0, doc="lowest pulse gspd ever sends on this channel"),
+            "pulse_max_us": Field(float, 2100.0, 500.0, 2500.0, doc="highest pulse gspd ever sends on this channel"),
         }
     )
 
@@ -95,6 +97,53 @@ CONFIG = Table(
             }
         ),
         "controller": Table({"artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)")}),
+        "estimator": Table(
+            {
+                "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (control.md §5)"),
+                "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through)"),
+                "delay_s": Field(float, 0.0, 0.0, 0.5, doc="measurement delay; 0 = the AHRS latency from [ahrs]"),
+                "disturbance_accel": Field(float, 0.1, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise)"),
+                "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
+                "gyro_noise": Field(float, 5.2e-4, 1e-9, 1.0, doc="gyro noise density, rad/s/√Hz (0.03 °/s/√Hz, Table 3)"),
+                "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample that jumps more than this from the estimate is rejected"),
+            }
+        ),
+        "mpc": Table(
+            {
+                "horizon_s": Field(float, 0.5, 0.05, 5.0, doc="prediction horizon (outer rate × this = steps)"),
+                "id_weights": Field(bool, True, doc="ID-MPC: the nonlinear T_i weights of eqs. (26)–(28); false = plain MPC"),
+                "q_error": Field(float, 100.0, 0.0, 1e9, doc="weight on attitude error"),
+                "q_rate": Field(float, 1.0, 0.0, 1e9, doc="weight on error rate"),
+                "q_integral": Field(float, 10.0, 0.0, 1e9, doc="weight on error integral"),
+                "r_effort": Field(float, 1.0, 1e-9, 1e9, doc="weight on servo command (effort)"),
+                "r_rate": Field(float, 10.0, 0.0, 1e9, doc="weight on command change per step"),
+                "attitude_limit_deg": Field(float, 0.0, 0.0, 180.0, doc="soft |error| limit with slacks; 0 = off"),
+                "max_iter": Field(int, 60, 10, 10000, doc="OSQP iteration bound (repeatable tick time)"),
+                "weight_every": Field(int, 5, 1, 1000, doc="re-evaluate the T_i weights every k-th outer solve (a change refactors P: ≈ 115 µs here)"),
+                "weight_update_tol": Field(float, 0.2, 0.0, 10.0, doc="refactor P only when a T_i weight moved by more than this (relative): a refactorization costs about as much as a solve"),
+            }
+        ),
+        "shaping": Table(
+            {
+                "k1p": Field(float, 1.0, 0.0, 100.0, doc="t1 = 1 + k1p(1 − sech(k2p e))"),
+                "k2p": Field(float, 20.0, 0.0, 1e4, doc="1/rad"),
+                "kD": Field(float, 1.0, 0.0, 100.0, doc="t2 scale"),
+                "k0D": Field(float, 1.0, 0.0, 100.0, doc="t2 growing-error term"),
+                "k1D": Field(float, 0.5, 0.0, 100.0, doc="t2 large-error term"),
+                "k2D": Field(float, 20.0, 0.0, 1e4, doc="1/rad"),
+                "kh": Field(float, 1.0, 0.0, 100.0, doc="t2 small-error term"),
+                "mu": Field(float, 10.0, 0.0, 1e4, doc="1/rad"),
+                "alpha_beta": Field(float, 20.0, 0.01, 1e4, doc="t3 bump width, 1/rad (αβ of eq. 28)"),
+            }
+        ),
+        "pid": Table(
+            {
+                "kp": Field(float, 0.3, 0.0, 1e3, doc="classic PID proportional gain (rad/rad)"),
+                "ki": Field(float, 10.0, 0.0, 1e4, doc="integral gain, 1/s"),
+                "kd": Field(float, 0.005, 0.0, 1e2, doc="derivative gain, s"),
+                "d_filter_hz": Field(float, 20.0, 0.1, 500.0, doc="derivative low-pass"),
+            }
+        ),
     }
 )
 
@@ -123,6 +172,11 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     chans = [raw["servos"][a]["channel"] for a in AXES]
     if len(set(chans)) != len(chans):
         raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")
+    for a in AXES:
+        sv = raw["servos"][a]
+        if not sv["pulse_min_us"] < sv["center_us"] < sv["pulse_max_us"]:
+            raise ConfigError(source, f"servos.{a}", f"need pulse_min_us < center_us < pulse_max_us, got "
+                              f"{sv['pulse_min_us']} / {sv['center_us']} / {sv['pulse_max_us']}")
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
         raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")

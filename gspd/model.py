@@ -13,31 +13,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .config import AXES, Config
+from .delays import LoopDelay, loop_delay  # noqa: F401  (re-exported for the design model)
 
-SSC32_STRING_BYTES = 34  # "#0P1500T500#1P1500T500#2P1500T500\r", protocols.md §2.3 (gspd sends fewer)
-
-
-@dataclass(frozen=True)
-class LoopDelay:
-    """Where the loop's delay comes from, in seconds."""
-
-    frame_hold: float  # SSC-32 20 ms sample-and-hold: half a frame on average
-    serial: float  # the three-servo string at the SSC-32 baud (10 bits a byte)
-    ahrs: float  # AHRS filter latency
-    sample: float  # half a control period (the zero-order hold of the loop itself)
-
-    @property
-    def total(self) -> float:
-        return self.frame_hold + self.serial + self.ahrs + self.sample
-
-
-def loop_delay(cfg: Config) -> LoopDelay:
-    return LoopDelay(
-        frame_hold=cfg["servo"]["frame_ms"] * 1e-3 / 2,
-        serial=SSC32_STRING_BYTES * 10 / cfg["servo"]["baud"],
-        ahrs=cfg["ahrs"]["latency_s"],
-        sample=0.5 / cfg["loop"]["rate_hz"],
-    )
 
 
 def coupling(pitch0: float) -> np.ndarray:

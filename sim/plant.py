@@ -47,7 +47,7 @@ class BaseMotion:
         self._steps = [(AXES.index(s["axis"]), s["at"], math.radians(s["amplitude_deg"]), s["rise_s"]) for s in base["step"]]
         # Noise: an Ornstein–Uhlenbeck state x1 low-passed once more into x2, so the angle has a rate.
         # Two equal first-order poles halve the variance, hence the √2 on x1 (stationary std of x2 = std).
-        self._noise = [(AXES.index(n["axis"]), math.radians(n["std_deg"]) * math.sqrt(2.0), 2 * math.pi * n["cutoff_hz"]) for n in base["noise"]]
+        self._noise = [(AXES.index(n["axis"]), math.radians(n["std_deg"]) * math.sqrt(2.0), 2 * math.pi * n["cutoff_hz"]) for n in base.get("noise", [])]
         self._x1 = [0.0] * len(self._noise)
         self._x2 = [0.0] * len(self._noise)
         self._rng = rng
@@ -187,7 +187,7 @@ class Plant:
     def platform(self) -> tuple[Rotation, np.ndarray]:
         """True platform attitude (world from body) and body angular rate, rad/s."""
         m, w = self.platform_matrix()
-        return Rotation.from_matrix(m), w
+        return Rotation.from_matrix(m, assume_valid=True), w
 
     def platform_euler(self) -> np.ndarray:
         """True platform Euler angles (pitch, yaw, roll) by the YXZ decomposition, rad."""

@@ -17,6 +17,47 @@ DEVICES = ("ahrs", "servo")
 BAUDS = (1200, 2400, 4800, 9600, 19200, 28800, 38400, 57600, 115200, 230400, 460800, 921600)
 
 
+def _motion(with_noise: bool, what: str) -> Table:
+    """Sinusoids, smooth steps and (for the base) filtered noise per axis: the same keys for the base
+    disturbance and for a reference trajectory."""
+    fields = {
+        "sinusoid": ArrayOf(
+            Table(
+                {
+                    "axis": Field(str, choices=AXES),
+                    "amplitude_deg": Field(float, lo=0.0, hi=90.0),
+                    "frequency_hz": Field(float, lo=0.0, hi=50.0),
+                    "phase_deg": Field(float, 0.0, -360.0, 360.0),
+                }
+            ),
+            doc=f"{what}: A·sin(2πft+φ) about one axis",
+        ),
+        "step": ArrayOf(
+            Table(
+                {
+                    "axis": Field(str, choices=AXES),
+                    "at": Field(float, lo=0.0),
+                    "amplitude_deg": Field(float, lo=-90.0, hi=90.0),
+                    "rise_s": Field(float, 0.05, 0.001, 10.0),
+                }
+            ),
+            doc=f"{what}: a step, raised-cosine over rise_s",
+        ),
+    }
+    if with_noise:
+        fields["noise"] = ArrayOf(
+            Table(
+                {
+                    "axis": Field(str, choices=AXES),
+                    "std_deg": Field(float, lo=0.0, hi=45.0),
+                    "cutoff_hz": Field(float, 1.0, 0.01, 100.0),
+                }
+            ),
+            doc=f"{what}: first-order filtered white noise (stationary std, cutoff)",
+        )
+    return Table(fields)
+
+
 SCENARIO = Table(
     {
         "name": Field(str, "default", doc="scenario name"),
@@ -60,42 +101,8 @@ SCENARIO = Table(
                 "analog_volts": Field(float, 0.0, 0.0, 4.98, doc="voltage the analog inputs VA–VH read"),
             }
         ),
-        "base": Table(
-            {
-                "sinusoid": ArrayOf(
-                    Table(
-                        {
-                            "axis": Field(str, choices=AXES),
-                            "amplitude_deg": Field(float, lo=0.0, hi=90.0),
-                            "frequency_hz": Field(float, lo=0.0, hi=50.0),
-                            "phase_deg": Field(float, 0.0, -360.0, 360.0),
-                        }
-                    ),
-                    doc="base rotation A·sin(2πft+φ) about one axis",
-                ),
-                "noise": ArrayOf(
-                    Table(
-                        {
-                            "axis": Field(str, choices=AXES),
-                            "std_deg": Field(float, lo=0.0, hi=45.0),
-                            "cutoff_hz": Field(float, 1.0, 0.01, 100.0),
-                        }
-                    ),
-                    doc="base rotation as first-order filtered white noise (stationary std, cutoff)",
-                ),
-                "step": ArrayOf(
-                    Table(
-                        {
-                            "axis": Field(str, choices=AXES),
-                            "at": Field(float, lo=0.0),
-                            "amplitude_deg": Field(float, lo=-90.0, hi=90.0),
-                            "rise_s": Field(float, 0.05, 0.001, 10.0),
-                        }
-                    ),
-                    doc="base step, raised-cosine over rise_s (a real base cannot jump)",
-                ),
-            }
-        ),
+        "base": _motion(with_noise=True, what="base rotation"),
+        "reference": _motion(with_noise=False, what="attitude reference for the controller (closed-loop runs)"),
         "faults": ArrayOf(
             Table(
                 {

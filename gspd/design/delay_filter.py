@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import control
 import numpy as np
 import scipy.linalg
 import scipy.optimize
@@ -24,11 +23,12 @@ import scipy.optimize
 
 @dataclass(frozen=True)
 class TargetModel:
-    """Continuous target: ẋ = A x + B w, measured position θ = C x."""
+    """Continuous target: ẋ = A x + B w + Bu u, measured y = C x (p outputs), u a known input."""
 
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    Bu: np.ndarray | None = None
 
     @classmethod
     def double_integrator(cls) -> "TargetModel":
@@ -37,23 +37,30 @@ class TargetModel:
 
 @dataclass
 class DelayFilter:
-    """Steady-state gains of x̂⁺ = F x̂ + K (y − H x̂), ẑ = L x̂ + M (y − H x̂) (physical units)."""
+    """Steady-state gains of x̂⁺ = F x̂ + Fu u + K (y − H x̂), ẑ = L x̂ + M (y − H x̂) (physical units).
+
+    ẑ estimates C x (estimate="output", the thesis's position estimate) or the whole current state
+    x (estimate="state", what a controller needs).
+    """
 
     h: float
-    rho: float
+    rho: np.ndarray  # measurement noise scale per output
     dt: float
     N: int
     gamma: float  # the γ the gains were built with (inf: Kalman)
     gamma_min: float | None
     F: np.ndarray
+    Fu: np.ndarray
     H: np.ndarray
     L: np.ndarray
     K: np.ndarray
     M: np.ndarray
     P: np.ndarray
 
-    def as_statespace(self) -> control.StateSpace:
-        """The filter as a discrete system y → ẑ (estimate of the current position)."""
+    def as_statespace(self):
+        """The filter as a discrete system y → ẑ (known input set to zero), a control.StateSpace."""
+        import control  # offline analysis only: the run path never needs python-control
+
         return control.ss(self.F - self.K @ self.H, self.K, self.L - self.M @ self.H, self.M, self.dt)
 
     def error_response(self, w: np.ndarray) -> np.ndarray:
@@ -66,27 +73,33 @@ class DelayFilter:
         return np.abs(self.as_statespace().frequency_response(w).complex.ravel())
 
 
-def _augment(model: TargetModel, h: float, rho: float, dt: float):
-    n = model.A.shape[0]
+def _augment(model: TargetModel, h: float, rho: np.ndarray, dt: float, estimate: str):
+    """Delay-augmented discrete model: ξ = [x_k, y_{k−1}, …, y_{k−N}], y delayed by N = round(h/T)."""
+    n, p = model.A.shape[0], model.C.shape[0]
+    Bu = model.Bu if model.Bu is not None else np.zeros((n, 0))
     N = max(1, int(round(h / dt)))
     Phi = scipy.linalg.expm(model.A * dt)
-    # Γ = ∫_0^T e^{Aτ} B dτ via the block exponential.
-    blk = scipy.linalg.expm(np.block([[model.A, model.B], [np.zeros((model.B.shape[1], n + model.B.shape[1]))]]) * dt)
-    Gamma = blk[:n, n:]
-    m = n + N
+    # Γ = ∫_0^T e^{Aτ} [B Bu] dτ via the block exponential.
+    Bb = np.hstack([model.B, Bu])
+    blk = scipy.linalg.expm(np.block([[model.A, Bb], [np.zeros((Bb.shape[1], n + Bb.shape[1]))]]) * dt)
+    Gw, Gu = blk[:n, n:n + model.B.shape[1]], blk[:n, n + model.B.shape[1]:]
+    m = n + p * N
     F = np.zeros((m, m))
     F[:n, :n] = Phi
-    F[n, :n] = model.C  # θ_{k−1} ← θ_k
+    F[n:n + p, :n] = model.C  # y_{k−1} ← C x_k
     for i in range(1, N):
-        F[n + i, n + i - 1] = 1.0
+        F[n + p * i:n + p * (i + 1), n + p * (i - 1):n + p * i] = np.eye(p)
     G = np.zeros((m, model.B.shape[1]))
-    G[:n] = Gamma / math.sqrt(dt)
-    H = np.zeros((1, m))
-    H[0, -1] = 1.0
-    L = np.zeros((1, m))
-    L[0, :n] = model.C * math.sqrt(dt)
-    R = np.array([[rho * rho / dt]])
-    return N, F, G, H, L, R
+    G[:n] = Gw / math.sqrt(dt)
+    Fu = np.zeros((m, Bu.shape[1]))
+    Fu[:n] = Gu
+    H = np.zeros((p, m))
+    H[:, m - p:] = np.eye(p)
+    Lx = model.C if estimate == "output" else np.eye(n)
+    L = np.zeros((Lx.shape[0], m))
+    L[:, :n] = Lx * math.sqrt(dt)
+    R = np.diag(np.asarray(rho, dtype=float) ** 2) / dt
+    return N, F, Fu, G, H, L, R
 
 
 def _riccati(F, G, H, L, R, gamma: float, tol: float = 1e-9, max_iter: int = 20000):
@@ -113,17 +126,19 @@ def _riccati(F, G, H, L, R, gamma: float, tol: float = 1e-9, max_iter: int = 200
     return None
 
 
-def hinf_delay_filter(h: float, rho: float, dt: float, model: TargetModel | None = None, *, gamma: float | None = None,
-                      kappa: float = 1.05, rtol: float = 1e-3) -> DelayFilter:
+def hinf_delay_filter(h: float, rho, dt: float, model: TargetModel | None = None, *, gamma: float | None = None,
+                      kappa: float = 1.05, rtol: float = 1e-3, estimate: str = "output") -> DelayFilter:
     """H∞ filter for a target seen through delay h; gamma=None bisects γ_min and uses κ·γ_min,
-    gamma=math.inf gives the Kalman (H2) filter from the same recursion."""
-    if not (h > 0 and rho > 0 and dt > 0 and h >= dt):
-        raise ValueError(f"need h >= dt > 0 and rho > 0, got h={h}, rho={rho}, dt={dt}")
+    gamma=math.inf gives the Kalman (H2) filter from the same recursion. `rho`: noise scale, one
+    per measured output (a scalar for one output)."""
     model = model or TargetModel.double_integrator()
-    N, F, G, H, L, R = _augment(model, h, rho, dt)
+    rho = np.atleast_1d(np.asarray(rho, dtype=float))
+    if not (h > 0 and dt > 0 and h >= dt and np.all(rho > 0) and rho.size == model.C.shape[0]):
+        raise ValueError(f"need h >= dt > 0 and one rho > 0 per output, got h={h}, rho={rho}, dt={dt}")
+    N, F, Fu, G, H, L, R = _augment(model, h, rho, dt, estimate)
     gamma_min = None
     if gamma is None:
-        lo, hi = 0.0, max(rho, 1e-12)
+        lo, hi = 0.0, max(float(rho.max()), 1e-12)
         while _riccati(F, G, H, L, R, hi) is None:
             lo, hi = hi, hi * 2.0
             if hi > 1e12:
@@ -140,7 +155,7 @@ def hinf_delay_filter(h: float, rho: float, dt: float, model: TargetModel | None
     K = F @ P @ H.T @ np.linalg.inv(S)
     M = L @ P @ H.T @ np.linalg.inv(S)
     s = math.sqrt(dt)
-    return DelayFilter(h, rho, dt, N, float(gamma), gamma_min, F, H, L / s, K, M / s, P)
+    return DelayFilter(h, rho, dt, N, float(gamma), gamma_min, F, Fu, H, L / s, K, M / s, P)
 
 
 def thesis_gamma_opt(h: float, rho: float) -> tuple[float, float]:

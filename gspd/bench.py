@@ -1,0 +1,176 @@
+"""`gspd bench compare` (the paper's Table 1 on our rig) and `gspd bench tick` (per-tick compute time).
+
+Offline tools: they design controllers with the LMI toolchain (cvxpy) before running; the pipeline
+they time is the run path, which imports neither cvxpy nor matplotlib.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config
+from .control.pipeline import CONFIGURATIONS, Pipeline
+
+
+def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
+    """Design the mixed and the pure H∞ inner loops on the same model and weights; load them back."""
+    from .design.artifact import load_artifact, write_artifact
+    from .design.rig import design_rig
+
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    out = {}
+    for kind in ("mixed", "hinf"):
+        c = type(cfg)({**cfg.raw, "design": {**cfg["design"], "kind": kind}}, cfg.source)
+        rd = design_rig(c)
+        path = directory / f"controller-{kind}.json"
+        write_artifact(path, rd.K, fingerprint=c.design_fingerprint(), rig=c["rig"]["name"], kind=kind, summary=rd.summary())
+        out[kind] = load_artifact(path)
+    return out
+
+
+def compare(cfg: Config, scenario, *, duration: float | None = None, json_out: Path | None = None,
+            plot_out: Path | None = None, workdir: Path | None = None, log=print) -> list[dict]:
+    from .closedloop import metrics, pulses_in_limits, reference_of, run
+
+    duration = duration or scenario["duration"] or 20.0
+    workdir = workdir or Path(".")
+    log(f"designing the mixed H2/H-inf and the pure H-inf inner loops (same model and weights) ...")
+    arts = design_artifacts(cfg, workdir)
+    ref = reference_of(scenario)
+    rows, runs = [], {}
+    for name in CONFIGURATIONS:
+        art = arts[name.split("/")[1]] if "/" in name else None
+        t0 = time.perf_counter()
+        r = run(cfg, scenario, Pipeline(cfg, name, art, reference=ref), duration)
+        m = metrics(r)
+        m["configuration"] = name
+        m["pulses_in_limits"] = pulses_in_limits(r, cfg)
+        m["wall_s"] = time.perf_counter() - t0
+        if "mpc" in r.stats:
+            s = r.stats["mpc"]
+            m["mpc"] = {"solves": s.solves, "fallbacks": s.fallbacks, "weight_updates": s.weight_updates, "iterations_max": s.iterations_max}
+        runs[name] = r
+        rows.append(m)
+        log(f"{name:12s} effort_rms {m['effort_rms']:6.3f} deg  tracking_rms {m['tracking_rms']:6.3f}  "
+            f"tracking_max {m['tracking_max']:6.3f}  disturbance_rms {m['disturbance_rms']:6.3f}")
+    base = next(r for r in rows if r["configuration"] == "nlpid")
+    for r in rows:
+        r["improvement_pct"] = 100.0 * (base["effort_rms"] - r["effort_rms"]) / base["effort_rms"]
+        r["tracking_improvement_pct"] = 100.0 * (base["tracking_rms"] - r["tracking_rms"]) / base["tracking_rms"]
+    doc = {"scenario": scenario.source, "duration_s": duration, "units": "deg, deg/s", "rows": rows}
+    if json_out:
+        Path(json_out).write_text(json.dumps(doc, indent=1))
+    if plot_out:
+        from .plots import time_histories
+
+        time_histories(runs, Path(plot_out), title=f"gspd bench compare: {Path(scenario.source).name}")
+    return rows
+
+
+def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, workdir: Path | None = None, log=print) -> dict:
+    """Per-stage tick times over a lockstep run of ID-MPC/H2-H∞, and the MPC against cvxpy per tick."""
+    from .closedloop import host_setup, reference_of
+    from firmware_protocol import ssc32
+    from sim.lockstep import Lockstep
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    arts = design_artifacts(cfg, workdir or Path("."))
+    pipe = Pipeline(cfg, "idmpc/mixed", arts["mixed"], reference=reference_of(sc), profile=True)
+    rig = Lockstep(sc)
+    dec = host_setup(rig, cfg)
+    pipe.start([1500, 1500, 1500])
+    n = int(seconds / pipe.dt)
+    times = {s: np.zeros(n) for s in pipe.stats.stage_ns}
+    mpc_ticks = np.zeros(n, dtype=bool)
+    angles, rates = np.zeros(3), np.zeros(3)
+    for k in range(n):
+        rig.advance(pipe.dt)
+        fr = dec.feed(rig.read("ahrs"))
+        if fr:
+            angles[:], rates[:] = fr[-1].slots[0], fr[-1].slots[1]
+        mpc_ticks[k] = pipe._k % pipe.every == 0
+        pulses = pipe.tick(angles, rates, bool(fr))
+        t0 = time.perf_counter_ns()
+        wire = ssc32.encode_pulses(dict(zip((0, 1, 2), pulses)))
+        enc = time.perf_counter_ns() - t0
+        rig.write("servo", wire)
+        for s, v in pipe.stats.stage_ns.items():
+            times[s][k] = v
+        times["total"][k] += enc
+    skip = int(1.0 / pipe.dt)  # leave out the first second (warm-up, imports, first factorization)
+    res = {}
+    for s, v in times.items():
+        v = v[skip:] / 1e3
+        res[s] = {"p50_us": float(np.percentile(v, 50)), "p99_us": float(np.percentile(v, 99)), "max_us": float(v.max())}
+    outer = times["outer"][skip:][mpc_ticks[skip:]] / 1e3
+    res["outer_mpc_ticks"] = {"p50_us": float(np.percentile(outer, 50)), "p99_us": float(np.percentile(outer, 99)), "max_us": float(outer.max())}
+    res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, log)
+    for s, v in res.items():
+        if "p50_us" in v:
+            log(f"{s:16s} p50 {v['p50_us']:8.1f} us   p99 {v['p99_us']:8.1f} us   max {v['max_us']:8.1f} us")
+    r = res["mpc_vs_cvxpy"]
+    log(f"MPC solve: OSQP update+solve p50 {r['osqp_p50_us']:.0f} us vs cvxpy (OSQP, parameters) per tick "
+        f"p50 {r['cvxpy_p50_us']:.0f} us: {r['ratio_p50']:.1f}x faster; max |Δu| {r['max_du']:.2e} rad")
+    if json_out:
+        Path(json_out).write_text(json.dumps(res, indent=1))
+    return res
+
+
+def _cvxpy_ratio(pipe: Pipeline, log, n: int = 100) -> dict:
+    """The same QP (same P, q, A, l, u) re-solved through cvxpy every tick, against OSQP's update+solve."""
+    import cvxpy as cp
+    import scipy.sparse as sp
+
+    mpc = pipe.mpc
+    solver = mpc.solver
+    P = mpc.P
+    Pfull = (P + sp.triu(P, 1).T).tocsc()
+    nvar = P.shape[0]
+    A = mpc._A
+    z = cp.Variable(nvar)
+    qp, lp, up = cp.Parameter(nvar), cp.Parameter(A.shape[0]), cp.Parameter(A.shape[0])
+    lpf = np.where(np.isfinite(mpc.l), mpc.l, -1e9)
+    upf = np.where(np.isfinite(mpc.u), mpc.u, 1e9)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(Pfull)) + qp @ z), [A @ z >= lp, A @ z <= up])
+    t_osqp, t_cvx, du = [], [], 0.0
+    rng = np.random.default_rng(0)
+    for k in range(n):
+        q = mpc.qv * (1 + 0.01 * rng.standard_normal(nvar))
+        t0 = time.perf_counter()
+        solver.update(q=q, l=mpc.l, u=mpc.u)
+        res = solver.solve()
+        t_osqp.append(time.perf_counter() - t0)
+        qp.value, lp.value, up.value = q, lpf, upf
+        t0 = time.perf_counter()
+        prob.solve(solver=cp.OSQP, warm_start=True, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000)
+        t_cvx.append(time.perf_counter() - t0)
+        if res.info.status == "solved" and z.value is not None:
+            du = max(du, float(np.max(np.abs(res.x - z.value)[[mpc._u(a, 0) for a in range(3)]])))
+    o, c = np.median(t_osqp) * 1e6, np.median(t_cvx) * 1e6
+    return {"osqp_p50_us": float(o), "cvxpy_p50_us": float(c), "ratio_p50": float(c / o), "max_du": du, "solves": n}
+
+
+def main_compare(args) -> int:
+    from .config import load_config
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    cfg = load_config(args.config)
+    sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
+    compare(cfg, sc, duration=args.duration, json_out=args.json, plot_out=args.plot,
+            workdir=Path(args.workdir), log=lambda s: print(s, flush=True))
+    return 0
+
+
+def main_tick(args) -> int:
+    from .config import load_config
+
+    tick(load_config(args.config), seconds=args.seconds, json_out=args.json, workdir=Path(args.workdir),
+         log=lambda s: print(s, flush=True))
+    return 0
+

@@ -1,0 +1,177 @@
+"""A controller pipeline closed around the lockstep rig, every byte through the real codecs.
+
+The host side does what the daemon does on the lab PC: program the AHRS (header 0x4F, slots
+tared Euler + corrected gyro, interval = the loop period, stream started with 0xF9; no tare, the
+virtual sensor's frame is the world's and its base already moves), centre the
+servos, then each tick read the newest frame, run the pipeline, and send one SSC-32 group move.
+Simulated time, no ptys: deterministic for a scenario and seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_protocol import ssc32, yei3space as yei
+from sim.lockstep import Lockstep
+from sim.scenario import Scenario
+
+from .config import AXES, Config
+from .control.pipeline import Pipeline
+
+SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
+
+
+class ScenarioReference:
+    """The scenario's reference trajectory: sinusoids and raised-cosine steps per axis (rad, rad/s).
+
+    Callable at one time, and vectorized over a horizon (`horizon`), which the MPC asks for every
+    outer tick."""
+
+    def __init__(self, scenario: Scenario):
+        ref = scenario["reference"]
+        self.sin = [(AXES.index(s["axis"]), np.radians(s["amplitude_deg"]), 2 * np.pi * s["frequency_hz"], np.radians(s["phase_deg"])) for s in ref["sinusoid"]]
+        self.steps = [(AXES.index(s["axis"]), s["at"], np.radians(s["amplitude_deg"]), s["rise_s"]) for s in ref["step"]]
+        self._r, self._rd = np.zeros(3), np.zeros(3)
+
+    def horizon(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        r = np.zeros((3,) + t.shape)
+        rd = np.zeros((3,) + t.shape)
+        for k, amp, w, ph in self.sin:
+            r[k] += amp * np.sin(w * t + ph)
+            rd[k] += amp * w * np.cos(w * t + ph)
+        for k, at, amp, rise in self.steps:
+            x = np.clip((t - at) / rise, 0.0, 1.0)
+            r[k] += amp * 0.5 * (1.0 - np.cos(np.pi * x))
+            rd[k] += np.where((x > 0) & (x < 1), amp * 0.5 * np.pi / rise * np.sin(np.pi * x), 0.0)
+        return r, rd
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        r, rd = self._r, self._rd
+        r[:] = 0.0
+        rd[:] = 0.0
+        for k, amp, w, ph in self.sin:
+            r[k] += amp * math.sin(w * t + ph)
+            rd[k] += amp * w * math.cos(w * t + ph)
+        for k, at, amp, rise in self.steps:
+            if t >= at + rise:
+                r[k] += amp
+            elif t > at:
+                x = (t - at) / rise
+                r[k] += amp * 0.5 * (1.0 - math.cos(math.pi * x))
+                rd[k] += amp * 0.5 * math.pi / rise * math.sin(math.pi * x)
+        return r, rd
+
+
+def reference_of(scenario: Scenario) -> ScenarioReference:
+    return ScenarioReference(scenario)
+
+
+@dataclass
+class Run:
+    """Time series of one closed-loop run (rad, µs) and the pipeline's counters."""
+
+    t: np.ndarray
+    attitude: np.ndarray  # true platform attitude (pitch, yaw, roll)
+    reference: np.ndarray
+    base: np.ndarray
+    command: np.ndarray  # servo angles the pulses command
+    pulses: np.ndarray
+    measured: np.ndarray
+    stats: dict
+
+
+def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
+    """The daemon's hand-shake, in bytes: stop a leftover stream, program and start the stream."""
+    period_us = int(round(1e6 / cfg["loop"]["rate_hz"]))
+    rig.write("ahrs", yei.encode_command(0x56))
+    rig.advance(0.05)
+    rig.read("ahrs")
+    for cmd in (yei.encode_command(0xDD, yei.HEADER_GSPD), yei.encode_command(0x50, *yei.pad_slots(SLOTS)),
+                yei.encode_command(0x52, period_us, 0xFFFFFFFF, 0)):  # no tare: the base moves from t = 0
+        rig.write("ahrs", cmd)
+    centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
+    rig.write("servo", ssc32.encode_pulses(centre))
+    rig.advance(0.05)
+    rig.read("ahrs")
+    rig.write("ahrs", yei.encode_command(0x55, header=True))
+    rig.advance(0.01)
+    start = yei.ReplyDecoder(0x55, yei.HEADER_GSPD)
+    data = rig.read("ahrs")
+    start.receive_data(data[: yei.header_size(yei.HEADER_GSPD)])
+    if start.next_event().header.echo != 0x55:
+        raise RuntimeError("AHRS did not acknowledge the stream start")
+    dec = yei.StreamDecoder(SLOTS, yei.HEADER_GSPD)
+    dec.feed(data[yei.header_size(yei.HEADER_GSPD):])
+    return dec
+
+
+def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float) -> Run:
+    rig = Lockstep(scenario)
+    dec = host_setup(rig, cfg)
+    dt = pipeline.dt
+    channels = [cfg["servos"][a]["channel"] for a in AXES]
+    centre = [int(round(cfg["servos"][a]["center_us"])) for a in AXES]
+    pipeline.start(centre)
+    n = int(round(duration / dt))
+    out = {k: np.zeros((n, 3)) for k in ("attitude", "reference", "base", "command", "pulses", "measured")}
+    t = np.zeros(n)
+    angles, rates = np.zeros(3), np.zeros(3)
+    t_start = rig.t
+    for k in range(n):
+        rig.advance(dt)
+        frames = dec.feed(rig.read("ahrs"))
+        fresh = bool(frames)
+        if fresh:
+            f = frames[-1]
+            angles[:], rates[:] = f.slots[0], f.slots[1]
+        pulses = pipeline.tick(angles, rates, fresh)
+        rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
+        t[k] = rig.t - t_start
+        out["attitude"][k] = rig.plant.platform_euler()
+        out["reference"][k] = pipeline.reference(pipeline.t - dt)[0]
+        out["base"][k] = rig.plant.base_state()[0]
+        out["command"][k] = pipeline.u_real
+        out["pulses"][k] = pulses
+        out["measured"][k] = angles
+    stats = {"decoder": dec.stats, "estimator": pipeline.estimator.stats, "limits": pipeline.limits.stats,
+             "ticks": pipeline.stats.ticks, "fresh": pipeline.stats.fresh}
+    if pipeline.double:
+        stats["mpc"] = pipeline.mpc.stats
+    return Run(t, **out, stats=stats)
+
+
+def metrics(run: Run, disturbance_window: tuple[float, float] | None = None, settle_s: float = 1.0) -> dict:
+    """The comparison metrics (degrees; the same definitions in `gspd bench compare` and reports):
+    effort_rms — RMS servo command about its mean; effort_rate_rms — RMS command rate (deg/s);
+    tracking_rms / tracking_max — attitude error against the reference after `settle_s`;
+    disturbance_rms — error RMS while the base moves (the window, or wherever |base rate| > 1°/s)."""
+    keep = run.t >= settle_s
+    err = np.degrees(run.attitude - run.reference)[keep]
+    cmd = np.degrees(run.command)[keep]
+    dt = run.t[1] - run.t[0]
+    if disturbance_window is not None:
+        moving = (run.t >= disturbance_window[0]) & (run.t < disturbance_window[1])
+    else:
+        rate = np.abs(np.gradient(np.degrees(run.base), dt, axis=0)).max(axis=1)
+        moving = rate > 1.0
+    moving = moving[keep]
+    dist_err = err[moving] if moving.any() else err
+    return {
+        "effort_rms": float(np.sqrt(np.mean((cmd - cmd.mean(axis=0)) ** 2))),
+        "effort_rate_rms": float(np.sqrt(np.mean(np.diff(cmd, axis=0) ** 2)) / dt),
+        "tracking_rms": float(np.sqrt(np.mean(err ** 2))),
+        "tracking_max": float(np.max(np.abs(err))),
+        "disturbance_rms": float(np.sqrt(np.mean(dist_err ** 2))),
+        "per_axis_tracking_rms": {a: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, a in enumerate(AXES)},
+    }
+
+
+def pulses_in_limits(run: Run, cfg: Config) -> bool:
+    lo = np.array([cfg["servos"][a]["pulse_min_us"] for a in AXES])
+    hi = np.array([cfg["servos"][a]["pulse_max_us"] for a in AXES])
+    return bool(np.all(run.pulses >= np.floor(lo)) and np.all(run.pulses <= np.ceil(hi)))
+

@@ -1,0 +1,66 @@
+"""The last gate before bytes: servo angle → pulse width, clamped to the channel's range, slew-limited
+per tick, and never non-finite. Nothing reaches the SSC-32 without passing here."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..config import AXES, Config
+
+
+@dataclass
+class LimitStats:
+    clamped: int = 0
+    slewed: int = 0
+    non_finite: int = 0
+
+
+class Limits:
+    def __init__(self, cfg: Config):
+        dt = 1.0 / cfg["loop"]["rate_hz"]
+        sv = [cfg["servos"][a] for a in AXES]
+        self.channels = [s["channel"] for s in sv]
+        self.center = [s["center_us"] for s in sv]
+        self.scale = [s["direction"] * s["us_per_rad"] for s in sv]
+        self.lo = [s["pulse_min_us"] for s in sv]
+        self.hi = [s["pulse_max_us"] for s in sv]
+        # The servo cannot follow faster than its slew (seed 003 Table 2): bound the command's rate too.
+        self.step = [math.radians(s["slew_deg_s"]) * s["us_per_rad"] * dt for s in sv]
+        self.last = list(self.center)  # the pulses last sent; the safe pose sets it before the first tick
+        self.stats = LimitStats()
+
+    def pulse_of(self, axis: int, angle: float) -> float:
+        return self.center[axis] + self.scale[axis] * angle
+
+    def angle_of(self, axis: int, pulse: float) -> float:
+        return (pulse - self.center[axis]) / self.scale[axis]
+
+    def apply(self, angles, out: list[int]) -> list[int]:
+        """Servo angles (rad) → integer pulses (µs) into `out`; the realized angles are `realized()`."""
+        st = self.stats
+        for i in range(3):
+            a = angles[i]
+            last = self.last[i]
+            if not math.isfinite(a):
+                st.non_finite += 1
+                pw = last
+            else:
+                pw = self.pulse_of(i, a)
+            if pw > last + self.step[i]:
+                pw, st.slewed = last + self.step[i], st.slewed + 1
+            elif pw < last - self.step[i]:
+                pw, st.slewed = last - self.step[i], st.slewed + 1
+            if pw > self.hi[i]:
+                pw, st.clamped = self.hi[i], st.clamped + 1
+            elif pw < self.lo[i]:
+                pw, st.clamped = self.lo[i], st.clamped + 1
+            p = int(round(pw))
+            p = min(max(p, int(math.ceil(self.lo[i]))), int(math.floor(self.hi[i])))
+            self.last[i] = p
+            out[i] = p
+        return out
+
+    def realized(self, axis: int) -> float:
+        """The angle the last pulse commands (what the plant actually receives), rad."""
+        return self.angle_of(axis, self.last[axis])

@@ -1,0 +1,231 @@
+"""Runtime control: limits, shaping, MPC, estimator, inner loop, and every configuration in closed loop."""
+
+import json
+import math
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from gspd.closedloop import metrics, pulses_in_limits, reference_of, run
+from gspd.config import config_from_dict, load_config
+from gspd.control import shaping
+from gspd.control.estimator import Estimator
+from gspd.control.inner import InnerLoop
+from gspd.control.limits import Limits
+from gspd.control.mpc import IDMPC
+from gspd.control.pipeline import CONFIGURATIONS, Pipeline
+from sim.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
+
+warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+CFG = load_config()
+
+
+# ------------------------------------------------------------------------------------ limits
+
+angles = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@given(st.lists(st.tuples(angles, angles, angles), min_size=1, max_size=60))
+def test_limits_output_is_finite_in_range_and_slew_bounded(seq):
+    lim = Limits(CFG)
+    out = [0, 0, 0]
+    prev = list(lim.last)
+    for a in seq:
+        lim.apply(a, out)
+        for i in range(3):
+            assert isinstance(out[i], int)
+            assert lim.lo[i] <= out[i] <= lim.hi[i]
+            assert abs(out[i] - prev[i]) <= lim.step[i] + 1  # +1: rounding to whole µs
+        prev = list(out)
+
+
+def test_limits_count_what_they_cut():
+    lim = Limits(CFG)
+    out = [0, 0, 0]
+    lim.apply([math.nan, 10.0, 0.0], out)
+    assert lim.stats.non_finite == 1 and lim.stats.slewed == 1 and out[0] == 1500
+    for _ in range(200):
+        lim.apply([0.0, 10.0, -10.0], out)
+    assert out[1] == 2100 and out[2] == 900 and lim.stats.clamped > 0
+
+
+# ------------------------------------------------------------------------------------ shaping
+
+
+def test_shaping_weights_behave_as_the_paper_says():
+    s = CFG["shaping"]
+    t1_0, t2_0, t3_0 = shaping.weights(0.0, 0.0, s)
+    assert (t1_0, t3_0) == (1.0, pytest.approx(1.0)) and t2_0 > 0
+    t1_big, _, t3_big = shaping.weights(0.5, 0.0, s)
+    assert t1_big > 1.9 and t3_big < 0.01  # proportional weight grows, integral action fades (anti-windup)
+    _, t2_grow, _ = shaping.weights(0.05, 1.0, s)
+    _, t2_shrink, _ = shaping.weights(0.05, -1.0, s)
+    assert t2_grow > t2_shrink  # more damping while the error grows
+    for e in np.linspace(-1, 1, 41):
+        assert all(np.isfinite(shaping.weights(e, -e, s)))
+
+
+# ------------------------------------------------------------------------------------ MPC
+
+
+def _mpc(**over):
+    cfg = config_from_dict({"mpc": over}) if over else CFG
+    return IDMPC(cfg, Limits(cfg))
+
+
+def test_mpc_matches_the_analytical_law_when_no_constraint_is_active():
+    m = _mpc()
+    x0 = np.zeros((3, 3))
+    dist = np.array([[0.03, 0.0], [0.0, 0.0], [-0.02, 0.05]])
+    for _ in range(30):
+        m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), [0.0, 0.0, 0.0])
+    for a in range(3):
+        assert np.allclose(m.analytic(a, x0[a], 0.0), m.u_plan[a], atol=2e-4)
+    assert m.u_plan[0, 0] < 0 < m.u_plan[2, 0]  # the servos lean against the disturbance
+
+
+def test_mpc_respects_travel_and_slew():
+    m = _mpc()
+    x0 = np.zeros((3, 3))
+    dist = np.array([[1.5, 0.0], [-1.5, 0.0], [0.0, 0.0]])  # more than the travel can cancel
+    u_prev = [0.0, 0.0, 0.0]
+    for _ in range(40):
+        u = m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), u_prev)
+        for a in range(3):
+            assert m.umin[a] - 1e-3 <= u[a] <= m.umax[a] + 1e-3
+            assert abs(u[a] - u_prev[a]) <= m.du[a] + 1e-3
+        u_prev = list(u)
+    assert m.stats.solved > 0
+
+
+def test_mpc_falls_back_to_the_projected_law_and_counts_it():
+    m = _mpc(max_iter=10)
+    x0 = np.zeros((3, 3))
+    u_prev = [0.0, 0.0, 0.0]
+    for k in range(20):
+        dist = np.array([[0.3 * math.sin(k), 0.0], [0.2, 0.0], [-0.4, 0.0]])
+        u = m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), u_prev)
+        assert all(m.umin[a] <= u[a] <= m.umax[a] and abs(u[a] - u_prev[a]) <= m.du[a] + 1e-12 for a in range(3))
+        u_prev = list(u)
+    assert m.stats.fallbacks > 0 and m.stats.fallbacks + m.stats.solved == m.stats.solves
+
+
+def test_id_weights_refactor_only_when_they_move():
+    m = _mpc()
+    x0 = np.zeros((3, 3))
+    z = np.zeros((3, m.N + 1))
+    for _ in range(20):
+        m.solve(x0, np.zeros((3, 2)), z, z, [0, 0, 0])
+    assert m.stats.weight_updates == 0  # at e = 0 the weights stay at their initial values
+    for _ in range(20):
+        m.solve(x0, np.array([[0.3, 0], [0, 0], [0, 0]]), z, z, [0, 0, 0])
+    assert 1 <= m.stats.weight_updates <= 4  # re-evaluated every 5th solve only
+
+
+# ------------------------------------------------------------------------------------ estimator
+
+
+def test_estimator_rejects_what_is_not_physical_and_never_takes_nan_into_its_state():
+    est = Estimator(CFG)
+    u = np.zeros(3)
+    for _ in range(50):
+        est.step([0.1, 0.0, -0.1], [0.0, 0.0, 0.0], u, True)
+    before = est.stats.rejected
+    for bad_a, bad_r in (([math.nan, 0, 0], [0, 0, 0]), ([0, 0, 0], [math.inf, 0, 0]), ([4.0, 0, 0], [0, 0, 0]),
+                         ([0.1, 0.0, 1.5], [0, 0, 0]), ([0, 0, 0], [100.0, 0, 0])):
+        x = est.step(bad_a, bad_r, u, True)
+        assert np.all(np.isfinite(x)) and np.all(np.isfinite(est.xi))
+    assert est.stats.rejected == before + 5
+    # the base attitude estimate converges to the measurement (servo at rest)
+    assert est.x[2] == pytest.approx(0.1, abs=0.01) and est.x[10] == pytest.approx(-0.1, abs=0.01)
+
+
+def test_hinf_estimator_is_built_from_the_same_code():
+    est = Estimator(config_from_dict({"estimator": {"kind": "hinf", "kappa": 2.0}}))
+    assert all(math.isfinite(g) for g in est.gamma)
+    kal = Estimator(CFG)
+    assert all(g == math.inf for g in kal.gamma)
+
+
+# ------------------------------------------------------------------------------------ closed loop
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    from gspd.bench import design_artifacts
+
+    return design_artifacts(CFG, tmp_path_factory.mktemp("ctl"))
+
+
+def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):
+    inner = InnerLoop(artifacts["mixed"])
+    e = np.array([0.05, 0.0, 0.0])
+    v0 = inner.step(e, np.zeros(3), np.zeros(3)).copy()
+    v_full = InnerLoop(artifacts["mixed"])
+    v_full.fade_steps = 1
+    assert np.all(np.abs(v0) <= np.abs(v_full.step(e, np.zeros(3), np.zeros(3))) + 1e-12)
+    x_before = inner.x.copy()
+    xi_before = inner.xi.copy()
+    inner.step(e, np.zeros(3), np.array([1.0, 1.0, 1.0]))
+    assert np.all(inner.xi == xi_before)  # no integration while the command is cut
+    assert inner.saturated_ticks == 1 and np.all(np.isfinite(inner.x)) and x_before.shape == inner.x.shape
+
+
+@pytest.fixture(scope="module")
+def compare_runs(artifacts):
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    out = {}
+    for name in CONFIGURATIONS:
+        art = artifacts[name.split("/")[1]] if "/" in name else None
+        r = run(CFG, sc, Pipeline(CFG, name, art, reference=reference_of(sc)), 10.0)
+        out[name] = (r, metrics(r))
+    return out
+
+
+@pytest.mark.parametrize("name", CONFIGURATIONS)
+def test_every_configuration_closes_the_loop_within_limits(compare_runs, name):
+    r, m = compare_runs[name]
+    assert pulses_in_limits(r, CFG)
+    assert m["tracking_rms"] < 3.0 and m["tracking_max"] < 10.0  # the compare scenario: 10° and 15° moves
+    assert r.stats["estimator"].rejected == 0 and r.stats["fresh"] > 0.9 * r.stats["ticks"]
+
+
+def test_double_loops_track_better_than_the_single_loops(compare_runs):
+    pid = compare_runs["pid"][1]["tracking_rms"]
+    nlpid = compare_runs["nlpid"][1]["tracking_rms"]
+    for name in ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"):
+        assert compare_runs[name][1]["tracking_rms"] < 0.6 * min(pid, nlpid), name
+
+
+def test_corrupt_frames_are_counted_and_never_reach_the_servos(artifacts):
+    sc = scenario_from_dict({"base": {"sinusoid": [{"axis": "roll", "amplitude_deg": 3.0, "frequency_hz": 1.0}]},
+                             "faults": [{"at": 1.0, "duration": 1.0, "device": "ahrs", "kind": "bitflip", "probability": 0.02}]})
+    p = Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=reference_of(sc))
+    r = run(CFG, sc, p, 3.0)
+    assert pulses_in_limits(r, CFG)
+    assert r.stats["decoder"].checksum_errors > 0 and p.stats.stale > 0
+    assert metrics(r, settle_s=2.2)["tracking_rms"] < 1.0
+
+
+def test_run_path_imports_neither_cvxpy_nor_matplotlib():
+    code = ("import sys, gspd.control.pipeline, gspd.closedloop, gspd.design.artifact;"
+            "bad = [m for m in ('cvxpy', 'matplotlib') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_bench_compare_cli_writes_the_table(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "gspd", "bench", "compare", "--duration", "4", "--json", str(tmp_path / "t.json"),
+                        "--plot", str(tmp_path / "t.png"), "--workdir", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "t.json").read_text())
+    names = [row["configuration"] for row in doc["rows"]]
+    assert names == list(CONFIGURATIONS)
+    for row in doc["rows"]:
+        assert {"effort_rms", "tracking_rms", "tracking_max", "disturbance_rms", "improvement_pct"} <= set(row)
+    assert next(r for r in doc["rows"] if r["configuration"] == "nlpid")["improvement_pct"] == 0.0
+    assert (tmp_path / "t.png").stat().st_size > 10_000
