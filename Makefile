@@ -26,6 +26,9 @@ bench: $(STAMP)
 	$(PY) bench/bench_decoder.py
 	$(PY) bench/bench_lockstep.py
 	$(PY) bench/bench_design.py
+	mkdir -p build/bench
+	$(VENV)/bin/gspd bench tick --workdir build/bench --json build/bench/tick.json
+	$(VENV)/bin/gspd bench compare --workdir build/bench --json build/bench/compare.json --plot build/bench/compare.png
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -148,18 +148,21 @@ def metrics(run: Run, disturbance_window: tuple[float, float] | None = None, set
     """The comparison metrics (degrees; the same definitions in `gspd bench compare` and reports):
     effort_rms — RMS servo command about its mean; effort_rate_rms — RMS command rate (deg/s);
     tracking_rms / tracking_max — attitude error against the reference after `settle_s`;
-    disturbance_rms — error RMS while the base moves (the window, or wherever |base rate| > 1°/s)."""
+    disturbance_rms — the stabilization error: per axis, the samples where that axis's reference is
+    steady (|ṙ| < 0.5°/s) and its base moves (|base rate| > 1°/s), or all samples in the window."""
     keep = run.t >= settle_s
-    err = np.degrees(run.attitude - run.reference)[keep]
+    err_all = np.degrees(run.attitude - run.reference)
+    err = err_all[keep]
     cmd = np.degrees(run.command)[keep]
     dt = run.t[1] - run.t[0]
     if disturbance_window is not None:
-        moving = (run.t >= disturbance_window[0]) & (run.t < disturbance_window[1])
+        mask = ((run.t >= disturbance_window[0]) & (run.t < disturbance_window[1]))[:, None] & np.ones((1, 3), bool)
     else:
-        rate = np.abs(np.gradient(np.degrees(run.base), dt, axis=0)).max(axis=1)
-        moving = rate > 1.0
-    moving = moving[keep]
-    dist_err = err[moving] if moving.any() else err
+        base_rate = np.abs(np.gradient(np.degrees(run.base), dt, axis=0))
+        ref_rate = np.abs(np.gradient(np.degrees(run.reference), dt, axis=0))
+        mask = (base_rate > 1.0) & (ref_rate < 0.5)
+    mask &= keep[:, None]
+    dist_err = err_all[mask] if mask.any() else err.ravel()
     return {
         "effort_rms": float(np.sqrt(np.mean((cmd - cmd.mean(axis=0)) ** 2))),
         "effort_rate_rms": float(np.sqrt(np.mean(np.diff(cmd, axis=0) ** 2)) / dt),
