@@ -88,6 +88,7 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
     n = int(seconds / pipe.dt)
     times = {s: np.zeros(n) for s in pipe.stats.stage_ns}
     mpc_ticks = np.zeros(n, dtype=bool)
+    recorded = []  # every QP the run solved: (P data, q, l, u, OSQP update+solve ns, solution)
     angles, rates = np.zeros(3), np.zeros(3)
     for k in range(n):
         rig.advance(pipe.dt)
@@ -96,6 +97,9 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
             angles[:], rates[:] = fr[-1].slots[0], fr[-1].slots[1]
         mpc_ticks[k] = pipe._k % pipe.every == 0
         pulses = pipe.tick(angles, rates, bool(fr))
+        if mpc_ticks[k]:
+            m = pipe.mpc
+            recorded.append((m.P.data.copy(), m.qv.copy(), m.l.copy(), m.u.copy(), m.stats.solve_ns_last, m.u_plan[:, 0].copy()))
         t0 = time.perf_counter_ns()
         wire = ssc32.encode_pulses(dict(zip((0, 1, 2), pulses)))
         enc = time.perf_counter_ns() - t0
@@ -110,50 +114,47 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
         res[s] = {"p50_us": float(np.percentile(v, 50)), "p99_us": float(np.percentile(v, 99)), "max_us": float(v.max())}
     outer = times["outer"][skip:][mpc_ticks[skip:]] / 1e3
     res["outer_mpc_ticks"] = {"p50_us": float(np.percentile(outer, 50)), "p99_us": float(np.percentile(outer, 99)), "max_us": float(outer.max())}
-    res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, log)
+    res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, recorded[int(len(recorded) * skip / n):])
     for s, v in res.items():
         if "p50_us" in v:
             log(f"{s:16s} p50 {v['p50_us']:8.1f} us   p99 {v['p99_us']:8.1f} us   max {v['max_us']:8.1f} us")
     r = res["mpc_vs_cvxpy"]
-    log(f"MPC solve: OSQP update+solve p50 {r['osqp_p50_us']:.0f} us vs cvxpy (OSQP, parameters) per tick "
-        f"p50 {r['cvxpy_p50_us']:.0f} us: {r['ratio_p50']:.1f}x faster; max |Δu| {r['max_du']:.2e} rad")
+    log(f"MPC solve ({r['solves']} QPs of the run): OSQP update+solve p50 {r['osqp_p50_us']:.0f} us vs the same QPs "
+        f"through cvxpy (Parameters, OSQP, same settings) p50 {r['cvxpy_p50_us']:.0f} us: {r['ratio_p50']:.1f}x faster; "
+        f"max |Δu0| {r['max_du']:.2e} rad")
     if json_out:
         Path(json_out).write_text(json.dumps(res, indent=1))
     return res
 
 
-def _cvxpy_ratio(pipe: Pipeline, log, n: int = 100) -> dict:
-    """The same QP (same P, q, A, l, u) re-solved through cvxpy every tick, against OSQP's update+solve."""
+def _cvxpy_ratio(pipe: Pipeline, recorded: list) -> dict:
+    """The same QPs the run solved (same P, q, A, l, u, tick by tick) re-solved through cvxpy with
+    Parameters and OSQP at the same settings, against OSQP's update+solve timed inside the run."""
     import cvxpy as cp
     import scipy.sparse as sp
 
     mpc = pipe.mpc
-    solver = mpc.solver
-    P = mpc.P
-    Pfull = (P + sp.triu(P, 1).T).tocsc()
-    nvar = P.shape[0]
     A = mpc._A
+    nvar = A.shape[1]
+    Pp = cp.Parameter((nvar, nvar), PSD=True)
     z = cp.Variable(nvar)
     qp, lp, up = cp.Parameter(nvar), cp.Parameter(A.shape[0]), cp.Parameter(A.shape[0])
-    lpf = np.where(np.isfinite(mpc.l), mpc.l, -1e9)
-    upf = np.where(np.isfinite(mpc.u), mpc.u, 1e9)
-    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(Pfull)) + qp @ z), [A @ z >= lp, A @ z <= up])
-    t_osqp, t_cvx, du = [], [], 0.0
-    rng = np.random.default_rng(0)
-    for k in range(n):
-        q = mpc.qv * (1 + 0.01 * rng.standard_normal(nvar))
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, Pp) + qp @ z), [A @ z >= lp, A @ z <= up])
+    t_cvx, du = [], 0.0
+    Pu = mpc.P.copy()
+    for pdata, q, l, u, _, u0 in recorded:
+        Pu.data[:] = pdata
+        Pfull = (Pu + sp.triu(Pu, 1).T).toarray()
+        qp.value, lp.value, up.value = q, np.where(np.isfinite(l), l, -1e9), np.where(np.isfinite(u), u, 1e9)
+        Pp.value = 0.5 * (Pfull + Pfull.T)
         t0 = time.perf_counter()
-        solver.update(q=q, l=mpc.l, u=mpc.u)
-        res = solver.solve()
-        t_osqp.append(time.perf_counter() - t0)
-        qp.value, lp.value, up.value = q, lpf, upf
-        t0 = time.perf_counter()
-        prob.solve(solver=cp.OSQP, warm_start=True, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000)
+        prob.solve(solver=cp.OSQP, warm_start=True, polish=False, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000, adaptive_rho_interval=25)
         t_cvx.append(time.perf_counter() - t0)
-        if res.info.status == "solved" and z.value is not None:
-            du = max(du, float(np.max(np.abs(res.x - z.value)[[mpc._u(a, 0) for a in range(3)]])))
+        if z.value is not None:
+            du = max(du, float(np.max(np.abs(z.value[[a * mpc.nz for a in range(3)]] - u0))))
+    t_osqp = np.array([r[4] for r in recorded]) * 1e-9
     o, c = np.median(t_osqp) * 1e6, np.median(t_cvx) * 1e6
-    return {"osqp_p50_us": float(o), "cvxpy_p50_us": float(c), "ratio_p50": float(c / o), "max_du": du, "solves": n}
+    return {"osqp_p50_us": float(o), "cvxpy_p50_us": float(c), "ratio_p50": float(c / o), "max_du": du, "solves": len(recorded)}
 
 
 def main_compare(args) -> int:

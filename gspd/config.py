@@ -118,6 +118,7 @@ CONFIG = Table(
                 "r_effort": Field(float, 1.0, 1e-9, 1e9, doc="weight on servo command (effort)"),
                 "r_rate": Field(float, 10.0, 0.0, 1e9, doc="weight on command change per step"),
                 "attitude_limit_deg": Field(float, 0.0, 0.0, 180.0, doc="soft |error| limit with slacks; 0 = off"),
+                "free_moves": Field(int, 0, 0, 1000, doc="move blocking: this many single-step moves, then doubling blocks; 0 = every move free"),
                 "max_iter": Field(int, 60, 10, 10000, doc="OSQP iteration bound (repeatable tick time)"),
                 "weight_every": Field(int, 5, 1, 1000, doc="re-evaluate the T_i weights every k-th outer solve (a change refactors P: ≈ 115 µs here)"),
                 "weight_update_tol": Field(float, 0.2, 0.0, 10.0, doc="refactor P only when a T_i weight moved by more than this (relative): a refactorization costs about as much as a solve"),
