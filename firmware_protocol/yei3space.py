@@ -462,6 +462,11 @@ class ReplyDecoder:
         if self._size == 0 and not ascii:
             raise LocalProtocolError(f"command {self.command.name} sends no binary reply without a header")
 
+    @property
+    def size(self) -> int:
+        """Bytes of a binary reply (header and payload)."""
+        return self._size
+
     def receive_data(self, data: bytes) -> None:
         self._buf += data
 

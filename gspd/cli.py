@@ -78,9 +78,50 @@ def _cmd_design(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .daemon import Daemon
+    from .design.artifact import ArtifactError
+
+    cfg = load_config(args.config)
+    try:
+        daemon = Daemon(cfg, status_lines=args.status_lines)
+    except ArtifactError as exc:
+        print(f"gspd: config error: controller.artifact: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    return daemon.run(duration=args.duration)
+
+
+def _cmd_config_check(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .design.artifact import ArtifactError, check_fingerprint, load_artifact
+
+    cfg = load_config(args.file)
+    print(f"{args.file}: config OK (rig {cfg['rig']['name']}, {cfg['loop']['rate_hz']:g} Hz, {cfg['controller']['configuration']})")
+    if "/" in cfg["controller"]["configuration"]:
+        try:
+            art = load_artifact(cfg.path_of(cfg["controller"]["artifact"]))
+            check_fingerprint(art, cfg)
+            print(f"{cfg['controller']['artifact']}: artifact OK (fingerprint {art.fingerprint}, kind {art.meta.get('kind')})")
+        except ArtifactError as exc:
+            print(f"gspd: config error: controller.artifact: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.")
     sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the controller daemon on the devices named in the config")
+    r.add_argument("--config", type=Path, required=True, help="gspd config TOML")
+    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until SIGTERM)")
+    r.add_argument("--status-lines", action="store_true", help="print one status line a second")
+    r.set_defaults(func=_cmd_run)
+    cf = sub.add_parser("config", help="config tools")
+    cfs = cf.add_subparsers(dest="config_command", required=True)
+    ck = cfs.add_parser("check", help="validate a config file and its controller artifact")
+    ck.add_argument("file", type=Path)
+    ck.set_defaults(func=_cmd_config_check)
     s = sub.add_parser("sim", help="serve the virtual rig on ptys in real time")
     s.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: built-in defaults)")
     s.add_argument("--run-dir", default="run", help="directory for the device symlinks (default: ./run)")

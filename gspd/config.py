@@ -53,7 +53,8 @@ CONFIG = Table(
         "servos": SERVOS,
         "ahrs": Table(
             {
-                "port": Field(str, "/dev/gspd-imu", doc="AHRS serial device path"),
+                "port": Field(str, "/dev/gspd-imu", doc="AHRS serial device path (relative paths: to the config file)"),
+                "tare": Field(bool, False, doc="tare at start-up (the platform must be level and still)"),
                 "baud": Field(int, 115200, choices=(9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600), doc="AHRS baud rate"),
                 "filter_rate_hz": Field(float, 250.0, 10.0, 1300.0, doc="AHRS filter rate (≤ 250 Hz Kalman)"),
                 "latency_s": Field(float, 0.004, 0.0, 0.1, doc="AHRS sample-to-output latency, for the design model"),
@@ -61,7 +62,7 @@ CONFIG = Table(
         ),
         "servo": Table(
             {
-                "port": Field(str, "/dev/gspd-ssc32", doc="SSC-32 serial device path"),
+                "port": Field(str, "/dev/gspd-ssc32", doc="SSC-32 serial device path (relative paths: to the config file)"),
                 "baud": Field(int, 115200, choices=(2400, 9600, 38400, 115200), doc="SSC-32 baud rate"),
                 "frame_ms": Field(float, 20.0, 5.0, 50.0, doc="SSC-32 output frame (Guide p.5: 20 ms)"),
             }
@@ -96,7 +97,47 @@ CONFIG = Table(
                 "gyro_noise_dps": Field(float, 0.34, 1e-6, 100.0, doc="gyro noise scale (0.03 °/s/√Hz at 250 Hz ≈ 0.34 °/s)"),
             }
         ),
-        "controller": Table({"artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)")}),
+        "controller": Table(
+            {
+                "artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)"),
+                "configuration": Field(str, "idmpc/mixed", choices=("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"),
+                                       doc="what runs: the double loop (an artifact of the matching kind) or a baseline"),
+            }
+        ),
+        "safe": Table(
+            {
+                "pitch_deg": Field(float, 0.0, -90.0, 90.0, doc="safe pose: pitch servo angle"),
+                "yaw_deg": Field(float, 0.0, -90.0, 90.0, doc="safe pose: yaw servo angle"),
+                "roll_deg": Field(float, 0.0, -90.0, 90.0, doc="safe pose: roll servo angle"),
+                "hold_s": Field(float, 0.5, 0.0, 60.0, doc="on a fault, hold the last pulses this long before moving to the safe pose"),
+                "recover_s": Field(float, 1.0, 0.05, 600.0, doc="data must be good this long before RUNNING resumes"),
+                "stale_ticks": Field(int, 10, 1, 10000, doc="AHRS stale after this many ticks without a valid frame"),
+                "corrupt_per_s": Field(float, 20.0, 0.1, 1e6, doc="corrupt-frame rate (errors/s over 1 s) that counts as a fault"),
+                "solver_fail_streak": Field(int, 25, 1, 100000, doc="consecutive MPC fallbacks that count as a fault"),
+                "overrun_streak": Field(int, 20, 1, 100000, doc="consecutive overrun ticks that count as a fault"),
+                "reopen_backoff_s": Field(float, 0.2, 0.01, 60.0, doc="first retry delay when a port is lost (doubles to 5 s)"),
+            }
+        ),
+        "telemetry": Table(
+            {
+                "mode": Field(str, "peer", choices=("peer", "client", "off"), doc="zenoh session mode; off = no telemetry"),
+                "listen": Field(str, "tcp/127.0.0.1:7447", doc="zenoh listen endpoints, comma-separated ('' = none)"),
+                "connect": Field(str, "", doc="zenoh connect endpoints, comma-separated"),
+                "multicast_scouting": Field(bool, False, doc="zenoh multicast scouting (off: no traffic beyond the endpoints)"),
+                "decimation": Field(int, 1, 1, 1000, doc="publish telemetry every k-th tick"),
+                "queue": Field(int, 1024, 16, 1_000_000, doc="telemetry queue length; the oldest records are dropped (counted)"),
+            }
+        ),
+        "realtime": Table(
+            {
+                "sched_fifo_priority": Field(int, 0, 0, 99, doc="SCHED_FIFO priority of the control thread only; 0 = normal scheduling"),
+                "mlockall": Field(bool, False, doc="lock the process's memory (needs LimitMEMLOCK)"),
+                "cpu": Field(int, -1, -1, 1023, doc="pin the control thread to this CPU; -1 = no pinning"),
+                "gc": Field(str, "freeze", choices=("default", "freeze", "disable"), doc="after start-up: gc.freeze() and higher thresholds, or gc off"),
+                "spin_us": Field(float, 200.0, 0.0, 5000.0, doc="sleep until this long before the deadline, then spin"),
+                "switch_interval_s": Field(float, 0.0005, 1e-5, 0.1, doc="sys.setswitchinterval: how long another thread may hold the GIL"),
+            }
+        ),
         "estimator": Table(
             {
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (control.md §5)"),

@@ -1,0 +1,399 @@
+"""`gspd run`: the fixed-rate control loop on the devices, its modes and faults.
+
+Modes (design.md): STARTING → RUNNING → SAFE → RUNNING, and STOPPING. In SAFE the last pulses are
+held for `safe.hold_s`, then the servos move to the safe pose slew-limited; lost ports reopen with
+backoff; once data has been good for `safe.recover_s` the pipeline restarts bumplessly from the
+pulses the servos hold. SIGTERM/SIGINT: park at the safe pose, stop the stream, exit 0.
+
+The loop keeps absolute deadlines (no drift): it sleeps to `spin_us` before the deadline, spins the
+rest, runs one tick, and skips (never bursts through) deadlines it overran, counting them.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_protocol import yei3space as yei
+
+from . import service
+from .config import AXES, Config
+from .control.pipeline import Pipeline
+from .design.artifact import load_artifact, check_fingerprint
+from .io.devices import Ahrs, HandshakeError, Servo
+from .io.ports import Port, PortLost
+from .telemetry import SCHEMA_VERSION, Telemetry
+
+# Fault bits: MAVLink GIMBAL_DEVICE_ERROR_FLAGS where they fit (low bits), gspd's own above 1 << 16.
+MAV_AT_ROLL_LIMIT, MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT = 1, 2, 4
+MAV_ENCODER_ERROR, MAV_SOFTWARE_ERROR, MAV_COMMS_ERROR = 8, 64, 128
+FAULTS = {
+    "ahrs_stale": (1 << 16) | MAV_COMMS_ERROR,
+    "ahrs_lost": (1 << 17) | MAV_COMMS_ERROR,
+    "ahrs_corrupt": (1 << 18) | MAV_COMMS_ERROR,
+    "ahrs_implausible": (1 << 19) | MAV_ENCODER_ERROR,
+    "servo_lost": (1 << 20) | MAV_COMMS_ERROR,
+    "solver": (1 << 21) | MAV_SOFTWARE_ERROR,
+    "overrun": (1 << 22) | MAV_SOFTWARE_ERROR,
+}
+LIMIT_BITS = (MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT, MAV_AT_ROLL_LIMIT)  # in AXES order
+
+
+def fault_names(bits: int) -> list[str]:
+    return [n for n, b in FAULTS.items() if bits & (b & ~0xFFFF)]
+
+
+@dataclass
+class Timing:
+    """Ring buffers of start jitter and compute time (µs), for percentiles in the status."""
+
+    n: int = 2000
+
+    def __post_init__(self):
+        self.jitter = np.zeros(self.n)
+        self.compute = np.zeros(self.n)
+        self.k = 0
+        self.overruns = 0
+        self.missed = 0
+
+    def add(self, jitter_us: float, compute_us: float) -> None:
+        i = self.k % self.n
+        self.jitter[i], self.compute[i] = jitter_us, compute_us
+        self.k += 1
+
+    def summary(self) -> dict:
+        m = min(self.k, self.n)
+        if not m:
+            return {}
+        j, c = self.jitter[:m], self.compute[:m]
+        return {"jitter_us": {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())},
+                "compute_us": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)), "max": float(c.max())},
+                "overruns": self.overruns, "missed_deadlines": self.missed}
+
+
+class Daemon:
+    def __init__(self, cfg: Config, *, log=None, status_lines: bool = False):
+        self.cfg = cfg
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.dt = 1.0 / cfg["loop"]["rate_hz"]
+        self.configuration = cfg["controller"]["configuration"]
+        self.artifact = None
+        if "/" in self.configuration:
+            self.artifact = load_artifact(cfg.path_of(cfg["controller"]["artifact"]))  # ArtifactError: refuse
+            check_fingerprint(self.artifact, cfg)
+            kind = self.configuration.split("/")[1]
+            if self.artifact.meta.get("kind") != kind:
+                from .design.artifact import ArtifactError
+
+                raise ArtifactError(f"controller.configuration {self.configuration!r} needs a {kind!r} artifact, "
+                                    f"{cfg['controller']['artifact']} holds a {self.artifact.meta.get('kind')!r} one")
+        backoff = cfg["safe"]["reopen_backoff_s"]
+        self.ahrs_port = Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], backoff)
+        self.servo_port = Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff)
+        self.ahrs = Ahrs(self.ahrs_port, int(round(self.dt * 1e6)), cfg["ahrs"]["tare"])
+        self.servo = Servo(self.servo_port, [cfg["servos"][a]["channel"] for a in AXES])
+        self.ahrs_ready = self.servo_ready = False
+        self.pipeline = Pipeline(cfg, self.configuration, self.artifact)
+        self.limits = self.pipeline.limits
+        self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
+        self.telemetry = Telemetry(cfg["rig"]["name"], cfg["telemetry"])
+        self.mode = "STARTING"
+        self.faults = 0
+        self.timing = Timing()
+        self.seq = 0
+        self._stop = False
+        self._pulses = [int(round(self.limits.pulse_of(i, self.safe_angles[i]))) for i in range(3)]
+        self.limits.last[:] = list(self._pulses)
+        self._angles, self._rates = np.zeros(3), np.zeros(3)
+        self._stale = 0
+        self._last_ts = None
+        self._good_since = None
+        self._fault_since = 0.0
+        self._errors = collections.deque()  # times of corrupt-frame errors (1 s window)
+        self._err_count = 0
+        self._fallback_streak = 0
+        self._last_fallbacks = 0
+        self._overrun_streak = 0
+        self.counters = collections.Counter()
+        self._last_new = 0
+        self.ready_sent = False
+        self.status_lines = status_lines
+
+    # ---- lifecycle ------------------------------------------------------------------------------
+    def stop(self, *_: object) -> None:
+        self._stop = True
+
+    def event(self, kind: str, **fields) -> None:
+        payload = {"v": SCHEMA_VERSION, "t": self.t, "kind": kind, "mode": self.mode, "faults": self.faults,
+                   "fault_names": fault_names(self.faults), **fields}
+        self.telemetry.submit("event", payload)
+        self.log(f"gspd: {kind}: " + " ".join(f"{k}={v}" for k, v in payload.items() if k not in ("v", "kind")))
+
+    def transition(self, to: str, reason: str) -> None:
+        frm, self.mode = self.mode, to
+        self.event("transition", **{"from": frm, "to": to, "reason": reason})
+        service.notify(f"STATUS={to}: {reason}")
+
+    def run(self, duration: float | None = None) -> int:
+        old = {s: signal.signal(s, self.stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        self.t0 = time.monotonic()
+        self.t = 0.0
+        try:
+            self.telemetry.open()
+            self.event("starting", configuration=self.configuration,
+                       artifact=self.artifact.fingerprint if self.artifact else None)
+            for line in service.apply_realtime(self.cfg["realtime"]):
+                self.log(f"gspd: realtime: {line}")
+            self._loop(duration)
+        finally:
+            self._shutdown()
+            for s, h in old.items():
+                signal.signal(s, h)
+        return 0
+
+    def _shutdown(self) -> None:
+        self.transition("STOPPING", "signal" if self._stop else "duration reached")
+        service.notify("STOPPING=1")
+        end = time.monotonic() + 1.5  # park: slew to the safe pose, bounded
+        while time.monotonic() < end and self.servo_ready:
+            self._to_safe_pose()
+            if self._send():
+                if all(abs(self.limits.pulse_of(i, self.safe_angles[i]) - self._pulses[i]) < 1 for i in range(3)):
+                    break
+            time.sleep(self.dt)
+        if self.ahrs_ready:
+            self.ahrs.stop()
+        for p in (self.ahrs_port, self.servo_port):
+            if p.is_open:
+                p.lose(0.0)
+        self.telemetry.close()
+
+    # ---- the loop -------------------------------------------------------------------------------
+    def _loop(self, duration: float | None) -> None:
+        rt = self.cfg["realtime"]
+        spin = rt["spin_us"] * 1e-6
+        period = self.dt
+        wd = service.watchdog_interval()
+        next_wd = 0.0
+        next_status = 0.0
+        deadline = time.perf_counter()
+        while not self._stop:
+            now = time.perf_counter()
+            if now < deadline - spin:
+                time.sleep(deadline - spin - now)
+            while time.perf_counter() < deadline:
+                pass
+            start = time.perf_counter()
+            jitter = start - deadline
+            self.t = time.monotonic() - self.t0
+            if duration is not None and self.t >= duration:
+                break
+            self._tick(start)
+            end = time.perf_counter()
+            self.timing.add(jitter * 1e6, (end - start) * 1e6)
+            deadline += period
+            if end > deadline:  # overran: skip the deadlines already past, never burst to catch up
+                missed = math.ceil((end - deadline) / period)
+                deadline += missed * period
+                self.timing.overruns += 1
+                self.timing.missed += missed
+                self._overrun_streak += 1
+            else:
+                self._overrun_streak = 0
+            healthy = self.mode == "RUNNING"
+            if wd and healthy and self.t >= next_wd:
+                service.notify("WATCHDOG=1")  # pinged from the loop's health, not from a timer thread
+                next_wd = self.t + wd
+            if self.t >= next_status:
+                self._status()
+                next_status += 1.0
+
+    def _ensure_ports(self, now: float) -> None:
+        if not self.servo_ready and self.servo_port.try_open(now):
+            try:
+                self.servo.handshake()
+                self.servo_ready = True
+                self.event("link", device="servo", state="up", version=self.servo.version)
+            except PortLost as exc:
+                self.servo_port.lose(now)
+                self.counters["servo_handshake_failures"] += 1
+                self.log(f"gspd: servo hand-shake failed: {exc}")
+        if not self.ahrs_ready and self.ahrs_port.try_open(now):
+            try:
+                self.ahrs.handshake()
+                self.ahrs_ready = True
+                self._stale = 0
+                self._last_ts = None
+                self.event("link", device="ahrs", state="up", firmware=self.ahrs.info.firmware, serial=self.ahrs.info.serial)
+            except PortLost as exc:
+                self.ahrs_port.lose(now)
+                self.counters["ahrs_handshake_failures"] += 1
+                self.log(f"gspd: AHRS hand-shake failed: {exc}")
+
+    def _read_ahrs(self, now: float) -> bool:
+        """Poll the stream; True when a fresh, valid frame arrived this tick."""
+        if not self.ahrs_ready:
+            return False
+        try:
+            frames = self.ahrs.poll()
+        except PortLost:
+            self.ahrs_ready = False
+            self.ahrs_port.lose(now)
+            self.event("link", device="ahrs", state="down")
+            return False
+        st = self.ahrs.decoder.stats
+        errs = st.errors + st.resyncs
+        if errs > self._err_count:
+            for _ in range(errs - self._err_count):
+                self._errors.append(now)
+            self._err_count = errs
+        while self._errors and self._errors[0] < now - 1.0:
+            self._errors.popleft()
+        if not frames:
+            self._stale += 1
+            return False
+        f = frames[-1]
+        ts = f.timestamp_us
+        if self._last_ts is not None:
+            gap = (ts - self._last_ts) % yei.TIMESTAMP_MODULUS
+            if gap > 2_000_000:  # more than 2 s between consecutive samples: a flipped timestamp bit
+                self.counters["timestamp_jumps"] += 1
+                self._last_ts = ts
+                return False
+        self._last_ts = ts
+        self._angles[:] = f.slots[0]
+        self._rates[:] = f.slots[1]
+        self._stale = 0
+        return True
+
+    def _current_faults(self, fresh: bool) -> int:
+        s = self.cfg["safe"]
+        bits = 0
+        if not self.ahrs_ready:
+            bits |= FAULTS["ahrs_lost"]
+        elif self._stale >= s["stale_ticks"]:
+            bits |= FAULTS["ahrs_stale"]
+        if len(self._errors) > s["corrupt_per_s"]:
+            bits |= FAULTS["ahrs_corrupt"]
+        if fresh and not self.pipeline.estimator.plausible(self._angles, self._rates):
+            bits |= FAULTS["ahrs_implausible"]
+        if not self.servo_ready:
+            bits |= FAULTS["servo_lost"]
+        if self._fallback_streak >= s["solver_fail_streak"]:
+            bits |= FAULTS["solver"]
+        if self._overrun_streak >= s["overrun_streak"]:
+            bits |= FAULTS["overrun"]
+        return bits
+
+    def _tick(self, now: float) -> None:
+        self._ensure_ports(now)
+        fresh = self._read_ahrs(now)
+        new = self._current_faults(fresh)
+        if new & ~self._last_new:
+            self.event("fault", new=fault_names(new & ~self._last_new))
+        self._last_new = new
+        if new:
+            self.faults |= new  # latched until recovery
+            self._good_since = None
+            if self.mode == "RUNNING":
+                self.transition("SAFE", ",".join(fault_names(new)))
+                self._fault_since = now
+        elif self.mode == "SAFE" and self._good_since is None:
+            self._good_since = now
+        if self.mode == "STARTING" and not new and fresh:
+            self.faults = 0
+            self._begin_running("start-up complete")
+        elif self.mode == "SAFE" and self._good_since is not None and now - self._good_since >= self.cfg["safe"]["recover_s"]:
+            self.event("recovered", cleared=fault_names(self.faults))
+            self.faults = 0
+            self._begin_running("data good for recover_s")
+        if self.mode == "RUNNING":
+            self._pulses[:] = self.pipeline.tick(self._angles, self._rates, fresh)
+            if self.pipeline.double:
+                fb = self.pipeline.mpc.stats.fallbacks
+                self._fallback_streak = self._fallback_streak + 1 if fb > self._last_fallbacks else 0
+                self._last_fallbacks = fb
+        elif self.mode == "SAFE" and now - self._fault_since >= self.cfg["safe"]["hold_s"]:
+            self._to_safe_pose()
+        if self._send() and self.mode == "RUNNING" and not self.ready_sent:
+            service.notify("READY=1")  # after the first good tick
+            self.ready_sent = True
+        self._record(fresh)
+
+    def _begin_running(self, reason: str) -> None:
+        self.pipeline.start(list(self._pulses))  # bumpless: from the pulses the servos hold
+        self._fallback_streak = 0
+        self.transition("RUNNING", reason)
+
+    def _to_safe_pose(self) -> None:
+        """One slew-limited step toward the safe pose (through the same limits as every command)."""
+        self.limits.last[:] = list(self._pulses)
+        self.limits.apply(self.safe_angles, self._pulses)
+
+    def _send(self) -> bool:
+        if not self.servo_ready:
+            return False
+        try:
+            self.servo.send(self._pulses)
+            return True
+        except PortLost:
+            self.servo_ready = False
+            self.servo_port.lose(time.perf_counter())
+            self.event("link", device="servo", state="down")
+            return False
+
+    # ---- telemetry --------------------------------------------------------------------------------
+    def _record(self, fresh: bool) -> None:
+        self.seq += 1
+        if self.seq % self.cfg["telemetry"]["decimation"]:
+            return
+        p = self.pipeline
+        r = p.reference(p.t)[0]
+        self.telemetry.submit("telemetry", {
+            "v": SCHEMA_VERSION, "t": self.t, "seq": self.seq, "mode": self.mode, "faults": self.faults,
+            "fresh": fresh, "attitude": self._angles.tolist(), "rate": self._rates.tolist(),
+            "reference": r.tolist(), "error": (self._angles - r).tolist(),
+            "command": [self.limits.realized(i) for i in range(3)], "pulse_us": list(self._pulses),
+            "tick": {"compute_us": float(self.timing.compute[(self.timing.k - 1) % self.timing.n]),
+                     "jitter_us": float(self.timing.jitter[(self.timing.k - 1) % self.timing.n])},
+        })
+
+    def _status(self) -> None:
+        p = self.pipeline
+        solver = None
+        if p.double:
+            s = p.mpc.stats
+            solver = {"solves": s.solves, "solved": s.solved, "fallbacks": s.fallbacks, "weight_updates": s.weight_updates,
+                      "iterations_max": s.iterations_max}
+        dec = self.ahrs.decoder.stats if self.ahrs.decoder else None
+        status = {
+            "v": SCHEMA_VERSION, "t": self.t, "mode": self.mode, "faults": self.faults, "fault_names": fault_names(self.faults),
+            "configuration": self.configuration, "artifact": self.artifact.fingerprint if self.artifact else None,
+            "links": {"ahrs": "up" if self.ahrs_ready else "down", "servo": "up" if self.servo_ready else "down"},
+            "timing": self.timing.summary(), "solver": solver,
+            "counters": {
+                "ticks": p.stats.ticks, "frames": dec.frames if dec else 0,
+                "decoder_errors": dec.errors if dec else 0, "skipped_bytes": dec.skipped_bytes if dec else 0,
+                "estimator_rejected": p.estimator.stats.rejected, "limits_clamped": self.limits.stats.clamped,
+                "limits_slewed": self.limits.stats.slewed, "non_finite": self.limits.stats.non_finite,
+                "telemetry_dropped": self.telemetry.dropped, "ahrs_reopens": self.ahrs_port.opens,
+                "servo_reopens": self.servo_port.opens, **self.counters,
+            },
+        }
+        self.telemetry.submit("status", status)
+        tm = status["timing"]
+        if self.status_lines and tm:
+            e = np.degrees(self._angles - p.reference(p.t)[0])
+            self.log(f"t={self.t:7.1f}s {self.mode:8s} faults={','.join(status['fault_names']) or '-':12s} "
+                     f"error[p,y,r]=[{e[0]:+5.2f} {e[1]:+5.2f} {e[2]:+5.2f}]deg pulses={self._pulses} "
+                     f"jitter p99 {tm['jitter_us']['p99']:.0f}us compute p99 {tm['compute_us']['p99']:.0f}us "
+                     f"overruns {tm['overruns']} frames {status['counters']['frames']}")
+        if tm:
+            service.notify(f"STATUS={self.mode} faults={','.join(status['fault_names']) or '-'} "
+                           f"jitter p99 {tm['jitter_us']['p99']:.0f} us compute p99 {tm['compute_us']['p99']:.0f} us")

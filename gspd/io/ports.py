@@ -1,0 +1,90 @@
+"""Serial ports on pyserial, opened by path, non-blocking, with reopen backoff."""
+
+from __future__ import annotations
+
+import time
+
+import serial
+
+
+class PortLost(OSError):
+    """The device path vanished or the port failed: reopen with backoff."""
+
+
+class Port:
+    """One serial device; `read()` never blocks, errors become PortLost."""
+
+    def __init__(self, path: str, baud: int, backoff_s: float = 0.2, backoff_max_s: float = 5.0):
+        self.path, self.baud = path, baud
+        self.backoff0, self.backoff_max = backoff_s, backoff_max_s
+        self.ser: serial.Serial | None = None
+        self._next_try = 0.0
+        self._backoff = backoff_s
+        self.opens = 0
+        self.losses = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self.ser is not None
+
+    def try_open(self, now: float) -> bool:
+        """Open if the backoff allows; True when the port is open."""
+        if self.ser is not None:
+            return True
+        if now < self._next_try:
+            return False
+        try:
+            self.ser = serial.Serial(self.path, self.baud, timeout=0, write_timeout=0.05, exclusive=True)
+            self.opens += 1
+            self._backoff = self.backoff0
+            return True
+        except (OSError, serial.SerialException, ValueError):
+            self._next_try = now + self._backoff
+            self._backoff = min(self._backoff * 2, self.backoff_max)
+            return False
+
+    def lose(self, now: float) -> None:
+        if self.ser is not None:
+            try:
+                self.ser.close()
+            except (OSError, serial.SerialException):
+                pass
+        self.ser = None
+        self.losses += 1
+        self._next_try = now + self._backoff
+
+    def read(self) -> bytes:
+        try:
+            n = self.ser.in_waiting
+            return self.ser.read(n) if n else b""
+        except (OSError, serial.SerialException, TypeError, AttributeError) as exc:
+            raise PortLost(f"{self.path}: {exc}") from None
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.ser.write(data)
+        except (OSError, serial.SerialException, AttributeError) as exc:
+            raise PortLost(f"{self.path}: {exc}") from None
+
+    def read_exact(self, n: int, timeout: float) -> bytes:
+        """Blocking read for hand-shakes (never on the control path)."""
+        end = time.monotonic() + timeout
+        buf = b""
+        while len(buf) < n and time.monotonic() < end:
+            buf += self.read()
+            if len(buf) < n:
+                time.sleep(0.001)
+        return buf
+
+    def read_until(self, terminator: bytes, timeout: float) -> bytes:
+        end = time.monotonic() + timeout
+        buf = b""
+        while terminator not in buf and time.monotonic() < end:
+            buf += self.read()
+            if terminator not in buf:
+                time.sleep(0.001)
+        return buf
+
+    def flush_input(self, settle: float = 0.05) -> None:
+        time.sleep(settle)
+        self.read()

@@ -1,0 +1,229 @@
+"""HIL: the real daemon process against the virtual rig over ptys, watched through zenoh."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gspd.config import AXES, load_config
+from gspd.telemetry import Subscriber
+
+pytestmark = pytest.mark.hil
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Rig:
+    """`gspd sim` plus `gspd run` in a temporary directory, and a zenoh subscriber."""
+
+    def __init__(self, tmp: Path, scenario: str = "", config: str = "", configuration: str = "pid", artifact: Path | None = None):
+        self.tmp = tmp
+        self.port = free_port()
+        (tmp / "scenario.toml").write_text(scenario)
+        self.sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "scenario.toml"),
+                                     "--run-dir", str(tmp / "run"), "--duration", "60"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        while self.sim.stdout.readline().strip() != "ready":
+            assert self.sim.poll() is None, self.sim.stderr.read()
+        self.t_sim = time.monotonic()
+        art = f'artifact = "{artifact}"\n' if artifact else ""
+        (tmp / "rig.toml").write_text(
+            f'[rig]\nname = "hil"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
+            f'[controller]\nconfiguration = "{configuration}"\n{art}'
+            f'[telemetry]\nlisten = ""\nconnect = "tcp/127.0.0.1:{self.port}"\n{config}')
+        # The test listens and the daemon connects: its first events are not lost to a late subscriber.
+        self.sub = Subscriber("hil", listen=f"tcp/127.0.0.1:{self.port}")
+        self.daemon = None
+
+    def start(self, duration: float | None = None) -> None:
+        args = [sys.executable, "-m", "gspd", "run", "--config", str(self.tmp / "rig.toml")]
+        if duration:
+            args += ["--duration", str(duration)]
+        self.daemon = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def sim_time(self) -> float:
+        return time.monotonic() - self.t_sim
+
+    def wait_mode(self, mode: str, timeout: float) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for ev in self.sub.decoded("event"):
+                if ev["kind"] == "transition" and ev["to"] == mode:
+                    return ev
+            assert self.daemon.poll() is None, self.daemon.stderr.read()
+            time.sleep(0.05)
+        raise AssertionError(f"no transition to {mode} in {timeout} s; events: {self.sub.decoded('event')}")
+
+    def close(self) -> None:
+        for p in (self.daemon, self.sim):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        self.sub.close()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    made = []
+
+    def make(**kw) -> Rig:
+        r = Rig(tmp_path, **kw)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory):
+    d = tmp_path_factory.mktemp("art")
+    out = d / "controller.json"
+    r = subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def pulses_ok(samples) -> bool:
+    cfg = load_config()
+    lo = [cfg["servos"][a]["pulse_min_us"] for a in AXES]
+    hi = [cfg["servos"][a]["pulse_max_us"] for a in AXES]
+    return all(lo[i] <= s["pulse_us"][i] <= hi[i] for s in samples for i in range(3))
+
+
+def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
+    r = rig(scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n",
+            config="decimation = 2\n", configuration="idmpc/mixed", artifact=artifact)
+    r.start()
+    r.wait_mode("RUNNING", 20)
+    time.sleep(0.5)
+    assert r.sub.alive("hil")
+    n0 = len(r.sub.decoded("telemetry"))
+    time.sleep(3.0)
+    tel = r.sub.decoded("telemetry")
+    rate = (len(tel) - n0) / 3.0
+    assert rate == pytest.approx(100.0, rel=0.1)  # 200 Hz loop, decimation 2
+    last = tel[-1]
+    assert {"v", "t", "seq", "mode", "attitude", "rate", "reference", "error", "command", "pulse_us", "tick"} <= set(last)
+    assert last["v"] == 1 and len(last["attitude"]) == 3 and last["mode"] == "RUNNING"
+    seqs = [s["seq"] for s in tel[-50:]]
+    assert all(b - a == 2 for a, b in zip(seqs, seqs[1:]))
+    status = r.sub.decoded("status")
+    assert len(status) >= 3
+    s = status[-1]
+    assert s["links"] == {"ahrs": "up", "servo": "up"} and s["artifact"] and s["solver"]["solves"] > 0
+    assert {"jitter_us", "compute_us", "overruns"} <= set(s["timing"])
+    assert pulses_ok(tel)
+    r.daemon.send_signal(signal.SIGTERM)
+    t0 = time.monotonic()
+    assert r.daemon.wait(5) == 0 and time.monotonic() - t0 < 5.0
+    assert any(e["kind"] == "transition" and e["to"] == "STOPPING" for e in r.sub.decoded("event"))
+
+
+FAULTS = """
+[[faults]]
+at = {a}
+duration = 1.0
+device = "ahrs"
+kind = "stall"
+[[faults]]
+at = {b}
+duration = 1.0
+device = "ahrs"
+kind = "unplug"
+[[faults]]
+at = {c}
+duration = 1.0
+device = "servo"
+kind = "unplug"
+"""
+
+
+def test_faults_go_safe_and_recover_with_pulses_in_limits(rig):
+    r = rig(scenario=FAULTS.format(a=6.0, b=10.0, c=14.0), config="[safe]\nrecover_s = 0.5\nhold_s = 0.2\n")
+    r.start()
+    r.wait_mode("RUNNING", 20)
+    assert r.sim_time() < 5.5, "daemon too slow to start for the fault schedule"
+    time.sleep(max(0.0, 18.5 - r.sim_time()))
+    events = r.sub.decoded("event")
+    trans = [(e["to"], e.get("reason", "")) for e in events if e["kind"] == "transition"]
+    safes = [reason for to, reason in trans if to == "SAFE"]
+    assert any("ahrs_stale" in s for s in safes), trans
+    assert any("ahrs_lost" in s for s in safes), trans
+    assert any("servo_lost" in s for s in safes), trans
+    assert [to for to, _ in trans][-1] == "RUNNING"  # recovered after the last fault
+    assert sum(1 for e in events if e["kind"] == "recovered") >= 3
+    links = [(e["device"], e["state"]) for e in events if e["kind"] == "link"]
+    assert ("ahrs", "down") in links and links.count(("ahrs", "up")) >= 2 and links.count(("servo", "up")) >= 2
+    assert pulses_ok(r.sub.decoded("telemetry"))
+    r.daemon.send_signal(signal.SIGINT)
+    assert r.daemon.wait(5) == 0
+
+
+def test_random_bytes_on_the_ahrs_link_never_crash_it(rig):
+    r = rig(scenario='[[faults]]\nat = 4.0\nduration = 3.0\ndevice = "ahrs"\nkind = "garbage"\nbytes_per_s = 20000.0\n'
+                     '[[faults]]\nat = 8.0\nduration = 2.0\ndevice = "ahrs"\nkind = "bitflip"\nprobability = 0.05\n',
+            config="[safe]\nrecover_s = 0.5\n")
+    r.start(duration=13.0 - 1.0)
+    assert r.daemon.wait(30) == 0, r.daemon.stderr.read()
+    status = r.sub.decoded("status")
+    assert max(s["counters"]["skipped_bytes"] for s in status) > 1000
+    assert any(e["kind"] == "transition" and "ahrs_corrupt" in e.get("reason", "") for e in r.sub.decoded("event"))
+    assert pulses_ok(r.sub.decoded("telemetry"))
+
+
+def test_bad_config_exits_with_the_config_code(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[loop]\nrate_hz = 5000\n")
+    r = subprocess.run([sys.executable, "-m", "gspd", "run", "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78 and "loop.rate_hz" in r.stderr and "[20.0, 1000.0]" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "gspd", "config", "check", str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78 and "loop.rate_hz" in r.stderr
+    mism = tmp_path / "m.toml"
+    mism.write_text('[controller]\nartifact = "missing.json"\n')
+    r = subprocess.run([sys.executable, "-m", "gspd", "run", "--config", str(mism)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78 and "controller.artifact" in r.stderr and "no such controller artifact" in r.stderr
+
+
+def test_artifact_of_another_config_is_refused(tmp_path, artifact):
+    cfg = tmp_path / "other.toml"
+    cfg.write_text(f'[controller]\nartifact = "{artifact}"\n[servos.pitch]\nnatural_freq_hz = 12.0\n')
+    r = subprocess.run([sys.executable, "-m", "gspd", "run", "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78 and "fingerprint" in r.stderr
+
+
+def test_sd_notify_ready_and_watchdog(rig, tmp_path):
+    sock_path = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(0.2)
+    r = rig()
+    env = {**os.environ, "NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000"}
+    r.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(r.tmp / "rig.toml"), "--duration", "4"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env["WATCHDOG_PID"] = str(r.daemon.pid)
+    msgs = []
+    end = time.monotonic() + 15
+    while time.monotonic() < end and r.daemon.poll() is None:
+        try:
+            msgs.append(srv.recv(4096).decode())
+        except socket.timeout:
+            pass
+    srv.close()
+    assert "READY=1" in msgs and msgs.count("WATCHDOG=1") >= 4 and "STOPPING=1" in msgs
+    assert any(m.startswith("STATUS=RUNNING") for m in msgs)
+    assert r.daemon.wait(5) == 0
