@@ -24,6 +24,42 @@ def blocks() -> dict[str, tuple[Path, Table]]:
     return {"scenario-reference": (DOCS / "scenario.md", SCENARIO), "config-reference": (DOCS / "config.md", CONFIG)}
 
 
+def render_toml(spec: Table, header: str) -> str:
+    """A complete config file: every table and key with its default, the range and the meaning as comments."""
+    from .tomlschema import Field
+
+    out = [header.rstrip() + "\n"]
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return repr(v)
+
+    def walk(t: Table, prefix: str) -> None:
+        scalars = [(k, f) for k, f in t.fields.items() if isinstance(f, Field)]
+        if scalars:
+            out.append(f"\n[{prefix}]\n" if prefix else "\n")
+            for k, f in scalars:
+                from .tomlschema import _describe
+
+                out.append(f"# {f.doc} ({_describe(f)})\n{k} = {value(f.default)}\n")
+        for k, f in t.fields.items():
+            if isinstance(f, Table):
+                walk(f, f"{prefix}.{k}" if prefix else k)
+
+    walk(spec, "")
+    return "".join(out)
+
+
+TOML_HEADER = """# gspd config: every key with its default (generated from the schema by `python -m gspd.docgen`;
+# the reference is docs/config.md). Copy to /etc/gspd/gspd.toml and change what your rig needs;
+# keys you leave out take these defaults. `gspd config check FILE` validates a file.
+"""
+TOML_EXAMPLE = DOCS.parent / "systemd" / "gspd.toml"
+
+
 def render(spec: Table) -> str:
     return HEADER + "\n".join(reference(spec)) + "\n"
 
@@ -34,7 +70,9 @@ def _pattern(name: str) -> re.Pattern:
 
 def stale() -> list[str]:
     """Names of blocks whose text differs from the schema."""
-    out = []
+    from .config import CONFIG
+
+    out = [] if TOML_EXAMPLE.exists() and TOML_EXAMPLE.read_text() == render_toml(CONFIG, TOML_HEADER) else ["systemd/gspd.toml"]
     for name, (path, spec) in blocks().items():
         m = _pattern(name).search(path.read_text()) if path.exists() else None
         if m is None or m.group(2) != render(spec):
@@ -43,6 +81,9 @@ def stale() -> list[str]:
 
 
 def main() -> int:
+    from .config import CONFIG
+
+    TOML_EXAMPLE.write_text(render_toml(CONFIG, TOML_HEADER))
     for name, (path, spec) in blocks().items():
         text = path.read_text()
         new, n = _pattern(name).subn(lambda m: m.group(1) + render(spec) + m.group(3), text)
