@@ -135,6 +135,7 @@ CONFIG = Table(
                 "cpu": Field(int, -1, -1, 1023, doc="pin the control thread to this CPU; -1 = no pinning"),
                 "gc": Field(str, "freeze", choices=("default", "freeze", "disable"), doc="after start-up: gc.freeze() and higher thresholds, or gc off"),
                 "spin_us": Field(float, 200.0, 0.0, 5000.0, doc="sleep until this long before the deadline, then spin"),
+                "frame_wait_us": Field(float, 1500.0, 0.0, 5000.0, doc="at a deadline with no new AHRS frame, wait this long for one (bounded; 0 = never)"),
                 "switch_interval_s": Field(float, 0.0005, 1e-5, 0.1, doc="sys.setswitchinterval: how long another thread may hold the GIL"),
             }
         ),

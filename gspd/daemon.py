@@ -12,7 +12,9 @@ rest, runs one tick, and skips (never bursts through) deadlines it overran, coun
 from __future__ import annotations
 
 import collections
+import json
 import math
+import select
 import signal
 import sys
 import time
@@ -53,18 +55,19 @@ def fault_names(bits: int) -> list[str]:
 class Timing:
     """Ring buffers of start jitter and compute time (µs), for percentiles in the status."""
 
-    n: int = 2000
+    n: int = 1 << 16  # 5.4 min at 200 Hz, preallocated: no growth however long it runs
 
     def __post_init__(self):
         self.jitter = np.zeros(self.n)
         self.compute = np.zeros(self.n)
+        self.latency = np.full(self.n, np.nan)  # AHRS frame arrival -> servo bytes written
         self.k = 0
         self.overruns = 0
         self.missed = 0
 
-    def add(self, jitter_us: float, compute_us: float) -> None:
+    def add(self, jitter_us: float, compute_us: float, latency_us: float) -> None:
         i = self.k % self.n
-        self.jitter[i], self.compute[i] = jitter_us, compute_us
+        self.jitter[i], self.compute[i], self.latency[i] = jitter_us, compute_us, latency_us
         self.k += 1
 
     def summary(self) -> dict:
@@ -72,9 +75,13 @@ class Timing:
         if not m:
             return {}
         j, c = self.jitter[:m], self.compute[:m]
-        return {"jitter_us": {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())},
-                "compute_us": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)), "max": float(c.max())},
-                "overruns": self.overruns, "missed_deadlines": self.missed}
+        lat = self.latency[:m][np.isfinite(self.latency[:m])]
+        out = {"jitter_us": {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())},
+               "compute_us": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)), "max": float(c.max())},
+               "overruns": self.overruns, "missed_deadlines": self.missed, "ticks": self.k}
+        if lat.size:
+            out["latency_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        return out
 
 
 class Daemon:
@@ -122,6 +129,8 @@ class Daemon:
         self._overrun_streak = 0
         self.counters = collections.Counter()
         self._last_new = 0
+        self._sent_at = 0.0
+        self._arrival = None
         self.ready_sent = False
         self.status_lines = status_lines
 
@@ -158,6 +167,7 @@ class Daemon:
         return 0
 
     def _shutdown(self) -> None:
+        self.log("gspd: run summary: " + json.dumps(self.timing.summary()))
         self.transition("STOPPING", "signal" if self._stop else "duration reached")
         service.notify("STOPPING=1")
         end = time.monotonic() + 1.5  # park: slew to the safe pose, bounded
@@ -183,27 +193,60 @@ class Daemon:
         next_wd = 0.0
         next_status = 0.0
         deadline = time.perf_counter()
+        lock_gain, lock_step, margin = 0.05, 5e-5, 3e-4  # phase lock: ticks start ~0.3 ms after a frame lands
+        frame_wait = rt["frame_wait_us"] * 1e-6
         while not self._stop:
-            now = time.perf_counter()
-            if now < deadline - spin:
-                time.sleep(deadline - spin - now)
+            self._arrival = None
+            while True:  # wait for the deadline, reading the AHRS as its bytes arrive
+                now = time.perf_counter()
+                wait = deadline - spin - now
+                if wait <= 0:
+                    break
+                if self.ahrs_ready:
+                    try:
+                        ready, _, _ = select.select([self.ahrs.fileno()], [], [], wait)
+                        if ready and self.ahrs.pump():
+                            self._arrival = time.perf_counter()
+                    except (PortLost, OSError, ValueError):
+                        self._lose_ahrs(time.perf_counter())
+                else:
+                    time.sleep(wait)
             while time.perf_counter() < deadline:
                 pass
-            start = time.perf_counter()
-            jitter = start - deadline
+            woke = time.perf_counter()
+            jitter = woke - deadline  # the scheduler's lateness
             self.t = time.monotonic() - self.t0
             if duration is not None and self.t >= duration:
                 break
+            if self._arrival is None and self.ahrs_ready and self.mode == "RUNNING" and frame_wait > 0:
+                # No frame this period yet: it is usually a few hundred µs away. Wait for it, bounded,
+                # rather than act on a 5 ms old sample (counted in the latency, not in the jitter).
+                try:
+                    ready, _, _ = select.select([self.ahrs.fileno()], [], [], frame_wait)
+                    if ready and self.ahrs.pump():
+                        self._arrival = time.perf_counter()
+                except (PortLost, OSError, ValueError):
+                    self._lose_ahrs(time.perf_counter())
+            start = time.perf_counter()
+            fresh_arrival = self._arrival
             self._tick(start)
             end = time.perf_counter()
-            self.timing.add(jitter * 1e6, (end - start) * 1e6)
+            self.telemetry.kick()
+            latency = (self._sent_at - fresh_arrival) * 1e6 if fresh_arrival is not None and self._sent_at >= start else math.nan
+            self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
             deadline += period
+            if fresh_arrival is not None and self.mode == "RUNNING":
+                # Nudge the schedule toward frame arrival + margin (the AHRS clock sets the rhythm).
+                err = (fresh_arrival + margin) - (deadline - period)  # deadline - period: this tick's
+                err -= period * round(err / period)
+                deadline = max(deadline + max(-lock_step, min(lock_step, lock_gain * err)), end)
             if end > deadline:  # overran: skip the deadlines already past, never burst to catch up
                 missed = math.ceil((end - deadline) / period)
                 deadline += missed * period
-                self.timing.overruns += 1
-                self.timing.missed += missed
-                self._overrun_streak += 1
+                if self.mode == "RUNNING":  # STARTING and SAFE block on bounded hand-shakes by design
+                    self.timing.overruns += 1
+                    self.timing.missed += missed
+                    self._overrun_streak += 1
             else:
                 self._overrun_streak = 0
             healthy = self.mode == "RUNNING"
@@ -236,17 +279,22 @@ class Daemon:
                 self.counters["ahrs_handshake_failures"] += 1
                 self.log(f"gspd: AHRS hand-shake failed: {exc}")
 
-    def _read_ahrs(self, now: float) -> bool:
-        """Poll the stream; True when a fresh, valid frame arrived this tick."""
-        if not self.ahrs_ready:
-            return False
-        try:
-            frames = self.ahrs.poll()
-        except PortLost:
+    def _lose_ahrs(self, now: float) -> None:
+        if self.ahrs_ready:
             self.ahrs_ready = False
             self.ahrs_port.lose(now)
             self.event("link", device="ahrs", state="down")
+
+    def _read_ahrs(self, now: float) -> bool:
+        """Frames that arrived since the last tick; True when a fresh, valid one is among them."""
+        if not self.ahrs_ready:
             return False
+        try:
+            self.ahrs.pump()
+        except PortLost:
+            self._lose_ahrs(now)
+            return False
+        frames = self.ahrs.take()
         st = self.ahrs.decoder.stats
         errs = st.errors + st.resyncs
         if errs > self._err_count:
@@ -341,6 +389,7 @@ class Daemon:
             return False
         try:
             self.servo.send(self._pulses)
+            self._sent_at = time.perf_counter()
             return True
         except PortLost:
             self.servo_ready = False

@@ -67,7 +67,12 @@ class Telemetry:
         if len(self.queue) == self.queue.maxlen:
             self.dropped += 1  # deque(maxlen) drops the oldest on append
         self.queue.append((kind, payload))
-        self._wake.set()
+
+    def kick(self) -> None:
+        """Let the publisher thread run now: the loop calls this after a tick, when it is about to
+        sleep, so JSON encoding takes the GIL in the loop's idle time and not in the middle of a tick."""
+        if self.queue:
+            self._wake.set()
 
     def _run(self) -> None:
         while not self._stop.is_set():

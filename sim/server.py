@@ -104,7 +104,7 @@ class RigServer:
         duration: float = 0.0,
         every_second: Callable[[Lockstep], None] | None = None,
         ready: Callable[[], None] | None = None,
-        period: float = 0.0005,
+        period: float = 0.001,
     ) -> None:
         """Run until `duration` s of rig time (0 = until stop()/SIGINT/SIGTERM)."""
         for port in self.ports.values():

@@ -35,6 +35,7 @@ class Ahrs:
         self.interval_us = interval_us
         self.tare = tare
         self.decoder: yei.StreamDecoder | None = None
+        self.pending: list[yei.Frame] = []
         self.info = AhrsInfo()
 
     def _ask(self, cmd: int, *args, timeout: float = 0.5):
@@ -70,9 +71,20 @@ class Ahrs:
         if ev is yei.NEED_DATA:
             raise HandshakeError(f"{p.path}: no reply to the stream start")
         self.decoder = yei.StreamDecoder(SLOTS, HEADER)
+        self.pending = []
 
-    def poll(self) -> list[yei.Frame]:
-        return self.decoder.feed(self.port.read())
+    def pump(self) -> int:
+        """Read what has arrived and decode it; frames wait in `pending`. Returns how many arrived."""
+        frames = self.decoder.feed(self.port.read())
+        self.pending.extend(frames)
+        return len(frames)
+
+    def take(self) -> list[yei.Frame]:
+        frames, self.pending = self.pending, []
+        return frames
+
+    def fileno(self) -> int:
+        return self.port.ser.fileno()
 
     def stop(self) -> None:
         try:

@@ -1,0 +1,74 @@
+"""A real-time run of the daemon at 200 Hz against the virtual rig (both as processes, on ptys).
+
+Reports missed deadlines, start jitter (p50, p99, max), latency from AHRS frame arrival to servo
+bytes written (p50, p99), the daemon's CPU % and its RSS after start-up and at the end. Targets
+(issue 5): no missed deadlines, p99 jitter <= 500 us, p99 frame-to-command <= 2 ms, RSS growth
+<= 1 MB over 10 minutes (run with --seconds 600 for that one). Prints figures; not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--configuration", default="idmpc/mixed")
+    ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority for the control thread (needs root/CAP_SYS_NICE)")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="gspd-bench-"))
+    art = tmp / "controller.json"
+    subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(art)], check=True, capture_output=True)
+    (tmp / "rig.toml").write_text(f'[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nartifact = "{art}"\n'
+                                  f'configuration = "{a.configuration}"\n[telemetry]\nlisten = "tcp/127.0.0.1:17511"\n'
+                                  f'[realtime]\nsched_fifo_priority = {a.fifo}\n')
+    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(ROOT / "sim/scenarios/demo.toml"),
+                            "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    while sim.stdout.readline().strip() != "ready":
+        pass
+    d = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml"), "--duration", str(a.seconds)],
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    rss0, cpu0, t0 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
+    time.sleep(max(0.0, a.seconds - 4.0))
+    rss1, cpu1, t1 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
+    _, err = d.communicate(timeout=30)
+    sim.send_signal(signal.SIGTERM)
+    sim.wait(10)
+    summary = json.loads(next(l for l in err.splitlines() if "run summary:" in l).split("run summary: ", 1)[1])
+    j, lat, c = summary["jitter_us"], summary.get("latency_us", {}), summary["compute_us"]
+    print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "
+          f"missed deadlines {summary['missed_deadlines']} ({summary['overruns']} overrun ticks)")
+    print(f"  start jitter p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, max {j['max']:.0f} us")
+    print(f"  compute p50 {c['p50']:.0f} us, p99 {c['p99']:.0f} us, max {c['max']:.0f} us")
+    if lat:
+        print(f"  AHRS frame arrival -> servo bytes written: p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us")
+    print(f"  CPU {100 * (cpu1 - cpu0) / (t1 - t0):.1f} % of one core; RSS {rss0 / 1024:.1f} MB after start-up, "
+          f"{rss1 / 1024:.1f} MB at the end ({(rss1 - rss0) / 1024:+.2f} MB over {t1 - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
