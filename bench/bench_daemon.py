@@ -45,10 +45,11 @@ def main() -> None:
     (tmp / "rig.toml").write_text(f'[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nartifact = "{art}"\n'
                                   f'configuration = "{a.configuration}"\n[telemetry]\nlisten = "tcp/127.0.0.1:17511"\n'
                                   f'[realtime]\nsched_fifo_priority = {a.fifo}\n')
+    sim_log = (tmp / "sim.log").open("w")  # a file, not a pipe: a full pipe would stall the simulator
     sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(ROOT / "sim/scenarios/demo.toml"),
-                            "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    while sim.stdout.readline().strip() != "ready":
-        pass
+                            "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=sim_log, stderr=subprocess.STDOUT, text=True)
+    while "ready" not in (tmp / "sim.log").read_text():
+        time.sleep(0.05)
     d = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml"), "--duration", str(a.seconds)],
                          stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
@@ -57,7 +58,7 @@ def main() -> None:
     rss1, cpu1, t1 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
     _, err = d.communicate(timeout=30)
     sim.send_signal(signal.SIGTERM)
-    sim.wait(10)
+    sim.wait(30)
     summary = json.loads(next(l for l in err.splitlines() if "run summary:" in l).split("run summary: ", 1)[1])
     j, lat, c = summary["jitter_us"], summary.get("latency_us", {}), summary["compute_us"]
     print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "

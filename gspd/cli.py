@@ -109,6 +109,33 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    from .monitor import monitor
+
+    return monitor(args.rig, args.connect, duration=args.duration, plot=args.plot)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from .record import record
+
+    record(Path(args.out), args.rig, args.connect, args.duration)
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .report import ReportError, report
+
+    try:
+        report(Path(args.file), Path(args.out))
+    except ReportError as exc:
+        print(f"gspd: report: {exc}", file=sys.stderr)
+        return EXIT_DATA
+    return 0
+
+
+EXIT_DATA = 65  # sysexits.h EX_DATAERR
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -133,6 +160,22 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
     d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep (default 20)")
     d.set_defaults(func=_cmd_design)
+    mo = sub.add_parser("monitor", help="live view of a running daemon from zenoh")
+    mo.add_argument("--rig", default="kntu")
+    mo.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint of the daemon")
+    mo.add_argument("--duration", type=float, default=None)
+    mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
+    mo.set_defaults(func=_cmd_monitor)
+    rc = sub.add_parser("record", help="record every gspd key to MCAP (JSON channels with JSON Schemas)")
+    rc.add_argument("--out", required=True)
+    rc.add_argument("--rig", default="kntu")
+    rc.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    rc.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    rc.set_defaults(func=_cmd_record)
+    rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run")
+    rp.add_argument("file")
+    rp.add_argument("--out", required=True)
+    rp.set_defaults(func=_cmd_report)
     b = sub.add_parser("bench", help="controller benchmarks on the lockstep rig")
     bsub = b.add_subparsers(dest="bench", required=True)
     c = bsub.add_parser("compare", help="every configuration on one scenario: the paper's Table 1 on our rig")

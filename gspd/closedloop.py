@@ -9,13 +9,13 @@ Simulated time, no ptys: deterministic for a scenario and seed.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from firmware_protocol import ssc32, yei3space as yei
 from sim.lockstep import Lockstep
+from sim.plant import BaseMotion
 from sim.scenario import Scenario
 
 from .config import AXES, Config
@@ -35,6 +35,7 @@ class ScenarioReference:
         self.sin = [(AXES.index(s["axis"]), np.radians(s["amplitude_deg"]), 2 * np.pi * s["frequency_hz"], np.radians(s["phase_deg"])) for s in ref["sinusoid"]]
         self.steps = [(AXES.index(s["axis"]), s["at"], np.radians(s["amplitude_deg"]), s["rise_s"]) for s in ref["step"]]
         self._r, self._rd = np.zeros(3), np.zeros(3)
+        self._motion = BaseMotion({**ref, "noise": []}, np.random.default_rng(0))
 
     def horizon(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
@@ -50,20 +51,9 @@ class ScenarioReference:
         return r, rd
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        r, rd = self._r, self._rd
-        r[:] = 0.0
-        rd[:] = 0.0
-        for k, amp, w, ph in self.sin:
-            r[k] += amp * math.sin(w * t + ph)
-            rd[k] += amp * w * math.cos(w * t + ph)
-        for k, at, amp, rise in self.steps:
-            if t >= at + rise:
-                r[k] += amp
-            elif t > at:
-                x = (t - at) / rise
-                r[k] += amp * 0.5 * (1.0 - math.cos(math.pi * x))
-                rd[k] += amp * 0.5 * math.pi / rise * math.sin(math.pi * x)
-        return r, rd
+        a, r = self._motion.state(t)  # the same sinusoids and steps as the base motion's, at one time
+        self._r[:], self._rd[:] = a, r
+        return self._r, self._rd
 
 
 def reference_of(scenario: Scenario) -> ScenarioReference:

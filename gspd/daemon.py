@@ -203,12 +203,7 @@ class Daemon:
                 if wait <= 0:
                     break
                 if self.ahrs_ready:
-                    try:
-                        ready, _, _ = select.select([self.ahrs.fileno()], [], [], wait)
-                        if ready and self.ahrs.pump():
-                            self._arrival = time.perf_counter()
-                    except (PortLost, OSError, ValueError):
-                        self._lose_ahrs(time.perf_counter())
+                    self._wait_frame(wait)
                 else:
                     time.sleep(wait)
             while time.perf_counter() < deadline:
@@ -221,12 +216,7 @@ class Daemon:
             if self._arrival is None and self.ahrs_ready and self.mode == "RUNNING" and frame_wait > 0:
                 # No frame this period yet: it is usually a few hundred µs away. Wait for it, bounded,
                 # rather than act on a 5 ms old sample (counted in the latency, not in the jitter).
-                try:
-                    ready, _, _ = select.select([self.ahrs.fileno()], [], [], frame_wait)
-                    if ready and self.ahrs.pump():
-                        self._arrival = time.perf_counter()
-                except (PortLost, OSError, ValueError):
-                    self._lose_ahrs(time.perf_counter())
+                self._wait_frame(frame_wait)
             start = time.perf_counter()
             fresh_arrival = self._arrival
             self._tick(start)
@@ -278,6 +268,15 @@ class Daemon:
                 self.ahrs_port.lose(now)
                 self.counters["ahrs_handshake_failures"] += 1
                 self.log(f"gspd: AHRS hand-shake failed: {exc}")
+
+    def _wait_frame(self, timeout: float) -> None:
+        """Wait up to `timeout` for AHRS bytes; decode them; note when a frame completed."""
+        try:
+            ready, _, _ = select.select([self.ahrs.fileno()], [], [], timeout)
+            if ready and self.ahrs.pump():
+                self._arrival = time.perf_counter()
+        except (PortLost, OSError, ValueError):
+            self._lose_ahrs(time.perf_counter())
 
     def _lose_ahrs(self, now: float) -> None:
         if self.ahrs_ready:

@@ -44,3 +44,62 @@ def time_histories(runs: Mapping[str, "object"], path: Path, title: str = "") ->
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def commands_pulses(run, path: Path) -> Path:
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for i, a in enumerate(AXES):
+        axes[0].plot(run.t, np.degrees(run.command[:, i]), lw=0.8, label=a)
+        axes[1].plot(run.t, run.pulses[:, i], lw=0.8, label=a)
+    axes[0].set_ylabel("servo command (deg)")
+    axes[1].set_ylabel("pulse (µs)")
+    axes[1].set_xlabel("t (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def timing_histogram(compute_us, jitter_us, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for name, v in (("compute", compute_us), ("start jitter", jitter_us)):
+        v = np.asarray(v, dtype=float)
+        v = v[np.isfinite(v)]
+        if v.size:
+            ax.hist(v, bins=np.logspace(-1, 5, 80), alpha=0.6, label=f"{name}: p50 {np.percentile(v, 50):.0f} µs, p99 {np.percentile(v, 99):.0f} µs")
+    ax.set_xscale("log")
+    ax.set_xlabel("µs")
+    ax.set_ylabel("ticks")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+MODES = ("STARTING", "RUNNING", "SAFE", "STOPPING")
+
+
+def mode_timeline(t, modes, faults, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 3))
+    y = [MODES.index(m) if m in MODES else -1 for m in modes]
+    ax.step(t, y, where="post", lw=1.5)
+    f = np.asarray(faults) != 0
+    if f.any():
+        ax.plot(np.asarray(t)[f], np.full(f.sum(), 3.4), "r|", ms=8, label="fault flags set")
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_yticks(range(len(MODES)), MODES)
+    ax.set_ylim(-0.5, 3.8)
+    ax.set_xlabel("t (s)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

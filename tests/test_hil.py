@@ -132,6 +132,10 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     t0 = time.monotonic()
     assert r.daemon.wait(5) == 0 and time.monotonic() - t0 < 5.0
     assert any(e["kind"] == "transition" and e["to"] == "STOPPING" for e in r.sub.decoded("event"))
+    time.sleep(1.2)  # the sim prints the plant's pulses once a second: the daemon parked at the safe pose
+    r.sim.terminate()
+    out, _ = r.sim.communicate(timeout=10)
+    assert [l for l in out.splitlines() if l.startswith("t=")][-1].split("pulse_us[")[1].startswith("1500 1500 1500]")
 
 
 FAULTS = """

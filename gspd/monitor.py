@@ -1,0 +1,81 @@
+"""`gspd monitor`: a live view of a running daemon from zenoh — mode, faults, attitude against
+reference per axis, loop statistics — in the terminal, or (`--plot`) in a matplotlib window."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+from .config import AXES
+from .telemetry import Subscriber
+
+
+def render(tel: dict | None, status: dict | None, events: list[dict], rig: str) -> str:
+    lines = [f"gspd monitor — rig {rig}"]
+    if status:
+        tm = status.get("timing", {})
+        j, c = tm.get("jitter_us", {}), tm.get("compute_us", {})
+        lines.append(f"mode {status['mode']:8s} faults {','.join(status.get('fault_names', [])) or '-':20s} "
+                     f"links ahrs {status['links']['ahrs']} servo {status['links']['servo']}  {status.get('configuration', '')}")
+        if j:
+            lines.append(f"loop: jitter p50 {j['p50']:.0f} p99 {j['p99']:.0f} µs, compute p50 {c['p50']:.0f} p99 {c['p99']:.0f} µs, "
+                         f"overruns {tm.get('overruns', 0)}, missed {tm.get('missed_deadlines', 0)}")
+        s = status.get("solver")
+        if s:
+            lines.append(f"mpc: {s['solves']} solves, {s['fallbacks']} fallbacks, max {s['iterations_max']} iterations")
+    else:
+        lines.append("waiting for gspd/<rig>/status …")
+    if tel:
+        lines.append(f"{'axis':6s} {'attitude':>9s} {'reference':>10s} {'error':>8s} {'command':>8s} {'pulse':>6s}   (deg, µs)")
+        for i, a in enumerate(AXES):
+            d = math.degrees
+            lines.append(f"{a:6s} {d(tel['attitude'][i]):9.2f} {d(tel['reference'][i]):10.2f} {d(tel['error'][i]):8.2f} "
+                         f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}")
+    for e in events[-3:]:
+        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "reason", "device", "state") if k in e))
+    return "\n".join(lines)
+
+
+def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> int:
+    sub = Subscriber(rig, connect=connect)
+    t_end = None if not duration else time.monotonic() + duration
+    tty = out.isatty()
+    live = _LivePlot() if plot else None
+    try:
+        while t_end is None or time.monotonic() < t_end:
+            time.sleep(0.5)
+            tel = sub.decoded("telemetry")
+            status = sub.decoded("status")
+            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.decoded("event"), rig)
+            out.write(("\x1b[H\x1b[J" if tty else "") + text + "\n" + ("" if tty else "\n"))
+            out.flush()
+            if live is not None:
+                live.update(tel[-2000:])
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sub.close()
+    return 0
+
+
+class _LivePlot:
+    """A matplotlib window refreshed twice a second: attitude and reference per axis."""
+
+    def __init__(self):
+        import matplotlib.pyplot as plt
+
+        self.plt = plt
+        plt.ion()
+        self.fig, self.axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
+
+    def update(self, tel: list[dict]) -> None:
+        if not tel:
+            return
+        t = [m["t"] for m in tel]
+        for i, (ax, a) in enumerate(zip(self.axes, AXES)):
+            ax.cla()
+            ax.plot(t, [math.degrees(m["reference"][i]) for m in tel], "k--", lw=1)
+            ax.plot(t, [math.degrees(m["attitude"][i]) for m in tel], lw=1)
+            ax.set_ylabel(f"{a} (deg)")
+        self.plt.pause(0.01)

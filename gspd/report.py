@@ -1,0 +1,108 @@
+"""`gspd report run.mcap --out DIR`: plots and a markdown summary of a recorded run, with the comparison
+metrics of `gspd bench compare` (the same `closedloop.metrics`, on the measured attitude)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .closedloop import Run, metrics
+
+
+class ReportError(ValueError):
+    """The file is not a usable recording: the message names what is missing."""
+
+
+@dataclass
+class Recording:
+    rig: str
+    telemetry: list[dict]
+    status: list[dict]
+    events: list[dict]
+    channels: list[str]
+
+
+def load(path: Path) -> Recording:
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if not path.exists():
+        raise ReportError(f"{path}: no such file")
+    data = {"telemetry": [], "status": [], "event": []}
+    channels: set[str] = set()
+    rig = None
+    try:
+        with path.open("rb") as fh:
+            for _, channel, message in make_reader(fh).iter_messages():
+                channels.add(channel.topic)
+                parts = channel.topic.split("/")
+                if len(parts) == 3 and parts[0] == "gspd" and parts[2] in data:
+                    rig = parts[1]
+                    data[parts[2]].append(json.loads(message.data))
+    except McapError as exc:
+        kind = "not an MCAP file" if "magic" in type(exc).__name__.lower() or "magic" in str(exc).lower() else "a truncated or corrupt MCAP file"
+        raise ReportError(f"{path}: {kind} ({type(exc).__name__}: {exc})") from None
+    except (EOFError, ValueError, KeyError, OSError) as exc:
+        raise ReportError(f"{path}: a truncated or corrupt MCAP file ({type(exc).__name__}: {exc})") from None
+    if not data["telemetry"]:
+        present = ", ".join(sorted(channels)) or "none"
+        raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})")
+    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels))
+
+
+def as_run(rec: Recording) -> Run:
+    tel = rec.telemetry
+    arr = lambda k: np.array([m[k] for m in tel], dtype=float)  # noqa: E731
+    t = arr("t")
+    t = t - t[0]
+    att = arr("attitude")
+    return Run(t=t, attitude=att, reference=arr("reference"), base=np.zeros_like(att), command=arr("command"),
+               pulses=arr("pulse_us"), measured=att, stats={})
+
+
+def report(path: Path, out: Path, log=print) -> dict:
+    from . import plots
+
+    rec = load(path)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = as_run(rec)
+    running = np.array([m["mode"] == "RUNNING" for m in rec.telemetry])
+    m = metrics(run, settle_s=0.0) if running.sum() < 2 else _metrics_running(run, running)
+    files = {
+        "attitude": plots.time_histories({rec.rig: run}, out / "attitude.png", title=f"{path.name}: attitude, reference"),
+        "commands": plots.commands_pulses(run, out / "commands.png"),
+        "timing": plots.timing_histogram([x.get("tick", {}).get("compute_us", np.nan) for x in rec.telemetry],
+                                         [x.get("tick", {}).get("jitter_us", np.nan) for x in rec.telemetry], out / "timing.png"),
+        "modes": plots.mode_timeline(run.t, [x["mode"] for x in rec.telemetry], [x.get("faults", 0) for x in rec.telemetry],
+                                     out / "modes.png"),
+    }
+    transitions = [e for e in rec.events if e.get("kind") == "transition"]
+    summary = {"file": str(path), "rig": rec.rig, "duration_s": float(run.t[-1]), "telemetry_messages": len(rec.telemetry),
+               "status_messages": len(rec.status), "events": len(rec.events), "metrics_while_running": m,
+               "transitions": [{"t": e["t"], "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")} for e in transitions],
+               "plots": {k: str(v.name) for k, v in files.items()}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, {run.t[-1]:.1f} s, {len(rec.telemetry)} telemetry messages, "
+             f"{len(rec.status)} status, {len(rec.events)} events.", "", "## Metrics (while RUNNING; degrees)", "",
+             "| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
+    lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; a recording does not",
+              "know the base motion, so `disturbance_rms` is taken over the whole RUNNING time.", "", "## Transitions", ""]
+    lines += [f"- t = {e['t']:.2f} s: {e.get('from')} → {e.get('to')} ({e.get('reason')})" for e in transitions] or ["- none"]
+    lines += ["", "## Plots", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    log(f"wrote {out}/summary.md, summary.json and {len(files)} plots")
+    return summary
+
+
+def _metrics_running(run: Run, running: np.ndarray) -> dict:
+    sub = Run(t=run.t[running], attitude=run.attitude[running], reference=run.reference[running], base=run.base[running],
+              command=run.command[running], pulses=run.pulses[running], measured=run.measured[running], stats={})
+    sub.t = sub.t - sub.t[0]
+    return metrics(sub, disturbance_window=(0.0, float("inf")), settle_s=0.0)
+

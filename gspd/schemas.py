@@ -1,0 +1,40 @@
+"""JSON Schemas of the telemetry payloads (docs/telemetry.md), as data: written into MCAP files so
+Foxglove and PlotJuggler know every field."""
+
+from __future__ import annotations
+
+_VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+_COMMON = {"v": {"type": "integer", "const": 1}, "t": {"type": "number", "description": "s since start"},
+           "mode": {"type": "string", "enum": ["STARTING", "RUNNING", "SAFE", "STOPPING"]},
+           "faults": {"type": "integer", "description": "fault bitfield"}}
+
+TELEMETRY = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "gspd.telemetry", "type": "object",
+    "properties": {
+        **_COMMON,
+        "seq": {"type": "integer"}, "fresh": {"type": "boolean"},
+        "attitude": {**_VEC3, "description": "measured [pitch, yaw, roll], rad"},
+        "rate": {**_VEC3, "description": "gyro [x, y, z], rad/s"},
+        "reference": {**_VEC3, "description": "reference [pitch, yaw, roll], rad"},
+        "error": {**_VEC3, "description": "attitude - reference, rad"},
+        "command": {**_VEC3, "description": "servo angles commanded, rad"},
+        "pulse_us": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
+        "tick": {"type": "object", "properties": {"compute_us": {"type": "number"}, "jitter_us": {"type": "number"}}},
+    },
+    "required": ["v", "t", "seq", "mode", "attitude", "rate", "reference", "error", "command", "pulse_us"],
+}
+STATUS = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "gspd.status", "type": "object",
+    "properties": {**_COMMON, "fault_names": {"type": "array", "items": {"type": "string"}},
+                   "configuration": {"type": "string"}, "artifact": {"type": ["string", "null"]},
+                   "links": {"type": "object"}, "timing": {"type": "object"}, "solver": {"type": ["object", "null"]},
+                   "counters": {"type": "object"}},
+    "required": ["v", "t", "mode", "faults"],
+}
+EVENT = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "gspd.event", "type": "object",
+    "properties": {**_COMMON, "kind": {"type": "string"}, "fault_names": {"type": "array", "items": {"type": "string"}},
+                   "from": {"type": "string"}, "to": {"type": "string"}, "reason": {"type": "string"}},
+    "required": ["v", "t", "kind", "mode"],
+}
+BY_KIND = {"telemetry": TELEMETRY, "status": STATUS, "event": EVENT}

@@ -1,0 +1,115 @@
+"""Lab tools: record a short HIL run to MCAP, read it back with the mcap library, report it."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from gspd.monitor import render
+
+from test_hil import Rig, free_port
+
+pytestmark = pytest.mark.hil
+
+
+def gspd(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "gspd", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("lab")
+    port = free_port()
+    r = Rig(tmp, scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n"
+                          '[[faults]]\nat = 5.0\nduration = 0.6\ndevice = "ahrs"\nkind = "stall"\n',
+            config="decimation = 4\n[safe]\nrecover_s = 0.3\n")
+    # the daemon listens; the recorder connects, as on the lab PC
+    (tmp / "rig.toml").write_text((tmp / "rig.toml").read_text().replace('listen = ""', f'listen = "tcp/127.0.0.1:{port}"')
+                                  .replace(f'connect = "tcp/127.0.0.1:{r.port}"', 'connect = ""'))
+    r.start()
+    time.sleep(1.5)
+    out = tmp / "run.mcap"
+    rec = gspd("record", "--out", str(out), "--rig", "hil", "--connect", f"tcp/127.0.0.1:{port}", "--duration", "6", timeout=60)
+    mon = gspd("monitor", "--rig", "hil", "--connect", f"tcp/127.0.0.1:{port}", "--duration", "1.2", timeout=60)
+    r.close()
+    assert rec.returncode == 0, rec.stderr
+    return out, rec, mon
+
+
+def test_mcap_channels_schemas_and_counts(recording):
+    out, rec, _ = recording
+    with out.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {"gspd/hil/telemetry", "gspd/hil/status", "gspd/hil/event"}
+        for c in topics.values():
+            assert c.message_encoding == "json"
+            schema = summary.schemas[c.schema_id]
+            assert schema.encoding == "jsonschema" and json.loads(schema.data)["type"] == "object"
+        counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
+    # 200 Hz, decimation 4: 50 a second over ~6 s (the stall's SAFE ticks are published too)
+    assert counts["gspd/hil/telemetry"] == pytest.approx(50 * 6, rel=0.15)
+    assert counts["gspd/hil/status"] == pytest.approx(6, abs=2)
+    assert counts["gspd/hil/event"] >= 2  # the stall: SAFE and back
+    assert "telemetry" in rec.stdout
+
+
+def test_report_renders_and_its_metrics_are_the_recordings(recording, tmp_path):
+    out, _, _ = recording
+    r = gspd("report", str(out), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stderr
+    rep = tmp_path / "rep"
+    for png in ("attitude.png", "commands.png", "timing.png", "modes.png"):
+        assert (rep / png).stat().st_size > 10_000
+    summary = json.loads((rep / "summary.json").read_text())
+    md = (rep / "summary.md").read_text()
+    assert "tracking_rms" in md and "SAFE" in md
+    # recompute from the MCAP messages directly
+    with out.open("rb") as fh:
+        tel = [json.loads(m.data) for _, c, m in make_reader(fh).iter_messages() if c.topic.endswith("/telemetry")]
+    run = [m for m in tel if m["mode"] == "RUNNING"]
+    err = np.degrees(np.array([m["error"] for m in run]))
+    assert summary["metrics_while_running"]["tracking_rms"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-9)
+    assert summary["metrics_while_running"]["tracking_max"] == pytest.approx(float(np.abs(err).max()), rel=1e-9)
+    assert summary["telemetry_messages"] == len(tel)
+
+
+def test_monitor_shows_mode_axes_and_loop(recording):
+    _, _, mon = recording
+    assert mon.returncode == 0, mon.stderr
+    assert "mode RUNNING" in mon.stdout and "pitch" in mon.stdout and "jitter p50" in mon.stdout
+
+
+def test_render_without_data():
+    assert "waiting" in render(None, None, [], "x")
+
+
+def test_bad_recordings_are_named(tmp_path, recording):
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"PK\x03\x04 this is a zip, not an mcap" * 10)
+    r = gspd("report", str(foreign), "--out", str(tmp_path / "a"))
+    assert r.returncode == 65 and "not an MCAP file" in r.stderr
+    good = recording[0].read_bytes()
+    trunc = tmp_path / "trunc.mcap"
+    trunc.write_bytes(good[: len(good) // 2])
+    r = gspd("report", str(trunc), "--out", str(tmp_path / "b"))
+    assert r.returncode == 65 and ("truncated" in r.stderr or "no gspd telemetry" in r.stderr)
+    empty = tmp_path / "status-only.mcap"
+    with empty.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("gspd.status", "jsonschema", b"{}")
+        ch = w.register_channel("gspd/x/status", "json", sid)
+        w.add_message(ch, log_time=1, data=b'{"v":1,"t":0,"mode":"RUNNING","faults":0}', publish_time=1)
+        w.finish()
+    r = gspd("report", str(empty), "--out", str(tmp_path / "c"))
+    assert r.returncode == 65 and "no gspd telemetry" in r.stderr and "gspd/x/status" in r.stderr
+    r = gspd("report", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "d"))
+    assert r.returncode == 65 and "no such file" in r.stderr
