@@ -19,6 +19,13 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def time_histories(runs: Mapping[str, "object"], path: Path, title: str = "") -> Path:
     """Per axis: reference and attitude of every run (deg), and the servo commands (deg)."""
     plt = _plt()
@@ -40,10 +47,7 @@ def time_histories(runs: Mapping[str, "object"], path: Path, title: str = "") ->
     axes[3].grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def commands_pulses(run, path: Path) -> Path:
@@ -58,10 +62,7 @@ def commands_pulses(run, path: Path) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def timing_histogram(compute_us, jitter_us, path: Path) -> Path:
@@ -77,10 +78,7 @@ def timing_histogram(compute_us, jitter_us, path: Path) -> Path:
     ax.set_ylabel("ticks")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 MODES = ("STARTING", "RUNNING", "SAFE", "STOPPING")
@@ -99,7 +97,4 @@ def mode_timeline(t, modes, faults, path: Path) -> Path:
     ax.set_ylim(-0.5, 3.8)
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
