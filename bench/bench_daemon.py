@@ -38,15 +38,19 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--configuration", default="idmpc/mixed")
     ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority for the control thread (needs root/CAP_SYS_NICE)")
+    ap.add_argument("--spin-us", type=float, default=200.0, help="realtime.spin_us")
+    ap.add_argument("--switch-s", type=float, default=0.0005, help="realtime.switch_interval_s")
+    ap.add_argument("--telemetry", default="peer", choices=("peer", "off"))
+    ap.add_argument("--pin", action="store_true", help="control thread on CPU 0, the simulator on CPU 1 (an isolated core, as on the lab PC)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="gspd-bench-"))
     art = tmp / "controller.json"
     subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(art)], check=True, capture_output=True)
     (tmp / "rig.toml").write_text(f'[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nartifact = "{art}"\n'
-                                  f'configuration = "{a.configuration}"\n[telemetry]\nlisten = "tcp/127.0.0.1:17511"\n'
-                                  f'[realtime]\nsched_fifo_priority = {a.fifo}\n')
+                                  f'configuration = "{a.configuration}"\n[telemetry]\nlisten = "tcp/127.0.0.1:17511"\nmode = "{a.telemetry}"\n'
+                                  f'[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {0 if a.pin else -1}\nspin_us = {a.spin_us}\nswitch_interval_s = {a.switch_s}\n')
     sim_log = (tmp / "sim.log").open("w")  # a file, not a pipe: a full pipe would stall the simulator
-    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(ROOT / "sim/scenarios/demo.toml"),
+    sim = subprocess.Popen((["taskset", "-c", "1"] if a.pin else []) + [sys.executable, "-m", "gspd", "sim", "--scenario", str(ROOT / "sim/scenarios/demo.toml"),
                             "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=sim_log, stderr=subprocess.STDOUT, text=True)
     while "ready" not in (tmp / "sim.log").read_text():
         time.sleep(0.05)
@@ -61,7 +65,7 @@ def main() -> None:
     sim.wait(30)
     summary = json.loads(next(l for l in err.splitlines() if "run summary:" in l).split("run summary: ", 1)[1])
     j, lat, c = summary["jitter_us"], summary.get("latency_us", {}), summary["compute_us"]
-    print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "
+    print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}{', pinned' if a.pin else ''}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "
           f"missed deadlines {summary['missed_deadlines']} ({summary['overruns']} overrun ticks)")
     print(f"  start jitter p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, max {j['max']:.0f} us")
     print(f"  compute p50 {c['p50']:.0f} us, p99 {c['p99']:.0f} us, max {c['max']:.0f} us")
