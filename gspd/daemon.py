@@ -273,7 +273,7 @@ class Daemon:
         """Wait up to `timeout` for AHRS bytes; decode them; note when a frame completed."""
         try:
             ready, _, _ = select.select([self.ahrs.fileno()], [], [], timeout)
-            if ready and self.ahrs.pump():
+            if ready and self.ahrs.pump(readable=True):
                 self._arrival = time.perf_counter()
         except (PortLost, OSError, ValueError):
             self._lose_ahrs(time.perf_counter())

@@ -73,9 +73,9 @@ class Ahrs:
         self.decoder = yei.StreamDecoder(SLOTS, HEADER)
         self.pending = []
 
-    def pump(self) -> int:
+    def pump(self, readable: bool = False) -> int:
         """Read what has arrived and decode it; frames wait in `pending`. Returns how many arrived."""
-        frames = self.decoder.feed(self.port.read())
+        frames = self.decoder.feed(self.port.read(readable))
         self.pending.extend(frames)
         return len(frames)
 

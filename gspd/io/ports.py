@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import serial
@@ -22,6 +23,8 @@ class Port:
         self._backoff = backoff_s
         self.opens = 0
         self.losses = 0
+        self.fd = -1
+        self.dropped_writes = 0  # writes abandoned after 50 ms of a full output buffer
 
     @property
     def is_open(self) -> bool:
@@ -35,7 +38,9 @@ class Port:
             return False
         try:
             self.ser = serial.Serial(self.path, self.baud, timeout=0, write_timeout=0.05, exclusive=True)
-            self.opens += 1
+            self.fd = self.ser.fileno()
+            os.set_blocking(self.fd, False)  # the loop reads and writes the fd itself: pyserial's own
+            self.opens += 1                   # write path (select + timeout bookkeeping) cost ~100 µs a call
             self._backoff = self.backoff0
             return True
         except (OSError, serial.SerialException, ValueError):
@@ -53,18 +58,40 @@ class Port:
         self.losses += 1
         self._next_try = now + self._backoff
 
-    def read(self) -> bytes:
+    def read(self, readable: bool = False) -> bytes:
+        """Whatever has arrived (b"" when nothing); a vanished device raises PortLost. `readable`:
+        select() said so — then no data means the device is gone (pyserial's own rule)."""
+        if self.ser is None:
+            raise PortLost(f"{self.path}: not open")
         try:
-            n = self.ser.in_waiting
-            return self.ser.read(n) if n else b""
-        except (OSError, serial.SerialException, TypeError, AttributeError) as exc:
+            data = os.read(self.fd, 65536)  # raw tty, VMIN = VTIME = 0: b"" when nothing is there
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
             raise PortLost(f"{self.path}: {exc}") from None
+        if readable and not data:
+            raise PortLost(f"{self.path}: readable but no data (device disconnected?)")
+        return data
 
     def write(self, data: bytes) -> None:
-        try:
-            self.ser.write(data)
-        except (OSError, serial.SerialException, AttributeError) as exc:
-            raise PortLost(f"{self.path}: {exc}") from None
+        """Write all of `data` or raise; a full output buffer is the line's backlog, not a reason to block."""
+        if self.ser is None:
+            raise PortLost(f"{self.path}: not open")
+        view = memoryview(data)
+        deadline = None
+        while view:
+            try:
+                n = os.write(self.fd, view)
+                view = view[n:]
+            except BlockingIOError:
+                now = time.monotonic()
+                deadline = deadline or now + 0.05
+                if now > deadline:
+                    self.dropped_writes += 1
+                    return
+                time.sleep(0.0005)
+            except OSError as exc:
+                raise PortLost(f"{self.path}: {exc}") from None
 
     def read_exact(self, n: int, timeout: float) -> bytes:
         """Blocking read for hand-shakes (never on the control path)."""
