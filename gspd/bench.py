@@ -39,7 +39,7 @@ def compare(cfg: Config, scenario, *, duration: float | None = None, json_out: P
 
     duration = duration or scenario["duration"] or 20.0
     workdir = workdir or Path(".")
-    log(f"designing the mixed H2/H-inf and the pure H-inf inner loops (same model and weights) ...")
+    log("designing the mixed H2/H-inf and the pure H-inf inner loops (same model and weights) ...")
     arts = design_artifacts(cfg, workdir)
     ref = reference_of(scenario)
     rows, runs = [], {}

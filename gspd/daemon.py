@@ -28,7 +28,7 @@ from . import service
 from .config import AXES, Config
 from .control.pipeline import Pipeline
 from .design.artifact import load_artifact, check_fingerprint
-from .io.devices import Ahrs, HandshakeError, Servo
+from .io.devices import Ahrs, Servo
 from .io.ports import Port, PortLost
 from .telemetry import SCHEMA_VERSION, Telemetry
 

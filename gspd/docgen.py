@@ -86,7 +86,8 @@ def main() -> int:
     TOML_EXAMPLE.write_text(render_toml(CONFIG, TOML_HEADER))
     for name, (path, spec) in blocks().items():
         text = path.read_text()
-        new, n = _pattern(name).subn(lambda m: m.group(1) + render(spec) + m.group(3), text)
+        body = render(spec)
+        new, n = _pattern(name).subn(lambda m: m.group(1) + body + m.group(3), text)
         if n != 1:
             print(f"{path}: no block {name}", file=sys.stderr)
             return 1

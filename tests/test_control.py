@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, strategies as st
 
 from gspd.closedloop import metrics, pulses_in_limits, reference_of, run
 from gspd.config import config_from_dict, load_config
@@ -162,17 +162,26 @@ def artifacts(tmp_path_factory):
 
 
 def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):
+    e = np.array([0.05, -0.02, 0.01])
     inner = InnerLoop(artifacts["mixed"])
-    e = np.array([0.05, 0.0, 0.0])
     v0 = inner.step(e, np.zeros(3), np.zeros(3)).copy()
-    v_full = InnerLoop(artifacts["mixed"])
-    v_full.fade_steps = 1
-    assert np.all(np.abs(v0) <= np.abs(v_full.step(e, np.zeros(3), np.zeros(3))) + 1e-12)
-    x_before = inner.x.copy()
-    xi_before = inner.xi.copy()
-    inner.step(e, np.zeros(3), np.array([1.0, 1.0, 1.0]))
-    assert np.all(inner.xi == xi_before)  # no integration while the command is cut
-    assert inner.saturated_ticks == 1 and np.all(np.isfinite(inner.x)) and x_before.shape == inner.x.shape
+    full = InnerLoop(artifacts["mixed"])
+    full.fade_steps = 1
+    v_full = full.step(e, np.zeros(3), np.zeros(3))
+    assert np.allclose(v0, v_full / inner.fade_steps)  # first tick of the fade-in
+    for _ in range(5):
+        inner.step(e, np.zeros(3), np.zeros(3))
+    # the next state update, and which way it would push each output
+    y = np.concatenate([e, np.zeros(3), inner.xi + inner.dt * e])
+    push = inner.C @ (inner.A @ inner.x + inner.B @ y - inner.x)
+    assert np.all(push != 0)
+    deepening = np.sign(push)
+    x_before, xi_before = inner.x.copy(), inner.xi.copy()
+    inner.step(e, np.zeros(3), deepening)  # every output cut in the direction it is being pushed
+    assert np.array_equal(inner.x, x_before) and np.array_equal(inner.xi, xi_before)
+    assert inner.saturated_ticks == 1
+    inner.step(e, np.zeros(3), -deepening)  # cut the other way: integration stops, the state moves on
+    assert not np.array_equal(inner.x, x_before) and np.array_equal(inner.xi, xi_before)
 
 
 @pytest.fixture(scope="module")

@@ -391,12 +391,7 @@ def _bisect_gamma(build, p: Plant, region, info: SolveInfo, opts: dict, eps: flo
     optimum on Scherer Ex. 7), so bisect on certified feasibility problems, starting from the pure
     H∞ optimum (a lower bound: the common Lyapunov matrix can only raise γ). Continuous time only.
     """
-    lo_b = _Builder(p, eps)  # the pure H∞ problem: the same channel without the H2 LMIs
-    gv = cp.Variable(name="gamma")
-    lo_b.hinf(build.z_inf, build.w_inf, gv)
-    lo_b.region(region)
-    n = lo_b.p.n
-    lo_b.constraints += [lo_b.v.X << build.bound * np.eye(n), lo_b.v.Y << build.bound * np.eye(n)]
+    lo_b, _, gv = build(p, region, with_h2=False)  # the pure H∞ problem: the same channel, no H2 LMIs
     lo = _solve(cp.Minimize(gv), lo_b.constraints, "minimize pure H-inf gamma (lower bound)", info, opts, guess=True)
     hi = lo * (1 + backoff)
     while _certify(build, p, region, hi, None, info, opts, eps) is None:
@@ -433,7 +428,7 @@ def _run(
     info = SolveInfo(status="", solve_time_s=0.0)
     want_inf, want_2 = z_inf is not None, z_2 is not None
 
-    def build(plant: Plant, regions, gamma_value=None, h2_cap=None, margin=None):
+    def build(plant: Plant, regions, gamma_value=None, h2_cap=None, margin=None, with_h2=True):
         b = _Builder(plant, eps if margin is None else margin)
         n = plant.n
         b.constraints += [b.v.X << bound * np.eye(n), b.v.Y << bound * np.eye(n)]  # a compact feasible set
@@ -441,13 +436,12 @@ def _run(
         if want_inf:
             g = cp.Variable(name="gamma") if gamma_value is None else gamma_value
             b.hinf(z_inf, w_inf, g)
-        tr = b.h2(z_2, w_2) if want_2 else None
+        tr = b.h2(z_2, w_2) if want_2 and with_h2 else None
         if h2_cap is not None:
             b.constraints.append(tr <= h2_cap)
         b.region(regions)
         return b, tr, g
 
-    build.z_inf, build.w_inf, build.bound = z_inf, w_inf, bound
     gamma_bound = h2_bound = h2_cap = None
     # Stage 1: the optimum of the primary objective. A discrete H∞ optimum is computed on the Tustin
     # plant: the same γ, and a continuous problem is far better conditioned at fast sampling.

@@ -48,7 +48,6 @@ def _sigma_max(A, B, C, D, w: float) -> float:
 def _hinf_continuous(A, B, C, D, lower: float, tol: float) -> float:
     """Boyd–Balakrishnan / Bruinsma–Steinbuch: γ is exceeded iff the Hamiltonian H(γ) has imaginary
     eigenvalues; the midpoints between them raise the lower bound (quadratic convergence)."""
-    n = A.shape[0]
     lb = max(lower, float(np.linalg.svd(D, compute_uv=False)[0]) if D.size else 0.0, 1e-300)
     for _ in range(100):
         g = lb * (1 + 2 * tol)
