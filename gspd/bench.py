@@ -95,15 +95,17 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
         fr = dec.feed(rig.read("ahrs"))
         if fr:
             angles[:], rates[:] = fr[-1].slots[0], fr[-1].slots[1]
-        mpc_ticks[k] = pipe._k % pipe.every == 0
+        solves = pipe.mpc.stats.solves
         pulses = pipe.tick(angles, rates, bool(fr))
-        if mpc_ticks[k]:
-            m = pipe.mpc
-            recorded.append((m.P.data.copy(), m.qv.copy(), m.l.copy(), m.u.copy(), m.stats.solve_ns_last, m.u_plan[:, 0].copy()))
         t0 = time.perf_counter_ns()
         wire = ssc32.encode_pulses(dict(zip((0, 1, 2), pulses)))
         enc = time.perf_counter_ns() - t0
         rig.write("servo", wire)
+        pipe.after_send()  # with mpc.solve_ahead the next outer tick's QP is solved here
+        mpc_ticks[k] = pipe.mpc.stats.solves > solves
+        if mpc_ticks[k]:
+            m = pipe.mpc
+            recorded.append((m.P.data.copy(), m.qv.copy(), m.l.copy(), m.u.copy(), m.stats.solve_ns_last, m.u_plan[:, 0].copy()))
         for s, v in pipe.stats.stage_ns.items():
             times[s][k] = v
         times["total"][k] += enc
@@ -112,7 +114,7 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
     for s, v in times.items():
         v = v[skip:] / 1e3
         res[s] = {"p50_us": float(np.percentile(v, 50)), "p99_us": float(np.percentile(v, 99)), "max_us": float(v.max())}
-    outer = times["outer"][skip:][mpc_ticks[skip:]] / 1e3
+    outer = (times["outer"] + times["ahead"])[skip:][mpc_ticks[skip:]] / 1e3
     res["outer_mpc_ticks"] = {"p50_us": float(np.percentile(outer, 50)), "p99_us": float(np.percentile(outer, 99)), "max_us": float(outer.max())}
     res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, recorded[int(len(recorded) * skip / n):])
     for s, v in res.items():

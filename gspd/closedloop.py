@@ -120,6 +120,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float) ->
             angles[:], rates[:] = f.slots[0], f.slots[1]
         pulses = pipeline.tick(angles, rates, fresh)
         rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
+        pipeline.after_send()
         t[k] = rig.t - t_start
         out["attitude"][k] = rig.plant.platform_euler()
         out["reference"][k] = pipeline.reference(pipeline.t - dt)[0]

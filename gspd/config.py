@@ -14,9 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .tomlschema import ConfigError, Field, Table, load, validate
+from .tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 
 AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
+INJECT_KINDS = ("solver", "overrun")
 
 
 def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
@@ -118,6 +119,17 @@ CONFIG = Table(
                 "reopen_backoff_s": Field(float, 0.2, 0.01, 60.0, doc="first retry delay when a port is lost (doubles to 5 s)"),
             }
         ),
+        "inject": ArrayOf(
+            Table(
+                {
+                    "kind": Field(str, choices=INJECT_KINDS, doc="solver: OSQP gets one iteration, so every solve fails into the fallback; overrun: each tick's compute is stretched by overrun_ms"),
+                    "at": Field(float, lo=0.0, doc="start, s after the daemon started"),
+                    "duration": Field(float, lo=0.0, hi=1e6, doc="length, s"),
+                    "overrun_ms": Field(float, 8.0, 0.1, 1000.0, doc="overrun: extra compute per tick, ms"),
+                }
+            ),
+            doc="fault injection inside the daemon, for HIL tests (faults no byte on a wire can cause); empty = none, and the daemon warns when it is not",
+        ),
         "telemetry": Table(
             {
                 "mode": Field(str, "peer", choices=("peer", "client", "off"), doc="zenoh session mode; off = no telemetry"),
@@ -147,12 +159,13 @@ CONFIG = Table(
                 "disturbance_accel": Field(float, 0.1, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
                 "gyro_noise": Field(float, 5.2e-4, 1e-9, 1.0, doc="gyro noise density, rad/s/√Hz (0.03 °/s/√Hz, Table 3)"),
-                "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample that jumps more than this from the estimate is rejected"),
+                "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample more than this from the estimate, or a tick's move from the last trusted frame (scaled up over a gap), is implausible"),
             }
         ),
         "mpc": Table(
             {
                 "horizon_s": Field(float, 0.5, 0.05, 5.0, doc="prediction horizon (outer rate × this = steps)"),
+                "solve_ahead": Field(bool, True, doc="solve an outer tick's QP one tick early, after the servo write, from the estimator's one-tick prediction: the QP leaves the frame-to-servo path"),
                 "id_weights": Field(bool, True, doc="ID-MPC: the nonlinear T_i weights of eqs. (26)–(28); false = plain MPC"),
                 "q_error": Field(float, 100.0, 0.0, 1e9, doc="weight on attitude error"),
                 "q_rate": Field(float, 1.0, 0.0, 1e9, doc="weight on error rate"),

@@ -26,6 +26,7 @@ from firmware_protocol import yei3space as yei
 
 from . import service
 from .config import AXES, Config
+from .control.estimator import angle_gap, in_range
 from .control.pipeline import Pipeline
 from .design.artifact import load_artifact, check_fingerprint
 from .io.devices import Ahrs, Servo
@@ -49,6 +50,27 @@ LIMIT_BITS = (MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT, MAV_AT_ROLL_LIMIT)  # in AXE
 
 def fault_names(bits: int) -> list[str]:
     return [n for n, b in FAULTS.items() if bits & (b & ~0xFFFF)]
+
+
+class EventWindow:
+    """How many events of a kind fell in the last `span` seconds, from a monotonically growing counter."""
+
+    def __init__(self, span: float = 1.0):
+        self.span = span
+        self.times: collections.deque = collections.deque()
+        self.seen = 0
+
+    def update(self, total: int, now: float) -> int:
+        for _ in range(total - self.seen):
+            self.times.append(now)
+        self.seen = max(self.seen, total)
+        while self.times and self.times[0] < now - self.span:
+            self.times.popleft()
+        return len(self.times)
+
+    def reset(self, total: int) -> None:
+        """A new decoder: its counters start again from `total`."""
+        self.seen = total
 
 
 @dataclass
@@ -122,11 +144,13 @@ class Daemon:
         self._last_ts = None
         self._good_since = None
         self._fault_since = 0.0
-        self._errors = collections.deque()  # times of corrupt-frame errors (1 s window)
-        self._err_count = 0
-        self._fallback_streak = 0
-        self._last_fallbacks = 0
+        self._corrupt = EventWindow()  # framing errors and resyncs of the AHRS stream, last second
+        self._implausible = EventWindow()  # well-framed packets with impossible values, last second
+        self._trusted, self._trusted_valid, self._frame_ok = np.zeros(3), False, False  # last plausible frame
+        self._max_jump = math.radians(cfg["estimator"]["max_jump_deg"])
         self._overrun_streak = 0
+        self.inject = list(cfg["inject"])  # fault injection schedule (HIL tests); empty on a rig
+        self._starved = False
         self.counters = collections.Counter()
         self._last_new = 0
         self._sent_at = 0.0
@@ -159,6 +183,9 @@ class Daemon:
                        artifact=self.artifact.fingerprint if self.artifact else None)
             for line in service.apply_realtime(self.cfg["realtime"]):
                 self.log(f"gspd: realtime: {line}")
+            if self.inject:
+                self.event("inject", schedule=self.inject)
+                self.log("gspd: WARNING: fault injection is configured ([[inject]]): this run will fault on purpose")
             self._loop(duration)
         finally:
             self._shutdown()
@@ -229,7 +256,9 @@ class Daemon:
                 # Nudge the schedule toward frame arrival + margin (the AHRS clock sets the rhythm).
                 err = (fresh_arrival + margin) - (deadline - period)  # deadline - period: this tick's
                 err -= period * round(err / period)
-                deadline = max(deadline + max(-lock_step, min(lock_step, lock_gain * err)), end)
+                nudged = deadline + max(-lock_step, min(lock_step, lock_gain * err))
+                if nudged > end:  # never pull the next deadline into this tick: that would hide an overrun
+                    deadline = nudged
             if end > deadline:  # overran: skip the deadlines already past, never burst to catch up
                 missed = math.ceil((end - deadline) / period)
                 deadline += missed * period
@@ -263,6 +292,10 @@ class Daemon:
                 self.ahrs_ready = True
                 self._stale = 0
                 self._last_ts = None
+                self._trusted_valid = False  # a re-made link may come back tared differently
+                st = self.ahrs.decoder.stats
+                self._corrupt.reset(st.checksum_errors + st.header_errors + st.resyncs)
+                self._implausible.reset(st.implausible)
                 self.event("link", device="ahrs", state="up", firmware=self.ahrs.info.firmware, serial=self.ahrs.info.serial)
             except PortLost as exc:
                 self.ahrs_port.lose(now)
@@ -295,21 +328,17 @@ class Daemon:
             return False
         frames = self.ahrs.take()
         st = self.ahrs.decoder.stats
-        errs = st.errors + st.resyncs
-        if errs > self._err_count:
-            for _ in range(errs - self._err_count):
-                self._errors.append(now)
-            self._err_count = errs
-        while self._errors and self._errors[0] < now - 1.0:
-            self._errors.popleft()
+        self._corrupt.update(st.checksum_errors + st.header_errors + st.resyncs, now)
+        self._implausible.update(st.implausible, now)
         if not frames:
             self._stale += 1
             return False
         f = frames[-1]
         ts = f.timestamp_us
+        gap = math.inf
         if self._last_ts is not None:
-            gap = (ts - self._last_ts) % yei.TIMESTAMP_MODULUS
-            if gap > 2_000_000:  # more than 2 s between consecutive samples: a flipped timestamp bit
+            gap = ((ts - self._last_ts) % yei.TIMESTAMP_MODULUS) * 1e-6
+            if gap > 2.0:  # more than 2 s between consecutive samples: a flipped timestamp bit
                 self.counters["timestamp_jumps"] += 1
                 self._last_ts = ts
                 return False
@@ -317,6 +346,21 @@ class Daemon:
         self._angles[:] = f.slots[0]
         self._rates[:] = f.slots[1]
         self._stale = 0
+        self._frame_ok = self._plausible_frame(gap)
+        return True
+
+    def _plausible_frame(self, gap: float) -> bool:
+        """In range, and no faster than `estimator.max_jump_deg` a tick from the last trusted frame:
+        a sustained jump stays implausible until the data comes back (or the link is re-made)."""
+        if not in_range(self._angles, self._rates):
+            return False
+        if self._trusted_valid:
+            allowed = self._max_jump * max(1.0, gap / self.dt)  # after a gap the platform may have moved
+            if any(angle_gap(self._angles[i], self._trusted[i]) > allowed for i in range(3)):
+                self.counters["implausible_frames"] += 1
+                return False
+        self._trusted[:] = self._angles
+        self._trusted_valid = True
         return True
 
     def _current_faults(self, fresh: bool) -> int:
@@ -326,17 +370,24 @@ class Daemon:
             bits |= FAULTS["ahrs_lost"]
         elif self._stale >= s["stale_ticks"]:
             bits |= FAULTS["ahrs_stale"]
-        if len(self._errors) > s["corrupt_per_s"]:
+        if len(self._corrupt.times) > s["corrupt_per_s"]:
             bits |= FAULTS["ahrs_corrupt"]
-        if fresh and not self.pipeline.estimator.plausible(self._angles, self._rates):
-            bits |= FAULTS["ahrs_implausible"]
+        if self._implausible.times or (fresh and not self._frame_ok):
+            bits |= FAULTS["ahrs_implausible"]  # the decoder's (not finite, out of range) or a jump
         if not self.servo_ready:
             bits |= FAULTS["servo_lost"]
-        if self._fallback_streak >= s["solver_fail_streak"]:
-            bits |= FAULTS["solver"]
-        if self._overrun_streak >= s["overrun_streak"]:
-            bits |= FAULTS["overrun"]
+        if self.mode == "RUNNING":  # the loop's own faults exist only while it runs; SAFE retries after recover_s
+            if self.pipeline.double and self.pipeline.mpc.stats.fail_streak >= s["solver_fail_streak"]:
+                bits |= FAULTS["solver"]
+            if self._overrun_streak >= s["overrun_streak"]:
+                bits |= FAULTS["overrun"]
         return bits
+
+    def _injecting(self, kind: str) -> dict | None:
+        for f in self.inject:
+            if f["kind"] == kind and f["at"] <= self.t < f["at"] + f["duration"]:
+                return f
+        return None
 
     def _tick(self, now: float) -> None:
         self._ensure_ports(now)
@@ -361,22 +412,37 @@ class Daemon:
             self.faults = 0
             self._begin_running("data good for recover_s")
         if self.mode == "RUNNING":
+            if self.inject:
+                self._apply_injection()
             self._pulses[:] = self.pipeline.tick(self._angles, self._rates, fresh)
-            if self.pipeline.double:
-                fb = self.pipeline.mpc.stats.fallbacks
-                self._fallback_streak = self._fallback_streak + 1 if fb > self._last_fallbacks else 0
-                self._last_fallbacks = fb
         elif self.mode == "SAFE" and now - self._fault_since >= self.cfg["safe"]["hold_s"]:
             self._to_safe_pose()
-        if self._send() and self.mode == "RUNNING" and not self.ready_sent:
-            service.notify("READY=1")  # after the first good tick
-            self.ready_sent = True
+        sent = self._send()
+        if self.mode == "RUNNING":
+            self.pipeline.after_send()  # the next outer tick's QP, now that the pulses are on the wire
+            if sent and not self.ready_sent:
+                service.notify("READY=1")  # after the first good tick
+                self.ready_sent = True
         self._record(fresh)
 
     def _begin_running(self, reason: str) -> None:
-        self.pipeline.start(list(self._pulses))  # bumpless: from the pulses the servos hold
-        self._fallback_streak = 0
+        self.pipeline.start(list(self._pulses), self._angles, self._rates)  # bumpless: from the pulses the servos hold
+        if self.pipeline.double:
+            self.pipeline.mpc.stats.fail_streak = 0
+        self._overrun_streak = 0
         self.transition("RUNNING", reason)
+
+    def _apply_injection(self) -> None:
+        """The configured internal faults, through the real paths: a starved solver, a slow tick."""
+        starve = self._injecting("solver") is not None and self.pipeline.double
+        if starve != self._starved:
+            self.pipeline.mpc.starve(starve)
+            self._starved = starve
+        f = self._injecting("overrun")
+        if f is not None:
+            end = time.perf_counter() + f["overrun_ms"] * 1e-3
+            while time.perf_counter() < end:
+                pass
 
     def _to_safe_pose(self) -> None:
         """One slew-limited step toward the safe pose (through the same limits as every command)."""

@@ -10,7 +10,7 @@ import re
 import sys
 from pathlib import Path
 
-from .tomlschema import Table, reference
+from .tomlschema import ArrayOf, Table, reference
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 HEADER = "| key | type / allowed | default | meaning |\n|---|---|---|---|\n"
@@ -48,6 +48,15 @@ def render_toml(spec: Table, header: str) -> str:
         for k, f in t.fields.items():
             if isinstance(f, Table):
                 walk(f, f"{prefix}.{k}" if prefix else k)
+        for k, f in t.fields.items():  # arrays of tables: empty by default, shown commented out
+            if isinstance(f, ArrayOf):
+                from .tomlschema import REQUIRED, _describe
+
+                name = f"{prefix}.{k}" if prefix else k
+                out.append(f"\n# {f.doc}; none by default. Each entry:\n# [[{name}]]\n")
+                for kk, ff in f.table.fields.items():
+                    shown = "…" if ff.default is REQUIRED else value(ff.default)
+                    out.append(f"# {kk} = {shown}  # {ff.doc} ({_describe(ff)}{', required' if ff.default is REQUIRED else ''})\n")
 
     walk(spec, "")
     return "".join(out)

@@ -7,6 +7,8 @@ sent. For a given scenario and seed every run is byte-for-byte the same. The pty
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .devices import VirtualSSC32, VirtualYEI3Space
@@ -121,6 +123,10 @@ class Lockstep:
         elif f.kind == "reset":
             if start:
                 dev.power_cycle(t)
+        elif f.kind == "implausible":
+            dev.value_fault = ("offset", math.radians(f.offset_deg)) if start else None
+        elif f.kind == "nonfinite":
+            dev.value_fault = ("nonfinite", 0.0) if start else None
         elif f.kind == "garbage":
             link.garbage_rate = f.bytes_per_s if start else 0.0
         elif f.kind in ("bitflip", "drop"):

@@ -12,7 +12,8 @@ from typing import Any
 
 from gspd.config import AXES, SERVOS
 from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
-FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset")
+FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset", "implausible", "nonfinite")
+AHRS_ONLY_FAULTS = ("implausible", "nonfinite")  # well-framed packets with impossible values
 DEVICES = ("ahrs", "servo")
 BAUDS = (1200, 2400, 4800, 9600, 19200, 28800, 38400, 57600, 115200, 230400, 460800, 921600)
 
@@ -113,6 +114,7 @@ SCENARIO = Table(
                     "probability": Field(float, 0.01, 0.0, 1.0, doc="bitflip/drop: probability per byte"),
                     "bytes_per_s": Field(float, 500.0, 0.0, 1e6, doc="garbage: random bytes injected per second"),
                     "direction": Field(str, "to_host", choices=("to_host", "to_device", "both"), doc="which way bitflip/drop/garbage act"),
+                    "offset_deg": Field(float, 45.0, 0.0, 180.0, doc="implausible: the reported orientation jumps by this about the sensor's x axis (checksum sound)"),
                 }
             ),
             doc="fault schedule",
@@ -130,6 +132,7 @@ class Fault:
     probability: float
     bytes_per_s: float
     direction: str
+    offset_deg: float
 
     def active(self, t: float) -> bool:
         return self.at <= t < self.at + self.duration
@@ -178,6 +181,9 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     chans = [raw["servos"][a]["channel"] for a in AXES]
     if len(set(chans)) != len(chans):
         raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")
+    for i, f in enumerate(raw["faults"]):
+        if f["kind"] in AHRS_ONLY_FAULTS and f["device"] != "ahrs":
+            raise ConfigError(source, f"faults[{i}].device", f"a {f['kind']!r} fault acts on the AHRS's values: device must be 'ahrs'")
     if len(raw["ahrs"]["firmware"]) != 12:
         raise ConfigError(source, "ahrs.firmware", "must be exactly 12 characters (command 223 returns 12 bytes)")
     if len(raw["ahrs"]["hardware"]) > 32:

@@ -114,6 +114,22 @@ def test_mpc_falls_back_to_the_projected_law_and_counts_it():
     assert m.stats.fallbacks > 0 and m.stats.fallbacks + m.stats.solved == m.stats.solves
 
 
+def test_a_starved_solver_fails_into_the_fallback_and_streaks_are_counted():
+    m = _mpc()
+    x0 = np.zeros((3, 3))
+    z = np.zeros((3, m.N + 1))
+    dist = np.array([[0.2, 0.0], [0.1, 0.0], [-0.1, 0.0]])
+    m.solve(x0, dist, z, z, [0, 0, 0])
+    assert m.stats.fail_streak == 0
+    m.starve(True)
+    for k in range(5):
+        m.solve(x0, dist * (1 + 0.1 * k), z, z, [0, 0, 0])
+    assert m.stats.fail_streak == 5 and m.stats.fallbacks == 5
+    m.starve(False)
+    m.solve(x0, dist, z, z, [0, 0, 0])
+    assert m.stats.fail_streak == 0 and m.stats.solved == 2
+
+
 def test_id_weights_refactor_only_when_they_move():
     m = _mpc()
     x0 = np.zeros((3, 3))
@@ -182,6 +198,36 @@ def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):
     assert inner.saturated_ticks == 1
     inner.step(e, np.zeros(3), -deepening)  # cut the other way: integration stops, the state moves on
     assert not np.array_equal(inner.x, x_before) and np.array_equal(inner.xi, xi_before)
+
+
+def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts):
+    """mpc.solve_ahead: the QP of an outer tick is solved after the previous write from x̂(k+1|k); the
+    tick's feedback phase moves it by the sensitivity times the innovation. Checked against a fresh
+    solve from the same state at every outer tick of a closed-loop run (no constraint active here)."""
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    cfg = config_from_dict({"mpc": {"solve_ahead": True}})
+    p = Pipeline(cfg, "mpc/hinf", artifacts["hinf"], reference=reference_of(sc))
+    ahead, feedback, worst = p.after_send, p._feedback, []
+    saved = {}
+
+    def after_send():
+        saved["xi"] = p._xi_outer.copy()
+        ahead()
+
+    def check(x):
+        feedback(x)
+        corrected = (p._u0.copy(), p.mpc.theta_plan[:, :2].copy(), p._d_plan.copy(), p._xi_outer.copy())
+        p._xi_outer[:] = saved["xi"]
+        p.mpc.solver.update_settings(eps_abs=1e-7, eps_rel=1e-7, max_iter=4000)
+        p._outer(x, p.reference(p.t)[0])  # what the tick would have solved itself
+        worst.append(max(np.abs(corrected[0] - p._u0).max(), np.abs(corrected[1] - p.mpc.theta_plan[:, :2]).max()))
+        assert np.allclose(corrected[2], p._d_plan) and np.allclose(corrected[3], p._xi_outer)
+        p._u0[:], p.mpc.theta_plan[:, :2], p._d_plan[:], p._xi_outer[:] = corrected
+
+    p.after_send, p._feedback = after_send, check
+    run(cfg, sc, p, 3.0)
+    assert len(worst) >= 140 and p.mpc.stats.solves >= 2 * len(worst)
+    assert max(worst) < 1e-3 and np.median(worst) < 1e-5, (max(worst), np.median(worst))
 
 
 @pytest.fixture(scope="module")

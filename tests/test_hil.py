@@ -231,3 +231,62 @@ def test_sd_notify_ready_and_watchdog(rig, tmp_path):
     assert "READY=1" in msgs and msgs.count("WATCHDOG=1") >= 4 and "STOPPING=1" in msgs
     assert any(m.startswith("STATUS=RUNNING") for m in msgs)
     assert r.daemon.wait(5) == 0
+
+
+VALUE_FAULTS = """
+[[base.sinusoid]]
+axis = "pitch"
+amplitude_deg = 3.0
+frequency_hz = 0.5
+[[faults]]
+at = {a}
+duration = 1.0
+device = "ahrs"
+kind = "implausible"
+offset_deg = 45.0
+[[faults]]
+at = {b}
+duration = 0.5
+device = "ahrs"
+kind = "nonfinite"
+"""
+INJECT = """
+[safe]
+recover_s = 0.5
+hold_s = 0.2
+solver_fail_streak = 10
+[[inject]]
+kind = "solver"
+at = {c}
+duration = 1.0
+[[inject]]
+kind = "overrun"
+at = {d}
+duration = 1.0
+overrun_ms = 8.0
+"""
+
+
+def test_implausible_data_solver_and_overrun_faults(rig, artifact):
+    """The faults no cable makes: impossible values in sound packets (the sim's schedule), a starved
+    solver and a tick slower than its period (the daemon's [[inject]] schedule, in daemon time)."""
+    r = rig(scenario=VALUE_FAULTS.format(a=6.0, b=9.0), config=INJECT.format(c=11.0, d=15.0),
+            configuration="idmpc/mixed", artifact=artifact)
+    r.start()
+    r.wait_mode("RUNNING", 20)
+    t_run = r.sim_time()
+    assert t_run < 5.5, "daemon too slow to start for the fault schedule"
+    time.sleep(max(0.0, 19.0 + t_run - r.sim_time()))  # daemon time ≥ 17.5 s: every window is over
+    events = r.sub.decoded("event")
+    trans = [(e["to"], e.get("reason", "")) for e in events if e["kind"] == "transition"]
+    safes = [reason for to, reason in trans if to == "SAFE"]
+    for fault in ("ahrs_implausible", "solver", "overrun"):
+        assert any(fault in s.split(",") for s in safes), (fault, trans)
+    assert [to for to, _ in trans][-1] == "RUNNING", trans
+    assert any(e["kind"] == "inject" for e in events)
+    status = r.sub.decoded("status")[-1]
+    assert status["mode"] == "RUNNING" and status["solver"]["fallbacks"] >= 10
+    assert status["timing"]["overruns"] >= 20 and status["counters"]["implausible_frames"] >= 1
+    assert pulses_ok(r.sub.decoded("telemetry"))
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(5) == 0

@@ -375,6 +375,32 @@ def test_corrupting_faults_are_seen_by_the_decoder(kind, counter):
     assert len(frames) >= 99 and dec.stats.errors == errors and dec.stats.frames == before + len(frames)
 
 
+def test_value_faults_send_sound_packets_with_impossible_values():
+    r = faulty("implausible", offset_deg=45.0)
+    dec = start_stream(r, [0x01, 0x26])
+    r.advance(0.45)
+    before = dec.feed(r.read("ahrs"))
+    r.advance(0.3)
+    during = dec.feed(r.read("ahrs"))
+    assert abs(math.degrees(before[-1].slots[0][0])) < 1.0
+    assert abs(math.degrees(during[-1].slots[0][0]) - 45.0) < 1.0  # pitch jumped, checksums sound
+    assert dec.stats.errors == 0 and len(during) >= 55
+    r = faulty("nonfinite")
+    dec = start_stream(r, [0x01, 0x26])
+    r.advance(0.45)
+    dec.feed(r.read("ahrs"))
+    r.advance(0.6)
+    dec.feed(r.read("ahrs"))
+    assert dec.stats.implausible >= 1 and dec.stats.checksum_errors == 0  # framed well, values not finite
+    r.advance(0.5)
+    assert len(dec.feed(r.read("ahrs"))) >= 90  # back once the fault is over
+
+
+def test_value_faults_act_on_the_ahrs_only():
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.device"):
+        scenario_from_dict({"faults": [{"at": 0.0, "duration": 1.0, "device": "servo", "kind": "nonfinite"}]})
+
+
 def test_reset_fault_power_cycles_the_servo_board():
     r = faulty("reset", device="servo")
     r.write("servo", ssc32.encode_pulses([1600, 1500, 1500]))

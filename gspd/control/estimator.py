@@ -23,6 +23,20 @@ from ..design.delay_filter import TargetModel, hinf_delay_filter
 MAX_RATE = math.radians(2000.0) * 1.25  # beyond the widest gyro range (±2000 °/s): impossible
 
 
+def in_range(angles, rates) -> bool:
+    """Finite Euler angles within ±π and rates within the widest gyro range."""
+    for i in range(3):
+        a, r = angles[i], rates[i]
+        if not (math.isfinite(a) and math.isfinite(r)) or abs(a) > math.pi * 1.0001 or abs(r) > MAX_RATE:
+            return False
+    return True
+
+
+def angle_gap(a: float, b: float) -> float:
+    """|a − b| on the circle (yaw crosses ±π without a jump)."""
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
 def axis_model(natural_freq_hz: float, damping: float) -> TargetModel:
     wn = 2 * math.pi * natural_freq_hz
     A = np.array([[0, 1, 0, 0], [-wn * wn, -2 * damping * wn, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]], dtype=float)
@@ -73,13 +87,15 @@ class Estimator:
         self.ready = False
         self.used = False
 
-    def reset(self, angles, rates) -> None:
-        """Start from a measurement: servo at rest, the whole angle read as base attitude."""
+    def reset(self, angles, rates, servo=(0.0, 0.0, 0.0)) -> None:
+        """Start from a measurement: the servo at rest where it was commanded, the rest of the angle
+        read as base attitude."""
         self.xi[:] = 0.0
         n = self.filters[0].F.shape[0]
         for i in range(3):
             base = i * n
-            self.xi[base + 2] = angles[i]
+            self.xi[base] = servo[i]
+            self.xi[base + 2] = angles[i] - servo[i]
             self.xi[base + 3] = rates[i]
             for k in range(self.N):  # fill the delay line with the same sample
                 self.xi[base + 4 + 2 * k] = angles[i]
@@ -88,13 +104,18 @@ class Estimator:
         self.ready = True
 
     def plausible(self, angles, rates) -> bool:
-        for i in range(3):
-            a, r = angles[i], rates[i]
-            if not (math.isfinite(a) and math.isfinite(r)) or abs(a) > math.pi * 1.0001 or abs(r) > MAX_RATE:
-                return False
-            if self.ready and abs(a - (self.x[4 * i] + self.x[4 * i + 2])) > self.max_jump:
-                return False
+        """In range, and within `max_jump_deg` of the estimate."""
+        if not in_range(angles, rates):
+            return False
+        if self.ready:
+            for i in range(3):
+                if angle_gap(angles[i], self.x[4 * i] + self.x[4 * i + 2]) > self.max_jump:
+                    return False
         return True
+
+    def predicted(self) -> np.ndarray:
+        """x̂(k+1|k): the next tick's state from everything up to this tick's command (no new frame)."""
+        return self.L @ self.xi
 
     def step(self, angles, rates, u, fresh: bool) -> np.ndarray:
         """One tick: `angles`/`rates` the newest sample (used when `fresh` and plausible), `u` the
@@ -104,7 +125,7 @@ class Estimator:
         if fresh and not use:
             self.stats.rejected += 1
         if use and not self.ready:
-            self.reset(angles, rates)
+            self.reset(angles, rates, u)
         y = self.y
         if use:
             for i in range(3):

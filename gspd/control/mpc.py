@@ -40,6 +40,7 @@ class MPCStats:
     solves: int = 0
     solved: int = 0
     fallbacks: int = 0  # status not solved: law (35) projected onto the constraints
+    fail_streak: int = 0  # consecutive fallbacks (the daemon's solver fault)
     weight_updates: int = 0  # P refactorizations
     iterations_last: int = 0
     iterations_max: int = 0
@@ -260,12 +261,14 @@ class IDMPC:
         st.iterations_max = max(st.iterations_max, it)
         if res.info.status == "solved":
             st.solved += 1
+            st.fail_streak = 0
             for a in range(3):
                 V = res.x[a * self.nz:a * self.nz + self.nb]
                 self.u_plan[a] = self.E @ V
                 self.theta_plan[a] = (frees[a] + self.HE[a] @ V)[0::NX]
         else:
             st.fallbacks += 1
+            st.fail_streak += 1
             for a in range(3):
                 U = self.E @ self._unconstrained(a, frees[a], u_prev[a])
                 prev = u_prev[a]
@@ -275,6 +278,39 @@ class IDMPC:
                 self.u_plan[a] = U
                 self.theta_plan[a] = (frees[a] + self.Hm[a] @ U)[0::NX]
         return self.u_plan[:, 0]
+
+    def sensitivity(self) -> np.ndarray:
+        """(3, 2, 5): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ] of the unconstrained optimum at the T_i weights
+        in force. The feedback phase of a solve made ahead (Diehl's real-time iteration: prepare
+        before the measurement, correct linearly after it) moves the plan by this times the
+        innovation of the newest frame; exact while no constraint is active, the limits clip it."""
+        N, Ts, out = self.N, self.Ts, np.zeros((3, 2, 5))
+        ones = np.zeros((N + 1) * NX)
+        for a in range(3):
+            J = np.zeros(((N + 1) * NX, 5))  # ∂(free − target)/∂z
+            J[:, :NX] = self.Sx[a]
+            J[:, 3] = self.Sc[a] @ np.full(N, Ts)
+            J[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
+            ones[:] = 0.0
+            ones[0::NX] = 1.0  # target column 0 is −(d + ḋ·t_lead − r), column 1 is −(ḋ − ṙ)
+            J[:, 3] += ones
+            J[0::NX, 4] += self._t_lead
+            J[1::NX, 4] += 1.0
+            self._wv[a] = self._weights_vector(a)
+            Hb = 2.0 * (self.HE[a].T @ (self._w(a)[:, None] * self.HE[a]) + self.R_E)
+            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (self._w(a)[:, None] * J))
+            out[a, 0] = self.E[0] @ dV
+            dfree = J.copy()
+            dfree[:, 3] -= ones
+            dfree[0::NX, 4] -= self._t_lead
+            dfree[1::NX, 4] -= 1.0
+            out[a, 1] = (dfree + self.HE[a] @ dV)[NX]
+        return out
+
+    def starve(self, on: bool) -> None:
+        """Fault injection: one OSQP iteration from a cold start per solve (every solve then fails
+        into the fallback, as a solver that cannot converge in its budget does)."""
+        self.solver.update_settings(max_iter=1 if on else self.max_iter, warm_starting=not on)
 
     def _unconstrained(self, a: int, free: np.ndarray, u_prev: float) -> np.ndarray:
         H = self._hessian(a)[: self.nb, : self.nb]

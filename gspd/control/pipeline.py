@@ -28,7 +28,7 @@ from .limits import Limits
 from .mpc import IDMPC
 
 CONFIGURATIONS = ("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
-STAGES = ("estimate", "outer", "inner", "limits", "total")
+STAGES = ("estimate", "outer", "inner", "limits", "total", "ahead")  # "ahead": after the write, off the command path
 
 Reference = Callable[[float], tuple[np.ndarray, np.ndarray]]  # t -> (r (3), ṙ (3)), rad
 
@@ -63,6 +63,7 @@ class Pipeline:
         self.configuration = configuration
         self.dt = 1.0 / cfg["loop"]["rate_hz"]
         self.every = cfg["loop"]["outer_every"]
+        self.ahead = cfg["mpc"]["solve_ahead"]
         self.reference = reference
         self.limits = Limits(cfg)
         self.estimator = Estimator(cfg)
@@ -79,6 +80,12 @@ class Pipeline:
             self._dist = np.zeros((3, 2))
             self._xi_outer = np.zeros(3)
             self._steps = np.arange(N + 1)
+            self._x_pred = np.zeros(12)
+            self._z = np.zeros((3, 5))  # innovation of the plan's parameters [θ_s, ω_s, ξ, d, ḋ]
+            self._corr = np.zeros((3, 2))
+            self._sens = None
+            self._sens_at = -1  # mpc.stats.weight_updates the sensitivity was computed at
+            self._u_prev_plan = np.zeros(3)
         else:
             self.pid = PID(cfg, nonlinear=configuration == "nlpid")
         self.profile = profile
@@ -90,6 +97,7 @@ class Pipeline:
         self.error = np.zeros(3)  # attitude − reference, rad
         self.t = 0.0
         self._k = 0
+        self._planned = -1  # the tick whose outer solve ran ahead (after the previous tick's write)
         self._u0 = np.zeros(3)
         self._plan_t = 0.0
         self._d_plan = np.zeros((3, 2))
@@ -98,16 +106,23 @@ class Pipeline:
         self._angles = np.zeros(3)
         self._rates = np.zeros(3)
 
-    def start(self, pulses_now: list[int]) -> None:
-        """Bumpless start from the pulses the servos hold now (the safe pose, or a previous mode)."""
+    def start(self, pulses_now: list[int], angles=None, rates=None) -> None:
+        """Bumpless start from the pulses the servos hold now (the safe pose, or a previous mode),
+        the estimator restarted from the newest sample (`angles`, `rates`), or from the first
+        usable frame when none is given: an estimate from before a fault is stale."""
         lim = self.limits
         lim.last[:] = list(pulses_now)
         self.u_real[:] = [lim.realized(i) for i in range(3)]
         self.u[:] = self.u_real
+        if angles is not None:
+            self.estimator.reset(angles, rates, self.u_real)
+        else:
+            self.estimator.ready = False
         if self.double:
             self.inner.reset()
             self._xi_outer[:] = 0.0
             self._k = 0
+            self._planned = -1
         else:
             self.pid.reset(self.u_real)
 
@@ -135,7 +150,10 @@ class Pipeline:
         t1 = time.perf_counter_ns() if prof else 0
         if self.double:
             if self._k % self.every == 0:
-                self._outer(x, r)
+                if self._planned == self._k:
+                    self._feedback(x)
+                else:
+                    self._outer(x, r)
             t2 = time.perf_counter_ns() if prof else 0
             tau = self.t - self._plan_t
             Ts = self.mpc.Ts
@@ -163,7 +181,46 @@ class Pipeline:
             t4 = time.perf_counter_ns()
             sn = st.stage_ns
             sn["estimate"], sn["outer"], sn["inner"], sn["limits"], sn["total"] = t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0
+            sn["ahead"] = 0
         return self.pulses
+
+    def after_send(self) -> None:
+        """Call once the tick's pulses are on the wire. When the next tick is an outer one (and
+        `mpc.solve_ahead`), solve its MPC now from x̂(k+1|k), the estimator's prediction with the
+        command just sent: the next tick's frame-to-servo path then carries no QP. The plan is the
+        same one that tick would compute, less the one innovation its frame would add."""
+        if not (self.double and self.ahead and self._k % self.every == 0 and self.estimator.ready):
+            return
+        t0 = time.perf_counter_ns() if self.profile else 0
+        self._x_pred[:] = self.estimator.predicted()
+        r, _ = self.reference(self.t)
+        self._outer(self._x_pred, r)
+        self._planned = self._k
+        if self._sens_at != self.mpc.stats.weight_updates:
+            self._sens = self.mpc.sensitivity()
+            self._sens_at = self.mpc.stats.weight_updates
+        if self.profile:
+            self.stats.stage_ns["ahead"] = time.perf_counter_ns() - t0
+
+    def _feedback(self, x: np.ndarray) -> None:
+        """The feedback phase of a plan solved ahead: move its first command, its first predicted
+        angle and its disturbance by the sensitivity times this frame's innovation."""
+        mpc, z, d = self.mpc, self._z, self._x_pred
+        Ts = mpc.Ts
+        for i in range(3):
+            b = 4 * i
+            dth, dd = x[b] - d[b], x[b + 2] - d[b + 2]
+            z[i, 0], z[i, 1], z[i, 2], z[i, 3], z[i, 4] = dth, x[b + 1] - d[b + 1], Ts * (dth + dd), dd, x[b + 3] - d[b + 3]
+        np.einsum("ajk,ak->aj", self._sens, z, out=self._corr)
+        for i in range(3):
+            lo = max(mpc.umin[i], self._u_prev_plan[i] - mpc.du[i])
+            hi = min(mpc.umax[i], self._u_prev_plan[i] + mpc.du[i])
+            self._u0[i] = min(max(self._u0[i] + self._corr[i, 0], lo), hi)
+            mpc.theta_plan[i, 0] += z[i, 0]
+            mpc.theta_plan[i, 1] += self._corr[i, 1]
+            self._d_plan[i, 0] += z[i, 3]
+            self._d_plan[i, 1] += z[i, 4]
+            self._xi_outer[i] += z[i, 2]
 
     def _outer(self, x: np.ndarray, r: np.ndarray) -> None:
         mpc = self.mpc
@@ -180,5 +237,6 @@ class Pipeline:
             for k in range(mpc.N + 1):
                 self._rh[:, k], self._rrh[:, k] = self.reference(self.t + k * Ts)
         self._u0[:] = mpc.solve(self._x0, self._dist, self._rh, self._rrh, self.u_real)
+        self._u_prev_plan[:] = self.u_real
         self._plan_t = self.t
         self._d_plan[:] = self._dist
