@@ -4,6 +4,8 @@ Reports missed deadlines, start jitter (p50, p99, max), latency from AHRS frame 
 bytes written (p50, p99), the daemon's CPU % and its RSS after start-up and at the end. Targets
 (issue 5): no missed deadlines, p99 jitter <= 500 us, p99 frame-to-command <= 2 ms, RSS growth
 <= 1 MB over 10 minutes (run with --seconds 600 for that one). Prints figures; not a pass/fail test.
+First, when rt-tests' oslat is installed, it measures how long this machine keeps a spinning C
+thread at SCHED_FIFO off its CPU: on a shared VM that, not the daemon, bounds the worst ticks.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,6 +36,21 @@ def cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def platform_baseline(seconds: float, priority: int) -> dict | None:
+    """The longest a spinning C thread at SCHED_FIFO is kept off CPU 0 here (oslat, rt-tests): no
+    daemon can wake more punctually than this machine lets a thread run."""
+    if shutil.which("oslat") is None:
+        print("(no oslat on this machine: `apt-get install rt-tests` to measure the platform's own latency)")
+        return None
+    r = subprocess.run(["oslat", "--cpu-list", "0", "-f", str(priority), "-D", f"{seconds:.0f}"], capture_output=True, text=True)
+    out = {}
+    for line in r.stdout.splitlines():
+        key, _, val = line.strip().partition(":")
+        if key in ("Maximum", "Average") and val.strip():
+            out[key.lower()] = float(val.split()[0])
+    return out or None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -42,6 +60,10 @@ def main() -> None:
     ap.add_argument("--switch-s", type=float, default=0.0005, help="realtime.switch_interval_s")
     ap.add_argument("--telemetry", default="peer", choices=("peer", "off"))
     ap.add_argument("--pin", action="store_true", help="control thread on CPU 0, the simulator on CPU 1 (an isolated core, as on the lab PC)")
+    ap.add_argument("--baseline-s", type=float, default=10.0,
+                    help="first measure the machine itself: oslat (rt-tests) spins a C thread at SCHED_FIFO on CPU 0 "
+                         "beside the simulator for this long and reports the longest interruption; 0 = skip")
+    ap.add_argument("--verbose", action="store_true", help="print the daemon's overrun events (compute and wake-up lateness of each)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="gspd-bench-"))
     art = tmp / "controller.json"
@@ -54,6 +76,7 @@ def main() -> None:
                             "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=sim_log, stderr=subprocess.STDOUT, text=True)
     while "ready" not in (tmp / "sim.log").read_text():
         time.sleep(0.05)
+    baseline = platform_baseline(a.baseline_s, max(a.fifo, 1)) if a.baseline_s > 0 else None
     d = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml"), "--duration", str(a.seconds)],
                          stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
@@ -61,6 +84,8 @@ def main() -> None:
     time.sleep(max(0.0, a.seconds - 4.0))
     rss1, cpu1, t1 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
     _, err = d.communicate(timeout=30)
+    if a.verbose:
+        print("\n".join(l for l in err.splitlines() if "gspd: overrun:" in l))
     sim.send_signal(signal.SIGTERM)
     sim.wait(30)
     summary = json.loads(next(l for l in err.splitlines() if "run summary:" in l).split("run summary: ", 1)[1])
@@ -71,6 +96,9 @@ def main() -> None:
     print(f"  compute p50 {c['p50']:.0f} us, p99 {c['p99']:.0f} us, max {c['max']:.0f} us")
     if lat:
         print(f"  AHRS frame arrival -> servo bytes written: p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us")
+    if baseline:
+        print(f"  platform (oslat, {a.baseline_s:.0f} s beside the simulator): a spinning C thread at SCHED_FIFO on CPU 0 "
+              f"was kept off it for up to {baseline['maximum'] / 1000:.1f} ms")
     print(f"  CPU {100 * (cpu1 - cpu0) / (t1 - t0):.1f} % of one core; RSS {rss0 / 1024:.1f} MB after start-up, "
           f"{rss1 / 1024:.1f} MB at the end ({(rss1 - rss0) / 1024:+.2f} MB over {t1 - t0:.0f} s)")
 

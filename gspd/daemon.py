@@ -18,7 +18,6 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -73,36 +72,63 @@ class EventWindow:
         self.seen = total
 
 
-@dataclass
 class Timing:
-    """Ring buffers of start jitter and compute time (µs), for percentiles in the status."""
+    """Start jitter, compute time and frame-to-servo latency (µs) of every tick, in O(1) a tick and
+    fixed memory: the last `window` ticks in ring buffers (the status's percentiles, cheap to take
+    once a second in the loop) and the whole run in 10 µs histograms (the run summary, however
+    long the run; a percentile over 65 k raw samples cost 5–10 ms, an overrun every second)."""
 
-    n: int = 1 << 16  # 5.4 min at 200 Hz, preallocated: no growth however long it runs
+    BIN_US = 10.0
+    BINS = 5000  # up to 50 ms; the last bin holds everything beyond
+    KINDS = ("jitter", "compute", "latency")
 
-    def __post_init__(self):
-        self.jitter = np.zeros(self.n)
-        self.compute = np.zeros(self.n)
-        self.latency = np.full(self.n, np.nan)  # AHRS frame arrival -> servo bytes written
+    def __init__(self, window: int = 2000):
+        self.n = window
+        self.recent = {k: np.full(window, np.nan) for k in self.KINDS}
+        self.hist = {k: np.zeros(self.BINS, dtype=np.int64) for k in self.KINDS}
+        self.peak = dict.fromkeys(self.KINDS, 0.0)
         self.k = 0
         self.overruns = 0
         self.missed = 0
 
     def add(self, jitter_us: float, compute_us: float, latency_us: float) -> None:
         i = self.k % self.n
-        self.jitter[i], self.compute[i], self.latency[i] = jitter_us, compute_us, latency_us
+        for kind, v in (("jitter", jitter_us), ("compute", compute_us), ("latency", latency_us)):
+            self.recent[kind][i] = v
+            if v == v:  # not NaN: a tick with no fresh frame has no latency
+                self.hist[kind][min(int(v / self.BIN_US), self.BINS - 1)] += 1
+                if v > self.peak[kind]:
+                    self.peak[kind] = v
         self.k += 1
 
-    def summary(self) -> dict:
-        m = min(self.k, self.n)
-        if not m:
+    def last(self, kind: str) -> float:
+        return float(self.recent[kind][(self.k - 1) % self.n])
+
+    def _percentiles(self, kind: str, whole: bool) -> dict | None:
+        if whole:
+            h = self.hist[kind]
+            total = int(h.sum())
+            if not total:
+                return None
+            c = np.cumsum(h)
+            at = lambda q: float((np.searchsorted(c, q * total) + 1) * self.BIN_US)  # bin's upper edge
+            return {"p50": at(0.5), "p99": at(0.99), "max": float(self.peak[kind])}
+        v = self.recent[kind][: min(self.k, self.n)]
+        v = v[np.isfinite(v)]
+        if not v.size:
+            return None
+        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+    def summary(self, whole: bool = False) -> dict:
+        """p50/p99/max of the last `window` ticks, or (`whole`) of the run, to 10 µs."""
+        if not self.k:
             return {}
-        j, c = self.jitter[:m], self.compute[:m]
-        lat = self.latency[:m][np.isfinite(self.latency[:m])]
-        out = {"jitter_us": {"p50": float(np.percentile(j, 50)), "p99": float(np.percentile(j, 99)), "max": float(j.max())},
-               "compute_us": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)), "max": float(c.max())},
-               "overruns": self.overruns, "missed_deadlines": self.missed, "ticks": self.k}
-        if lat.size:
-            out["latency_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        out = {"overruns": self.overruns, "missed_deadlines": self.missed, "ticks": self.k,
+               "window": "run" if whole else min(self.k, self.n)}
+        for kind in self.KINDS:
+            p = self._percentiles(kind, whole)
+            if p is not None:
+                out[f"{kind}_us"] = p
         return out
 
 
@@ -149,6 +175,7 @@ class Daemon:
         self._trusted, self._trusted_valid, self._frame_ok = np.zeros(3), False, False  # last plausible frame
         self._max_jump = math.radians(cfg["estimator"]["max_jump_deg"])
         self._overrun_streak = 0
+        self._next_overrun_event = 0.0
         self.inject = list(cfg["inject"])  # fault injection schedule (HIL tests); empty on a rig
         self._starved = False
         self.counters = collections.Counter()
@@ -194,7 +221,7 @@ class Daemon:
         return 0
 
     def _shutdown(self) -> None:
-        self.log("gspd: run summary: " + json.dumps(self.timing.summary()))
+        self.log("gspd: run summary: " + json.dumps(self.timing.summary(whole=True)))
         self.transition("STOPPING", "signal" if self._stop else "duration reached")
         service.notify("STOPPING=1")
         end = time.monotonic() + 1.5  # park: slew to the safe pose, bounded
@@ -233,8 +260,9 @@ class Daemon:
                     self._wait_frame(wait)
                 else:
                     time.sleep(wait)
-            while time.perf_counter() < deadline:
-                pass
+            while time.perf_counter() < deadline:  # spin, polling the AHRS so a frame's arrival is timed
+                if self.ahrs_ready and self._arrival is None:
+                    self._wait_frame(0.0)
             woke = time.perf_counter()
             jitter = woke - deadline  # the scheduler's lateness
             self.t = time.monotonic() - self.t0
@@ -246,11 +274,13 @@ class Daemon:
                 self._wait_frame(frame_wait)
             start = time.perf_counter()
             fresh_arrival = self._arrival
+            was_running = self.mode == "RUNNING"
             self._tick(start)
             end = time.perf_counter()
             self.telemetry.kick()
             latency = (self._sent_at - fresh_arrival) * 1e6 if fresh_arrival is not None and self._sent_at >= start else math.nan
-            self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
+            if was_running:  # STARTING and SAFE ticks block on hand-shakes by design: not the loop's timing
+                self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
             deadline += period
             if fresh_arrival is not None and self.mode == "RUNNING":
                 # Nudge the schedule toward frame arrival + margin (the AHRS clock sets the rhythm).
@@ -262,10 +292,14 @@ class Daemon:
             if end > deadline:  # overran: skip the deadlines already past, never burst to catch up
                 missed = math.ceil((end - deadline) / period)
                 deadline += missed * period
-                if self.mode == "RUNNING":  # STARTING and SAFE block on bounded hand-shakes by design
+                if was_running and self.mode == "RUNNING":  # STARTING and SAFE block on bounded hand-shakes by design
                     self.timing.overruns += 1
                     self.timing.missed += missed
                     self._overrun_streak += 1
+                    if self.t >= self._next_overrun_event:  # at most one a second: the why, not a flood
+                        self.event("overrun", compute_us=round((end - start) * 1e6), jitter_us=round(jitter * 1e6),
+                                   missed=missed, overruns=self.timing.overruns)
+                        self._next_overrun_event = self.t + 1.0
             else:
                 self._overrun_streak = 0
             healthy = self.mode == "RUNNING"
@@ -474,8 +508,7 @@ class Daemon:
             "fresh": fresh, "attitude": self._angles.tolist(), "rate": self._rates.tolist(),
             "reference": r.tolist(), "error": (self._angles - r).tolist(),
             "command": [self.limits.realized(i) for i in range(3)], "pulse_us": list(self._pulses),
-            "tick": {"compute_us": float(self.timing.compute[(self.timing.k - 1) % self.timing.n]),
-                     "jitter_us": float(self.timing.jitter[(self.timing.k - 1) % self.timing.n])},
+            "tick": {"compute_us": self.timing.last("compute"), "jitter_us": self.timing.last("jitter")},
         })
 
     def _status(self) -> None:

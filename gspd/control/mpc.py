@@ -222,21 +222,34 @@ class IDMPC:
         return 2.0 * (self.HE[a].T @ (self._w(a) * (free - self._target(a))) - self.r_d * u_prev * self.e1)
 
     # ---- per solve ----------------------------------------------------------------------------
-    def solve(self, x0: np.ndarray, dist: np.ndarray, ref: np.ndarray, ref_rate: np.ndarray, u_prev) -> np.ndarray:
+    def weights_due(self) -> bool:
+        """Whether the next solve is one that re-evaluates the T_i weights (every `weight_every`-th)."""
+        return self.id_weights and (self.stats.solves + 1) % self.weight_every == 1 % self.weight_every
+
+    def refresh_weights(self, e, edot) -> bool:
+        """The T_i weights at errors `e`, `edot` (3 each, rad, rad/s); P is refactored (≈ 0.1–0.5 ms)
+        only when one moved by more than `weight_update_tol`. True when P changed."""
+        new_w = np.array([shaping.weights(e[a], edot[a], self.shaping) for a in range(3)])
+        if not np.any(np.abs(new_w - self.weights) > self.tol * np.maximum(np.abs(self.weights), 1e-3)):
+            return False
+        self.weights = new_w
+        self.P.data[:] = self._p_data()
+        self.solver.update(Px=self.P.data)
+        self.stats.weight_updates += 1
+        return True
+
+    def solve(self, x0: np.ndarray, dist: np.ndarray, ref: np.ndarray, ref_rate: np.ndarray, u_prev,
+              weights: bool = True) -> np.ndarray:
         """x0 (3, NX) current [θ_s, ω_s, ξ]; dist (3, 2) [d̂, ḋ̂]; ref/ref_rate (3, N+1) over the horizon;
-        u_prev (3) the last commands. Returns the first command per axis (rad)."""
+        u_prev (3) the last commands. Returns the first command per axis (rad). `weights=False`: the
+        caller refreshed the T_i weights itself (in an earlier tick, to spread the work)."""
         st = self.stats
-        st.solves += 1
         offs = self._offsets
         np.subtract(dist[:, 0:1] + dist[:, 1:2] * self._t_lead, ref, out=offs[:, :, 0])
         np.subtract(dist[:, 1:2], ref_rate, out=offs[:, :, 1])
-        if self.id_weights and st.solves % self.weight_every == 1 % self.weight_every:
-            new_w = np.array([shaping.weights(x0[a, 0] + offs[a, 0, 0], x0[a, 1] + offs[a, 0, 1], self.shaping) for a in range(3)])
-            if np.any(np.abs(new_w - self.weights) > self.tol * np.maximum(np.abs(self.weights), 1e-3)):
-                self.weights = new_w
-                self.P.data[:] = self._p_data()
-                self.solver.update(Px=self.P.data)
-                st.weight_updates += 1
+        if weights and self.weights_due():
+            self.refresh_weights(x0[:, 0] + offs[:, 0, 0], x0[:, 1] + offs[:, 0, 1])
+        st.solves += 1
         q, l, u = self.qv, self.l, self.u
         frees = []
         for a in range(3):

@@ -86,6 +86,8 @@ class Pipeline:
             self._sens = None
             self._sens_at = -1  # mpc.stats.weight_updates the sensitivity was computed at
             self._u_prev_plan = np.zeros(3)
+            self._e_w, self._edot_w = np.zeros(3), np.zeros(3)  # the errors the T_i weights are taken at
+            self._weights_for = -1  # the outer tick whose weights were refreshed ahead
         else:
             self.pid = PID(cfg, nonlinear=configuration == "nlpid")
         self.profile = profile
@@ -123,6 +125,7 @@ class Pipeline:
             self._xi_outer[:] = 0.0
             self._k = 0
             self._planned = -1
+            self._weights_for = -1
         else:
             self.pid.reset(self.u_real)
 
@@ -185,20 +188,36 @@ class Pipeline:
         return self.pulses
 
     def after_send(self) -> None:
-        """Call once the tick's pulses are on the wire. When the next tick is an outer one (and
-        `mpc.solve_ahead`), solve its MPC now from x̂(k+1|k), the estimator's prediction with the
-        command just sent: the next tick's frame-to-servo path then carries no QP. The plan is the
-        same one that tick would compute, less the one innovation its frame would add."""
-        if not (self.double and self.ahead and self._k % self.every == 0 and self.estimator.ready):
+        """Call once the tick's pulses are on the wire: the outer loop's work for the coming outer
+        tick, off the frame-to-servo path and spread over the ticks before it (`mpc.solve_ahead`).
+        Two ticks ahead the T_i weights (a P refactorization when they move), one tick ahead their
+        sensitivity, and after the last write before the outer tick its QP, from x̂(k+1|k), the
+        estimator's prediction with the command just sent. The plan is the one that tick would
+        compute, less its frame's innovation, which the tick adds by the sensitivity (`_feedback`)."""
+        if not (self.double and self.ahead and self.estimator.ready):
             return
         t0 = time.perf_counter_ns() if self.profile else 0
-        self._x_pred[:] = self.estimator.predicted()
-        r, _ = self.reference(self.t)
-        self._outer(self._x_pred, r)
-        self._planned = self._k
-        if self._sens_at != self.mpc.stats.weight_updates:
-            self._sens = self.mpc.sensitivity()
-            self._sens_at = self.mpc.stats.weight_updates
+        mpc, phase = self.mpc, self._k % self.every  # phase of the coming tick; 0: an outer one
+        if phase == (self.every - 2) % self.every and mpc.weights_due():
+            self._x_pred[:] = self.estimator.predicted()
+            r, rdot = self.reference(self.t + (self.every - phase) % self.every * self.dt)
+            x, lead = self._x_pred, mpc.lead
+            for i in range(3):
+                self._e_w[i] = x[4 * i] + x[4 * i + 2] + x[4 * i + 3] * lead - r[i]
+                self._edot_w[i] = x[4 * i + 1] + x[4 * i + 3] - rdot[i]
+            mpc.refresh_weights(self._e_w, self._edot_w)
+            self._weights_for = self._k + (self.every - phase) % self.every
+        if self._sens_at != mpc.stats.weight_updates and (phase == (self.every - 1) % self.every or phase == 0):
+            self._sens = mpc.sensitivity()
+            self._sens_at = mpc.stats.weight_updates
+        if phase == 0:
+            self._x_pred[:] = self.estimator.predicted()
+            r, _ = self.reference(self.t)
+            self._outer(self._x_pred, r, weights=self._weights_for != self._k)
+            self._planned = self._k
+            if self._sens_at != mpc.stats.weight_updates:  # weights moved in this very solve
+                self._sens = mpc.sensitivity()
+                self._sens_at = mpc.stats.weight_updates
         if self.profile:
             self.stats.stage_ns["ahead"] = time.perf_counter_ns() - t0
 
@@ -222,7 +241,7 @@ class Pipeline:
             self._d_plan[i, 1] += z[i, 4]
             self._xi_outer[i] += z[i, 2]
 
-    def _outer(self, x: np.ndarray, r: np.ndarray) -> None:
+    def _outer(self, x: np.ndarray, r: np.ndarray, weights: bool = True) -> None:
         mpc = self.mpc
         Ts = mpc.Ts
         for i in range(3):
@@ -236,7 +255,7 @@ class Pipeline:
         else:
             for k in range(mpc.N + 1):
                 self._rh[:, k], self._rrh[:, k] = self.reference(self.t + k * Ts)
-        self._u0[:] = mpc.solve(self._x0, self._dist, self._rh, self._rrh, self.u_real)
+        self._u0[:] = mpc.solve(self._x0, self._dist, self._rh, self._rrh, self.u_real, weights=weights)
         self._u_prev_plan[:] = self.u_real
         self._plan_t = self.t
         self._d_plan[:] = self._dist
