@@ -19,7 +19,7 @@ run: $(STAMP) build/controller.json
 	  SIM=$$!; trap "kill $$SIM 2>/dev/null; wait $$SIM 2>/dev/null" EXIT; \
 	  for i in $$(seq 100); do [ -e run/ahrs ] && [ -e run/servo ] && break; sleep 0.1; done; \
 	  echo "virtual rig: run/ahrs, run/servo (log: build/sim.log); zenoh on tcp/127.0.0.1:7447"; \
-	  $(VENV)/bin/gspd run --config systemd/gspd-virtual.toml --status-lines $(ARGS)'
+	  OPENBLAS_NUM_THREADS=1 $(VENV)/bin/gspd run --config systemd/gspd-virtual.toml --status-lines $(ARGS)'
 
 build/controller.json: $(STAMP) systemd/gspd-virtual.toml
 	mkdir -p build

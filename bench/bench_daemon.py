@@ -63,6 +63,9 @@ def main() -> None:
     ap.add_argument("--baseline-s", type=float, default=10.0,
                     help="first measure the machine itself: oslat (rt-tests) spins a C thread at SCHED_FIFO on CPU 0 "
                          "beside the simulator for this long and reports the longest interruption; 0 = skip")
+    ap.add_argument("--record", action="store_true",
+                    help="run `gspd record` against the daemon throughout (a lab's usual set-up): the telemetry thread then "
+                         "really serializes and sends every record, and its GIL share shows in the jitter")
     ap.add_argument("--verbose", action="store_true", help="print the daemon's overrun events (compute and wake-up lateness of each)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="gspd-bench-"))
@@ -79,18 +82,30 @@ def main() -> None:
     baseline = platform_baseline(a.baseline_s, max(a.fifo, 1)) if a.baseline_s > 0 else None
     d = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml"), "--duration", str(a.seconds)],
                          stderr=subprocess.PIPE, text=True)
+    rec = None
+    if a.record:
+        rec = subprocess.Popen([sys.executable, "-m", "gspd", "record", "--out", str(tmp / "run.mcap"), "--rig", "kntu",
+                                "--connect", "tcp/127.0.0.1:17511"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(3.0)
     rss0, cpu0, t0 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
     time.sleep(max(0.0, a.seconds - 4.0))
     rss1, cpu1, t1 = rss_kb(d.pid), cpu_s(d.pid), time.monotonic()
     _, err = d.communicate(timeout=30)
+    if rec is not None:
+        rec.send_signal(signal.SIGINT)
+        rec.wait(30)
+        print(f"  recorded {(tmp / 'run.mcap').stat().st_size / 1e6:.1f} MB of telemetry to {tmp / 'run.mcap'}")
+    safes = [l.split("reason=", 1)[1].split()[0] for l in err.splitlines() if "gspd: transition:" in l and "to=SAFE" in l]
+    if safes:
+        print(f"  SAFE episodes: {len(safes)} ({', '.join(sorted(set(safes)))})")
     if a.verbose:
         print("\n".join(l for l in err.splitlines() if "gspd: overrun:" in l))
     sim.send_signal(signal.SIGTERM)
     sim.wait(30)
     summary = json.loads(next(l for l in err.splitlines() if "run summary:" in l).split("run summary: ", 1)[1])
     j, lat, c = summary["jitter_us"], summary.get("latency_us", {}), summary["compute_us"]
-    print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}{', pinned' if a.pin else ''}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "
+    print(f"daemon on the virtual rig, {a.configuration}, SCHED_FIFO {a.fifo or 'off'}{', pinned' if a.pin else ''}, "
+          f"telemetry {a.telemetry}{' + gspd record' if a.record else ''}, {a.seconds:.0f} s at 200 Hz: {summary['ticks']} ticks, "
           f"missed deadlines {summary['missed_deadlines']} ({summary['overruns']} overrun ticks)")
     print(f"  start jitter p50 {j['p50']:.0f} us, p99 {j['p99']:.0f} us, max {j['max']:.0f} us")
     print(f"  compute p50 {c['p50']:.0f} us, p99 {c['p99']:.0f} us, max {c['max']:.0f} us")

@@ -33,8 +33,15 @@ def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
     return out
 
 
-def compare(cfg: Config, scenario, *, duration: float | None = None, json_out: Path | None = None,
+METRICS = ("effort_rms", "effort_rate_rms", "tracking_rms", "tracking_max", "disturbance_rms")
+
+
+def compare(cfg: Config, scenario, *, duration: float | None = None, seeds: int = 3, json_out: Path | None = None,
             plot_out: Path | None = None, workdir: Path | None = None, log=print) -> list[dict]:
+    """Every configuration on `scenario`, each over `seeds` noise realizations (the scenario's seed
+    and the next ones): a closed loop's 20 s figures move by ±5–10 % with a 1e-4 rad change in one
+    command, so a single run cannot rank controllers closer than that. Rows hold the means and,
+    per metric, the [min, max] over the seeds."""
     from .closedloop import metrics, pulses_in_limits, reference_of, run
 
     duration = duration or scenario["duration"] or 20.0
@@ -46,29 +53,41 @@ def compare(cfg: Config, scenario, *, duration: float | None = None, json_out: P
     for name in CONFIGURATIONS:
         art = arts[name.split("/")[1]] if "/" in name else None
         t0 = time.perf_counter()
-        r = run(cfg, scenario, Pipeline(cfg, name, art, reference=ref), duration)
-        m = metrics(r)
+        per_seed, in_limits, mpc = [], True, None
+        for j in range(seeds):
+            r = run(cfg, scenario, Pipeline(cfg, name, art, reference=ref), duration, seed=scenario["seed"] + j)
+            per_seed.append(metrics(r))
+            in_limits &= pulses_in_limits(r, cfg)
+            if j == 0:
+                runs[name] = r
+            if "mpc" in r.stats:
+                s = r.stats["mpc"]
+                mpc = {k: (mpc or {}).get(k, 0) + v for k, v in (("solves", s.solves), ("fallbacks", s.fallbacks),
+                                                                   ("weight_updates", s.weight_updates))}
+        m = {k: float(np.mean([p[k] for p in per_seed])) for k in METRICS}
+        m.update({f"{k}_range": [float(min(p[k] for p in per_seed)), float(max(p[k] for p in per_seed))] for k in METRICS})
+        m["per_axis_tracking_rms"] = per_seed[0]["per_axis_tracking_rms"]
         m["configuration"] = name
-        m["pulses_in_limits"] = pulses_in_limits(r, cfg)
+        m["seeds"] = seeds
+        m["pulses_in_limits"] = in_limits
         m["wall_s"] = time.perf_counter() - t0
-        if "mpc" in r.stats:
-            s = r.stats["mpc"]
-            m["mpc"] = {"solves": s.solves, "fallbacks": s.fallbacks, "weight_updates": s.weight_updates, "iterations_max": s.iterations_max}
-        runs[name] = r
+        if mpc is not None:
+            m["mpc"] = mpc
         rows.append(m)
-        log(f"{name:12s} effort_rms {m['effort_rms']:6.3f} deg  tracking_rms {m['tracking_rms']:6.3f}  "
+        tr = m["tracking_rms_range"]
+        log(f"{name:12s} effort_rms {m['effort_rms']:6.3f} deg  tracking_rms {m['tracking_rms']:6.3f} [{tr[0]:.3f}, {tr[1]:.3f}]  "
             f"tracking_max {m['tracking_max']:6.3f}  disturbance_rms {m['disturbance_rms']:6.3f}")
     base = next(r for r in rows if r["configuration"] == "nlpid")
     for r in rows:
         r["improvement_pct"] = 100.0 * (base["effort_rms"] - r["effort_rms"]) / base["effort_rms"]
         r["tracking_improvement_pct"] = 100.0 * (base["tracking_rms"] - r["tracking_rms"]) / base["tracking_rms"]
-    doc = {"scenario": scenario.source, "duration_s": duration, "units": "deg, deg/s", "rows": rows}
+    doc = {"scenario": scenario.source, "duration_s": duration, "seeds": seeds, "units": "deg, deg/s", "rows": rows}
     if json_out:
         Path(json_out).write_text(json.dumps(doc, indent=1))
     if plot_out:
         from .plots import time_histories
 
-        time_histories(runs, Path(plot_out), title=f"gspd bench compare: {Path(scenario.source).name}")
+        time_histories(runs, Path(plot_out), title=f"gspd bench compare: {Path(scenario.source).name} (seed {scenario['seed']})")
     return rows
 
 
@@ -165,7 +184,7 @@ def main_compare(args) -> int:
 
     cfg = load_config(args.config)
     sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
-    compare(cfg, sc, duration=args.duration, json_out=args.json, plot_out=args.plot,
+    compare(cfg, sc, duration=args.duration, seeds=args.seeds, json_out=args.json, plot_out=args.plot,
             workdir=Path(args.workdir), log=lambda s: print(s, flush=True))
     return 0
 

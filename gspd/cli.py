@@ -181,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = bsub.add_parser("compare", help="every configuration on one scenario: the paper's Table 1 on our rig")
     c.add_argument("--config", type=Path, default=None)
     c.add_argument("--scenario", type=Path, default=None, help="default: sim/scenarios/compare.toml")
+    c.add_argument("--seeds", type=int, default=3, help="noise realizations per configuration (means and ranges; default 3)")
     c.add_argument("--duration", type=float, default=None)
     c.add_argument("--json", type=Path, default=None)
     c.add_argument("--plot", type=Path, default=None)

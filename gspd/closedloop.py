@@ -99,8 +99,9 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
     return dec
 
 
-def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float) -> Run:
-    rig = Lockstep(scenario)
+def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, seed: int | None = None) -> Run:
+    """Close `pipeline` around the lockstep rig for `duration` s; `seed` overrides the scenario's."""
+    rig = Lockstep(scenario, seed=seed)
     dec = host_setup(rig, cfg)
     dt = pipeline.dt
     channels = [cfg["servos"][a]["channel"] for a in AXES]

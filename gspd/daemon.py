@@ -273,6 +273,7 @@ class Daemon:
                 # rather than act on a 5 ms old sample (counted in the latency, not in the jitter).
                 self._wait_frame(frame_wait)
             start = time.perf_counter()
+            cpu_start = time.thread_time()  # CPU time of this thread: wall ≫ CPU means it was kept off the CPU
             fresh_arrival = self._arrival
             was_running = self.mode == "RUNNING"
             self._tick(start)
@@ -298,7 +299,7 @@ class Daemon:
                     self._overrun_streak += 1
                     if self.t >= self._next_overrun_event:  # at most one a second: the why, not a flood
                         self.event("overrun", compute_us=round((end - start) * 1e6), jitter_us=round(jitter * 1e6),
-                                   missed=missed, overruns=self.timing.overruns)
+                                   cpu_us=round((time.thread_time() - cpu_start) * 1e6), missed=missed, overruns=self.timing.overruns)
                         self._next_overrun_event = self.t + 1.0
             else:
                 self._overrun_streak = 0

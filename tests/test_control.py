@@ -274,7 +274,7 @@ def test_run_path_imports_neither_cvxpy_nor_matplotlib():
 
 
 def test_bench_compare_cli_writes_the_table(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "gspd", "bench", "compare", "--duration", "4", "--json", str(tmp_path / "t.json"),
+    r = subprocess.run([sys.executable, "-m", "gspd", "bench", "compare", "--duration", "4", "--seeds", "2", "--json", str(tmp_path / "t.json"),
                         "--plot", str(tmp_path / "t.png"), "--workdir", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "t.json").read_text())
@@ -282,5 +282,7 @@ def test_bench_compare_cli_writes_the_table(tmp_path):
     assert names == list(CONFIGURATIONS)
     for row in doc["rows"]:
         assert {"effort_rms", "tracking_rms", "tracking_max", "disturbance_rms", "improvement_pct"} <= set(row)
+        lo, hi = row["tracking_rms_range"]
+        assert row["seeds"] == 2 and lo <= row["tracking_rms"] <= hi
     assert next(r for r in doc["rows"] if r["configuration"] == "nlpid")["improvement_pct"] == 0.0
     assert (tmp_path / "t.png").stat().st_size > 10_000

@@ -190,15 +190,15 @@ class Pipeline:
     def after_send(self) -> None:
         """Call once the tick's pulses are on the wire: the outer loop's work for the coming outer
         tick, off the frame-to-servo path and spread over the ticks before it (`mpc.solve_ahead`).
-        Two ticks ahead the T_i weights (a P refactorization when they move), one tick ahead their
-        sensitivity, and after the last write before the outer tick its QP, from x̂(k+1|k), the
+        One tick ahead the T_i weights (a P refactorization when they move) and their sensitivity,
+        and after the last write before the outer tick its QP, from x̂(k+1|k), the
         estimator's prediction with the command just sent. The plan is the one that tick would
         compute, less its frame's innovation, which the tick adds by the sensitivity (`_feedback`)."""
         if not (self.double and self.ahead and self.estimator.ready):
             return
         t0 = time.perf_counter_ns() if self.profile else 0
         mpc, phase = self.mpc, self._k % self.every  # phase of the coming tick; 0: an outer one
-        if phase == (self.every - 2) % self.every and mpc.weights_due():
+        if phase == (self.every - 1) % self.every and mpc.weights_due():
             self._x_pred[:] = self.estimator.predicted()
             r, rdot = self.reference(self.t + (self.every - phase) % self.every * self.dt)
             x, lead = self._x_pred, mpc.lead
