@@ -299,7 +299,8 @@ class Daemon:
                     self._overrun_streak += 1
                     if self.t >= self._next_overrun_event:  # at most one a second: the why, not a flood
                         self.event("overrun", compute_us=round((end - start) * 1e6), jitter_us=round(jitter * 1e6),
-                                   cpu_us=round((time.thread_time() - cpu_start) * 1e6), missed=missed, overruns=self.timing.overruns)
+                                   frame_wait_us=round((start - woke) * 1e6), cpu_us=round((time.thread_time() - cpu_start) * 1e6),
+                                   missed=missed, overruns=self.timing.overruns)
                         self._next_overrun_event = self.t + 1.0
             else:
                 self._overrun_streak = 0

@@ -273,11 +273,15 @@ def test_implausible_data_solver_and_overrun_faults(rig, artifact):
     r = rig(scenario=VALUE_FAULTS.format(a=6.0, b=9.0), config=INJECT.format(c=11.0, d=15.0),
             configuration="idmpc/mixed", artifact=artifact)
     r.start()
-    r.wait_mode("RUNNING", 20)
+    running = r.wait_mode("RUNNING", 20)
     t_run = r.sim_time()
     assert t_run < 5.5, "daemon too slow to start for the fault schedule"
     time.sleep(max(0.0, 19.0 + t_run - r.sim_time()))  # daemon time ≥ 17.5 s: every window is over
     events = r.sub.decoded("event")
+    offset = t_run - running["t"]  # sim time − daemon time, to a few tens of ms
+    implausible_at = [e["t"] + offset for e in events if e["kind"] == "fault" and "ahrs_implausible" in e["new"]]
+    for start, length in ((6.0, 1.0), (9.0, 0.5)):  # the jump, then the non-finite values
+        assert any(start - 0.3 <= t <= start + length + 0.6 for t in implausible_at), (start, implausible_at)
     trans = [(e["to"], e.get("reason", "")) for e in events if e["kind"] == "transition"]
     safes = [reason for to, reason in trans if to == "SAFE"]
     for fault in ("ahrs_implausible", "solver", "overrun"):
