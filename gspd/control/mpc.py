@@ -298,26 +298,21 @@ class IDMPC:
         before the measurement, correct linearly after it) moves the plan by this times the
         innovation of the newest frame; exact while no constraint is active, the limits clip it."""
         N, Ts, out = self.N, self.Ts, np.zeros((3, 2, 5))
-        ones = np.zeros((N + 1) * NX)
+        dtarget = np.zeros(((N + 1) * NX, 5))  # −∂target/∂z: target θ_k = −(d + ḋ·t_lead,k − r_k), ω_k = −(ḋ − ṙ_k)
+        dtarget[0::NX, 3] = 1.0
+        dtarget[0::NX, 4] = self._t_lead
+        dtarget[1::NX, 4] = 1.0
         for a in range(3):
-            J = np.zeros(((N + 1) * NX, 5))  # ∂(free − target)/∂z
-            J[:, :NX] = self.Sx[a]
-            J[:, 3] = self.Sc[a] @ np.full(N, Ts)
-            J[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
-            ones[:] = 0.0
-            ones[0::NX] = 1.0  # target column 0 is −(d + ḋ·t_lead − r), column 1 is −(ḋ − ṙ)
-            J[:, 3] += ones
-            J[0::NX, 4] += self._t_lead
-            J[1::NX, 4] += 1.0
+            dfree = np.zeros(((N + 1) * NX, 5))  # ∂(prediction with U = 0)/∂z
+            dfree[:, :NX] = self.Sx[a]
+            dfree[:, 3] = self.Sc[a] @ np.full(N, Ts)  # the ξ offsets Ts·(d + ḋ·t_lead − r)
+            dfree[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
             self._wv[a] = self._weights_vector(a)
-            Hb = 2.0 * (self.HE[a].T @ (self._w(a)[:, None] * self.HE[a]) + self.R_E)
-            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (self._w(a)[:, None] * J))
+            w = self._w(a)[:, None]
+            Hb = 2.0 * (self.HE[a].T @ (w * self.HE[a]) + self.R_E)
+            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (w * (dfree + dtarget)))  # the gradient's ∂/∂z
             out[a, 0] = self.E[0] @ dV
-            dfree = J.copy()
-            dfree[:, 3] -= ones
-            dfree[0::NX, 4] -= self._t_lead
-            dfree[1::NX, 4] -= 1.0
-            out[a, 1] = (dfree + self.HE[a] @ dV)[NX]
+            out[a, 1] = (dfree + self.HE[a] @ dV)[NX]  # θ at step 1
         return out
 
     def starve(self, on: bool) -> None:

@@ -198,16 +198,18 @@ class Pipeline:
             return
         t0 = time.perf_counter_ns() if self.profile else 0
         mpc, phase = self.mpc, self._k % self.every  # phase of the coming tick; 0: an outer one
-        if phase == (self.every - 1) % self.every and mpc.weights_due():
+        early = phase == (self.every - 1) % self.every  # one write before the QP's (which precedes the outer tick)
+        if early and mpc.weights_due():
+            until = (self.every - phase) % self.every  # ticks from the coming one to the outer tick
             self._x_pred[:] = self.estimator.predicted()
-            r, rdot = self.reference(self.t + (self.every - phase) % self.every * self.dt)
+            r, rdot = self.reference(self.t + until * self.dt)
             x, lead = self._x_pred, mpc.lead
             for i in range(3):
                 self._e_w[i] = x[4 * i] + x[4 * i + 2] + x[4 * i + 3] * lead - r[i]
                 self._edot_w[i] = x[4 * i + 1] + x[4 * i + 3] - rdot[i]
             mpc.refresh_weights(self._e_w, self._edot_w)
-            self._weights_for = self._k + (self.every - phase) % self.every
-        if self._sens_at != mpc.stats.weight_updates and (phase == (self.every - 1) % self.every or phase == 0):
+            self._weights_for = self._k + until
+        if self._sens_at != mpc.stats.weight_updates and (early or phase == 0):
             self._sens = mpc.sensitivity()
             self._sens_at = mpc.stats.weight_updates
         if phase == 0:

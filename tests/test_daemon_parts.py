@@ -1,0 +1,52 @@
+"""The daemon's bookkeeping, without processes: timing statistics, event windows, fault names."""
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from gspd.daemon import FAULTS, EventWindow, Timing, fault_names
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0.0, 60_000.0), min_size=1, max_size=3000), st.integers(10, 500))
+def test_whole_run_percentiles_are_within_a_bin_of_numpy(values, window):
+    t = Timing(window=window)
+    for v in values:
+        t.add(v, 2 * v, float("nan"))
+    s = t.summary(whole=True)
+    v = np.array(values)
+    for q, key in ((50, "p50"), (99, "p99")):
+        exact = np.percentile(v, q, method="inverted_cdf")
+        got = s["jitter_us"][key]
+        if exact < (Timing.BINS - 1) * Timing.BIN_US:  # the last bin holds everything beyond 50 ms
+            assert exact <= got <= exact + Timing.BIN_US + 1e-9
+    assert s["jitter_us"]["max"] == max(values) and s["compute_us"]["max"] == 2 * max(values)
+    assert "latency_us" not in s  # no tick had a fresh frame
+    recent = t.summary()
+    assert recent["window"] == min(len(values), window)
+    assert recent["jitter_us"]["max"] == max(values[-window:])
+
+
+def test_timing_memory_is_fixed_however_long_the_run():
+    t = Timing(window=100)
+    before = sum(a.nbytes for a in (*t.recent.values(), *t.hist.values()))
+    for k in range(10_000):
+        t.add(k % 700, 300.0, 900.0)
+    assert sum(a.nbytes for a in (*t.recent.values(), *t.hist.values())) == before
+    assert t.last("compute") == 300.0 and t.summary(whole=True)["latency_us"]["p50"] == 900.0 + Timing.BIN_US
+
+
+def test_event_window_counts_the_last_second_and_survives_a_new_decoder():
+    w = EventWindow(1.0)
+    assert w.update(3, 0.0) == 3
+    assert w.update(5, 0.5) == 5
+    assert w.update(5, 1.2) == 2  # the first three are older than a second
+    w.reset(0)  # a re-made link: a new decoder counts from zero again
+    assert w.update(1, 1.3) == 3
+    assert w.update(1, 3.0) == 0
+
+
+def test_fault_names_read_gspd_bits_not_the_shared_mavlink_ones():
+    both = FAULTS["ahrs_stale"] | FAULTS["servo_lost"]
+    assert fault_names(both) == ["ahrs_stale", "servo_lost"]
+    assert fault_names(FAULTS["ahrs_stale"] & 0xFFFF) == []  # COMMS_ERROR alone names no gspd fault
+    assert len({b & ~0xFFFF for b in FAULTS.values()}) == len(FAULTS)
