@@ -71,6 +71,15 @@ class EventWindow:
         """A new decoder: its counters start again from `total`."""
         self.seen = total
 
+    def __len__(self) -> int:
+        return len(self.times)
+
+
+def framing_errors(st: yei.StreamStats) -> int:
+    """What `ahrs_corrupt` counts: packets in sync whose header or checksum fails, and resyncs
+    (values that are not physical count as `ahrs_implausible` instead)."""
+    return st.checksum_errors + st.header_errors + st.resyncs
+
 
 class Timing:
     """Start jitter, compute time and frame-to-servo latency (µs) of every tick, in O(1) a tick and
@@ -100,9 +109,6 @@ class Timing:
                 if v > self.peak[kind]:
                     self.peak[kind] = v
         self.k += 1
-
-    def last(self, kind: str) -> float:
-        return float(self.recent[kind][(self.k - 1) % self.n])
 
     def _percentiles(self, kind: str, whole: bool) -> dict | None:
         if whole:
@@ -176,6 +182,7 @@ class Daemon:
         self._max_jump = math.radians(cfg["estimator"]["max_jump_deg"])
         self._overrun_streak = 0
         self._next_overrun_event = 0.0
+        self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
         self.inject = list(cfg["inject"])  # fault injection schedule (HIL tests); empty on a rig
         self._starved = False
         self.counters = collections.Counter()
@@ -280,6 +287,7 @@ class Daemon:
             end = time.perf_counter()
             self.telemetry.kick()
             latency = (self._sent_at - fresh_arrival) * 1e6 if fresh_arrival is not None and self._sent_at >= start else math.nan
+            self._tick_compute_us, self._tick_jitter_us = (end - start) * 1e6, jitter * 1e6  # telemetry: every mode
             if was_running:  # STARTING and SAFE ticks block on hand-shakes by design: not the loop's timing
                 self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
             deadline += period
@@ -330,7 +338,7 @@ class Daemon:
                 self._last_ts = None
                 self._trusted_valid = False  # a re-made link may come back tared differently
                 st = self.ahrs.decoder.stats
-                self._corrupt.reset(st.checksum_errors + st.header_errors + st.resyncs)
+                self._corrupt.reset(framing_errors(st))
                 self._implausible.reset(st.implausible)
                 self.event("link", device="ahrs", state="up", firmware=self.ahrs.info.firmware, serial=self.ahrs.info.serial)
             except PortLost as exc:
@@ -364,7 +372,7 @@ class Daemon:
             return False
         frames = self.ahrs.take()
         st = self.ahrs.decoder.stats
-        self._corrupt.update(st.checksum_errors + st.header_errors + st.resyncs, now)
+        self._corrupt.update(framing_errors(st), now)
         self._implausible.update(st.implausible, now)
         if not frames:
             self._stale += 1
@@ -406,9 +414,9 @@ class Daemon:
             bits |= FAULTS["ahrs_lost"]
         elif self._stale >= s["stale_ticks"]:
             bits |= FAULTS["ahrs_stale"]
-        if len(self._corrupt.times) > s["corrupt_per_s"]:
+        if len(self._corrupt) > s["corrupt_per_s"]:
             bits |= FAULTS["ahrs_corrupt"]
-        if self._implausible.times or (fresh and not self._frame_ok):
+        if len(self._implausible) or (fresh and not self._frame_ok):
             bits |= FAULTS["ahrs_implausible"]  # the decoder's (not finite, out of range) or a jump
         if not self.servo_ready:
             bits |= FAULTS["servo_lost"]
@@ -510,7 +518,7 @@ class Daemon:
             "fresh": fresh, "attitude": self._angles.tolist(), "rate": self._rates.tolist(),
             "reference": r.tolist(), "error": (self._angles - r).tolist(),
             "command": [self.limits.realized(i) for i in range(3)], "pulse_us": list(self._pulses),
-            "tick": {"compute_us": self.timing.last("compute"), "jitter_us": self.timing.last("jitter")},
+            "tick": {"compute_us": self._tick_compute_us, "jitter_us": self._tick_jitter_us},
         })
 
     def _status(self) -> None:

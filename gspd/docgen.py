@@ -10,7 +10,7 @@ import re
 import sys
 from pathlib import Path
 
-from .tomlschema import ArrayOf, Table, reference
+from .tomlschema import REQUIRED, ArrayOf, Field, Table, _describe, reference
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 HEADER = "| key | type / allowed | default | meaning |\n|---|---|---|---|\n"
@@ -26,8 +26,6 @@ def blocks() -> dict[str, tuple[Path, Table]]:
 
 def render_toml(spec: Table, header: str) -> str:
     """A complete config file: every table and key with its default, the range and the meaning as comments."""
-    from .tomlschema import Field
-
     out = [header.rstrip() + "\n"]
 
     def value(v) -> str:
@@ -42,16 +40,12 @@ def render_toml(spec: Table, header: str) -> str:
         if scalars:
             out.append(f"\n[{prefix}]\n" if prefix else "\n")
             for k, f in scalars:
-                from .tomlschema import _describe
-
                 out.append(f"# {f.doc} ({_describe(f)})\n{k} = {value(f.default)}\n")
         for k, f in t.fields.items():
             if isinstance(f, Table):
                 walk(f, f"{prefix}.{k}" if prefix else k)
         for k, f in t.fields.items():  # arrays of tables: empty by default, shown commented out
             if isinstance(f, ArrayOf):
-                from .tomlschema import REQUIRED, _describe
-
                 name = f"{prefix}.{k}" if prefix else k
                 out.append(f"\n# {f.doc}; none by default. Each entry:\n# [[{name}]]\n")
                 for kk, ff in f.table.fields.items():

@@ -98,7 +98,8 @@ class VirtualYEI3Space:
         self.ignored = 0  # commands the device accepts and does nothing for (bootloader, calibration)
         self.overflow_stops = 0
         self.packets_sent = 0
-        self.value_fault: tuple[str, float] | None = None  # ("offset", rad) or ("nonfinite", 0): scenario faults
+        self.jump: np.ndarray | None = None  # `implausible` fault: the rotation the reported orientation jumps by
+        self.nonfinite = False  # `nonfinite` fault: every value NaN, packets framed as ever
         self._ts0 = float(cfg["timestamp_start_us"])
         self._power_on(0.0)
         if cfg["streaming_at_connect"]:
@@ -123,12 +124,6 @@ class VirtualYEI3Space:
     def power_cycle(self, t: float) -> None:
         """USB unplug or reset: volatile settings revert to the committed ones, the stream stops."""
         self._power_on(t)
-
-    @staticmethod
-    def _fault_rotation(angle: float) -> np.ndarray:
-        """The `implausible` fault's jump: a rotation by `angle` about the sensor's x axis."""
-        c, s = math.cos(angle), math.sin(angle)
-        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
     def timestamp_us(self, t: float) -> int:
         return int(self._ts0 + t * 1e6) % yei.TIMESTAMP_MODULUS
@@ -199,8 +194,8 @@ class VirtualYEI3Space:
     def output(self, number: int) -> tuple:
         """Values of a data command (a streamable one), from the newest filter sample."""
         _, _, untared, gyro = self._sample()
-        if self.value_fault is not None and self.value_fault[0] == "offset":
-            untared = untared @ self._fault_rotation(self.value_fault[1])
+        if self.jump is not None:
+            untared = untared @ self.jump
         m = self._tared(untared) if number in (0, 1, 2, 3, 4, 11) else untared
         if number in (0, 6):
             return tuple(float(x) for x in Rotation.from_matrix(m, assume_valid=True).as_quat())
@@ -320,7 +315,7 @@ class VirtualYEI3Space:
     def _emit_packet(self, t: float) -> None:
         slots = self.settings["slots"]
         values = [self.output(sl) for sl in slots if sl != yei.EMPTY_SLOT]
-        if self.value_fault is not None and self.value_fault[0] == "nonfinite":
+        if self.nonfinite:
             values = [tuple(math.nan for _ in v) for v in values]
         if self._stream_ascii:
             data = yei.encode_stream_ascii(slots, values)

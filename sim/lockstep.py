@@ -7,9 +7,8 @@ sent. For a given scenario and seed every run is byte-for-byte the same. The pty
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .devices import VirtualSSC32, VirtualYEI3Space
 from .link import Link
@@ -124,9 +123,9 @@ class Lockstep:
             if start:
                 dev.power_cycle(t)
         elif f.kind == "implausible":
-            dev.value_fault = ("offset", math.radians(f.offset_deg)) if start else None
+            dev.jump = Rotation.from_euler("x", f.offset_deg, degrees=True).as_matrix() if start else None
         elif f.kind == "nonfinite":
-            dev.value_fault = ("nonfinite", 0.0) if start else None
+            dev.nonfinite = start
         elif f.kind == "garbage":
             link.garbage_rate = f.bytes_per_s if start else 0.0
         elif f.kind in ("bitflip", "drop"):

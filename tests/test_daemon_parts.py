@@ -32,12 +32,12 @@ def test_timing_memory_is_fixed_however_long_the_run():
     for k in range(10_000):
         t.add(k % 700, 300.0, 900.0)
     assert sum(a.nbytes for a in (*t.recent.values(), *t.hist.values())) == before
-    assert t.last("compute") == 300.0 and t.summary(whole=True)["latency_us"]["p50"] == 900.0 + Timing.BIN_US
+    assert t.summary()["compute_us"]["max"] == 300.0 and t.summary(whole=True)["latency_us"]["p50"] == 900.0 + Timing.BIN_US
 
 
 def test_event_window_counts_the_last_second_and_survives_a_new_decoder():
     w = EventWindow(1.0)
-    assert w.update(3, 0.0) == 3
+    assert w.update(3, 0.0) == 3 and len(w) == 3
     assert w.update(5, 0.5) == 5
     assert w.update(5, 1.2) == 2  # the first three are older than a second
     w.reset(0)  # a re-made link: a new decoder counts from zero again

@@ -307,10 +307,8 @@ class IDMPC:
             dfree[:, :NX] = self.Sx[a]
             dfree[:, 3] = self.Sc[a] @ np.full(N, Ts)  # the ξ offsets Ts·(d + ḋ·t_lead − r)
             dfree[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
-            self._wv[a] = self._weights_vector(a)
-            w = self._w(a)[:, None]
-            Hb = 2.0 * (self.HE[a].T @ (w * self.HE[a]) + self.R_E)
-            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (w * (dfree + dtarget)))  # the gradient's ∂/∂z
+            Hb = self._hessian(a)[: self.nb, : self.nb]  # also sets the weights vector in force
+            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (self._w(a)[:, None] * (dfree + dtarget)))  # the gradient's ∂/∂z
             out[a, 0] = self.E[0] @ dV
             out[a, 1] = (dfree + self.HE[a] @ dV)[NX]  # θ at step 1
         return out
