@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+import scipy.signal
 from scipy.spatial.transform import Rotation
 
 from .config import AXES, Config
@@ -40,9 +41,18 @@ def servo_axis(natural_freq_hz: float, damping: float) -> control.StateSpace:
 
 
 def delay(tau: float, order: int) -> control.StateSpace:
-    """Padé approximant of e^{−sτ} (unit gain, order `order`)."""
-    num, den = control.pade(tau, order)
-    return control.ss(control.tf(num, den))
+    """Padé approximant of e^{−sτ} (unit gain, order `order`), in a well-scaled realization.
+
+    The unit-delay approximant (coefficients of order 1) is realized by scipy and time-scaled,
+    A = A₁/τ, B = B₁/√τ, C = C₁/√τ: entries of order 1/τ. Not python-control's tf → ss, which
+    balances only when slycot is installed; without it the companion form (entries ~1/τ²) made the
+    design's stabilizability test fail on a plain `pip install`."""
+    if tau <= 0:
+        return control.ss([], [], [], [[1.0]])
+    num, den = control.pade(1.0, order)
+    A, B, C, D = scipy.signal.tf2ss(num, den)
+    r = math.sqrt(tau)
+    return control.ss(A / tau, B / r, C / r, D)
 
 
 def rig_servos(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0) -> control.StateSpace:
