@@ -80,7 +80,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .daemon import Daemon
+    from .daemon import EXIT_UNAVAILABLE, Daemon, ListenInUse
     from .design.artifact import ArtifactError
 
     cfg = load_config(args.config)
@@ -89,23 +89,25 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ArtifactError as exc:
         print(f"gspd: config error: controller.artifact: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except ListenInUse as exc:
+        print(f"gspd: {exc}", file=sys.stderr)
+        return EXIT_UNAVAILABLE
     return daemon.run(duration=args.duration)
 
 
 def _cmd_config_check(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .design.artifact import ArtifactError, check_fingerprint, load_artifact
+    from .design.artifact import ArtifactError, artifact_for
 
     cfg = load_config(args.file)
+    try:
+        art = artifact_for(cfg)  # the same check `gspd run` makes
+    except ArtifactError as exc:
+        print(f"gspd: config error: controller.artifact: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     print(f"{args.file}: config OK (rig {cfg['rig']['name']}, {cfg['loop']['rate_hz']:g} Hz, {cfg['controller']['configuration']})")
-    if "/" in cfg["controller"]["configuration"]:
-        try:
-            art = load_artifact(cfg.path_of(cfg["controller"]["artifact"]))
-            check_fingerprint(art, cfg)
-            print(f"{cfg['controller']['artifact']}: artifact OK (fingerprint {art.fingerprint}, kind {art.meta.get('kind')})")
-        except ArtifactError as exc:
-            print(f"gspd: config error: controller.artifact: {exc}", file=sys.stderr)
-            return EXIT_CONFIG
+    if art is not None:
+        print(f"{cfg['controller']['artifact']}: artifact OK (fingerprint {art.fingerprint}, kind {art.meta.get('kind')})")
     return 0
 
 

@@ -14,14 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_protocol import ssc32, yei3space as yei
+from firmware_protocol.sessions import ahrs_startup
 from sim.lockstep import Lockstep
 from sim.plant import BaseMotion
 from sim.scenario import Scenario
 
 from .config import AXES, Config
 from .control.pipeline import Pipeline
+from .io.devices import SLOTS, SessionRunner
 
-SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
+SERVO_CENTRE_S = 0.05  # rig time of the centring move
+LOOP_START_S = 0.11  # rig time of the first tick (flush 0.082 s: the stream starts at 0.10 s, as it did)
 
 
 class ScenarioReference:
@@ -75,27 +78,30 @@ class Run:
 
 
 def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
-    """The daemon's hand-shake, in bytes: stop a leftover stream, program and start the stream."""
-    period_us = int(round(1e6 / cfg["loop"]["rate_hz"]))
-    rig.write("ahrs", yei.encode_command(0x56))
-    rig.advance(0.05)
-    rig.read("ahrs")
-    for cmd in (yei.encode_command(0xDD, yei.HEADER_GSPD), yei.encode_command(0x50, *yei.pad_slots(SLOTS)),
-                yei.encode_command(0x52, period_us, 0xFFFFFFFF, 0)):  # no tare: the base moves from t = 0
-        rig.write("ahrs", cmd)
+    """The daemon's hand-shake in simulated time: centre the servos, then the very AHRS start-up
+    session the daemon drives (no tare: the virtual sensor's frame is the world's, its base moves)."""
     centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
-    rig.write("servo", ssc32.encode_pulses(centre))
-    rig.advance(0.05)
-    rig.read("ahrs")
-    rig.write("ahrs", yei.encode_command(0x55, header=True))
-    rig.advance(0.01)
-    start = yei.ReplyDecoder(0x55, yei.HEADER_GSPD)
-    data = rig.read("ahrs")
-    start.receive_data(data[: yei.header_size(yei.HEADER_GSPD)])
-    if start.next_event().header.echo != 0x55:
-        raise RuntimeError("AHRS did not acknowledge the stream start")
+    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.082)
+
+    def write(data: bytes) -> int:
+        rig.write("ahrs", data)
+        return len(data)
+
+    runner = SessionRunner(session, write, lambda: rig.read("ahrs"))
+    centred = False
+    while runner.poll(rig.t) == "busy":
+        if not centred and rig.t >= SERVO_CENTRE_S:
+            rig.write("servo", ssc32.encode_pulses(centre))
+            centred = True
+        rig.advance(0.001)
+    if session.state != "done":
+        raise RuntimeError(f"AHRS start-up failed: {session.error}")
     dec = yei.StreamDecoder(SLOTS, yei.HEADER_GSPD)
-    dec.feed(data[yei.header_size(yei.HEADER_GSPD):])
+    dec.feed(session.leftover)
+    # The first tick at the same rig time as before the session existed: the base motion's phase
+    # against the reference, and the frames' against the ticks, are part of a lockstep run's figures.
+    rig.run_until(LOOP_START_S)
+    dec.feed(rig.read("ahrs"))  # frames before the first tick are not the loop's
     return dec
 
 

@@ -133,8 +133,8 @@ CONFIG = Table(
         "telemetry": Table(
             {
                 "mode": Field(str, "peer", choices=("peer", "client", "off"), doc="zenoh session mode; off = no telemetry"),
-                "listen": Field(str, "tcp/127.0.0.1:7447", doc="zenoh listen endpoints, comma-separated ('' = none)"),
-                "connect": Field(str, "", doc="zenoh connect endpoints, comma-separated"),
+                "listen": Field(list, ["tcp/127.0.0.1:7447"], doc="zenoh listen endpoints (`[]` or '' = none); a second daemon on the same endpoint is refused at start (exit 69)"),
+                "connect": Field(list, [], doc="zenoh connect endpoints (a router, or the peers to reach); one that is down never stops the loop: telemetry reconnects in the background"),
                 "multicast_scouting": Field(bool, False, doc="zenoh multicast scouting (off: no traffic beyond the endpoints)"),
                 "decimation": Field(int, 1, 1, 1000, doc="publish telemetry every k-th tick"),
                 "queue": Field(int, 1024, 16, 1_000_000, doc="telemetry queue length; the oldest records are dropped (counted)"),
@@ -233,6 +233,15 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
         if not sv["pulse_min_us"] < sv["center_us"] < sv["pulse_max_us"]:
             raise ConfigError(source, f"servos.{a}", f"need pulse_min_us < center_us < pulse_max_us, got "
                               f"{sv['pulse_min_us']} / {sv['center_us']} / {sv['pulse_max_us']}")
+    if raw["telemetry"]["mode"] != "off":
+        from .telemetry import check_endpoints
+
+        for key in ("listen", "connect"):
+            try:
+                check_endpoints(raw["telemetry"][key], f"telemetry.{key}")
+            except ValueError as exc:
+                k, why = str(exc).split(": ", 1)
+                raise ConfigError(source, k, why) from None
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
         raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")

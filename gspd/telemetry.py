@@ -10,7 +10,9 @@ the publisher thread.
 from __future__ import annotations
 
 import collections
+import errno
 import json
+import socket
 import threading
 import time
 from typing import Any
@@ -18,23 +20,77 @@ from typing import Any
 SCHEMA_VERSION = 1
 
 
+def endpoint_list(value) -> list[str]:
+    """A config's endpoints: a TOML list, or one string, comma-separated ('' = none)."""
+    items = value if isinstance(value, list) else str(value).split(",")
+    return [e.strip() for e in items if e.strip()]
+
+
+def check_endpoints(value, key: str) -> list[str]:
+    """The endpoints, checked by zenoh's own parser: a malformed one is a ValueError naming `key`."""
+    import zenoh
+
+    eps = endpoint_list(value)
+    for ep in eps:
+        try:
+            zenoh.Config().insert_json5("connect/endpoints", json.dumps([ep]))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError type
+            msg = str(exc)
+            why = msg.split("msg: \"", 1)[-1].split(" at /", 1)[0].split(": " + ep, 1)[0]
+            raise ValueError(f"{key}: {ep!r} is not a zenoh endpoint ({why})") from None
+    return eps
+
+
+def listen_conflicts(endpoints: list[str]) -> list[str]:
+    """The tcp/udp listen endpoints another process already holds (checked by binding, as zenoh
+    will: with SO_REUSEADDR, so a socket in TIME_WAIT is no conflict)."""
+    taken = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        addr = addr.split("?", 1)[0].split("#", 1)[0]
+        host, _, port = addr.rpartition(":")
+        if proto not in ("tcp", "udp") or not port.isdigit() or int(port) == 0:
+            continue
+        host = host.strip("[]")
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
+        with socket.socket(family, kind) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, int(port)))
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    taken.append(ep)
+    return taken
+
+
 def zenoh_config(tel: dict):
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(tel["mode"]))
-    listen = [e.strip() for e in tel["listen"].split(",") if e.strip()]
-    connect = [e.strip() for e in tel["connect"].split(",") if e.strip()]
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps(endpoint_list(tel["listen"])))
+    conf.insert_json5("connect/endpoints", json.dumps(endpoint_list(tel["connect"])))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(tel["multicast_scouting"])))
     return conf
 
 
-class Telemetry:
-    """Publisher side. `submit(kind, payload)` is what the loop calls: O(1), never blocks."""
+def _one_line(exc: BaseException) -> str:
+    """zenoh's error text without the Rust source location."""
+    return str(exc).split(" at /", 1)[0].strip().rstrip(".") or type(exc).__name__
 
-    def __init__(self, rig: str, tel: dict):
+
+class Telemetry:
+    """Publisher side. `submit(kind, payload)` is what the loop calls: O(1), never blocks.
+
+    The zenoh session is opened by the publisher thread, not by the loop: a router that is down
+    never gates control. The thread retries with backoff (1 s doubling to 10 s) and reports each
+    change of state through `on_state(state, detail)` ("up", or "down" with zenoh's reason); records
+    submitted meanwhile wait in the bounded queue (the oldest dropped, counted)."""
+
+    RETRY_S, RETRY_MAX_S = 1.0, 10.0
+
+    def __init__(self, rig: str, tel: dict, on_state=None):
         self.prefix = f"gspd/{rig}"
         self.tel = tel
         self.enabled = tel["mode"] != "off"
@@ -42,6 +98,9 @@ class Telemetry:
         self.dropped = 0
         self.published = 0
         self.errors = 0
+        self.state = "off" if not self.enabled else "connecting"
+        self.detail = ""
+        self.on_state = on_state or (lambda state, detail: None)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -50,16 +109,32 @@ class Telemetry:
         self._token = None
 
     def open(self) -> None:
+        """Start the publisher thread; it connects in the background."""
         if not self.enabled:
             return
-        import zenoh
-
-        self._session = zenoh.open(zenoh_config(self.tel))
-        for kind in ("telemetry", "status", "event"):
-            self._pubs[kind] = self._session.declare_publisher(f"{self.prefix}/{kind}")
-        self._token = self._session.liveliness().declare_token(f"{self.prefix}/alive")
         self._thread = threading.Thread(target=self._run, name="gspd-telemetry", daemon=True)
         self._thread.start()
+
+    def _connect(self) -> bool:
+        import zenoh
+
+        try:
+            session = zenoh.open(zenoh_config(self.tel))
+        except Exception as exc:  # noqa: BLE001 - zenoh's ZError; the loop must not see it
+            self._set_state("down", _one_line(exc))
+            return False
+        self._session = session
+        for kind in ("telemetry", "status", "event"):
+            self._pubs[kind] = session.declare_publisher(f"{self.prefix}/{kind}")
+        self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._set_state("up", "")
+        return True
+
+    def _set_state(self, state: str, detail: str) -> None:
+        changed = (state, detail) != (self.state, self.detail)
+        self.state, self.detail = state, detail
+        if changed:
+            self.on_state(state, detail)
 
     def submit(self, kind: str, payload: dict) -> None:
         if not self.enabled:
@@ -71,10 +146,14 @@ class Telemetry:
     def kick(self) -> None:
         """Let the publisher thread run now: the loop calls this after a tick, when it is about to
         sleep, so JSON encoding takes the GIL in the loop's idle time and not in the middle of a tick."""
-        if self.queue:
+        if self.queue and self._session is not None:
             self._wake.set()
 
     def _run(self) -> None:
+        retry = self.RETRY_S
+        while not self._stop.is_set() and not self._connect():
+            self._stop.wait(retry)
+            retry = min(retry * 2, self.RETRY_MAX_S)
         while not self._stop.is_set():
             self._wake.wait(0.1)
             self._wake.clear()
@@ -92,16 +171,17 @@ class Telemetry:
     def close(self, timeout: float = 1.0) -> None:
         """Flush what is queued (bounded by `timeout`), then undeclare and close: an unclosed zenoh
         session can hang interpreter exit (zenoh-python docs)."""
-        if not self.enabled or self._session is None:
+        if not self.enabled or self._thread is None:
             return
         end = time.monotonic() + timeout
-        while self.queue and time.monotonic() < end:
+        while self.queue and self._session is not None and time.monotonic() < end:
             self._wake.set()
             time.sleep(0.01)
         self._stop.set()
         self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        self._thread.join(timeout)
+        if self._session is None:
+            return
         for p in self._pubs.values():
             p.undeclare()
         if self._token is not None:

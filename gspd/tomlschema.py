@@ -59,6 +59,8 @@ class ArrayOf:
 
 
 def _describe(f: Field) -> str:
+    if f.kind is list:
+        return "array of strings, or one string with comma-separated items"
     if f.choices is not None:
         return "one of " + ", ".join(repr(c) for c in f.choices)
     if f.lo is not None and f.hi is not None:
@@ -71,6 +73,12 @@ def _describe(f: Field) -> str:
 
 
 def _scalar(value: Any, f: Field, file: str, key: str) -> Any:
+    if f.kind is list:  # strings: a TOML array, or one comma-separated string
+        if isinstance(value, str):
+            return [v.strip() for v in value.split(",") if v.strip()]
+        if isinstance(value, list) and all(isinstance(v, str) for v in value):
+            return [v.strip() for v in value if v.strip()]
+        raise ConfigError(file, key, f"must be {_describe(f)}, got {type(value).__name__} {value!r}")
     ok = isinstance(value, f.kind) and not (f.kind is int and isinstance(value, bool))
     if f.kind is float and isinstance(value, int) and not isinstance(value, bool):
         value, ok = float(value), True

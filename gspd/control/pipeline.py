@@ -187,6 +187,10 @@ class Pipeline:
             sn["ahead"] = 0
         return self.pulses
 
+    def base_estimate(self) -> np.ndarray:
+        """The base's attitude per axis as the estimator sees it (rad): its disturbance states d."""
+        return self.estimator.x[2::4]
+
     def after_send(self) -> None:
         """Call once the tick's pulses are on the wire: the outer loop's work for the coming outer
         tick, off the frame-to-servo path and spread over the ticks before it (`mpc.solve_ahead`).

@@ -129,3 +129,19 @@ def check_fingerprint(artifact: Artifact, cfg) -> None:
     rate = cfg["loop"]["rate_hz"]
     if abs(artifact.dt * rate - 1.0) > 1e-9:
         raise ArtifactError(f"artifact sample time {artifact.dt} s does not match loop.rate_hz = {rate}")
+
+
+def artifact_for(cfg) -> Artifact | None:
+    """The controller artifact the config's `controller.configuration` runs, checked as `gspd run`
+    and `gspd config check` both need it: present, readable, of this config's fingerprint and of the
+    configuration's kind. None for a baseline (PID/NLPID), which needs none. Raises ArtifactError."""
+    configuration = cfg["controller"]["configuration"]
+    if "/" not in configuration:
+        return None
+    art = load_artifact(cfg.path_of(cfg["controller"]["artifact"]))
+    check_fingerprint(art, cfg)
+    kind = configuration.split("/")[1]
+    if art.meta.get("kind") != kind:
+        raise ArtifactError(f"controller.configuration {configuration!r} needs a {kind!r} artifact, "
+                            f"{cfg['controller']['artifact']} holds a {art.meta.get('kind')!r} one")
+    return art

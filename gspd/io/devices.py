@@ -1,77 +1,171 @@
-"""The AHRS and SSC-32 drivers: hand-shakes as the vendor tools do them, then non-blocking I/O.
+"""The AHRS and SSC-32 links: open with backoff, hand-shake without blocking, then non-blocking I/O.
 
-AHRS start-up (protocols.md §1.11, the official API's order): stop a leftover stream (`F7 56 56`),
-wait and flush, read the firmware version and serial number, set the response header to 0x4F
-(success, timestamp, echo, checksum, length), the slots (tared Euler, corrected gyro), the interval
-(the loop period), optionally tare, and start the stream with 0xF9, parsing its headed reply.
-SSC-32: `VER` must answer (an unpowered MCU does not: §2.15).
+The hand-shakes are the sans-I/O sessions of `firmware_protocol.sessions`, driven here one `poll`
+a tick (the loop never waits on a device: systemd's watchdog is pinged from that loop) and by the
+lockstep rig in simulated time (`gspd.closedloop`). A port that cannot be opened is named with the
+OS's reason once, and each retry's outcome is then reported at a calm rate.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Callable
 
 from firmware_protocol import ssc32, yei3space as yei
+from firmware_protocol.sessions import AhrsIdentity, ServoIdentity, Session, ahrs_startup, identity_problems, ssc32_startup
 
 from .ports import Port, PortLost
 
 SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
 HEADER = yei.HEADER_GSPD
+RETRY_REPORT_S = 5.0  # at most one "still failing" line per device this often
 
 
 class HandshakeError(PortLost):
     """The device did not answer the start-up as it should."""
 
 
-@dataclass
-class AhrsInfo:
-    firmware: str = ""
-    serial: int = 0
+class SessionRunner:
+    """Drives a `Session` with a clock, a writer and a reader; `poll(now)` never blocks."""
+
+    def __init__(self, session: Session, write: Callable[[bytes], object], read: Callable[[], bytes]):
+        self.session, self.write, self.read = session, write, read
+        self._phase = "begin"
+        self._until = 0.0
+
+    def poll(self, now: float) -> str:
+        """Advance as far as the bytes and the clock allow; returns the session's state."""
+        s = self.session
+        while s.state == "busy":
+            if self._phase == "begin":
+                data, settle = s.begin_step()
+                if data and self.write(data) != len(data):
+                    s.fail(f"{s.step.what}: the write did not go out whole")
+                    break
+                self._until, self._phase = now + settle, "settle"
+            if self._phase == "settle":
+                if self._until > now or s.step.settle_s > 0:
+                    self.read()  # what arrives while settling is a previous session's: discard
+                if now < self._until:
+                    return s.state
+                index = s.index
+                s.settled()
+                self._until = now + s.step.timeout_s
+                self._phase = "reply" if s.index == index else "begin"
+                continue
+            index = s.index
+            s.receive(self.read())
+            if s.index != index:
+                self._phase = "begin"
+            elif s.state == "busy":
+                if now >= self._until:
+                    s.expire()
+                    break
+                return s.state
+        return s.state
 
 
-class Ahrs:
-    def __init__(self, port: Port, interval_us: int, tare: bool):
+class Link:
+    """One device: port lifecycle, hand-shake, and what the journal should hear about it."""
+
+    name = "device"
+
+    def __init__(self, port: Port, log: Callable[[str], None]):
         self.port = port
-        self.interval_us = interval_us
-        self.tare = tare
+        self.log = log
+        self.ready = False
+        self.handshake_failures = 0
+        self._runner: SessionRunner | None = None
+        self._reported_error = ""
+        self._next_report = 0.0
+        self._failed_since_report = 0
+
+    def _new_session(self) -> Session:
+        raise NotImplementedError
+
+    def _on_ready(self, session: Session) -> None:
+        raise NotImplementedError
+
+    def poll(self, now: float) -> bool:
+        """Open, hand-shake; True on the poll that makes the link ready."""
+        if self.ready:
+            return False
+        if self._runner is None:
+            tries = self.port.failed_opens
+            if not self.port.try_open(now):
+                if self.port.failed_opens != tries:
+                    self._report_open_failure(now)
+                return False
+            if self._reported_error:
+                self.log(f"gspd: {self.name}: {self.port.path} opened after {self._failed_since_report} failed "
+                         f"attempt(s) since the last report")
+                self._reported_error, self._failed_since_report = "", 0
+            self._runner = SessionRunner(self._new_session(), self.port.write, self.port.read)
+        try:
+            state = self._runner.poll(now)
+        except PortLost as exc:
+            self._fail(now, str(exc))
+            return False
+        if state == "busy":
+            return False
+        session, self._runner = self._runner.session, None
+        if state == "failed":
+            self._fail(now, f"{self.port.path}: {session.error}")
+            return False
+        self._on_ready(session)
+        self.ready = True
+        return True
+
+    def _fail(self, now: float, why: str) -> None:
+        self._runner = None
+        self.handshake_failures += 1
+        self.port.lose(now)
+        self.log(f"gspd: {self.name} hand-shake failed: {why}")
+
+    def _report_open_failure(self, now: float) -> None:
+        err = self.port.last_error
+        self._failed_since_report += 1
+        if err != self._reported_error:  # a new reason: say it once, with the path
+            self.log(f"gspd: {self.name}: cannot open {self.port.path}: {err}; retrying with backoff "
+                     f"(next in {self.port.retry_in:.1f} s, at most 5 s apart)")
+            self._reported_error, self._next_report, self._failed_since_report = err, now + RETRY_REPORT_S, 0
+        elif now >= self._next_report:
+            self.log(f"gspd: {self.name}: {self.port.path} still cannot be opened ({err}): "
+                     f"{self._failed_since_report} more attempt(s) failed")
+            self._next_report, self._failed_since_report = now + RETRY_REPORT_S, 0
+
+    def lose(self, now: float) -> None:
+        """The port failed in use: close it; the next polls reopen it with backoff."""
+        self.ready = False
+        self._runner = None
+        self.port.lose(now)
+
+    def close(self) -> None:
+        if self.port.is_open:
+            self.port.lose(0.0)
+        self.ready = False
+
+
+class AhrsLink(Link):
+    name = "ahrs"
+
+    def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None]):
+        super().__init__(port, log)
+        self.interval_us, self.tare = interval_us, tare
         self.decoder: yei.StreamDecoder | None = None
         self.pending: list[yei.Frame] = []
-        self.info = AhrsInfo()
+        self.info = AhrsIdentity()
+        self._ident = AhrsIdentity()
 
-    def _ask(self, cmd: int, *args, timeout: float = 0.5):
-        self.port.write(yei.encode_command(cmd, *args))
-        dec = yei.ReplyDecoder(cmd, 0)
-        data = self.port.read_exact(dec.size, timeout)
-        dec.receive_data(data)
-        ev = dec.next_event()
-        if ev is yei.NEED_DATA:
-            raise HandshakeError(f"{self.port.path}: no reply to command 0x{cmd:02X} within {timeout} s")
-        return ev.values
+    def _new_session(self) -> Session:
+        session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER))
+        return session
 
-    def handshake(self) -> None:
-        p = self.port
-        p.write(yei.encode_command(0x56))  # a previous session may have left it streaming
-        p.flush_input(0.1)
-        fw = self._ask(0xDF)[0]
-        self.info = AhrsInfo(fw.decode("ascii", "replace").strip("\x00 "), int(self._ask(0xED)[0]))
-        p.write(yei.encode_command(0xDD, int(HEADER)))
-        p.write(yei.encode_command(0x50, *yei.pad_slots(SLOTS)))
-        p.write(yei.encode_command(0x52, self.interval_us, 0xFFFFFFFF, 0))
-        if self.tare:
-            p.write(yei.encode_command(0x60))
-        if self._ask(0xDE)[0] != int(HEADER):
-            raise HandshakeError(f"{p.path}: the response header did not take (committed settings?)")
-        p.write(yei.encode_command(0x55, header=True))
-        start = yei.ReplyDecoder(0x55, HEADER)
-        start.receive_data(p.read_exact(yei.header_size(HEADER), 0.5))
-        try:
-            ev = start.next_event()
-        except yei.RemoteProtocolError as exc:
-            raise HandshakeError(f"{p.path}: stream start: {exc}") from None
-        if ev is yei.NEED_DATA:
-            raise HandshakeError(f"{p.path}: no reply to the stream start")
+    def _on_ready(self, session: Session) -> None:
+        self.info = self._ident
         self.decoder = yei.StreamDecoder(SLOTS, HEADER)
-        self.pending = []
+        self.pending = self.decoder.feed(session.leftover)
+        for problem in identity_problems(self.info.firmware, self.info.hardware):
+            self.log(f"gspd: WARNING: ahrs identity: {problem}")
 
     def pump(self, readable: bool = False) -> int:
         """Read what has arrived and decode it; frames wait in `pending`. Returns how many arrived."""
@@ -84,7 +178,7 @@ class Ahrs:
         return frames
 
     def fileno(self) -> int:
-        return self.port.ser.fileno()
+        return self.port.fd
 
     def stop(self) -> None:
         try:
@@ -93,23 +187,41 @@ class Ahrs:
             pass
 
 
-class Servo:
-    def __init__(self, port: Port, channels: list[int]):
-        self.port = port
+class ServoLink(Link):
+    """SSC-32 group moves, written without waiting. A short write leaves a fragment on the line;
+    the next string then starts with ESC (discard the partial line, SSC-32U User Guide) and is
+    counted as a resync."""
+
+    name = "servo"
+
+    def __init__(self, port: Port, channels: list[int], log: Callable[[str], None]):
+        super().__init__(port, log)
         self.channels = channels
         self.version = ""
-        self.writes = 0
+        self.writes = self.dropped = self.partial = self.resyncs = 0
+        self._fragment = False
+        self._ident = ServoIdentity()
 
-    def handshake(self) -> None:
-        self.port.flush_input(0.02)
-        self.port.write(ssc32.encode_version())
-        reply = self.port.read_until(b"\r", 0.5)
-        if not reply.endswith(b"\r"):
-            raise HandshakeError(f"{self.port.path}: no VER reply (is the SSC-32's logic powered?)")
-        self.version = ssc32.decode_version(reply)
+    def _new_session(self) -> Session:
+        session, self._ident = ssc32_startup()
+        return session
 
-    def send(self, pulses) -> int:
+    def _on_ready(self, session: Session) -> None:
+        self.version = self._ident.version
+        self._fragment = False
+
+    def send(self, pulses) -> bool:
+        """One group move; False when the output buffer took none of it (dropped, counted)."""
         wire = ssc32.encode_pulses(dict(zip(self.channels, pulses)))
-        self.port.write(wire)
+        if self._fragment:
+            wire = ssc32.encode_cancel() + wire
+            self.resyncs += 1
+        n = self.port.write(wire)
         self.writes += 1
-        return len(wire)
+        if n == 0:
+            self.dropped += 1
+            return False
+        self._fragment = n < len(wire)
+        if self._fragment:
+            self.partial += 1
+        return True

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 
 import serial
 
@@ -24,7 +23,8 @@ class Port:
         self.opens = 0
         self.losses = 0
         self.fd = -1
-        self.dropped_writes = 0  # writes abandoned after 50 ms of a full output buffer
+        self.last_error = ""  # why the last open failed: the OS's words, for the journal
+        self.failed_opens = 0
 
     @property
     def is_open(self) -> bool:
@@ -42,8 +42,11 @@ class Port:
             os.set_blocking(self.fd, False)  # the loop reads and writes the fd itself: pyserial's own
             self.opens += 1                   # write path (select + timeout bookkeeping) cost ~100 µs a call
             self._backoff = self.backoff0
+            self.last_error = ""
             return True
-        except (OSError, serial.SerialException, ValueError):
+        except (OSError, serial.SerialException, ValueError) as exc:
+            self.last_error = _os_words(exc)
+            self.failed_opens += 1
             self._next_try = now + self._backoff
             self._backoff = min(self._backoff * 2, self.backoff_max)
             return False
@@ -73,45 +76,28 @@ class Port:
             raise PortLost(f"{self.path}: readable but no data (device disconnected?)")
         return data
 
-    def write(self, data: bytes) -> None:
-        """Write all of `data` or raise; a full output buffer is the line's backlog, not a reason to block."""
+    @property
+    def retry_in(self) -> float:
+        """The current backoff: how long until the next open attempt after a failure."""
+        return self._backoff
+
+    def write(self, data: bytes) -> int:
+        """Write what the output buffer takes now and return how many bytes that was: never waits
+        (a full buffer is the line's backlog; the caller decides what a short write means)."""
         if self.ser is None:
             raise PortLost(f"{self.path}: not open")
-        view = memoryview(data)
-        deadline = None
-        while view:
-            try:
-                n = os.write(self.fd, view)
-                view = view[n:]
-            except BlockingIOError:
-                now = time.monotonic()
-                deadline = deadline or now + 0.05
-                if now > deadline:
-                    self.dropped_writes += 1
-                    return
-                time.sleep(0.0005)
-            except OSError as exc:
-                raise PortLost(f"{self.path}: {exc}") from None
+        try:
+            return os.write(self.fd, data)
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            raise PortLost(f"{self.path}: {exc}") from None
 
-    def read_exact(self, n: int, timeout: float) -> bytes:
-        """Blocking read for hand-shakes (never on the control path)."""
-        end = time.monotonic() + timeout
-        buf = b""
-        while len(buf) < n and time.monotonic() < end:
-            buf += self.read()
-            if len(buf) < n:
-                time.sleep(0.001)
-        return buf
 
-    def read_until(self, terminator: bytes, timeout: float) -> bytes:
-        end = time.monotonic() + timeout
-        buf = b""
-        while terminator not in buf and time.monotonic() < end:
-            buf += self.read()
-            if terminator not in buf:
-                time.sleep(0.001)
-        return buf
 
-    def flush_input(self, settle: float = 0.05) -> None:
-        time.sleep(settle)
-        self.read()
+def _os_words(exc: Exception) -> str:
+    """`[Errno 2] No such file or directory`, without pyserial's repetition of the path."""
+    errno = getattr(exc, "errno", None)
+    if errno:
+        return f"[Errno {errno}] {os.strerror(errno)}"
+    return str(exc)

@@ -1,0 +1,217 @@
+"""Device start-up sessions, sans-I/O: what to send, how long to settle, which reply to expect.
+
+A session is a list of steps. A driver writes a step's bytes, waits its settle time (discarding what
+arrives: a leftover stream), then feeds received bytes until the step's reply parses or its timeout
+passes. The session keeps no clock and touches no port, so the daemon (non-blocking, one poll a
+tick) and the lockstep rig (simulated time) drive the very same hand-shake (`gspd.io.links`,
+`gspd.closedloop`).
+
+YEI 3-Space start-up (3-Space Manual §4; the order of the vendor's Python API
+`threespace_api.py`): stop a leftover stream (`F7 56 56`), settle and flush, read the firmware,
+hardware and serial strings, set the response header, the stream slots and timing, optionally tare,
+read the header back (committed settings can refuse it), then start the stream with a headed 0x55.
+SSC-32: `VER` must answer with a CR-terminated line (an unpowered logic side does not: Lynxmotion
+SSC-32U User Guide, "VER").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Callable
+
+from . import ssc32, yei3space as yei
+from .errors import RemoteProtocolError
+
+# The vendor's Python API (threespace_api / threespace_utils) refuses firmware dated before this,
+# and accepts these device types for a USB sensor (hardware string `TSS-<type>`, version last 8).
+OLDEST_FIRMWARE = datetime(2013, 8, 8)
+USB_TYPES = ("USB", "USB-HH", "MUSB", "MUSB-HH", "USBWT", "USBWT-HH")
+
+
+def identity_problems(firmware: str, hardware: str) -> list[str]:
+    """Why the vendor's own software would refuse these identity strings ([] when it accepts them)."""
+    out = []
+    try:
+        date = datetime.strptime(firmware[:9], "%d%b%Y")
+        if date < OLDEST_FIRMWARE:
+            out.append(f"firmware {firmware!r} is dated before 08Aug2013 (the vendor API refuses it)")
+    except ValueError:
+        out.append(f"firmware {firmware!r} does not start with a %d%b%Y date")
+    kind = hardware[4:-8].strip() if len(hardware) >= 12 else ""
+    if not hardware.startswith("TSS-") or kind not in USB_TYPES:
+        out.append(f"hardware {hardware!r} is not 'TSS-<type>' with a USB type ({', '.join(USB_TYPES)}) "
+                   "and the version in its last 8 characters")
+    return out
+
+
+class HandshakeFailed(Exception):
+    """The device did not answer the start-up as it should; the message says which step."""
+
+
+class _Reply:
+    """Parses one expected reply; `feed` returns the leftover bytes once it has parsed."""
+
+    def feed(self, data: bytes) -> bytes | None:
+        raise NotImplementedError
+
+
+class _YeiReply(_Reply):
+    def __init__(self, cmd: int, flags: int, on_reply: Callable[[yei.Reply], None]):
+        self.dec = yei.ReplyDecoder(cmd, flags)
+        self.on_reply = on_reply
+        self.buf = b""
+
+    def feed(self, data: bytes) -> bytes | None:
+        """The leftover once the reply parsed (None before); HandshakeFailed when it is wrong."""
+        self.buf += data
+        if len(self.buf) < self.dec.size:
+            return None
+        self.dec.receive_data(self.buf[: self.dec.size])
+        try:
+            ev = self.dec.next_event()
+        except RemoteProtocolError as exc:
+            raise HandshakeFailed(f"reply to 0x{self.dec.command.number:02X}: {exc}") from None
+        self.on_reply(ev)
+        return self.buf[self.dec.size:]
+
+
+class _LineReply(_Reply):
+    def __init__(self, terminator: bytes, on_reply: Callable[[bytes], None]):
+        self.terminator, self.on_reply, self.buf = terminator, on_reply, b""
+
+    def feed(self, data: bytes) -> bytes | None:
+        self.buf += data
+        end = self.buf.find(self.terminator)
+        if end < 0:
+            return None
+        self.on_reply(self.buf[: end + len(self.terminator)])
+        return self.buf[end + len(self.terminator):]
+
+
+@dataclass
+class Step:
+    what: str  # for errors: "firmware version (0xDF)"
+    send: bytes = b""
+    settle_s: float = 0.0  # after sending, wait this long and discard what arrives
+    reply: Callable[[], _Reply] | None = None  # a fresh parser of the expected reply
+    timeout_s: float = 0.5
+
+
+@dataclass
+class Session:
+    """Steps run in order; `state` is "busy", "done" or "failed" (then `error` says why)."""
+
+    steps: list[Step]
+    state: str = "busy"
+    error: str = ""
+    leftover: bytes = b""  # bytes after the last reply (a stream's first frames)
+    index: int = 0
+    _parser: _Reply | None = field(default=None, repr=False)
+
+    @property
+    def step(self) -> Step:
+        return self.steps[self.index]
+
+    def begin_step(self) -> tuple[bytes, float]:
+        """The current step's bytes to write and its settle time."""
+        return self.step.send, self.step.settle_s
+
+    def settled(self) -> None:
+        """The settle time is over: now expect the reply (or go on)."""
+        if self.step.reply is None:
+            self._advance(b"")
+        else:
+            self._parser = self.step.reply()
+
+    def receive(self, data: bytes) -> None:
+        if self.state != "busy" or self._parser is None or not data:
+            return
+        try:
+            rest = self._parser.feed(data)
+        except HandshakeFailed as exc:
+            self.fail(str(exc))
+            return
+        if rest is not None:
+            self._advance(rest)
+
+    def expire(self) -> None:
+        """The driver saw the step's timeout pass with no whole reply."""
+        self.fail(f"no reply to {self.step.what} within {self.step.timeout_s} s")
+
+    def fail(self, reason: str) -> None:
+        self.state, self.error = "failed", reason
+
+    @property
+    def waiting_reply(self) -> bool:
+        return self._parser is not None
+
+    def _advance(self, rest: bytes) -> None:
+        self._parser = None
+        if self.state != "busy":
+            return
+        self.index += 1
+        if self.index == len(self.steps):
+            self.state, self.leftover = "done", rest
+        # Bytes after a reply but before the next step's are stale: a session never pipelines.
+
+
+@dataclass
+class AhrsIdentity:
+    firmware: str = ""
+    hardware: str = ""
+    serial: int = 0
+
+
+def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: int = int(yei.HEADER_GSPD),
+                 flush_s: float = 0.1) -> tuple[Session, AhrsIdentity]:
+    """The YEI 3-Space start-up session and the identity it fills in; `flush_s`: how long a leftover
+    stream may take to stop (0.1 s on a real link)."""
+    ident = AhrsIdentity()
+    enc = yei.encode_command
+
+    def text(v) -> str:
+        return v.decode("ascii", "replace").strip("\x00 ")
+
+    def set_fw(r): ident.firmware = text(r.values[0])
+    def set_hw(r): ident.hardware = r.values[0].decode("ascii", "replace").rstrip("\x00")
+    def set_serial(r): ident.serial = int(r.values[0])
+
+    def check_header(r):
+        if int(r.values[0]) != header:
+            raise HandshakeFailed(f"the response header did not take (reads back 0x{int(r.values[0]):02X}; committed settings?)")
+
+    def started(r):
+        pass  # the headed reply parsed: success, echo, length and checksum all sound
+
+    configure = enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
+    if tare:
+        configure += enc(0x60)
+    steps = [
+        Step("stream stop (0x56)", enc(0x56), settle_s=flush_s),
+        Step("firmware version (0xDF)", enc(0xDF), reply=lambda: _YeiReply(0xDF, 0, set_fw)),
+        Step("hardware version (0xE6)", enc(0xE6), reply=lambda: _YeiReply(0xE6, 0, set_hw)),
+        Step("serial number (0xED)", enc(0xED), reply=lambda: _YeiReply(0xED, 0, set_serial)),
+        Step("response header read-back (0xDE)", configure + enc(0xDE), reply=lambda: _YeiReply(0xDE, 0, check_header)),
+        Step("stream start (0x55)", enc(0x55, header=True), reply=lambda: _YeiReply(0x55, header, started)),
+    ]
+    return Session(steps), ident
+
+
+@dataclass
+class ServoIdentity:
+    version: str = ""
+
+
+def ssc32_startup() -> tuple[Session, ServoIdentity]:
+    """Flush, then `VER` must answer a CR-terminated line."""
+    ident = ServoIdentity()
+
+    def set_version(line: bytes) -> None:
+        ident.version = ssc32.decode_version(line)
+
+    steps = [
+        Step("flush", b"", settle_s=0.02),
+        Step("VER (is the SSC-32's logic powered?)", ssc32.encode_version(), reply=lambda: _LineReply(ssc32.CR, set_version)),
+    ]
+    return Session(steps), ident

@@ -1,0 +1,335 @@
+"""`gspd run`: the fixed-rate control loop. `Daemon` only orders the work of a tick; each job has
+its room: links (`gspd.io.devices`), the frame guard, fault rules, the mode supervisor, the tick
+scheduler, the injector and the reporter (this package).
+
+A tick: poll the links (open, hand-shake: never blocking), take the AHRS frames through the guard,
+detect faults, let the supervisor decide the mode, then control / hold / slew to the safe pose, write
+the pulses, solve the next outer QP ahead, and queue telemetry. Between ticks the loop waits for the
+deadline reading the AHRS as its bytes arrive, and pings systemd's watchdog: the loop's liveness, in
+every mode, so that SAFE and STARTING spells (an unplugged AHRS, reopen backoff) are the daemon's
+to handle; health goes in STATUS= and the telemetry. SIGTERM/SIGINT: park at the safe pose, exit 0.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import select
+import signal
+import sys
+import time
+
+import numpy as np
+
+from .. import service
+from ..config import AXES, Config
+from ..control.pipeline import Pipeline
+from ..design.artifact import artifact_for
+from ..io.devices import AhrsLink, ServoLink
+from ..io.ports import Port, PortLost
+from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts
+from .faults import Observations, detect, fault_names
+from .guard import FrameGuard
+from .injector import Injector
+from .reporter import Reporter, Stabilization
+from .scheduler import TickScheduler
+from .supervisor import Supervisor
+from .timing import Timing
+
+EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE: a resource the daemon needs is taken
+
+
+class ListenInUse(Exception):
+    """A telemetry listen endpoint is taken (another gspd on this machine?)."""
+
+
+class Daemon:
+    def __init__(self, cfg: Config, *, log=None, status_lines: bool = False):
+        self.cfg = cfg
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.dt = 1.0 / cfg["loop"]["rate_hz"]
+        self.configuration = cfg["controller"]["configuration"]
+        self.artifact = artifact_for(cfg)  # ArtifactError: refuse to start
+        tel = cfg["telemetry"]
+        if tel["mode"] != "off":
+            taken = listen_conflicts(endpoint_list(tel["listen"]))
+            if taken:
+                raise ListenInUse(f"telemetry.listen: {taken[0]} is already in use (is another gspd running?)")
+        backoff = cfg["safe"]["reopen_backoff_s"]
+        self.ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], backoff),
+                             int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
+        self.servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff),
+                               [cfg["servos"][a]["channel"] for a in AXES], self.log)
+        self.pipeline = Pipeline(cfg, self.configuration, self.artifact)
+        self.limits = self.pipeline.limits
+        self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
+        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state)
+        self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
+        self.supervisor = Supervisor(cfg["safe"])
+        self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])
+        self.injector = Injector(cfg["inject"])
+        self.stabilization = Stabilization(int(round(cfg["loop"]["rate_hz"])))
+        self.timing = Timing()
+        self.counters: collections.Counter = collections.Counter()
+        self.t = 0.0
+        self._stop = False
+        self._pulses = [int(round(self.limits.pulse_of(i, self.safe_angles[i]))) for i in range(3)]
+        self.limits.last[:] = list(self._pulses)
+        self._fresh_ok = False
+        self._overrun_streak = 0
+        self._next_overrun_event = 0.0
+        self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
+        self._sent_at = 0.0
+        self._arrival: float | None = None
+        self.ready_sent = False
+
+    @property
+    def mode(self) -> str:
+        return self.supervisor.mode
+
+    # ---- lifecycle ------------------------------------------------------------------------------
+    def stop(self, *_: object) -> None:
+        self._stop = True
+
+    def event(self, kind: str, **fields) -> None:
+        self.reporter.event(self.t, self.mode, self.supervisor.faults, kind, **fields)
+
+    def _telemetry_state(self, state: str, detail: str) -> None:  # publisher thread: queue and log only
+        if state == "up":
+            self.event("telemetry", state="up")
+        else:
+            self.log(f"gspd: telemetry {state}: {detail}; control goes on, zenoh is retried in the background")
+
+    def run(self, duration: float | None = None) -> int:
+        old = {s: signal.signal(s, self.stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        self.t0 = time.monotonic()
+        try:
+            self.telemetry.open()
+            self.event("starting", configuration=self.configuration,
+                       artifact=self.artifact.fingerprint if self.artifact else None)
+            for line in service.apply_realtime(self.cfg["realtime"]):
+                self.log(f"gspd: realtime: {line}")
+            if self.injector:
+                self.event("inject", schedule=self.injector.schedule)
+                self.log("gspd: WARNING: fault injection is configured ([[inject]]): this run will fault on purpose")
+            self._loop(duration)
+        finally:
+            self._shutdown()
+            for s, h in old.items():
+                signal.signal(s, h)
+        return 0
+
+    def _shutdown(self) -> None:
+        if self.timing.k:
+            self.log("gspd: run summary: " + json.dumps(self.timing.summary(whole=True)))
+        for e in self.supervisor.stop("signal" if self._stop else "duration reached"):
+            self.event(e.kind, **e.fields)
+        service.notify("STATUS=STOPPING: parking at the safe pose")
+        service.notify("STOPPING=1")
+        end = time.monotonic() + 1.5  # park: slew to the safe pose, bounded
+        while time.monotonic() < end and self.servo.ready:
+            self._to_safe_pose()
+            if self._send() and all(abs(self.limits.pulse_of(i, self.safe_angles[i]) - self._pulses[i]) < 1 for i in range(3)):
+                break
+            time.sleep(self.dt)
+        if self.ahrs.ready:
+            self.ahrs.stop()
+        self.ahrs.close()
+        self.servo.close()
+        self.telemetry.close()
+
+    # ---- the loop -------------------------------------------------------------------------------
+    def _loop(self, duration: float | None) -> None:
+        rt = self.cfg["realtime"]
+        spin = rt["spin_us"] * 1e-6
+        frame_wait = rt["frame_wait_us"] * 1e-6
+        wd = service.watchdog_interval()
+        next_wd = next_status = 0.0
+        sched = TickScheduler(self.dt, time.perf_counter())
+        while not self._stop:
+            self._arrival = None
+            deadline = sched.deadline
+            while True:  # wait for the deadline, reading the AHRS as its bytes arrive
+                wait = deadline - spin - time.perf_counter()
+                if wait <= 0:
+                    break
+                if self.ahrs.ready:
+                    self._wait_frame(wait)
+                else:
+                    time.sleep(wait)
+            while time.perf_counter() < deadline:  # spin, polling the AHRS so a frame's arrival is timed
+                if self.ahrs.ready and self._arrival is None:
+                    self._wait_frame(0.0)
+            woke = time.perf_counter()
+            jitter = woke - deadline  # the scheduler's lateness
+            self.t = time.monotonic() - self.t0
+            if duration is not None and self.t >= duration:
+                break
+            if self._arrival is None and self.ahrs.ready and self.mode == "RUNNING" and frame_wait > 0:
+                # No frame this period yet: it is usually a few hundred µs away. Wait for it, bounded,
+                # rather than act on a 5 ms old sample (counted in the latency, not in the jitter).
+                self._wait_frame(frame_wait)
+            start = time.perf_counter()
+            cpu_start = time.thread_time()  # CPU time of this thread: wall ≫ CPU means it was kept off the CPU
+            fresh_arrival = self._arrival
+            was_running = self.mode == "RUNNING"
+            self._tick(start)
+            end = time.perf_counter()
+            self.telemetry.kick()
+            latency = (self._sent_at - fresh_arrival) * 1e6 if fresh_arrival is not None and self._sent_at >= start else math.nan
+            self._tick_compute_us, self._tick_jitter_us = (end - start) * 1e6, jitter * 1e6  # telemetry: every mode
+            if was_running:  # only RUNNING ticks are the loop's timing
+                self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
+            missed = sched.finished(end, fresh_arrival, self.mode == "RUNNING").missed
+            if missed and was_running and self.mode == "RUNNING":
+                self._overran(missed, end - start, jitter, start - woke, time.thread_time() - cpu_start)
+            elif not missed:
+                self._overrun_streak = 0
+            if wd and self.t >= next_wd:
+                service.notify("WATCHDOG=1")  # the loop's liveness, in every mode: a hung loop still dies
+                next_wd = self.t + wd
+            if self.t >= next_status:
+                self._status()
+                next_status += 1.0
+
+    def _overran(self, missed: int, compute: float, jitter: float, frame_wait: float, cpu: float) -> None:
+        self.timing.overruns += 1
+        self.timing.missed += missed
+        self._overrun_streak += 1
+        if self.t >= self._next_overrun_event:  # at most one a second: the why, not a flood
+            self.event("overrun", compute_us=round(compute * 1e6), jitter_us=round(jitter * 1e6),
+                       frame_wait_us=round(frame_wait * 1e6), cpu_us=round(cpu * 1e6),
+                       missed=missed, overruns=self.timing.overruns)
+            self._next_overrun_event = self.t + 1.0
+
+    def _poll_links(self, now: float) -> None:
+        if self.servo.poll(now):
+            self.event("link", device="servo", state="up", version=self.servo.version)
+        if self.ahrs.poll(now):
+            self.guard.new_link(self.ahrs.decoder.stats)
+            i = self.ahrs.info
+            self.event("link", device="ahrs", state="up", firmware=i.firmware, hardware=i.hardware.strip(), serial=i.serial)
+
+    def _wait_frame(self, timeout: float) -> None:
+        """Wait up to `timeout` for AHRS bytes; decode them; note when a frame completed."""
+        try:
+            ready, _, _ = select.select([self.ahrs.fileno()], [], [], timeout)
+            if ready and self.ahrs.pump(readable=True):
+                self._arrival = time.perf_counter()
+        except (PortLost, OSError, ValueError):
+            self._lose_ahrs(time.perf_counter())
+
+    def _lose_ahrs(self, now: float) -> None:
+        if self.ahrs.ready:
+            self.ahrs.lose(now)
+            self.event("link", device="ahrs", state="down")
+
+    def _read_ahrs(self, now: float) -> bool:
+        if not self.ahrs.ready:
+            return False
+        try:
+            self.ahrs.pump()
+        except PortLost:
+            self._lose_ahrs(now)
+            return False
+        fresh = self.guard.update(self.ahrs.take(), self.ahrs.decoder.stats, now)
+        self._fresh_ok = fresh and self.guard.frame_ok
+        return fresh
+
+    def _observe(self, fresh: bool) -> Observations:
+        g, p = self.guard, self.pipeline
+        return Observations(
+            ahrs_ready=self.ahrs.ready, stale_ticks=g.stale, corrupt_last_s=len(g.corrupt),
+            implausible_last_s=len(g.implausible), frame_rejected=fresh and not g.frame_ok,
+            servo_ready=self.servo.ready, running=self.mode == "RUNNING",
+            solver_fail_streak=p.mpc.stats.fail_streak if p.double else 0, overrun_streak=self._overrun_streak)
+
+    def _tick(self, now: float) -> None:
+        self._poll_links(now)
+        fresh = self._read_ahrs(now)
+        bits = detect(self._observe(fresh), self.cfg["safe"])
+        was = self.mode
+        for e in self.supervisor.step(now, bits, fresh):
+            self.event(e.kind, **e.fields)
+            if e.kind == "transition":
+                service.notify(f"STATUS={e.fields['to']}: {e.fields['reason']}")
+        if self.mode == "RUNNING" and was != "RUNNING":
+            self._begin_running()
+        out = self.supervisor.output(now)
+        g = self.guard
+        if out == "control":
+            if self.injector:
+                self.injector.apply(self.pipeline, self.t)
+            self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
+        elif out == "safe_pose":
+            self._to_safe_pose()
+        sent = self._send()
+        if self.mode == "RUNNING":
+            self.pipeline.after_send()  # the next outer tick's QP, now that the pulses are on the wire
+            if sent and not self.ready_sent:
+                service.notify("READY=1")  # after the first good tick
+                self.ready_sent = True
+        self.stabilization.add(self.pipeline.base_estimate(), g.angles)
+        self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,
+                             self._pulses, self._tick_compute_us, self._tick_jitter_us)
+
+    def _begin_running(self) -> None:
+        """Bumpless: the pipeline restarts from the pulses the servos hold and the newest sample."""
+        self.pipeline.start(list(self._pulses), self.guard.angles, self.guard.rates)
+        if self.pipeline.double:
+            self.pipeline.mpc.stats.fail_streak = 0
+        self._overrun_streak = 0
+
+    def _to_safe_pose(self) -> None:
+        """One slew-limited step toward the safe pose (through the same limits as every command)."""
+        self.limits.last[:] = list(self._pulses)
+        self.limits.apply(self.safe_angles, self._pulses)
+
+    def _send(self) -> bool:
+        if not self.servo.ready:
+            return False
+        try:
+            if self.servo.send(self._pulses):
+                self._sent_at = time.perf_counter()
+                return True
+            return False
+        except PortLost:
+            self.servo.lose(time.perf_counter())
+            self.event("link", device="servo", state="down")
+            return False
+
+    # ---- status -----------------------------------------------------------------------------------
+    def _status(self) -> None:
+        p = self.pipeline
+        solver = None
+        if p.double:
+            s = p.mpc.stats
+            solver = {"solves": s.solves, "solved": s.solved, "fallbacks": s.fallbacks, "weight_updates": s.weight_updates,
+                      "iterations_max": s.iterations_max}
+        dec = self.ahrs.decoder.stats if self.ahrs.decoder else None
+        sv = self.servo
+        status = {
+            "v": SCHEMA_VERSION, "t": self.t, "mode": self.mode, "faults": self.supervisor.faults,
+            "fault_names": fault_names(self.supervisor.faults),
+            "configuration": self.configuration, "artifact": self.artifact.fingerprint if self.artifact else None,
+            "links": {"ahrs": "up" if self.ahrs.ready else "down", "servo": "up" if sv.ready else "down"},
+            "telemetry": {"state": self.telemetry.state, "detail": self.telemetry.detail},
+            "timing": self.timing.summary(), "solver": solver,
+            "stabilization": self.stabilization.ratios(),
+            "counters": {
+                "ticks": p.stats.ticks, "frames": dec.frames if dec else 0,
+                "decoder_errors": dec.errors if dec else 0, "skipped_bytes": dec.skipped_bytes if dec else 0,
+                "estimator_rejected": p.estimator.stats.rejected, "limits_clamped": self.limits.stats.clamped,
+                "limits_slewed": self.limits.stats.slewed, "non_finite": self.limits.stats.non_finite,
+                "telemetry_dropped": self.telemetry.dropped, "ahrs_reopens": self.ahrs.port.opens,
+                "servo_reopens": sv.port.opens, "ahrs_open_failures": self.ahrs.port.failed_opens,
+                "servo_open_failures": sv.port.failed_opens,
+                "ahrs_handshake_failures": self.ahrs.handshake_failures,
+                "servo_handshake_failures": sv.handshake_failures,
+                "servo_writes_dropped": sv.dropped, "servo_writes_partial": sv.partial, "servo_resyncs": sv.resyncs,
+                "timestamp_jumps": self.guard.timestamp_jumps, "implausible_frames": self.guard.implausible_frames,
+                **self.counters,
+            },
+        }
+        self.reporter.status(status, self.guard.angles, p, self._pulses)

@@ -1,0 +1,80 @@
+"""The mode machine: STARTING → RUNNING ⇄ SAFE, and STOPPING; its transitions as a table.
+
+Pure: each tick it takes the time, the fault bits and whether a fresh frame came, and answers what
+the servos do (`control`, `hold` the last pulses, or slew to the `safe_pose`) and what happened
+(events for the journal and telemetry). Faults latch until recovery, and a fault is reported as new
+once per episode, not on every flicker. In SAFE the last pulses are held for `safe.hold_s`, then the
+servos go to the safe pose; once the data has been good for `safe.recover_s`, RUNNING resumes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .faults import fault_names
+
+# (from, trigger, to, reason); "*" is any mode; a reason of None is the triggering faults' names.
+TRANSITIONS = (
+    ("STARTING", "healthy", "RUNNING", "start-up complete"),
+    ("RUNNING", "fault", "SAFE", None),
+    ("SAFE", "recovered", "RUNNING", "data good for recover_s"),
+    ("*", "stop", "STOPPING", None),
+)
+OUTPUT = {"STARTING": "hold", "RUNNING": "control", "SAFE": "hold", "STOPPING": "safe_pose"}
+
+
+@dataclass
+class Event:
+    kind: str
+    fields: dict = field(default_factory=dict)
+
+
+class Supervisor:
+    def __init__(self, safe: dict):
+        self.hold_s, self.recover_s = safe["hold_s"], safe["recover_s"]
+        self.mode = "STARTING"
+        self.faults = 0  # latched since the last recovery
+        self._good_since: float | None = None
+        self._fault_since = 0.0
+
+    def _fire(self, trigger: str, reason: str | None, events: list[Event]) -> bool:
+        for frm, trig, to, why in TRANSITIONS:
+            if trig == trigger and frm in (self.mode, "*"):
+                events.append(Event("transition", {"from": self.mode, "to": to, "reason": why or reason}))
+                self.mode = to
+                return True
+        return False
+
+    def step(self, now: float, bits: int, fresh: bool) -> list[Event]:
+        """One tick's faults; the events it causes, in order. `self.mode` and `output()` then say
+        what the daemon does this tick (a transition to RUNNING: restart the pipeline bumplessly)."""
+        events: list[Event] = []
+        newly = bits & ~self.faults
+        if bits:
+            self.faults |= bits
+            self._good_since = None
+            if newly:
+                events.append(Event("fault", {"new": fault_names(newly)}))
+            if self.mode == "RUNNING":
+                self._fire("fault", ",".join(fault_names(bits)), events)
+                self._fault_since = now
+        elif self.mode == "SAFE" and self._good_since is None:
+            self._good_since = now
+        if self.mode == "STARTING" and not bits and fresh:
+            self.faults = 0
+            self._fire("healthy", None, events)
+        elif self.mode == "SAFE" and self._good_since is not None and now - self._good_since >= self.recover_s:
+            events.append(Event("recovered", {"cleared": fault_names(self.faults)}))
+            self.faults = 0
+            self._fire("recovered", None, events)
+        return events
+
+    def output(self, now: float) -> str:
+        if self.mode == "SAFE":
+            return "safe_pose" if now - self._fault_since >= self.hold_s else "hold"
+        return OUTPUT[self.mode]
+
+    def stop(self, reason: str) -> list[Event]:
+        events: list[Event] = []
+        self._fire("stop", reason, events)
+        return events
