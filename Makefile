@@ -5,28 +5,35 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test soak bench clean sim
+.PHONY: run test test-fast soak bench clean sim
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,peers]'
 	touch $(STAMP)
 
-# The virtual rig on ptys (run/ahrs, run/servo) plus the daemon with the designed controller.
+# The virtual rig on ptys (build/run/ahrs, build/run/servo) plus the daemon with the designed
+# controller. The rig runs in its own session (setsid): Ctrl-C reaches the daemon alone, which parks
+# the servos at the safe pose and exits; only then is the rig stopped.
 run: $(STAMP) build/controller.json
-	@bash -c 'mkdir -p build; $(VENV)/bin/gspd sim --scenario sim/scenarios/demo.toml --run-dir run > build/sim.log 2>&1 & \
+	@bash -c 'mkdir -p build; setsid $(VENV)/bin/gspd sim --scenario sim/scenarios/demo.toml --run-dir build/run --duration 0 > build/sim.log 2>&1 & \
 	  SIM=$$!; trap "kill $$SIM 2>/dev/null; wait $$SIM 2>/dev/null" EXIT; \
-	  for i in $$(seq 100); do [ -e run/ahrs ] && [ -e run/servo ] && break; sleep 0.1; done; \
-	  echo "virtual rig: run/ahrs, run/servo (log: build/sim.log); zenoh on tcp/127.0.0.1:7447"; \
-	  OPENBLAS_NUM_THREADS=1 $(VENV)/bin/gspd run --config systemd/gspd-virtual.toml --status-lines $(ARGS)'
+	  for i in $$(seq 100); do [ -e build/run/ahrs ] && [ -e build/run/servo ] && break; sleep 0.1; done; \
+	  echo "virtual rig: build/run/ahrs, build/run/servo (log: build/sim.log); zenoh on tcp/127.0.0.1:7447"; \
+	  OPENBLAS_NUM_THREADS=1 $(VENV)/bin/gspd run --config sim/virtual.toml --status-lines $(ARGS)'
 
-build/controller.json: $(STAMP) systemd/gspd-virtual.toml
+build/controller.json: $(STAMP) sim/virtual.toml
 	mkdir -p build
-	$(VENV)/bin/gspd design --config systemd/gspd-virtual.toml --out build/controller.json
+	$(VENV)/bin/gspd design --config sim/virtual.toml --out build/controller.json
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q
+
+# The fast tier: unit and property tests only (no processes, no designs), in seconds.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not hil and not design"
 
 sim: $(STAMP)
 	$(VENV)/bin/gspd sim --scenario sim/scenarios/demo.toml $(ARGS)

@@ -184,15 +184,23 @@ def main_compare(args) -> int:
 
     cfg = load_config(args.config)
     sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
-    compare(cfg, sc, duration=args.duration, seeds=args.seeds, json_out=args.json, plot_out=args.plot,
-            workdir=Path(args.workdir), log=lambda s: print(s, flush=True))
+    from .cli import out_dir, out_file
+
+    json_out = out_file(args.json, "--json") if args.json else None
+    plot_out = out_file(args.plot, "--plot") if args.plot else None
+    compare(cfg, sc, duration=args.duration, seeds=args.seeds, json_out=json_out, plot_out=plot_out,
+            workdir=out_dir(args.workdir, "--workdir"), log=lambda s: print(s, flush=True))
     return 0
 
 
 def main_tick(args) -> int:
     from .config import load_config
 
-    tick(load_config(args.config), seconds=args.seconds, json_out=args.json, workdir=Path(args.workdir),
+    from .cli import out_dir, out_file
+
+    cfg = load_config(args.config)
+    json_out = out_file(args.json, "--json") if args.json else None
+    tick(cfg, seconds=args.seconds, json_out=json_out, workdir=out_dir(args.workdir, "--workdir"),
          log=lambda s: print(s, flush=True))
     return 0
 

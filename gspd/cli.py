@@ -8,6 +8,49 @@ from pathlib import Path
 
 from .tomlschema import EXIT_CONFIG, ConfigError
 
+EXIT_USAGE = 64  # sysexits.h EX_USAGE: a command-line argument is wrong
+EXIT_CANTCREAT = 73  # sysexits.h EX_CANTCREAT: an output cannot be created where asked
+
+
+class UsageError(Exception):
+    """A command-line argument is wrong; the message names the option. Exits `code`."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE):
+        super().__init__(message)
+        self.code = code
+
+
+def out_file(path: str | Path, option: str) -> Path:
+    """An output file's path, checked before any work: its folder exists, it is not a folder."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{option} {p}: is a folder; give a file name", EXIT_CANTCREAT)
+    if not p.parent.is_dir():
+        raise UsageError(f"{option} {p}: folder {p.parent} does not exist", EXIT_CANTCREAT)
+    return p
+
+
+def out_dir(path: str | Path, option: str) -> Path:
+    """An output folder, created (with its parents) when missing; refused when it is a file."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{option} {p}: is a file, not a folder", EXIT_CANTCREAT)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{option} {p}: cannot create it ({exc.strerror})", EXIT_CANTCREAT) from None
+    return p
+
+
+def endpoint(value: str, option: str) -> str:
+    from .telemetry import check_endpoints
+
+    try:
+        eps = check_endpoints(value, option)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return ",".join(eps)
+
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.lockstep import Lockstep
@@ -16,7 +59,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     duration = scenario["duration"] if args.duration is None else args.duration
-    server = RigServer(Lockstep(scenario), Path(args.run_dir))
+    server = RigServer(Lockstep(scenario), out_dir(args.run_dir, "--run-dir"))
     for name, path in server.paths().items():
         print(f"{name}: {path}", flush=True)
 
@@ -40,6 +83,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from .design.rig import design_rig
 
     cfg = load_config(args.config)
+    out = out_file(args.out, "--out")  # before the design, not after it
+    pareto_png = out_file(args.pareto, "--pareto") if args.pareto else None
     t0 = time.perf_counter()
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")  # statuses are checked and logged
     try:
@@ -54,7 +99,6 @@ def _cmd_design(args: argparse.Namespace) -> int:
         return EXIT_DESIGN
     summary = rd.summary()
     summary["design_time_s"] = time.perf_counter() - t0
-    out = Path(args.out)
     write_artifact(out, rd.K, fingerprint=cfg.design_fingerprint(), rig=cfg["rig"]["name"], kind=cfg["design"]["kind"], summary=summary)
     for a in rd.axes:
         s = a.design.summary()
@@ -70,7 +114,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if front is not None:
         from .design import pareto
 
-        data = pareto.save(front, Path(args.pareto))
+        data = pareto.save(front, pareto_png)
         k = front.points[front.knee]
         print(f"Pareto front: {len(front.points)} designs, knee at gamma {k.gamma_bound:.5g} "
               f"({k.gamma_bound / front.gamma_opt:.2f} x gamma_opt); {args.pareto}, {data}")
@@ -111,24 +155,53 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rig_and_connect(args: argparse.Namespace) -> tuple[str, str]:
+    """`--rig` (default: every rig, or the rig of `--config`) and the endpoint to reach it."""
+    rig, connect = args.rig, args.connect
+    if args.config is not None:
+        from .config import load_config
+        from .telemetry import endpoint_list
+
+        cfg = load_config(args.config)
+        rig = rig or cfg["rig"]["name"]
+        if connect is None:
+            eps = endpoint_list(cfg["telemetry"]["listen"]) or endpoint_list(cfg["telemetry"]["connect"])
+            connect = ",".join(ep.replace("0.0.0.0", "127.0.0.1") for ep in eps)
+    return rig or "*", endpoint(connect or DEFAULT_CONNECT, "--connect")
+
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
 def _cmd_monitor(args: argparse.Namespace) -> int:
     from .monitor import monitor
 
-    return monitor(args.rig, args.connect, duration=args.duration, plot=args.plot)
+    rig, connect = _rig_and_connect(args)
+    return monitor(rig, connect, duration=args.duration, plot=args.plot)
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
     from .record import record
 
-    record(Path(args.out), args.rig, args.connect, args.duration)
+    out = out_file(args.out, "--out")
+    rig, connect = _rig_and_connect(args)
+    counts = record(out, rig, connect, args.duration)
+    if not sum(counts.values()):
+        print(f"gspd: record: nothing received from rig {rig!r} at {connect}: is the daemon running, with telemetry "
+              f"on, and reachable there? ({out} holds no messages)", file=sys.stderr)
+        return EXIT_NO_DATA
     return 0
+
+
+EXIT_NO_DATA = 66  # sysexits.h EX_NOINPUT: the input (the rig's telemetry) never came
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from .report import ReportError, report
 
+    out = out_dir(args.out, "--out")
     try:
-        report(Path(args.file), Path(args.out))
+        report(Path(args.file), out)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)
         return EXIT_DATA
@@ -138,9 +211,32 @@ def _cmd_report(args: argparse.Namespace) -> int:
 EXIT_DATA = 65  # sysexits.h EX_DATAERR
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gspd")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+class _Help(argparse.HelpFormatter):
+    """Every option's help shows its default (unless the help already says what it is)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, argparse.SUPPRESS, False) or not action.option_strings:
+            return text
+        return f"{text} (default: {action.default})"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.")
+    p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
+                                formatter_class=_Help)
+    p.add_argument("--version", action="version", version=f"gspd {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
+    _add = sub.add_parser
+    sub.add_parser = lambda *a, **k: _add(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
     r = sub.add_parser("run", help="run the controller daemon on the devices named in the config")
     r.add_argument("--config", type=Path, required=True, help="gspd config TOML")
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until SIGTERM)")
@@ -149,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     cf = sub.add_parser("config", help="config tools")
     cfs = cf.add_subparsers(dest="config_command", required=True)
     ck = cfs.add_parser("check", help="validate a config file and its controller artifact")
-    ck.add_argument("file", type=Path)
+    ck.add_argument("file", type=Path, help="gspd config TOML")
     ck.set_defaults(func=_cmd_config_check)
     s = sub.add_parser("sim", help="serve the virtual rig on ptys in real time")
     s.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: built-in defaults)")
@@ -160,40 +256,42 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
     d.add_argument("--out", default="controller.json", help="artifact path (default: controller.json)")
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
-    d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep (default 20)")
+    d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep")
     d.set_defaults(func=_cmd_design)
     mo = sub.add_parser("monitor", help="live view of a running daemon from zenoh")
-    mo.add_argument("--rig", default="kntu")
-    mo.add_argument("--connect", default="tcp/127.0.0.1:7447", help="zenoh endpoint of the daemon")
-    mo.add_argument("--duration", type=float, default=None)
+    mo.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
+    mo.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
+    mo.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
+    mo.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
     mo.set_defaults(func=_cmd_monitor)
     rc = sub.add_parser("record", help="record every gspd key to MCAP (JSON channels with JSON Schemas)")
-    rc.add_argument("--out", required=True)
-    rc.add_argument("--rig", default="kntu")
-    rc.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    rc.add_argument("--out", required=True, help="MCAP file to write (its folder must exist)")
+    rc.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
+    rc.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
+    rc.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
     rc.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     rc.set_defaults(func=_cmd_record)
     rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run")
-    rp.add_argument("file")
-    rp.add_argument("--out", required=True)
+    rp.add_argument("file", help="a recording of `gspd record` (MCAP)")
+    rp.add_argument("--out", required=True, help="folder for the plots and summary (created if missing)")
     rp.set_defaults(func=_cmd_report)
     b = sub.add_parser("bench", help="controller benchmarks on the lockstep rig")
     bsub = b.add_subparsers(dest="bench", required=True)
     c = bsub.add_parser("compare", help="every configuration on one scenario: the paper's Table 1 on our rig")
-    c.add_argument("--config", type=Path, default=None)
-    c.add_argument("--scenario", type=Path, default=None, help="default: sim/scenarios/compare.toml")
-    c.add_argument("--seeds", type=int, default=3, help="noise realizations per configuration (means and ranges; default 3)")
-    c.add_argument("--duration", type=float, default=None)
-    c.add_argument("--json", type=Path, default=None)
-    c.add_argument("--plot", type=Path, default=None)
-    c.add_argument("--workdir", default=".", help="where the designed controllers are written")
+    c.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
+    c.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: sim/scenarios/compare.toml)")
+    c.add_argument("--seeds", type=int, default=3, help="noise realizations per configuration (means and ranges)")
+    c.add_argument("--duration", type=float, default=None, help="seconds per run (default: the scenario's)")
+    c.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
+    c.add_argument("--plot", type=Path, default=None, help="write the comparison figure (PNG) here")
+    c.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
     c.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_compare(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")
-    t.add_argument("--config", type=Path, default=None)
-    t.add_argument("--seconds", type=float, default=20.0)
-    t.add_argument("--json", type=Path, default=None)
-    t.add_argument("--workdir", default=".")
+    t.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
+    t.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of closed loop to time")
+    t.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
+    t.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
     t.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_tick(a))
     return p
 
@@ -205,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"gspd: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except UsageError as exc:
+        print(f"gspd {args.command}: {exc}", file=sys.stderr)
+        return exc.code
 
 
 if __name__ == "__main__":

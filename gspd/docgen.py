@@ -90,7 +90,7 @@ def main() -> int:
     for name, (path, spec) in blocks().items():
         text = path.read_text()
         body = render(spec)
-        new, n = _pattern(name).subn(lambda m: m.group(1) + body + m.group(3), text)
+        new, n = _pattern(name).subn(lambda m, body=body: m.group(1) + body + m.group(3), text)
         if n != 1:
             print(f"{path}: no block {name}", file=sys.stderr)
             return 1

@@ -11,8 +11,9 @@ from .config import AXES
 from .telemetry import Subscriber
 
 
-def render(tel: dict | None, status: dict | None, events: list[dict], rig: str) -> str:
-    lines = [f"gspd monitor — rig {rig}"]
+def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, connect: str = "", alive: list[str] | None = None) -> str:
+    shown = "every rig" if rig == "*" else f"rig {rig}"
+    lines = [f"gspd monitor — {shown}"]
     if status:
         tm = status.get("timing", {})
         j, c = tm.get("jitter_us", {}), tm.get("compute_us", {})
@@ -25,7 +26,8 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str) 
         if s:
             lines.append(f"mpc: {s['solves']} solves, {s['fallbacks']} fallbacks, max {s['iterations_max']} iterations")
     else:
-        lines.append("waiting for gspd/<rig>/status …")
+        where = f"gspd/{rig}/status" + (f" at {connect}" if connect else "")
+        lines.append(f"waiting for {where} … rigs alive: {', '.join(alive) if alive else 'none seen'}")
     if tel:
         lines.append(f"{'axis':6s} {'attitude':>9s} {'reference':>10s} {'error':>8s} {'command':>8s} {'pulse':>6s}   (deg, µs)")
         for i, a in enumerate(AXES):
@@ -42,12 +44,15 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
     t_end = None if not duration else time.monotonic() + duration
     tty = out.isatty()
     live = _LivePlot() if plot else None
+    alive: list[str] = []
     try:
         while t_end is None or time.monotonic() < t_end:
             time.sleep(0.5)
             tel = sub.decoded("telemetry")
             status = sub.decoded("status")
-            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.decoded("event"), rig)
+            if not status:
+                alive = sub.alive_rigs(timeout=0.3)
+            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.decoded("event"), rig, connect, alive)
             out.write(("\x1b[H\x1b[J" if tty else "") + text + "\n" + ("" if tty else "\n"))
             out.flush()
             if live is not None:

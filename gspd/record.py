@@ -12,35 +12,39 @@ from .telemetry import Subscriber
 
 
 def record(out: Path, rig: str, connect: str, duration: float | None, log=print) -> dict:
+    """Record until `duration` (or SIGINT/SIGTERM); `rig` may be "*" (every rig: one channel set per
+    rig seen). Returns the message counts by kind."""
     from mcap.writer import Writer
 
-    sub = Subscriber(rig, connect=connect)
+    counts = dict.fromkeys(BY_KIND, 0)
     stop = {"flag": False}
-    old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in (signal.SIGINT, signal.SIGTERM)}
-    counts: dict[str, int] = {}
-    with open(out, "wb") as fh:
+    with open(out, "wb") as fh:  # fails before any zenoh session or signal handler exists
         w = Writer(fh)
         w.start(profile="", library="gspd")
-        channels = {}
-        for kind, schema in BY_KIND.items():
-            sid = w.register_schema(name=f"gspd.{kind}", encoding="jsonschema", data=json.dumps(schema).encode())
-            channels[kind] = w.register_channel(topic=f"gspd/{rig}/{kind}", message_encoding="json", schema_id=sid)
-            counts[kind] = 0
-        t_end = None if not duration else time.monotonic() + duration
+        schemas = {kind: w.register_schema(name=f"gspd.{kind}", encoding="jsonschema", data=json.dumps(schema).encode())
+                   for kind, schema in BY_KIND.items()}
+        channels: dict[str, int] = {}
+        sub = Subscriber(rig, connect=connect)
+        old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            log(f"recording rig {rig!r} from {connect}; rigs alive now: {', '.join(sub.alive_rigs()) or 'none'}")
+            t_end = None if not duration else time.monotonic() + duration
             while not stop["flag"] and (t_end is None or time.monotonic() < t_end):
                 time.sleep(0.05)
                 while sub.samples:
                     _, key, payload = sub.samples.popleft()
                     kind = key.rsplit("/", 1)[-1]
-                    if kind in channels:
-                        now = time.time_ns()
-                        w.add_message(channels[kind], log_time=now, data=payload, publish_time=now, sequence=counts[kind])
-                        counts[kind] += 1
+                    if kind not in schemas:
+                        continue
+                    if key not in channels:
+                        channels[key] = w.register_channel(topic=key, message_encoding="json", schema_id=schemas[kind])
+                    now = time.time_ns()
+                    w.add_message(channels[key], log_time=now, data=payload, publish_time=now, sequence=counts[kind])
+                    counts[kind] += 1
         finally:
-            w.finish()
-            sub.close()
             for s, h in old.items():
                 signal.signal(s, h)
+            sub.close()
+            w.finish()
     log(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return counts

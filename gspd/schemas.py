@@ -17,6 +17,7 @@ TELEMETRY = {
         "rate": {**_VEC3, "description": "gyro [x, y, z], rad/s"},
         "reference": {**_VEC3, "description": "reference [pitch, yaw, roll], rad"},
         "error": {**_VEC3, "description": "attitude - reference, rad"},
+        "base": {**_VEC3, "description": "the base's attitude as the estimator sees it [pitch, yaw, roll], rad"},
         "command": {**_VEC3, "description": "servo angles commanded, rad"},
         "pulse_us": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
         "tick": {"type": "object", "properties": {"compute_us": {"type": "number"}, "jitter_us": {"type": "number"}}},
@@ -28,6 +29,8 @@ STATUS = {
     "properties": {**_COMMON, "fault_names": {"type": "array", "items": {"type": "string"}},
                    "configuration": {"type": "string"}, "artifact": {"type": ["string", "null"]},
                    "links": {"type": "object"}, "timing": {"type": "object"}, "solver": {"type": ["object", "null"]},
+                   "telemetry": {"type": "object", "description": "zenoh session state (up/connecting/down) and why"},
+                   "stabilization": {"type": "object", "description": "per axis: platform RMS / base RMS over the last second (null: base still)"},
                    "counters": {"type": "object"}},
     "required": ["v", "t", "mode", "faults"],
 }

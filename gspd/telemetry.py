@@ -210,6 +210,16 @@ class Subscriber:
     def alive(self, rig: str) -> bool:
         return any(True for _ in self.session.liveliness().get(f"gspd/{rig}/alive"))
 
+    def alive_rigs(self, timeout: float = 1.0) -> list[str]:
+        """The rigs whose daemons hold a liveliness token now, by name."""
+        names = set()
+        for reply in self.session.liveliness().get("gspd/*/alive", timeout=timeout):
+            try:
+                names.add(str(reply.ok.key_expr).split("/")[1])
+            except Exception:  # noqa: BLE001 - an error reply names no rig
+                pass
+        return sorted(names)
+
     def close(self) -> None:
         self._sub.undeclare()
         self.session.close()

@@ -20,6 +20,8 @@ from gspd.control.mpc import IDMPC
 from gspd.control.pipeline import CONFIGURATIONS, Pipeline
 from sim.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
 
+pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed controllers
+
 warnings.filterwarnings("ignore", message="Solution may be inaccurate")
 CFG = load_config()
 

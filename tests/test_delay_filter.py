@@ -7,6 +7,8 @@ import pytest
 
 from gspd.design.delay_filter import TargetModel, hinf_delay_filter, thesis_gamma_opt
 
+pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed controllers
+
 H, RHO, DT = 1.0, 0.25, 0.02
 
 

@@ -17,6 +17,8 @@ from gspd.design.pareto import knee_index
 from gspd.design.verify import h2_norm, hinf_norm, sweep_peak, tustin_to_continuous
 from gspd.model import coupling, delay, gyro_gsp, inner_plant, loop_delay, servo_axis
 
+pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed controllers
+
 warnings.filterwarnings("ignore", message="Solution may be inaccurate")
 
 # Scherer, Gahinet & Chilali 1997, Example 7, as in python-control's examples.

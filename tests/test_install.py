@@ -1,8 +1,11 @@
 """gspd as a plain `pip install` has it: no test extras (no slycot), the design still works."""
 
+import pytest
 import json
 import subprocess
 import sys
+
+pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed controllers
 
 BLOCK_SLYCOT = (
     "import sys; sys.modules['slycot'] = None\n"  # `import slycot` now raises ImportError, as without the package

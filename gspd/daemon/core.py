@@ -20,7 +20,6 @@ import signal
 import sys
 import time
 
-import numpy as np
 
 from .. import service
 from ..config import AXES, Config
