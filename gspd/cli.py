@@ -235,8 +235,6 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"gspd {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
-    _add = sub.add_parser
-    sub.add_parser = lambda *a, **k: _add(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
     r = sub.add_parser("run", help="run the controller daemon on the devices named in the config")
     r.add_argument("--config", type=Path, required=True, help="gspd config TOML")
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until SIGTERM)")
@@ -296,8 +294,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _with_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Every (sub)command's help shows its options' defaults."""
+    parser.formatter_class = _Help
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _with_defaults(child)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = _with_defaults(build_parser()).parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as exc:

@@ -85,8 +85,8 @@ SCENARIO = Table(
                 "reply_delay_s": Field(float, 0.001, 0.0, 0.5, doc="command-to-reply delay [UNCONFIRMED; drivers assume 1–12 ms round trips]"),
                 "overflow_bytes": Field(int, 16384, 256, 2**24, doc="unread bytes at which the firmware stops the stream (§1.8)"),
                 "serial_number": Field(int, 0x12345678, 0, 2**32 - 1, doc="reported by command 237"),
-                "firmware": Field(str, "08Jan2013K25", doc="12-character firmware string (command 223)"),
-                "hardware": Field(str, "TSS-USB 3-Space Sensor   v2.0.0", doc="hardware string (command 230), padded to 32"),
+                "firmware": Field(str, "21Aug2014A00", doc="12-character firmware string (command 223): a %d%b%Y date the vendor API accepts (08Aug2013 or later) and 3 characters"),
+                "hardware": Field(str, "TSS-USB".ljust(24) + "v2.0.1".ljust(8), doc="hardware string (command 230): TSS-<type> padded to 32, the version in the last 8 characters"),
             }
         ),
         "servo": Table(
@@ -184,6 +184,11 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     for i, f in enumerate(raw["faults"]):
         if f["kind"] in AHRS_ONLY_FAULTS and f["device"] != "ahrs":
             raise ConfigError(source, f"faults[{i}].device", f"a {f['kind']!r} fault acts on the AHRS's values: device must be 'ahrs'")
+    from firmware_protocol.sessions import identity_problems
+
+    for problem in identity_problems(raw["ahrs"]["firmware"], raw["ahrs"]["hardware"].ljust(32)):
+        key = "ahrs.firmware" if problem.startswith("firmware") else "ahrs.hardware"
+        raise ConfigError(source, key, problem)
     if len(raw["ahrs"]["firmware"]) != 12:
         raise ConfigError(source, "ahrs.firmware", "must be exactly 12 characters (command 223 returns 12 bytes)")
     if len(raw["ahrs"]["hardware"]) > 32:

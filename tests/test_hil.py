@@ -294,3 +294,143 @@ def test_implausible_data_solver_and_overrun_faults(rig, artifact):
     assert pulses_ok(r.sub.decoded("telemetry"))
     r.daemon.send_signal(signal.SIGTERM)
     assert r.daemon.wait(5) == 0
+
+
+class FakeSystemd:
+    """A NOTIFY_SOCKET that enforces WatchdogSec as systemd does: a gap between WATCHDOG=1 pings
+    longer than `watchdog_s` kills the service (SIGABRT) and is recorded."""
+
+    def __init__(self, path: str, watchdog_s: float):
+        import threading
+
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(path)
+        self.sock.settimeout(0.05)
+        self.watchdog_s = watchdog_s
+        self.messages: list[tuple[float, str]] = []
+        self.killed_at = None
+        self.pid = None
+        self.max_gap = 0.0
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def env(self) -> dict:
+        return {**os.environ, "NOTIFY_SOCKET": self.sock.getsockname(), "WATCHDOG_USEC": str(int(self.watchdog_s * 1e6))}
+
+    def start(self, pid: int) -> None:
+        self.pid = pid
+        self.started = time.monotonic()
+        self._thread.start()
+
+    def _run(self) -> None:
+        last = self.started
+        while not self._stop:
+            try:
+                msg = self.sock.recv(4096).decode()
+                now = time.monotonic()
+                self.messages.append((now, msg))
+                if msg == "WATCHDOG=1":
+                    self.max_gap = max(self.max_gap, now - last)
+                    last = now
+            except socket.timeout:
+                now = time.monotonic()
+            if "STOPPING=1" in (m for _, m in self.messages[-3:]):
+                continue  # systemd stops enforcing once the service says it is stopping
+            if now - last > self.watchdog_s and self.killed_at is None:
+                self.killed_at = now - self.started
+                os.kill(self.pid, signal.SIGABRT)
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(2)
+        self.sock.close()
+
+
+def test_watchdog_is_pinged_through_an_8_s_ahrs_unplug(rig, tmp_path):
+    """systemd's WatchdogSec=2s must not kill the daemon while it handles an unplugged AHRS itself
+    (SAFE, reopen with backoff), and the daemon must end RUNNING once the AHRS is back."""
+    r = rig(scenario='[[faults]]\nat = 6.0\nduration = 8.0\ndevice = "ahrs"\nkind = "unplug"\n',
+            config="[safe]\nrecover_s = 0.5\nhold_s = 0.2\n")
+    sd = FakeSystemd(str(tmp_path / "notify.sock"), watchdog_s=2.0)
+    r.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(r.tmp / "rig.toml")],
+                                env=sd.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sd.start(r.daemon.pid)
+    try:
+        r.wait_mode("RUNNING", 20)
+        assert r.sim_time() < 5.5, "daemon too slow to start for the fault schedule"
+        time.sleep(max(0.0, 14.0 + 6.0 - r.sim_time()))  # the AHRS is back at 14 s; backoff ≤ 5 s, recover 0.5 s
+        assert sd.killed_at is None, f"the watchdog killed the daemon at {sd.killed_at:.1f} s"
+        assert r.daemon.poll() is None
+        trans = [(e["to"], e.get("reason", "")) for e in r.sub.decoded("event") if e["kind"] == "transition"]
+        assert any(to == "SAFE" and "ahrs_lost" in why for to, why in trans), trans
+        assert trans[-1][0] == "RUNNING", trans
+        assert sd.max_gap < 1.5, sd.max_gap  # pinged every WATCHDOG_USEC/2 = 1 s, in SAFE too
+        statuses = [m for _, m in sd.messages if m.startswith("STATUS=SAFE")]
+        assert statuses, "health goes in STATUS="
+    finally:
+        r.daemon.send_signal(signal.SIGTERM)
+        r.daemon.wait(10)
+        sd.close()
+
+
+def test_control_starts_with_the_zenoh_router_down_and_telemetry_connects_later(tmp_path):
+    """telemetry.mode = client with nothing at the endpoint: the loop runs the servos anyway, and
+    telemetry comes up in the background once a router (here, a listening peer) appears."""
+    port = free_port()
+    (tmp_path / "scenario.toml").write_text("")
+    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp_path / "scenario.toml"),
+                            "--run-dir", str(tmp_path / "run"), "--duration", "40"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    daemon = sub = None
+    try:
+        while sim.stdout.readline().strip() != "ready":
+            assert sim.poll() is None, sim.stderr.read()
+        (tmp_path / "rig.toml").write_text(
+            f'[rig]\nname = "down"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
+            f'[controller]\nconfiguration = "pid"\n[telemetry]\nmode = "client"\nlisten = []\n'
+            f'connect = ["tcp/127.0.0.1:{port}"]\n')
+        daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp_path / "rig.toml"), "--status-lines"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lines = []
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not any("to=RUNNING" in ln for ln in lines):
+            line = daemon.stderr.readline()
+            assert line or daemon.poll() is None, "".join(lines)
+            lines.append(line)
+        assert any("to=RUNNING" in ln for ln in lines), "".join(lines)
+        assert any("telemetry down" in ln for ln in lines), "".join(lines)  # said once, with zenoh's reason
+        sub = Subscriber("down", listen=f"tcp/127.0.0.1:{port}")
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not sub.decoded("telemetry"):
+            time.sleep(0.2)
+        tel = sub.decoded("telemetry")
+        assert tel and tel[-1]["mode"] == "RUNNING"
+        time.sleep(1.5)
+        assert any(e["kind"] == "telemetry" and e["state"] == "up" for e in sub.decoded("event"))
+        assert sub.decoded("status")[-1]["telemetry"]["state"] == "up"
+        assert daemon.poll() is None
+    finally:
+        for p in (daemon, sim):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(10)
+        if sub is not None:
+            sub.close()
+
+
+def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
+    r = rig()
+    r.start()
+    r.wait_mode("RUNNING", 20)
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    cfg = r.tmp / "second.toml"
+    cfg.write_text(f'[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nconfiguration = "pid"\n'
+                   f'[telemetry]\nlisten = ["tcp/127.0.0.1:{holder.getsockname()[1]}"]\n')
+    p = subprocess.run([sys.executable, "-m", "gspd", "run", "--config", str(cfg), "--duration", "3"],
+                       capture_output=True, text=True, timeout=60)
+    holder.close()
+    assert p.returncode == 69, p.stderr
+    assert p.stderr.strip().count("\n") == 0 and "telemetry.listen" in p.stderr and "in use" in p.stderr
+    assert "Traceback" not in p.stderr and "run summary" not in p.stderr

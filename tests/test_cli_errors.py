@@ -1,0 +1,87 @@
+"""Every bad input a lab engineer could type gets one line naming what is wrong, a distinct exit
+code, no traceback and no hang."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+GSPD = [sys.executable, "-m", "gspd"]
+
+
+def gspd(*args, timeout=60):
+    return subprocess.run([*GSPD, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def afile(tmp_path):
+    f = tmp_path / "a.file"
+    f.write_text("x")
+    return f
+
+
+CASES = [
+    # (arguments, exit code, words the one line must hold)
+    (["record", "--out", "{tmp}/missing/x.mcap", "--duration", "1"], 73, "does not exist"),
+    (["record", "--out", "{tmp}/x.mcap", "--connect", "foo:bar", "--duration", "1"], 64, "not a zenoh endpoint"),
+    (["monitor", "--connect", "tcp/", "--duration", "1"], 64, "--connect"),
+    (["design", "--out", "{tmp}/missing/c.json"], 73, "does not exist"),
+    (["bench", "tick", "--workdir", "{file}"], 73, "is a file"),
+    (["bench", "compare", "--workdir", "{tmp}/w", "--json", "{tmp}/missing/c.json"], 73, "does not exist"),
+    (["sim", "--run-dir", "{file}", "--duration", "1"], 73, "is a file"),
+    (["report", "{file}", "--out", "{file}"], 73, "is a file"),
+    (["report", "{tmp}/none.mcap", "--out", "{tmp}/r"], 65, "no such file"),
+    (["run", "--config", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
+    (["config", "check", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
+]
+
+
+@pytest.mark.parametrize("args,code,words", CASES, ids=[" ".join(c[0][:2]) + f" {c[1]}" for c in CASES])
+def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words):
+    (tmp_path / "bad-endpoint.toml").write_text('[telemetry]\nconnect = ["tcp/127.0.0.1:7447", "foo:bar"]\n')
+    t0 = time.monotonic()
+    r = gspd(*[a.format(tmp=tmp_path, file=afile) for a in args])
+    assert r.returncode == code, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+    assert time.monotonic() - t0 < 30  # refused before any work (a design, a zenoh session)
+
+
+def test_config_check_refuses_what_run_refuses(tmp_path):
+    """One loader: an artifact of the wrong kind fails `config check` too, not only `run`."""
+    cfg = tmp_path / "k.toml"
+    art = tmp_path / "c.json"
+    cfg.write_text('[controller]\nartifact = "c.json"\nconfiguration = "mpc/hinf"\n')  # hinf wanted
+    from gspd.config import load_config
+    from gspd.design.artifact import FORMAT, VERSION
+
+    fp = load_config(cfg).design_fingerprint()
+    art.write_text(json.dumps({"format": FORMAT, "version": VERSION, "kind": "mixed", "fingerprint": fp, "dt": 0.005,
+                               "K": {"A": [[0.0]], "B": [[0.0] * 9], "C": [[0.0]] * 3, "D": [[0.0] * 9] * 3}}))
+    for args in (["config", "check", cfg], ["run", "--config", cfg, "--duration", "1"]):
+        r = gspd(*args)
+        assert r.returncode == 78 and "needs a 'hinf' artifact" in r.stderr, (args, r.stderr)
+
+
+def test_a_recording_that_received_nothing_says_so_and_fails(tmp_path):
+    r = gspd("record", "--out", tmp_path / "x.mcap", "--connect", "tcp/127.0.0.1:1", "--duration", "1.5")
+    assert r.returncode == 66 and "nothing received" in r.stderr and "rig '*'" in r.stderr, r.stderr
+
+
+def test_record_stops_on_sigint(tmp_path):
+    p = subprocess.Popen([*GSPD, "record", "--out", str(tmp_path / "x.mcap"), "--connect", "tcp/127.0.0.1:1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    p.send_signal(signal.SIGINT)
+    assert p.wait(10) == 66
+    assert (tmp_path / "x.mcap").stat().st_size > 0  # a valid, empty recording
+
+
+def test_version_and_help_show_defaults():
+    assert gspd("--version").stdout.startswith("gspd ")
+    h = gspd("bench", "compare", "--help").stdout
+    assert "(default: 3)" in h and "(default: build/bench)" in h

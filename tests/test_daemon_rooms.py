@@ -1,0 +1,226 @@
+"""The daemon's rooms on a fake clock, in milliseconds: the mode supervisor, the fault rules, the
+frame guard, the tick scheduler, the start-up sessions and the servo link's short writes."""
+
+import math
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from firmware_protocol import ssc32, yei3space as yei
+from firmware_protocol.sessions import ahrs_startup, identity_problems, ssc32_startup
+from gspd.config import load_config
+from gspd.daemon.faults import FAULTS, Observations, detect, fault_names
+from gspd.daemon.guard import FrameGuard
+from gspd.daemon.scheduler import TickScheduler
+from gspd.daemon.supervisor import Supervisor
+from gspd.io.devices import SLOTS, ServoLink, SessionRunner
+from sim.scenario import load_scenario
+
+SAFE = {**load_config()["safe"], "hold_s": 0.2, "recover_s": 0.5}
+LOST, STALE = FAULTS["ahrs_lost"], FAULTS["ahrs_stale"]
+
+# (ms, fault bits, fresh frame) → (mode after the tick, servo output, event kinds of the tick)
+SCRIPT = [
+    (0, LOST, False, "STARTING", "hold", ["fault"]),
+    (5, LOST, False, "STARTING", "hold", []),  # still lost: not new again
+    (10, 0, False, "STARTING", "hold", []),  # no frame yet: not healthy
+    (15, 0, True, "RUNNING", "control", ["transition"]),
+    (20, STALE, False, "SAFE", "hold", ["fault", "transition"]),
+    (25, 0, True, "SAFE", "hold", []),  # good again: the recovery clock starts
+    (30, STALE, False, "SAFE", "hold", []),  # a flicker of the same fault: latched, not new, clock restarts
+    (219, 0, True, "SAFE", "hold", []),
+    (220, 0, True, "SAFE", "safe_pose", []),  # hold_s = 200 ms after the fault at 20 ms
+    (718, 0, True, "SAFE", "safe_pose", []),  # 499 ms good since 219 ms
+    (719, 0, True, "RUNNING", "control", ["recovered", "transition"]),  # recover_s = 500 ms
+    (724, LOST | STALE, False, "SAFE", "hold", ["fault", "transition"]),
+]
+
+
+def test_supervisor_follows_its_table_on_a_fake_clock():
+    sup = Supervisor(SAFE)
+    for ms, bits, fresh, mode, output, kinds in SCRIPT:
+        events = sup.step(ms / 1000, bits, fresh)
+        assert (sup.mode, sup.output(ms / 1000), [e.kind for e in events]) == (mode, output, kinds), ms
+    assert sup.faults == LOST | STALE  # latched until recovery
+    assert [e.fields["to"] for e in sup.stop("signal")] == ["STOPPING"] and sup.output(1.0) == "safe_pose"
+
+
+def test_a_fault_event_names_only_what_is_new_in_the_episode():
+    sup = Supervisor(SAFE)
+    sup.step(0.0, 0, True)
+    (fault, trans) = sup.step(0.005, STALE, False)
+    assert fault.fields["new"] == ["ahrs_stale"] and trans.fields["reason"] == "ahrs_stale"
+    (again,) = sup.step(0.010, STALE | FAULTS["ahrs_corrupt"], False)
+    assert again.fields["new"] == ["ahrs_corrupt"]
+    assert fault_names(sup.faults) == ["ahrs_stale", "ahrs_corrupt"]
+
+
+# (observations, fault names)
+RULES = [
+    (Observations(ahrs_ready=True, servo_ready=True), []),
+    (Observations(ahrs_ready=False, servo_ready=True, stale_ticks=99), ["ahrs_lost"]),  # lost, not stale
+    (Observations(ahrs_ready=True, servo_ready=True, stale_ticks=SAFE["stale_ticks"]), ["ahrs_stale"]),
+    (Observations(ahrs_ready=True, servo_ready=True, stale_ticks=SAFE["stale_ticks"] - 1), []),
+    (Observations(ahrs_ready=True, servo_ready=True, corrupt_last_s=int(SAFE["corrupt_per_s"]) + 1), ["ahrs_corrupt"]),
+    (Observations(ahrs_ready=True, servo_ready=True, frame_rejected=True), ["ahrs_implausible"]),
+    (Observations(ahrs_ready=True, servo_ready=False), ["servo_lost"]),
+    (Observations(ahrs_ready=True, servo_ready=True, solver_fail_streak=10**6, overrun_streak=10**6), []),  # not running
+    (Observations(ahrs_ready=True, servo_ready=True, running=True, solver_fail_streak=SAFE["solver_fail_streak"],
+                  overrun_streak=SAFE["overrun_streak"]), ["solver", "overrun"]),
+]
+
+
+@pytest.mark.parametrize("obs,names", RULES)
+def test_fault_rules(obs, names):
+    assert fault_names(detect(obs, SAFE)) == names
+
+
+def frame(ts_us: int, angles, rates=(0.0, 0.0, 0.0)) -> yei.Frame:
+    data = yei.encode_stream_packet(SLOTS, [angles, rates], yei.HEADER_GSPD, timestamp_us=ts_us)
+    return yei.StreamDecoder(SLOTS, yei.HEADER_GSPD).feed(data)[0]
+
+
+def test_frame_guard_rejects_jumps_until_the_data_comes_back_and_flipped_timestamps():
+    g = FrameGuard(0.005, max_jump_deg=20.0)
+    stats = yei.StreamStats()
+    d = math.radians
+    assert g.update([frame(0, (0.0, 0.0, 0.0))], stats, 0.0) and g.frame_ok
+    assert g.update([frame(5000, (d(45), 0.0, 0.0))], stats, 0.005) and not g.frame_ok  # a 45° jump in 5 ms
+    assert g.update([frame(10000, (d(45), 0.0, 0.0))], stats, 0.010) and not g.frame_ok  # sustained: still not trusted
+    assert g.update([frame(15000, (d(1), 0.0, 0.0))], stats, 0.015) and g.frame_ok  # back near the trusted frame
+    assert not g.update([frame(15000 + 3_000_000, (d(1), 0.0, 0.0))], stats, 0.020)  # a 3 s timestamp step
+    assert g.timestamp_jumps == 1 and g.implausible_frames == 2
+    assert not g.update([], stats, 0.025) and g.stale == 1
+    g.new_link(stats)  # a re-made link may be tared differently: the next frame is trusted afresh
+    assert g.update([frame(0, (d(45), 0.0, 0.0))], stats, 0.030) and g.frame_ok
+
+
+def test_frame_guard_wraps_yaw_at_180_degrees():
+    g = FrameGuard(0.005, max_jump_deg=20.0)
+    stats = yei.StreamStats()
+    g.update([frame(0, (0.0, math.radians(179.5), 0.0))], stats, 0.0)
+    assert g.update([frame(5000, (0.0, math.radians(-179.5), 0.0))], stats, 0.005) and g.frame_ok
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.02), st.one_of(st.none(), st.floats(-0.005, 0.005))), min_size=1, max_size=200))
+def test_scheduler_keeps_deadlines_on_the_period_grid_and_never_hides_an_overrun(ticks):
+    period = 0.005
+    s = TickScheduler(period, 0.0)
+    for compute, arrival in ticks:
+        start = s.deadline
+        end = start + compute
+        out = s.finished(end, None if arrival is None else start + arrival, locked=True)
+        assert s.deadline >= end  # the next tick never starts inside this one
+        assert s.deadline - start <= period * (out.missed + 1) + TickScheduler.LOCK_STEP + 1e-12
+        if compute < period - TickScheduler.LOCK_STEP:
+            assert out.missed == 0
+
+
+class FakeLine:
+    """A device on a fake clock: replies to what the host wrote after `delay_s`."""
+
+    def __init__(self, answer, delay_s=0.002):
+        self.answer, self.delay_s = answer, delay_s
+        self.t = 0.0
+        self.inbox = []
+        self.written = []
+
+    def write(self, data: bytes) -> int:
+        self.written.append(data)
+        reply = self.answer(data)
+        if reply:
+            self.inbox.append((self.t + self.delay_s, reply))
+        return len(data)
+
+    def read(self) -> bytes:
+        out = b"".join(r for at, r in self.inbox if at <= self.t)
+        self.inbox = [(at, r) for at, r in self.inbox if at > self.t]
+        return out
+
+
+def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD)):
+    def answer(data: bytes) -> bytes:
+        cmd = data[1]
+        if cmd == 0xDF:
+            return firmware
+        if cmd == 0xE6:
+            return ("TSS-USB".ljust(24) + "v2.0.1".ljust(8)).encode()
+        if cmd == 0xED:
+            return (0x12345678).to_bytes(4, "big")
+        if data.endswith(yei.encode_command(0xDE)):
+            return header_reads_back.to_bytes(4, "big")
+        if data[0] == 0xF9 and cmd == 0x55:
+            req = yei.DeviceParser()
+            req.receive_data(data)
+            return yei.encode_reply(req.next_event(), (), yei.HEADER_GSPD)
+        return b""
+    return answer
+
+
+def drive(session, line, limit_s=3.0):
+    runner = SessionRunner(session, line.write, line.read)
+    while runner.poll(line.t) == "busy" and line.t < limit_s:
+        line.t += 0.001
+    return session
+
+
+def test_the_ahrs_start_up_session_reads_the_identity_and_starts_the_stream():
+    session, ident = ahrs_startup(5000, tare=False, slots=SLOTS)
+    line = FakeLine(yei_device())
+    assert drive(session, line).state == "done", session.error
+    assert (ident.firmware, ident.hardware.split()[0], ident.serial) == ("21Aug2014A00", "TSS-USB", 0x12345678)
+    assert line.written[0] == yei.encode_command(0x56) and line.written[-1] == yei.encode_command(0x55, header=True)
+    assert 0.1 <= line.t < 0.2  # the flush, then five round trips of a few ms
+
+
+@pytest.mark.parametrize("device,why", [
+    (yei_device(header_reads_back=0), "did not take"),
+    (lambda data: b"", "no reply to firmware version (0xDF) within 0.5 s"),
+])
+def test_the_ahrs_start_up_session_fails_naming_the_step(device, why):
+    session, _ = ahrs_startup(5000, tare=False, slots=SLOTS)
+    assert drive(session, FakeLine(device)).state == "failed" and why in session.error
+
+
+def test_the_ssc32_session_needs_a_ver_line():
+    session, ident = ssc32_startup()
+    assert drive(session, FakeLine(lambda d: b"SSC32-V2.50USB\r" if d == ssc32.encode_version() else b"")).state == "done"
+    assert ident.version == "SSC32-V2.50USB"
+    session, _ = ssc32_startup()
+    assert drive(session, FakeLine(lambda d: b"")).state == "failed" and "VER" in session.error
+
+
+def test_the_virtual_ahrs_reports_identity_strings_the_vendor_api_accepts():
+    a = load_scenario(None)["ahrs"]
+    assert identity_problems(a["firmware"], a["hardware"]) == []
+    assert identity_problems("08Jan2013K25", a["hardware"])  # older than 08Aug2013: refused by the vendor API
+    assert identity_problems(a["firmware"], "TSS-WL".ljust(24) + "v2.0.0  ")  # not a USB type
+
+
+class ShortPort:
+    """A port whose output buffer takes `room[i]` bytes of the i-th write."""
+
+    def __init__(self, room):
+        self.room, self.out = list(room), []
+        self.path = "fake"
+
+    def write(self, data: bytes) -> int:
+        n = min(len(data), self.room.pop(0) if self.room else len(data))
+        self.out.append(data[:n])
+        return n
+
+
+def test_a_short_servo_write_is_resynchronized_with_esc_and_counted():
+    port = ShortPort([5, 0, 1000])
+    link = ServoLink(port, [0, 1, 2], log=lambda s: None)
+    assert link.send([1500, 1500, 1500])  # a fragment of 5 bytes is on the line
+    assert not link.send([1510, 1500, 1500])  # the buffer took nothing: dropped, the fragment still there
+    assert link.send([1520, 1500, 1500])
+    assert port.out[2].startswith(ssc32.encode_cancel()) and port.out[2].endswith(b"\r")
+    assert (link.partial, link.dropped, link.resyncs) == (1, 1, 2)
+    dev = ssc32.DeviceParser()  # what the SSC-32 makes of the line: the fragment discarded, the last move whole
+    dev.receive_data(b"".join(port.out))
+    moves = dev.events()
+    assert dev.stats.cancelled == 1 and len(moves) == 1
+    assert [m.pulse_us for m in moves[0].moves] == [1520, 1500, 1500]
