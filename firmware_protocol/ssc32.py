@@ -3,7 +3,7 @@
 Host side: encoders for group moves, offsets, discrete and byte outputs, STOP and the queries, and
 decoders for their replies. Device side: `DeviceParser`, the firmware's reading of the byte stream.
 Sources: *Lynxmotion SSC-32U USB Servo Controller Board — Electronics Guide* V1.1 (2015) p.24–39 and
-Lynxmotion staff answers on the RobotShop forum, as summarised in ../shared/research/protocols.md §2.
+Lynxmotion staff answers on the RobotShop forum; docs/protocols.md records how gspd reads them.
 
 Syntax (Guide p.24–25): plain ASCII, not case sensitive, spaces, tabs and LF ignored, every command
 ends with CR; ESC before the CR discards the line. Only queries reply.

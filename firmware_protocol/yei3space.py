@@ -2,8 +2,8 @@
 
 One command table serves both sides: the host encodes commands and decodes replies and streams; the
 virtual device parses commands and encodes replies. Sources: YEI/Yost Labs *3-Space Sensor User's
-Manual* §3.2, §4.1–4.5 and the official Python API 2.0.2.3 (`command_dict`), as summarised byte by byte
-in ../shared/research/protocols.md §1. Every multi-byte value is big-endian (Manual §4.2.1).
+Manual* §3.2, §4.1–4.5 and the official Python API 2.0.2.3 (`command_dict`, `threespace_api.py`);
+docs/protocols.md records how gspd reads them. Every multi-byte value is big-endian (Manual §4.2.1).
 
 Start bytes: ``0xF7`` binary command, ``0xF9`` binary command with response header, ``:`` ASCII
 command, ``;`` ASCII command with response header (Manual §4.2).

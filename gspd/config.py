@@ -85,7 +85,7 @@ CONFIG = Table(
             {
                 "kind": Field(str, "mixed", choices=("mixed", "hinf", "h2"), doc="inner-loop synthesis"),
                 "gamma": Field(float, 0.0, 0.0, 1e6, doc="H∞ bound for mixed designs; 0 = gamma_factor × the pure H∞ optimum"),
-                "gamma_factor": Field(float, 1.5, 1.0, 100.0, doc="γ = factor × γ_opt(H∞) when gamma = 0 (the knee of the Pareto front)"),
+                "gamma_factor": Field(float, 1.5, 1.0, 100.0, doc="γ = factor × γ_opt(H∞) when gamma = 0: close to the H∞ optimum (the knee of the bounds in docs/pareto.png is at ≈ 6.8×, but the actual loops cluster there)"),
                 "backoff": Field(float, 0.02, 0.001, 0.5, doc="relative back-off from each LMI optimum (conditioning)"),
                 "pole_radius_hz": Field(float, 25.0, 0.5, 500.0, doc="closed-loop poles inside |s| < 2π·this (realizable at the loop rate)"),
                 "w_error": Field(float, 1.0, 0.0, 1e6, doc="H∞ weight on attitude error (per rad)"),
