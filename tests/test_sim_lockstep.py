@@ -210,8 +210,9 @@ def test_every_data_command_replies_with_its_table_length():
 
 def test_identification_commands():
     r = rig()
-    assert ask(r, 0xDF).values == (b"08Jan2013K25",)
-    assert len(ask(r, 0xE6).values[0]) == 32
+    assert ask(r, 0xDF).values == (b"21Aug2014A00",)  # a firmware date the vendor API accepts (≥ 08Aug2013)
+    hw = ask(r, 0xE6).values[0]
+    assert len(hw) == 32 and hw.startswith(b"TSS-") and hw[4:-8].strip() == b"USB"  # the vendor API's reading
     assert ask(r, 0xED).values == (0x12345678,)
     assert ask(r, 0xE8).values == (115200,)
 
