@@ -113,10 +113,6 @@ class Session:
     def step(self) -> Step:
         return self.steps[self.index]
 
-    def begin_step(self) -> tuple[bytes, float]:
-        """The current step's bytes to write and its settle time."""
-        return self.step.send, self.step.settle_s
-
     def settled(self) -> None:
         """The settle time is over: now expect the reply (or go on)."""
         if self.step.reply is None:
@@ -141,10 +137,6 @@ class Session:
 
     def fail(self, reason: str) -> None:
         self.state, self.error = "failed", reason
-
-    @property
-    def waiting_reply(self) -> bool:
-        return self._parser is not None
 
     def _advance(self, rest: bytes) -> None:
         self._parser = None

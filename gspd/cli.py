@@ -43,13 +43,12 @@ def out_dir(path: str | Path, option: str) -> Path:
 
 
 def endpoint(value: str, option: str) -> str:
-    from .telemetry import check_endpoints
+    from .telemetry import endpoint_list, endpoint_problem
 
-    try:
-        eps = check_endpoints(value, option)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    return ",".join(eps)
+    why = endpoint_problem(value)
+    if why:
+        raise UsageError(f"{option}: {why}")
+    return ",".join(endpoint_list(value))
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:

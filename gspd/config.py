@@ -234,14 +234,12 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
             raise ConfigError(source, f"servos.{a}", f"need pulse_min_us < center_us < pulse_max_us, got "
                               f"{sv['pulse_min_us']} / {sv['center_us']} / {sv['pulse_max_us']}")
     if raw["telemetry"]["mode"] != "off":
-        from .telemetry import check_endpoints
+        from .telemetry import endpoint_problem
 
         for key in ("listen", "connect"):
-            try:
-                check_endpoints(raw["telemetry"][key], f"telemetry.{key}")
-            except ValueError as exc:
-                k, why = str(exc).split(": ", 1)
-                raise ConfigError(source, k, why) from None
+            why = endpoint_problem(raw["telemetry"][key])
+            if why:
+                raise ConfigError(source, f"telemetry.{key}", why)
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
         raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")

@@ -26,19 +26,17 @@ def endpoint_list(value) -> list[str]:
     return [e.strip() for e in items if e.strip()]
 
 
-def check_endpoints(value, key: str) -> list[str]:
-    """The endpoints, checked by zenoh's own parser: a malformed one is a ValueError naming `key`."""
+def endpoint_problem(endpoints) -> str | None:
+    """Why zenoh's own parser refuses one of `endpoints` (a list or a comma-separated string), or None."""
     import zenoh
 
-    eps = endpoint_list(value)
-    for ep in eps:
+    for ep in endpoint_list(endpoints):
         try:
             zenoh.Config().insert_json5("connect/endpoints", json.dumps([ep]))
         except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError type
-            msg = str(exc)
-            why = msg.split("msg: \"", 1)[-1].split(" at /", 1)[0].split(": " + ep, 1)[0]
-            raise ValueError(f"{key}: {ep!r} is not a zenoh endpoint ({why})") from None
-    return eps
+            why = str(exc).split('msg: "', 1)[-1].split(" at /", 1)[0].split(": " + ep, 1)[0]
+            return f"{ep!r} is not a zenoh endpoint ({why})"
+    return None
 
 
 def listen_conflicts(endpoints: list[str]) -> list[str]:

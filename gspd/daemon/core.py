@@ -75,7 +75,7 @@ class Daemon:
         self._stop = False
         self._pulses = [int(round(self.limits.pulse_of(i, self.safe_angles[i]))) for i in range(3)]
         self.limits.last[:] = list(self._pulses)
-        self._fresh_ok = False
+        self._obs = Observations()
         self._overrun_streak = 0
         self._next_overrun_event = 0.0
         self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
@@ -232,17 +232,16 @@ class Daemon:
         except PortLost:
             self._lose_ahrs(now)
             return False
-        fresh = self.guard.update(self.ahrs.take(), self.ahrs.decoder.stats, now)
-        self._fresh_ok = fresh and self.guard.frame_ok
-        return fresh
+        return self.guard.update(self.ahrs.take(), self.ahrs.decoder.stats, now)
 
     def _observe(self, fresh: bool) -> Observations:
-        g, p = self.guard, self.pipeline
-        return Observations(
-            ahrs_ready=self.ahrs.ready, stale_ticks=g.stale, corrupt_last_s=len(g.corrupt),
-            implausible_last_s=len(g.implausible), frame_rejected=fresh and not g.frame_ok,
-            servo_ready=self.servo.ready, running=self.mode == "RUNNING",
-            solver_fail_streak=p.mpc.stats.fail_streak if p.double else 0, overrun_streak=self._overrun_streak)
+        """This tick's observations, written into one preallocated record (the hot path allocates little)."""
+        o, g, p = self._obs, self.guard, self.pipeline
+        o.ahrs_ready, o.stale_ticks, o.servo_ready = self.ahrs.ready, g.stale, self.servo.ready
+        o.corrupt_last_s, o.implausible_last_s, o.frame_rejected = len(g.corrupt), len(g.implausible), fresh and not g.frame_ok
+        o.running, o.overrun_streak = self.mode == "RUNNING", self._overrun_streak
+        o.solver_fail_streak = p.mpc.stats.fail_streak if p.double else 0
+        return o
 
     def _tick(self, now: float) -> None:
         self._poll_links(now)

@@ -20,10 +20,6 @@ HEADER = yei.HEADER_GSPD
 RETRY_REPORT_S = 5.0  # at most one "still failing" line per device this often
 
 
-class HandshakeError(PortLost):
-    """The device did not answer the start-up as it should."""
-
-
 class SessionRunner:
     """Drives a `Session` with a clock, a writer and a reader; `poll(now)` never blocks."""
 
@@ -37,13 +33,13 @@ class SessionRunner:
         s = self.session
         while s.state == "busy":
             if self._phase == "begin":
-                data, settle = s.begin_step()
-                if data and self.write(data) != len(data):
-                    s.fail(f"{s.step.what}: the write did not go out whole")
+                step = s.step
+                if step.send and self.write(step.send) != len(step.send):
+                    s.fail(f"{step.what}: the write did not go out whole")
                     break
-                self._until, self._phase = now + settle, "settle"
+                self._until, self._phase = now + step.settle_s, "settle"
             if self._phase == "settle":
-                if self._until > now or s.step.settle_s > 0:
+                if s.step.settle_s > 0:
                     self.read()  # what arrives while settling is a previous session's: discard
                 if now < self._until:
                     return s.state
