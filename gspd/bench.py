@@ -135,7 +135,9 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
         res[s] = {"p50_us": float(np.percentile(v, 50)), "p99_us": float(np.percentile(v, 99)), "max_us": float(v.max())}
     outer = (times["outer"] + times["ahead"])[skip:][mpc_ticks[skip:]] / 1e3
     res["outer_mpc_ticks"] = {"p50_us": float(np.percentile(outer, 50)), "p99_us": float(np.percentile(outer, 99)), "max_us": float(outer.max())}
-    res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, recorded[int(len(recorded) * skip / n):])
+    recorded = recorded[int(len(recorded) * skip / n):]
+    res["mpc_vs_cvxpy"] = _cvxpy_ratio(pipe, recorded)
+    res["mpc_peers"] = _peer_solves(pipe, recorded)
     for s, v in res.items():
         if "p50_us" in v:
             log(f"{s:16s} p50 {v['p50_us']:8.1f} us   p99 {v['p99_us']:8.1f} us   max {v['max_us']:8.1f} us")
@@ -143,9 +145,83 @@ def tick(cfg: Config, *, seconds: float = 20.0, json_out: Path | None = None, wo
     log(f"MPC solve ({r['solves']} QPs of the run): OSQP update+solve p50 {r['osqp_p50_us']:.0f} us vs the same QPs "
         f"through cvxpy (Parameters, OSQP, same settings) p50 {r['cvxpy_p50_us']:.0f} us: {r['ratio_p50']:.1f}x faster; "
         f"max |Δu0| {r['max_du']:.2e} rad")
+    for name, r in res["mpc_peers"].items():
+        if not r["available"]:
+            log(f"  {name:15s} not timed: {r['reason']}")
+            continue
+        log(f"  {name:15s} the same QPs: p50 {r['p50_us']:.0f} us, p99 {r['p99_us']:.0f} us "
+            f"(OSQP's p50 in the run is {r['osqp_over_peer_p50']:.2f}x that); max |Δu0| vs OSQP {r['max_du']:.2e} rad, {r['failed']} failed")
     if json_out:
         Path(json_out).write_text(json.dumps(res, indent=1))
     return res
+
+
+def _dense_qps(pipe: Pipeline, recorded: list) -> list[tuple]:
+    """The recorded QPs as dense (H, q, l, u, OSQP's first moves), infinite bounds as ±1e30."""
+    import scipy.sparse as sp
+
+    Pu = pipe.mpc.P.copy()
+    out = []
+    for pdata, q, l, u, _, u0 in recorded:
+        Pu.data[:] = pdata
+        H = (Pu + sp.triu(Pu, 1).T).toarray()
+        out.append((0.5 * (H + H.T), q, np.clip(l, -1e30, 1e30), np.clip(u, -1e30, 1e30), u0))
+    return out
+
+
+def _daqp(A: np.ndarray):
+    import daqp  # the peers extra: pip install 'gspd[peers]'
+
+    sense = np.zeros(A.shape[0], dtype=np.int32)
+    return lambda H, q, l, u: (lambda r: r[0] if r[2] >= 1 else None)(daqp.solve(H, q, A, u, l, sense))
+
+
+def _casadi_qpoases(A: np.ndarray):
+    import casadi  # the peers extra
+
+    nvar = A.shape[1]
+    solver = casadi.conic("mpc", "qpoases", {"h": casadi.Sparsity.dense(nvar, nvar), "a": casadi.DM(A).sparsity()},
+                          {"printLevel": "none", "error_on_fail": False})
+    Adm = casadi.DM(A)
+
+    def solve(H, q, l, u):
+        r = solver(h=H, g=q, a=Adm, lba=l, uba=u)
+        return None if not solver.stats()["success"] else np.asarray(r["x"]).ravel()
+    return solve
+
+
+PEERS = {"daqp": _daqp, "casadi/qpOASES": _casadi_qpoases}  # dual active-set (DAQP); CasADi's conic interface
+
+
+def _peer_solves(pipe: Pipeline, recorded: list) -> dict:
+    """The run's QPs re-solved by the peers a user would pick for MPC, each to its own default
+    accuracy (active-set solvers stop at an exact vertex: tighter than OSQP's eps 1e-3), timed per
+    call from Python as the pipeline calls OSQP. A peer that is not installed says so."""
+    mpc = pipe.mpc
+    A = mpc._A.toarray()
+    qps = _dense_qps(pipe, recorded)
+    t_osqp = np.median([r[4] for r in recorded]) * 1e-3
+    first = [a * mpc.nz for a in range(3)]
+    out = {}
+    for name, make in PEERS.items():
+        try:
+            solve = make(A)
+        except ImportError as exc:
+            out[name] = {"available": False, "reason": f"{exc.name} is not installed (pip install 'gspd[peers]')"}
+            continue
+        times, du, failed = [], 0.0, 0
+        for H, q, l, u, u0 in qps:
+            t0 = time.perf_counter()
+            z = solve(H, q, l, u)
+            times.append(time.perf_counter() - t0)
+            if z is None:
+                failed += 1
+            else:
+                du = max(du, float(np.max(np.abs(z[first] - u0))))
+        t = np.array(times) * 1e6
+        out[name] = {"available": True, "p50_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+                     "osqp_over_peer_p50": float(t_osqp / np.median(t)), "max_du": du, "failed": failed, "solves": len(qps)}
+    return out
 
 
 def _cvxpy_ratio(pipe: Pipeline, recorded: list) -> dict:

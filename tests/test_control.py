@@ -268,6 +268,31 @@ def test_corrupt_frames_are_counted_and_never_reach_the_servos(artifacts):
     assert metrics(r, settle_s=2.2)["tracking_rms"] < 1.0
 
 
+def test_the_mpc_peers_solve_the_runs_qps_to_the_same_first_moves(artifacts):
+    """bench tick's peers (DAQP, CasADi/qpOASES) on QPs recorded from a closed-loop run: the same
+    first moves as OSQP (to OSQP's eps 1e-3), none failed."""
+    from gspd.bench import _peer_solves
+
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    p = Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=reference_of(sc))
+    recorded, ahead = [], p.after_send
+
+    def after_send():
+        solves = p.mpc.stats.solves
+        ahead()
+        m = p.mpc
+        if m.stats.solves > solves:
+            recorded.append((m.P.data.copy(), m.qv.copy(), m.l.copy(), m.u.copy(), m.stats.solve_ns_last, m.u_plan[:, 0].copy()))
+
+    p.after_send = after_send
+    run(CFG, sc, p, 2.0)
+    peers = _peer_solves(p, recorded[10:])
+    assert set(peers) == {"daqp", "casadi/qpOASES"}
+    for name, r in peers.items():
+        assert r["available"] and r["solves"] >= 80 and r["failed"] == 0, (name, r)
+        assert r["max_du"] < 2e-3, (name, r)  # OSQP stops at eps 1e-3; the active-set solvers are exact
+
+
 def test_run_path_imports_neither_cvxpy_nor_matplotlib():
     code = ("import sys, gspd.control.pipeline, gspd.closedloop, gspd.design.artifact;"
             "bad = [m for m in ('cvxpy', 'matplotlib') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
