@@ -85,9 +85,11 @@ def compare(cfg: Config, scenario, *, duration: float | None = None, seeds: int 
     if json_out:
         Path(json_out).write_text(json.dumps(doc, indent=1))
     if plot_out:
-        from .plots import time_histories
+        from .plots import compare_grid
 
-        time_histories(runs, Path(plot_out), title=f"gspd bench compare: {Path(scenario.source).name} (seed {scenario['seed']})")
+        rms = {r["configuration"]: r["per_axis_tracking_rms"] for r in rows}
+        compare_grid(runs, rms, Path(plot_out), title=f"gspd bench compare: tracking error per axis, the table's tracking RMS "
+                     f"({Path(scenario.source).name}, seed {scenario['seed']}; the table averages {seeds} seed(s))")
     return rows
 
 

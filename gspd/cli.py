@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -284,6 +285,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--plot", type=Path, default=None, help="write the comparison figure (PNG) here")
     c.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
     c.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_compare(a))
+    rb = bsub.add_parser("robust", help="every configuration over rigs sampled from the uncertainty set ([uncertainty])")
+    rb.add_argument("--config", type=Path, default=None, help="gspd config TOML: the nominal model and the set (default: built-in defaults)")
+    rb.add_argument("--scenario", type=Path, default=None, help="trajectory, base motion and noise (default: sim/scenarios/compare.toml)")
+    rb.add_argument("--samples", type=int, default=40, help="rigs drawn from the set (Latin hypercube)")
+    rb.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
+    rb.add_argument("--seed", type=int, default=1, help="seed of the hypercube")
+    rb.add_argument("--duration", type=float, default=10.0, help="seconds of closed loop per run")
+    rb.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
+    rb.add_argument("--plot", type=Path, default=None, help="write tracking RMS against each parameter (PNG) here")
+    rb.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
+    rb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")
     t.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
     t.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of closed loop to time")

@@ -70,7 +70,7 @@ class Run:
     t: np.ndarray
     attitude: np.ndarray  # true platform attitude (pitch, yaw, roll)
     reference: np.ndarray
-    base: np.ndarray
+    base: np.ndarray | None  # true base attitude; None in a recording that has none
     command: np.ndarray  # servo angles the pulses command
     pulses: np.ndarray
     measured: np.ndarray

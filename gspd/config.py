@@ -130,6 +130,18 @@ CONFIG = Table(
             ),
             doc="fault injection inside the daemon, for HIL tests (faults no byte on a wire can cause); empty = none, and the daemon warns when it is not",
         ),
+        "uncertainty": Table(
+            {
+                "servo_freq_scale": Field(tuple, (0.55, 1.45), 0.05, 10.0, doc="servo natural frequency, × each axis's servos.<axis>.natural_freq_hz"),
+                "servo_damping": Field(tuple, (0.4, 1.0), 0.05, 5.0, doc="servo damping ratio (absolute)"),
+                "slew_scale": Field(tuple, (0.7, 1.3), 0.05, 10.0, doc="servo slew limit, × servos.<axis>.slew_deg_s"),
+                "ahrs_latency_s": Field(tuple, (0.0, 0.016), 0.0, 0.1, doc="AHRS sample-to-output latency (the config's ahrs.latency_s is one guess in it)"),
+                "extra_delay_s": Field(tuple, (0.0, 0.005), 0.0, 0.1, doc="unmodelled transport delay, added to the AHRS latency on the virtual rig (a delay anywhere in the loop acts alike)"),
+                "noise_scale": Field(tuple, (0.5, 3.0), 0.0, 100.0, doc="AHRS angle and gyro noise, × the datasheet figures (seed 003 Table 3)"),
+                "operating_pitch_deg": Field(tuple, (-45.0, 45.0), -80.0, 80.0, doc="pitch the camera is pointed at (a reference step at t = 0 over 1 s): the axis coupling changes with it"),
+            },
+            doc="the set of rigs a controller must work on: `gspd bench robust` samples it",
+        ),
         "telemetry": Table(
             {
                 "mode": Field(str, "peer", choices=("peer", "client", "off"), doc="zenoh session mode; off = no telemetry"),

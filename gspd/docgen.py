@@ -33,6 +33,8 @@ def render_toml(spec: Table, header: str) -> str:
             return "true" if v else "false"
         if isinstance(v, str):
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
         return repr(v)
 
     def walk(t: Table, prefix: str) -> None:

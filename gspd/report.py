@@ -57,10 +57,9 @@ def load(path: Path) -> Recording:
 def as_run(rec: Recording) -> Run:
     tel = rec.telemetry
     arr = lambda k: np.array([m[k] for m in tel], dtype=float)  # noqa: E731
-    t = arr("t")
-    t = t - t[0]
     att = arr("attitude")
-    return Run(t=t, attitude=att, reference=arr("reference"), base=np.zeros_like(att), command=arr("command"),
+    base = arr("base") if all("base" in m for m in tel) else None  # recordings before telemetry had a base have none
+    return Run(t=arr("t"), attitude=att, reference=arr("reference"), base=base, command=arr("command"),
                pulses=arr("pulse_us"), measured=att, stats={})
 
 
@@ -72,27 +71,31 @@ def report(path: Path, out: Path, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     run = as_run(rec)
     running = np.array([m["mode"] == "RUNNING" for m in rec.telemetry])
-    m = metrics(run, settle_s=0.0) if running.sum() < 2 else _metrics_running(run, running)
+    m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
+    axis = "daemon time (s)"  # the telemetry's t: the same clock as the summary's transitions
     files = {
-        "attitude": plots.time_histories({rec.rig: run}, out / "attitude.png", title=f"{path.name}: attitude, reference"),
-        "commands": plots.commands_pulses(run, out / "commands.png"),
+        "attitude": plots.time_histories({rec.rig: run}, out / "attitude.png", title=f"{path.name}: attitude, reference",
+                                         time_label=axis),
+        "commands": plots.commands_pulses(run, out / "commands.png", time_label=axis),
         "timing": plots.timing_histogram([x.get("tick", {}).get("compute_us", np.nan) for x in rec.telemetry],
                                          [x.get("tick", {}).get("jitter_us", np.nan) for x in rec.telemetry], out / "timing.png"),
         "modes": plots.mode_timeline(run.t, [x["mode"] for x in rec.telemetry], [x.get("faults", 0) for x in rec.telemetry],
-                                     out / "modes.png"),
+                                     out / "modes.png", time_label=axis),
     }
     transitions = [e for e in rec.events if e.get("kind") == "transition"]
-    summary = {"file": str(path), "rig": rec.rig, "duration_s": float(run.t[-1]), "telemetry_messages": len(rec.telemetry),
+    summary = {"file": str(path), "rig": rec.rig, "t_start_s": float(run.t[0]), "t_end_s": float(run.t[-1]),
+               "duration_s": float(run.t[-1] - run.t[0]), "telemetry_messages": len(rec.telemetry),
                "status_messages": len(rec.status), "events": len(rec.events), "metrics_while_running": m,
                "transitions": [{"t": e["t"], "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")} for e in transitions],
                "plots": {k: str(v.name) for k, v in files.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, {run.t[-1]:.1f} s, {len(rec.telemetry)} telemetry messages, "
+    lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, daemon time {run.t[0]:.1f}–{run.t[-1]:.1f} s (the plots' "
+             f"time axis), {len(rec.telemetry)} telemetry messages, "
              f"{len(rec.status)} status, {len(rec.events)} events.", "", "## Metrics (while RUNNING; degrees)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
-    lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; a recording does not",
-              "know the base motion, so `disturbance_rms` is taken over the whole RUNNING time.", "", "## Transitions", ""]
+    lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; `disturbance_rms`",
+              "is taken over the whole RUNNING time.", "", "## Transitions (daemon time)", ""]
     lines += [f"- t = {e['t']:.2f} s: {e.get('from')} → {e.get('to')} ({e.get('reason')})" for e in transitions] or ["- none"]
     lines += ["", "## Plots", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
@@ -101,7 +104,8 @@ def report(path: Path, out: Path, log=print) -> dict:
 
 
 def _metrics_running(run: Run, running: np.ndarray) -> dict:
-    sub = Run(t=run.t[running], attitude=run.attitude[running], reference=run.reference[running], base=run.base[running],
+    sub = Run(t=run.t[running], attitude=run.attitude[running], reference=run.reference[running],
+              base=None if run.base is None else run.base[running],
               command=run.command[running], pulses=run.pulses[running], measured=run.measured[running], stats={})
     sub.t = sub.t - sub.t[0]
     return metrics(sub, disturbance_window=(0.0, float("inf")), settle_s=0.0)

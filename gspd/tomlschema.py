@@ -61,6 +61,8 @@ class ArrayOf:
 def _describe(f: Field) -> str:
     if f.kind is list:
         return "array of strings, or one string with comma-separated items"
+    if f.kind is tuple:
+        return f"[min, max] with {f.lo} <= min <= max <= {f.hi}"
     if f.choices is not None:
         return "one of " + ", ".join(repr(c) for c in f.choices)
     if f.lo is not None and f.hi is not None:
@@ -79,6 +81,13 @@ def _scalar(value: Any, f: Field, file: str, key: str) -> Any:
         if isinstance(value, list) and all(isinstance(v, str) for v in value):
             return [v.strip() for v in value if v.strip()]
         raise ConfigError(file, key, f"must be {_describe(f)}, got {type(value).__name__} {value!r}")
+    if f.kind is tuple:  # a closed interval [min, max] inside [lo, hi]
+        nums = isinstance(value, (list, tuple)) and len(value) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+        if not nums or not f.lo <= value[0] <= value[1] <= f.hi:
+            why = "inverted" if nums and value[0] > value[1] else "out of range" if nums else "not two numbers"
+            raise ConfigError(file, key, f"must be {_describe(f)}, got {value!r} ({why})")
+        return (float(value[0]), float(value[1]))
     ok = isinstance(value, f.kind) and not (f.kind is int and isinstance(value, bool))
     if f.kind is float and isinstance(value, int) and not isinstance(value, bool):
         value, ok = float(value), True

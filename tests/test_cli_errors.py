@@ -85,3 +85,21 @@ def test_version_and_help_show_defaults():
     assert gspd("--version").stdout.startswith("gspd ")
     h = gspd("bench", "compare", "--help").stdout
     assert "(default: 3)" in h and "(default: build/bench)" in h
+
+
+ROBUST_CASES = [
+    (["bench", "robust", "--samples", "0"], 64, "--samples must be at least 1"),
+    (["bench", "robust", "--workers", "0", "--samples", "1"], 64, "--workers must be at least 1"),
+    (["bench", "robust", "--config", "{tmp}/inverted.toml"], 78, "uncertainty.servo_damping: must be [min, max]"),
+    (["bench", "robust", "--config", "{tmp}/outside.toml"], 78, "uncertainty.ahrs_latency_s"),
+    (["bench", "robust", "--samples", "1", "--json", "{tmp}/missing/r.json"], 73, "does not exist"),
+]
+
+
+@pytest.mark.parametrize("args,code,words", ROBUST_CASES, ids=[c[2][:24] for c in ROBUST_CASES])
+def test_bench_robust_refuses_bad_campaigns_in_one_line(tmp_path, args, code, words):
+    (tmp_path / "inverted.toml").write_text("[uncertainty]\nservo_damping = [1.0, 0.4]\n")
+    (tmp_path / "outside.toml").write_text("[uncertainty]\nahrs_latency_s = [0.0, 5.0]\n")
+    r = gspd(*[a.format(tmp=tmp_path) for a in args], "--workdir", tmp_path / "w")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == code and len(lines) == 1 and words in lines[0], r.stderr

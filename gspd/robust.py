@@ -1,0 +1,253 @@
+"""`gspd bench robust`: every configuration over rigs sampled from the uncertainty set, on the lockstep rig.
+
+The set is data (`[uncertainty]` in the config): per axis the servo's natural frequency (× the
+config's), damping and slew (× the config's); the AHRS latency, an extra transport delay, the AHRS
+noise (× the datasheet's) and the operating pitch. N rigs are drawn by Latin hypercube (scipy.qmc,
+seeded); each runs every configuration on the campaign scenario (trajectory, base motion, noise),
+with the controllers designed once, for the config's nominal model, as `gspd run` would use them.
+
+Per run: tracking RMS and max, disturbance RMS, effort, command rate, and stability: finite, the
+error's RMS over the last quarter no more than 1.5× (+0.5°) that over the second quarter (no
+growing oscillation), and a maximum below 45°. A double loop passes a rig when it is stable, its
+tracking RMS is at most the PID's on that rig and its maximum at most 10°; the campaign reports,
+per configuration, how many rigs pass each criterion (the figures issue 10 sets: stable on 100 %,
+≤ 0.6× the PID on ≥ 95 %, ≤ 1.0× and ≤ 10° on every rig).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import AXES, Config
+
+# (name, [uncertainty] key, per axis?) in the order of the hypercube's dimensions
+PARAMS = (
+    ("servo_freq_scale", True), ("servo_damping", True), ("slew_scale", True), ("ahrs_latency_s", False),
+    ("extra_delay_s", False), ("noise_scale", False), ("operating_pitch_deg", False),
+)
+DOUBLE_LOOPS = ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
+BASELINE = "pid"
+
+
+class RobustError(ValueError):
+    """Bad campaign arguments; the message names the option."""
+
+
+def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
+    """`n` rigs from the uncertainty set by Latin hypercube: each a dict of parameter → value (per axis
+    a dict of axis → value)."""
+    from scipy.stats import qmc
+
+    if n < 1:
+        raise RobustError(f"--samples must be at least 1, got {n}")
+    unc = cfg["uncertainty"]
+    dims = sum(3 if per_axis else 1 for _, per_axis in PARAMS)
+    u = qmc.LatinHypercube(d=dims, seed=seed).random(n)
+    rigs = []
+    for row in u:
+        k, rig = 0, {}
+        for name, per_axis in PARAMS:
+            lo, hi = unc[name]
+            if per_axis:
+                rig[name] = {a: float(lo + (hi - lo) * row[k + i]) for i, a in enumerate(AXES)}
+                k += 3
+            else:
+                rig[name] = float(lo + (hi - lo) * row[k])
+                k += 1
+        rigs.append(rig)
+    return rigs
+
+
+def rig_scenario(cfg: Config, base, rig: dict):
+    """The campaign scenario with the plant of `rig` (the config's servos scaled; latency, noise, pitch)."""
+    from sim.scenario import scenario_from_dict
+
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.raw.items()}
+    raw["servos"] = {}
+    for a in AXES:
+        s = dict(cfg["servos"][a])
+        s["natural_freq_hz"] *= rig["servo_freq_scale"][a]
+        s["damping"] = rig["servo_damping"][a]
+        s["slew_deg_s"] *= rig["slew_scale"][a]
+        raw["servos"][a] = s
+    ahrs = dict(base["ahrs"])
+    ahrs["latency_s"] = rig["ahrs_latency_s"] + rig["extra_delay_s"]
+    ahrs["euler_noise_deg"] *= rig["noise_scale"]
+    ahrs["gyro_noise_dps_rthz"] *= rig["noise_scale"]
+    raw["ahrs"] = ahrs
+    ref = {k: list(v) for k, v in base["reference"].items()}
+    if rig["operating_pitch_deg"]:
+        ref["step"] = ref["step"] + [{"axis": "pitch", "at": 0.0, "amplitude_deg": rig["operating_pitch_deg"], "rise_s": 1.0}]
+    raw["reference"] = ref
+    return scenario_from_dict(raw, f"{base.source} (robust sample)")
+
+
+def stable(err_deg: np.ndarray) -> bool:
+    """Finite, no growing oscillation (last quarter vs second quarter), below 45°."""
+    if not np.all(np.isfinite(err_deg)):
+        return False
+    n = len(err_deg)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    return rms(err_deg[3 * n // 4:]) <= 1.5 * rms(err_deg[n // 4: n // 2]) + 0.5 and float(np.abs(err_deg).max()) < 45.0
+
+
+def run_one(cfg: Config, scenario, name: str, artifact, duration: float) -> dict:
+    """One configuration on one sampled rig: the compare metrics and stability."""
+    from .closedloop import metrics, pulses_in_limits, reference_of, run
+    from .control.pipeline import Pipeline
+
+    r = run(cfg, scenario, Pipeline(cfg, name, artifact, reference=reference_of(scenario)), duration)
+    m = metrics(r)
+    err = np.degrees(r.attitude - r.reference)[r.t >= 1.0]
+    m["stable"] = stable(err)
+    m["pulses_in_limits"] = pulses_in_limits(r, cfg)
+    return m
+
+
+def _task(args) -> tuple[int, str, dict, float]:
+    i, name, cfg, scenario, artifact, duration = args
+    t0 = time.perf_counter()
+    return i, name, run_one(cfg, scenario, name, artifact, duration), time.perf_counter() - t0
+
+
+@dataclass
+class Campaign:
+    rigs: list[dict]
+    results: list[dict]  # per rig: configuration → metrics
+    wall_s: float
+    workers: int
+    cpu_s: float
+
+    def summary(self) -> dict:
+        out = {}
+        pid = np.array([r[BASELINE]["tracking_rms"] for r in self.results])
+        for name in self.results[0]:
+            rms = np.array([r[name]["tracking_rms"] for r in self.results])
+            mx = np.array([r[name]["tracking_max"] for r in self.results])
+            st = np.array([r[name]["stable"] for r in self.results])
+            ratio = rms / pid
+            row = {"stable_pct": 100 * st.mean(), "tracking_rms_median": float(np.median(rms)), "tracking_rms_worst": float(rms.max()),
+                   "tracking_max_worst": float(mx.max()), "ratio_to_pid_median": float(np.median(ratio)),
+                   "ratio_to_pid_worst": float(ratio.max()),
+                   "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
+                   "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
+                   "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in self.results))}
+            if name in DOUBLE_LOOPS:
+                row["meets_issue_10"] = bool(row["stable_pct"] == 100 and row["le_0p6_pid_pct"] >= 95 and row["le_1p0_pid_pct"] == 100
+                                             and row["max_le_10deg_pct"] == 100)
+            out[name] = row
+        return out
+
+
+def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, duration: float, workdir: Path,
+             progress: bool = True, log=print) -> Campaign:
+    from .bench import design_artifacts
+    from .control.pipeline import CONFIGURATIONS
+
+    if workers < 1:
+        raise RobustError(f"--workers must be at least 1, got {workers}")
+    rigs = sample_rigs(cfg, samples, seed)
+    log(f"designing the inner loops for the nominal model; then {samples} rigs × {len(CONFIGURATIONS)} configurations, "
+        f"{duration:g} s each, on {workers} worker process(es)")
+    arts = design_artifacts(cfg, workdir)
+    tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration)
+             for i, rig in enumerate(rigs) for name in CONFIGURATIONS]
+    results: list[dict] = [{} for _ in rigs]
+    cpu = 0.0
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), unit="run", desc="gspd bench robust", smoothing=0.05)
+    env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # one core per worker, no BLAS pools
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for fut in as_completed([pool.submit(_task, t) for t in tasks]):
+                i, name, m, dt = fut.result()
+                results[i][name] = m
+                cpu += dt
+                if bar is not None:
+                    bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    order = list(CONFIGURATIONS)
+    results = [{n: r[n] for n in order} for r in results]
+    return Campaign(rigs, results, time.perf_counter() - t0, workers, cpu)
+
+
+def plot(c: Campaign, path: Path) -> Path:
+    """Tracking RMS against each uncertain parameter (per-axis ones: the mean over the axes), per configuration."""
+    from .plots import _plt, _save
+
+    plt = _plt()
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7), sharey=True)
+    names = list(c.results[0])
+    for k, (param, per_axis) in enumerate(PARAMS):
+        ax = axes.flat[k]
+        x = np.array([np.mean(list(r[param].values())) if per_axis else r[param] for r in c.rigs])
+        for name in names:
+            ax.scatter(x, [res[name]["tracking_rms"] for res in c.results], s=10, label=name)
+        ax.set_xlabel(param + (" (axis mean)" if per_axis else ""))
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes.flat[0].set_ylabel("tracking RMS (deg)")
+    axes.flat[4].set_ylabel("tracking RMS (deg)")
+    axes.flat[7].axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"gspd bench robust: {len(c.rigs)} rigs from the uncertainty set, tracking RMS per configuration")
+    return _save(fig, path)
+
+
+def main(args) -> int:
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    from .cli import out_dir, out_file
+    from .config import load_config
+
+    cfg = load_config(args.config)
+    sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
+    json_out = out_file(args.json, "--json") if args.json else None
+    plot_out = out_file(args.plot, "--plot") if args.plot else None
+    try:
+        c = campaign(cfg, sc, samples=args.samples, workers=args.workers, seed=args.seed, duration=args.duration,
+                     workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress)
+    except RobustError as exc:
+        from .cli import UsageError
+
+        raise UsageError(str(exc)) from None
+    s = c.summary()
+    runs = len(c.rigs) * len(c.results[0])
+    print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {c.wall_s:.0f} s on {c.workers} worker(s): "
+          f"{len(c.rigs) / c.wall_s:.3f} rigs/s, {runs / c.cpu_s:.2f} runs/s per worker")
+    print(f"{'configuration':13s} {'stable':>7s} {'≤0.6×PID':>9s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'RMS med':>8s} "
+          f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s}")
+    for name, r in s.items():
+        flag = "" if "meets_issue_10" not in r else ("  meets issue 10" if r["meets_issue_10"] else "  fails issue 10")
+        print(f"{name:13s} {r['stable_pct']:6.0f}% {r['le_0p6_pid_pct']:8.0f}% {r['le_1p0_pid_pct']:8.0f}% "
+              f"{r['max_le_10deg_pct']:7.0f}% {r['tracking_rms_median']:7.2f}° {r['tracking_rms_worst']:8.2f}° "
+              f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f}{flag}")
+    if json_out:
+        json_out.write_text(json.dumps({"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration,
+                                        "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},
+                                        "wall_s": c.wall_s, "workers": c.workers, "summary": s,
+                                        "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.rigs, c.results)]},
+                                       indent=1, default=float))
+    if plot_out:
+        plot(c, plot_out)
+    return 0

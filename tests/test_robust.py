@@ -1,0 +1,70 @@
+"""The uncertainty set and the robustness campaign (`gspd bench robust`)."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from gspd.config import AXES, config_from_dict, load_config
+from gspd.robust import PARAMS, campaign, rig_scenario, sample_rigs, stable
+from gspd.tomlschema import ConfigError
+from sim.scenario import SCENARIO_DIR, load_scenario
+
+CFG = load_config()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 60), st.integers(0, 2**31))
+def test_latin_hypercube_rigs_stay_in_the_set_and_cover_each_range(n, seed):
+    rigs = sample_rigs(CFG, n, seed)
+    assert len(rigs) == n
+    for name, per_axis in PARAMS:
+        lo, hi = CFG["uncertainty"][name]
+        vals = np.array([list(r[name].values()) if per_axis else [r[name]] for r in rigs]).T
+        for v in vals:  # one stratum of width (hi - lo)/n per sample: every n-th of the range is hit once
+            assert np.all((v >= lo) & (v <= hi))
+            strata = np.floor((v - lo) / (hi - lo) * n).clip(0, n - 1)
+            assert len(set(strata)) == n
+
+
+def test_a_sampled_rig_is_the_plant_of_the_scenario():
+    base = load_scenario(SCENARIO_DIR / "compare.toml")
+    rig = sample_rigs(CFG, 1, 7)[0]
+    sc = rig_scenario(CFG, base, rig)
+    for a in AXES:
+        assert sc["servos"][a]["natural_freq_hz"] == pytest.approx(CFG["servos"][a]["natural_freq_hz"] * rig["servo_freq_scale"][a])
+        assert sc["servos"][a]["damping"] == pytest.approx(rig["servo_damping"][a])
+        assert sc["servos"][a]["slew_deg_s"] == pytest.approx(CFG["servos"][a]["slew_deg_s"] * rig["slew_scale"][a])
+    assert sc["ahrs"]["latency_s"] == pytest.approx(rig["ahrs_latency_s"] + rig["extra_delay_s"])
+    assert sc["ahrs"]["euler_noise_deg"] == pytest.approx(base["ahrs"]["euler_noise_deg"] * rig["noise_scale"])
+    steps = sc["reference"]["step"]
+    assert steps[-1]["amplitude_deg"] == pytest.approx(rig["operating_pitch_deg"]) and len(steps) == len(base["reference"]["step"]) + 1
+    assert base["servos"]["pitch"]["natural_freq_hz"] == 7.2  # the campaign's base scenario is not changed
+
+
+def test_stability_judges_growth_and_size():
+    t = np.linspace(0, 10, 2000)
+    assert stable(2.0 * np.sin(6 * t))
+    assert not stable(np.exp(0.3 * t) * np.sin(6 * t))  # a growing oscillation
+    assert not stable(np.full_like(t, 50.0))
+    assert not stable(np.where(t > 5, math.nan, 0.0))
+
+
+@pytest.mark.parametrize("key,value", [("servo_damping", [1.0, 0.4]), ("noise_scale", [1.0]), ("slew_scale", [0.01, 1.0])])
+def test_a_bad_uncertainty_set_is_a_config_error_naming_the_key(key, value):
+    with pytest.raises(ConfigError, match=f"uncertainty.{key}"):
+        config_from_dict({"uncertainty": {key: value}})
+
+
+@pytest.mark.design
+def test_a_small_campaign_runs_every_configuration_and_is_seeded(tmp_path):
+    """Two rigs, 3 s each, one worker: every configuration on each, the same figures twice."""
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    a = campaign(CFG, sc, samples=2, workers=2, seed=3, duration=3.0, workdir=tmp_path, progress=False, log=lambda s: None)
+    assert len(a.results) == 2 and all(len(r) == 6 for r in a.results)
+    s = a.summary()
+    assert s["pid"]["ratio_to_pid_median"] == 1.0 and "meets_issue_10" in s["idmpc/mixed"]
+    assert all(r["pulses_in_limits"] for r in s.values())
+    b = campaign(CFG, sc, samples=2, workers=1, seed=3, duration=3.0, workdir=tmp_path, progress=False, log=lambda s: None)
+    assert [r["idmpc/mixed"]["tracking_rms"] for r in a.results] == [r["idmpc/mixed"]["tracking_rms"] for r in b.results]
