@@ -78,6 +78,10 @@ def test_report_renders_and_its_metrics_are_the_recordings(recording, tmp_path):
     assert summary["metrics_while_running"]["tracking_rms"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-9)
     assert summary["metrics_while_running"]["tracking_max"] == pytest.approx(float(np.abs(err).max()), rel=1e-9)
     assert summary["telemetry_messages"] == len(tel)
+    # one clock: the plots' time axis is the telemetry's daemon time, the transitions' too
+    assert summary["t_start_s"] == tel[0]["t"] and summary["t_end_s"] == tel[-1]["t"]
+    assert all(summary["t_start_s"] - 1.0 <= e["t"] <= summary["t_end_s"] + 1.0 for e in summary["transitions"])
+    assert all("base" in m for m in tel)  # the estimator's base, plotted beside the attitude
 
 
 def test_monitor_shows_mode_axes_and_loop(recording):
