@@ -295,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
     rb.add_argument("--plot", type=Path, default=None, help="write tracking RMS against each parameter (PNG) here")
     rb.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
+    rb.add_argument("--controllers", default=None, help="judge the controller-mixed.json and controller-hinf.json in this folder "
+                    "instead of designing them (default: design for the config)")
     rb.add_argument("--no-progress", action="store_true", help="no progress bar")
     rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")

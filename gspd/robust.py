@@ -146,17 +146,35 @@ class Campaign:
         return out
 
 
+def controllers_in(cfg: Config, directory: Path) -> dict:
+    """Designed controllers to judge instead of designing them: `controller-mixed.json` and
+    `controller-hinf.json` in `directory` (as `gspd bench` writes them), checked against the config."""
+    from .design.artifact import ArtifactError, check_fingerprint, load_artifact
+
+    out = {}
+    for kind in ("mixed", "hinf"):
+        try:
+            art = load_artifact(directory / f"controller-{kind}.json")
+            check_fingerprint(art, type(cfg)({**cfg.raw, "design": {**cfg["design"], "kind": kind}}, cfg.source))
+        except ArtifactError as exc:
+            raise RobustError(f"--controllers: {exc}") from None
+        if art.meta.get("kind") != kind:
+            raise RobustError(f"--controllers: {directory / f'controller-{kind}.json'} holds a {art.meta.get('kind')!r} design")
+        out[kind] = art
+    return out
+
+
 def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, duration: float, workdir: Path,
-             progress: bool = True, log=print) -> Campaign:
+             progress: bool = True, log=print, controllers: dict | None = None) -> Campaign:
     from .bench import design_artifacts
     from .control.pipeline import CONFIGURATIONS
 
     if workers < 1:
         raise RobustError(f"--workers must be at least 1, got {workers}")
     rigs = sample_rigs(cfg, samples, seed)
-    log(f"designing the inner loops for the nominal model; then {samples} rigs × {len(CONFIGURATIONS)} configurations, "
-        f"{duration:g} s each, on {workers} worker process(es)")
-    arts = design_artifacts(cfg, workdir)
+    log(f"{'the given controllers' if controllers else 'designing the inner loops for the nominal model'}; then {samples} "
+        f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each, on {workers} worker process(es)")
+    arts = controllers or design_artifacts(cfg, workdir)
     tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration)
              for i, rig in enumerate(rigs) for name in CONFIGURATIONS]
     results: list[dict] = [{} for _ in rigs]
@@ -225,8 +243,9 @@ def main(args) -> int:
     json_out = out_file(args.json, "--json") if args.json else None
     plot_out = out_file(args.plot, "--plot") if args.plot else None
     try:
+        given = controllers_in(cfg, Path(args.controllers)) if args.controllers else None
         c = campaign(cfg, sc, samples=args.samples, workers=args.workers, seed=args.seed, duration=args.duration,
-                     workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress)
+                     workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress, controllers=given)
     except RobustError as exc:
         from .cli import UsageError
 

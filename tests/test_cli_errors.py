@@ -93,6 +93,7 @@ ROBUST_CASES = [
     (["bench", "robust", "--config", "{tmp}/inverted.toml"], 78, "uncertainty.servo_damping: must be [min, max]"),
     (["bench", "robust", "--config", "{tmp}/outside.toml"], 78, "uncertainty.ahrs_latency_s"),
     (["bench", "robust", "--samples", "1", "--json", "{tmp}/missing/r.json"], 73, "does not exist"),
+    (["bench", "robust", "--samples", "1", "--controllers", "{tmp}"], 64, "--controllers: "),
 ]
 
 
