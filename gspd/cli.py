@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from .design.errors import SynthesisError
 from .tomlschema import EXIT_CONFIG, ConfigError
 
 EXIT_USAGE = 64  # sysexits.h EX_USAGE: a command-line argument is wrong
@@ -328,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"gspd {args.command}: {exc}", file=sys.stderr)
         return exc.code
+    except SynthesisError as exc:  # a design inside any command (bench compare, tick, robust)
+        print(f"gspd {args.command}: design failed: {exc}", file=sys.stderr)
+        return EXIT_DESIGN
 
 
 if __name__ == "__main__":

@@ -28,12 +28,14 @@ def notify(message: str) -> bool:
 
 
 def watchdog_interval() -> float | None:
-    """Half of WATCHDOG_USEC in seconds (ping that often), or None when the watchdog is off."""
+    """A quarter of WATCHDOG_USEC in seconds (ping that often), or None when the watchdog is off.
+    sd_watchdog_enabled(3) asks for at least every half; a quarter leaves a loaded machine's
+    scheduling stalls three quarters of the interval before systemd would kill a live loop."""
     usec = os.environ.get("WATCHDOG_USEC")
     pid = os.environ.get("WATCHDOG_PID")
     if not usec or (pid and int(pid) != os.getpid()):
         return None
-    return int(usec) / 2e6
+    return int(usec) / 4e6
 
 
 def apply_realtime(rt: dict) -> list[str]:

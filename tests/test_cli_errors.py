@@ -94,6 +94,7 @@ ROBUST_CASES = [
     (["bench", "robust", "--config", "{tmp}/outside.toml"], 78, "uncertainty.ahrs_latency_s"),
     (["bench", "robust", "--samples", "1", "--json", "{tmp}/missing/r.json"], 73, "does not exist"),
     (["bench", "robust", "--samples", "1", "--controllers", "{tmp}"], 64, "--controllers: "),
+    (["bench", "robust", "--samples", "1", "--config", "{tmp}/infeasible.toml"], 65, "design failed: "),
 ]
 
 
@@ -101,6 +102,7 @@ ROBUST_CASES = [
 def test_bench_robust_refuses_bad_campaigns_in_one_line(tmp_path, args, code, words):
     (tmp_path / "inverted.toml").write_text("[uncertainty]\nservo_damping = [1.0, 0.4]\n")
     (tmp_path / "outside.toml").write_text("[uncertainty]\nahrs_latency_s = [0.0, 5.0]\n")
+    (tmp_path / "infeasible.toml").write_text("[design]\npole_radius_hz = 8.0\n")  # no mixed design keeps poles that slow
     r = gspd(*[a.format(tmp=tmp_path) for a in args], "--workdir", tmp_path / "w")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == code and len(lines) == 1 and words in lines[0], r.stderr

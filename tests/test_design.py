@@ -264,3 +264,13 @@ def test_cli_design_writes_a_matching_artifact(tmp_path):
     art = load_artifact(tmp_path / "c.json")
     check_fingerprint(art, load_config(cfg))
     assert art.meta["rig"] == "bench" and art.meta["design"]["closed_loop_discrete"]["stable"] is True
+
+
+def test_gspd_design_exports_its_public_functions_without_loading_the_solvers_for_the_run_path():
+    import gspd.design as design
+    from gspd.design import lmi, rig
+
+    assert design.hinf_lmi is lmi.hinf_lmi and design.design_rig is rig.design_rig and "SynthesisError" in design.__all__
+    code = "import sys, gspd.design, gspd.design.artifact; assert 'cvxpy' not in sys.modules, 'cvxpy loaded'"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr

@@ -23,11 +23,8 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
+from .errors import SynthesisError  # noqa: F401  (re-exported: the design's one error type)
 from .verify import Verification, verify_closed_loop
-
-
-class SynthesisError(RuntimeError):
-    """The design cannot be done as asked: the reason names the channel or condition."""
 
 
 @dataclass(frozen=True)
