@@ -33,7 +33,7 @@ test: $(STAMP)
 
 # The fast tier: unit and property tests only (no processes, no designs), in seconds.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow and not hil and not design"
+	$(PY) -m pytest -q -m "not slow and not hil and not design and not cli"
 
 sim: $(STAMP)
 	$(VENV)/bin/gspd sim --scenario sim/scenarios/demo.toml $(ARGS)

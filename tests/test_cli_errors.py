@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.cli
 GSPD = [sys.executable, "-m", "gspd"]
 
 
