@@ -105,8 +105,11 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
     return dec
 
 
-def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, seed: int | None = None) -> Run:
-    """Close `pipeline` around the lockstep rig for `duration` s; `seed` overrides the scenario's."""
+def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, seed: int | None = None,
+        guard: tuple | None = None) -> Run:
+    """Close `pipeline` around the lockstep rig for `duration` s; `seed` overrides the scenario's.
+    `guard` = (LoopGuard, fallback Pipeline): the daemon's run-time guard, in simulated time; when it
+    trips, the fallback takes over (stats["guard_trip"] = (t, reason))."""
     rig = Lockstep(scenario, seed=seed)
     dec = host_setup(rig, cfg)
     dt = pipeline.dt
@@ -118,6 +121,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
     t = np.zeros(n)
     angles, rates = np.zeros(3), np.zeros(3)
     t_start = rig.t
+    trip = None
     for k in range(n):
         rig.advance(dt)
         frames = dec.feed(rig.read("ahrs"))
@@ -126,6 +130,12 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
             f = frames[-1]
             angles[:], rates[:] = f.slots[0], f.slots[1]
         pulses = pipeline.tick(angles, rates, fresh)
+        if guard is not None and trip is None:
+            why = guard[0].update(pipeline.error)
+            if why is not None:
+                trip = (rig.t - t_start, why)
+                guard[1].take_over(pipeline, list(pulses), angles, rates)
+                pipeline = guard[1]
         rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
         pipeline.after_send()
         t[k] = rig.t - t_start
@@ -139,6 +149,8 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
              "ticks": pipeline.stats.ticks, "fresh": pipeline.stats.fresh}
     if pipeline.double:
         stats["mpc"] = pipeline.mpc.stats
+    if guard is not None:
+        stats["guard_trip"] = trip
     return Run(t, **out, stats=stats)
 
 

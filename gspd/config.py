@@ -130,6 +130,16 @@ CONFIG = Table(
             ),
             doc="fault injection inside the daemon, for HIL tests (faults no byte on a wire can cause); empty = none, and the daemon warns when it is not",
         ),
+        "guard": Table(
+            {
+                "enabled": Field(bool, True, doc="watch a double loop while it runs and hand the gimbal to the fallback baseline before it swings (mode DEGRADED; left only by a restart)"),
+                "fallback": Field(str, "pid", choices=("pid", "nlpid"), doc="the baseline that takes over, started bumplessly from the pulses the servos hold"),
+                "window_s": Field(float, 0.25, 0.02, 5.0, doc="window of the oscillation check"),
+                "highpass_hz": Field(float, 3.0, 0.1, 50.0, doc="the error is high-passed above this before its RMS is taken (reference moves and base sway are slower)"),
+                "oscillation_deg": Field(float, 1.5, 0.01, 45.0, doc="trip when the high-passed error's RMS over window_s exceeds this on any axis (nominal ≤ 0.84° on the compare scenario)"),
+                "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
+            }
+        ),
         "uncertainty": Table(
             {
                 "servo_freq_scale": Field(tuple, (0.55, 1.45), 0.05, 10.0, doc="servo natural frequency, × each axis's servos.<axis>.natural_freq_hz"),

@@ -110,7 +110,7 @@ def timing_histogram(compute_us, jitter_us, path: Path) -> Path:
     return _save(fig, path)
 
 
-MODES = ("STARTING", "RUNNING", "SAFE", "STOPPING")
+MODES = ("STARTING", "RUNNING", "DEGRADED", "SAFE", "STOPPING")
 
 
 def mode_timeline(t, modes, faults, path: Path, time_label: str = "t (s)") -> Path:
@@ -120,10 +120,10 @@ def mode_timeline(t, modes, faults, path: Path, time_label: str = "t (s)") -> Pa
     ax.step(t, y, where="post", lw=1.5)
     f = np.asarray(faults) != 0
     if f.any():
-        ax.plot(np.asarray(t)[f], np.full(f.sum(), 3.4), "r|", ms=8, label="fault flags set")
+        ax.plot(np.asarray(t)[f], np.full(f.sum(), len(MODES) - 0.6), "r|", ms=8, label="fault flags set")
         ax.legend(fontsize=8, loc="upper right")
     ax.set_yticks(range(len(MODES)), MODES)
-    ax.set_ylim(-0.5, 3.8)
+    ax.set_ylim(-0.5, len(MODES) - 0.2)
     ax.set_xlabel(time_label)
     ax.grid(alpha=0.3)
     return _save(fig, path)

@@ -70,7 +70,7 @@ def report(path: Path, out: Path, log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = as_run(rec)
-    running = np.array([m["mode"] == "RUNNING" for m in rec.telemetry])
+    running = np.array([m["mode"] in ("RUNNING", "DEGRADED") for m in rec.telemetry])  # a pipeline in command
     m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
     axis = "daemon time (s)"  # the telemetry's t: the same clock as the summary's transitions
     files = {

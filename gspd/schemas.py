@@ -5,7 +5,7 @@ from __future__ import annotations
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 _COMMON = {"v": {"type": "integer", "const": 1}, "t": {"type": "number", "description": "s since start"},
-           "mode": {"type": "string", "enum": ["STARTING", "RUNNING", "SAFE", "STOPPING"]},
+           "mode": {"type": "string", "enum": ["STARTING", "RUNNING", "DEGRADED", "SAFE", "STOPPING"]},
            "faults": {"type": "integer", "description": "fault bitfield"}}
 
 TELEMETRY = {

@@ -95,6 +95,17 @@ def test_frame_guard_rejects_jumps_until_the_data_comes_back_and_flipped_timesta
     assert g.update([frame(0, (d(45), 0.0, 0.0))], stats, 0.030) and g.frame_ok
 
 
+def test_a_frame_gap_inside_a_sustained_jump_does_not_let_the_jump_in():
+    g = FrameGuard(0.005, max_jump_deg=20.0)
+    stats = yei.StreamStats()
+    d = math.radians
+    assert g.update([frame(0, (0.0, 0.0, 0.0))], stats, 0.0) and g.frame_ok
+    assert g.update([frame(5000, (d(45), 0.0, 0.0))], stats, 0.005) and not g.frame_ok
+    assert g.update([frame(20000, (d(45), 0.0, 0.0))], stats, 0.020) and not g.frame_ok  # 15 ms gap: still a jump
+    assert g.update([frame(25000, (d(1), 0.0, 0.0))], stats, 0.025) and g.frame_ok
+    assert g.update([frame(40000, (d(40), 0.0, 0.0))], stats, 0.040) and g.frame_ok  # a gap after a trusted frame: it may have moved
+
+
 def test_frame_guard_wraps_yaw_at_180_degrees():
     g = FrameGuard(0.005, max_jump_deg=20.0)
     stats = yei.StreamStats()
@@ -224,3 +235,16 @@ def test_a_short_servo_write_is_resynchronized_with_esc_and_counted():
     moves = dev.events()
     assert dev.stats.cancelled == 1 and len(moves) == 1
     assert [m.pulse_us for m in moves[0].moves] == [1520, 1500, 1500]
+
+
+def test_degraded_is_left_only_by_a_restart():
+    sup = Supervisor(SAFE)
+    sup.step(0.0, 0, True)
+    (fault, trans) = sup.degrade("pitch oscillating")
+    assert fault.fields["new"] == ["degraded"] and trans.fields == {"from": "RUNNING", "to": "DEGRADED", "reason": "pitch oscillating"}
+    assert sup.output(0.01) == "control" and sup.degrade("again") == []
+    assert [e.kind for e in sup.step(0.02, STALE, False)] == ["fault", "transition"] and sup.mode == "SAFE"
+    sup.step(0.03, 0, True)
+    events = sup.step(0.6, 0, True)  # recover_s later: back to DEGRADED, not RUNNING
+    assert sup.mode == "DEGRADED" and events[0].fields["cleared"] == ["ahrs_stale"]
+    assert fault_names(sup.faults) == ["degraded"]  # the flag stays while degraded

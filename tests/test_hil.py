@@ -1,5 +1,6 @@
 """HIL: the real daemon process against the virtual rig over ptys, watched through zenoh."""
 
+import math
 import os
 import signal
 import socket
@@ -434,3 +435,27 @@ def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
     assert p.returncode == 69, p.stderr
     assert p.stderr.strip().count("\n") == 0 and "telemetry.listen" in p.stderr and "in use" in p.stderr
     assert "Traceback" not in p.stderr and "run summary" not in p.stderr
+
+
+def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig, artifact):
+    """An AHRS with 30 ms latency (the uncertainty set ends at 21 ms): the double loop oscillates; the
+    guard hands the gimbal to the PID (DEGRADED) within 1 s, the error's peak stays within
+    guard.max_error_deg, and DEGRADED is not left by itself."""
+    r = rig(scenario="[ahrs]\nlatency_s = 0.03\n[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
+            configuration="idmpc/mixed", artifact=artifact)
+    r.start()
+    running = r.wait_mode("RUNNING", 20)
+    degraded = r.wait_mode("DEGRADED", 5)
+    assert degraded["t"] - running["t"] <= 1.0, (running["t"], degraded["t"])
+    assert "oscillating" in degraded["reason"] or "error" in degraded["reason"]
+    time.sleep(4.0)
+    tel = [m for m in r.sub.decoded("telemetry") if m["t"] >= running["t"]]
+    peak = max(abs(math.degrees(x)) for m in tel for x in m["error"])
+    worst = max(tel, key=lambda m: max(abs(x) for x in m["error"]))
+    assert peak <= load_config()["guard"]["max_error_deg"], (peak, worst["t"], worst["mode"], running["t"], degraded["t"])
+    assert tel[-1]["mode"] == "DEGRADED" and [e["to"] for e in r.sub.decoded("event") if e["kind"] == "transition"][-1] == "DEGRADED"
+    status = r.sub.decoded("status")[-1]
+    assert status["configuration"] == "pid" and status["degraded_from"] == "idmpc/mixed" and "degraded" in status["fault_names"]
+    assert pulses_ok(tel)
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(5) == 0

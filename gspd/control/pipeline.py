@@ -129,6 +129,12 @@ class Pipeline:
         else:
             self.pid.reset(self.u_real)
 
+    def take_over(self, other: "Pipeline", pulses_now: list[int], angles, rates) -> None:
+        """Take the gimbal from `other` bumplessly: its clock (the reference goes on where it was),
+        the pulses the servos hold, the newest sample (the loop guard's hand-over to a baseline)."""
+        self.t = other.t
+        self.start(pulses_now, angles, rates)
+
     def tick(self, angles, rates, fresh: bool) -> list[int]:
         """One control period. `angles` (pitch, yaw, roll) and `rates` (gyro x, y, z) are the newest
         AHRS sample (rad, rad/s), `fresh` whether it arrived since the last tick."""

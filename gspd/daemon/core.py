@@ -31,9 +31,10 @@ from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflic
 from .faults import Observations, detect, fault_names
 from .guard import FrameGuard
 from .injector import Injector
+from .loopguard import LoopGuard
 from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
-from .supervisor import Supervisor
+from .supervisor import CONTROLLING, Supervisor
 from .timing import Timing
 
 EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE: a resource the daemon needs is taken
@@ -60,8 +61,11 @@ class Daemon:
                              int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
         self.servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff),
                                [cfg["servos"][a]["channel"] for a in AXES], self.log)
-        self.pipeline = Pipeline(cfg, self.configuration, self.artifact)
+        self.pipeline = self.primary = Pipeline(cfg, self.configuration, self.artifact)  # `pipeline`: the one running
         self.limits = self.pipeline.limits
+        g = cfg["guard"]
+        self.loopguard = LoopGuard(g, self.dt) if g["enabled"] and self.primary.double else None
+        self.fallback = Pipeline(cfg, g["fallback"]) if self.loopguard else None  # built now, not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state)
         self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
@@ -86,6 +90,11 @@ class Daemon:
     @property
     def mode(self) -> str:
         return self.supervisor.mode
+
+    @property
+    def controlling(self) -> bool:
+        """RUNNING or DEGRADED: a pipeline commands the servos."""
+        return self.supervisor.mode in CONTROLLING
 
     # ---- lifecycle ------------------------------------------------------------------------------
     def stop(self, *_: object) -> None:
@@ -165,14 +174,14 @@ class Daemon:
             self.t = time.monotonic() - self.t0
             if duration is not None and self.t >= duration:
                 break
-            if self._arrival is None and self.ahrs.ready and self.mode == "RUNNING" and frame_wait > 0:
+            if self._arrival is None and self.ahrs.ready and self.controlling and frame_wait > 0:
                 # No frame this period yet: it is usually a few hundred µs away. Wait for it, bounded,
                 # rather than act on a 5 ms old sample (counted in the latency, not in the jitter).
                 self._wait_frame(frame_wait)
             start = time.perf_counter()
             cpu_start = time.thread_time()  # CPU time of this thread: wall ≫ CPU means it was kept off the CPU
             fresh_arrival = self._arrival
-            was_running = self.mode == "RUNNING"
+            was_running = self.controlling
             self._tick(start)
             end = time.perf_counter()
             self.telemetry.kick()
@@ -180,8 +189,8 @@ class Daemon:
             self._tick_compute_us, self._tick_jitter_us = (end - start) * 1e6, jitter * 1e6  # telemetry: every mode
             if was_running:  # only RUNNING ticks are the loop's timing
                 self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
-            missed = sched.finished(end, fresh_arrival, self.mode == "RUNNING").missed
-            if missed and was_running and self.mode == "RUNNING":
+            missed = sched.finished(end, fresh_arrival, self.controlling).missed
+            if missed and was_running and self.controlling:
                 self._overran(missed, end - start, jitter, start - woke, time.thread_time() - cpu_start)
             elif not missed:
                 self._overrun_streak = 0
@@ -239,7 +248,7 @@ class Daemon:
         o, g, p = self._obs, self.guard, self.pipeline
         o.ahrs_ready, o.stale_ticks, o.servo_ready = self.ahrs.ready, g.stale, self.servo.ready
         o.corrupt_last_s, o.implausible_last_s, o.frame_rejected = len(g.corrupt), len(g.implausible), fresh and not g.frame_ok
-        o.running, o.overrun_streak = self.mode == "RUNNING", self._overrun_streak
+        o.running, o.overrun_streak = self.controlling, self._overrun_streak
         o.solver_fail_streak = p.mpc.stats.fail_streak if p.double else 0
         return o
 
@@ -252,7 +261,7 @@ class Daemon:
             self.event(e.kind, **e.fields)
             if e.kind == "transition":
                 service.notify(f"STATUS={e.fields['to']}: {e.fields['reason']}")
-        if self.mode == "RUNNING" and was != "RUNNING":
+        if self.controlling and was not in CONTROLLING:
             self._begin_running()
         out = self.supervisor.output(now)
         g = self.guard
@@ -260,10 +269,14 @@ class Daemon:
             if self.injector:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
+            if self.pipeline is self.primary and self.loopguard is not None:
+                why = self.loopguard.update(self.pipeline.error)
+                if why is not None:
+                    self._degrade(why)
         elif out == "safe_pose":
             self._to_safe_pose()
         sent = self._send()
-        if self.mode == "RUNNING":
+        if self.controlling:
             self.pipeline.after_send()  # the next outer tick's QP, now that the pulses are on the wire
             if sent and not self.ready_sent:
                 service.notify("READY=1")  # after the first good tick
@@ -277,7 +290,19 @@ class Daemon:
         self.pipeline.start(list(self._pulses), self.guard.angles, self.guard.rates)
         if self.pipeline.double:
             self.pipeline.mpc.stats.fail_streak = 0
+        if self.loopguard is not None:
+            self.loopguard.reset()
         self._overrun_streak = 0
+
+    def _degrade(self, why: str) -> None:
+        """The guard tripped: the fallback baseline takes the gimbal from the pulses just computed
+        (bumpless: they go out this tick, and the baseline starts from them), until a restart."""
+        for e in self.supervisor.degrade(why):
+            self.event(e.kind, **e.fields)
+            if e.kind == "transition":
+                service.notify(f"STATUS=DEGRADED: {why}")
+        self.fallback.take_over(self.primary, list(self._pulses), self.guard.angles, self.guard.rates)
+        self.pipeline, self.limits = self.fallback, self.fallback.limits
 
     def _to_safe_pose(self) -> None:
         """One slew-limited step toward the safe pose (through the same limits as every command)."""
@@ -310,7 +335,8 @@ class Daemon:
         status = {
             "v": SCHEMA_VERSION, "t": self.t, "mode": self.mode, "faults": self.supervisor.faults,
             "fault_names": fault_names(self.supervisor.faults),
-            "configuration": self.configuration, "artifact": self.artifact.fingerprint if self.artifact else None,
+            "configuration": self.pipeline.configuration, "artifact": self.artifact.fingerprint if self.artifact else None,
+            "degraded_from": self.configuration if self.pipeline is not self.primary else None,
             "links": {"ahrs": "up" if self.ahrs.ready else "down", "servo": "up" if sv.ready else "down"},
             "telemetry": {"state": self.telemetry.state, "detail": self.telemetry.detail},
             "timing": self.timing.summary(), "solver": solver,

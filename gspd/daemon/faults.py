@@ -18,6 +18,7 @@ FAULTS = {
     "servo_lost": (1 << 20) | MAV_COMMS_ERROR,
     "solver": (1 << 21) | MAV_SOFTWARE_ERROR,
     "overrun": (1 << 22) | MAV_SOFTWARE_ERROR,
+    "degraded": (1 << 23) | MAV_SOFTWARE_ERROR,  # the guard handed the gimbal to the fallback (not detected: latched)
 }
 LIMIT_BITS = (MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT, MAV_AT_ROLL_LIMIT)  # in AXES order
 

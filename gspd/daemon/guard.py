@@ -2,8 +2,10 @@
 
 A frame is taken when its timestamp follows the previous one (a gap over 2 s is a flipped bit, not
 time), its values are in range, and it moved no more than `estimator.max_jump_deg` a tick from the
-last trusted frame (scaled up over a gap): a sustained jump stays implausible until the data comes
-back or the link is re-made, so a glitching AHRS never becomes the attitude the servos chase.
+last trusted frame — scaled up over a gap that follows a trusted frame (the platform may have moved
+meanwhile), never over a gap inside a run of rejected frames: a sustained jump stays implausible
+until the data comes back or the link is re-made, so a glitching AHRS never becomes the attitude the
+servos chase. (A 12 ms frame gap inside a 45° jump once granted 2.4 × 20° and let the jump in.)
 """
 
 from __future__ import annotations
@@ -64,12 +66,14 @@ class FrameGuard:
         self._last_ts: int | None = None
         self._trusted = np.zeros(3)
         self._trusted_valid = False
+        self._last_trusted = False  # the previous fresh frame was trusted
 
     def new_link(self, stats: yei.StreamStats) -> None:
         """A (re)made link: a new decoder, and the sensor may come back tared differently."""
         self.stale = 0
         self._last_ts = None
         self._trusted_valid = False
+        self._last_trusted = False
         self.corrupt.reset(framing_errors(stats))
         self.implausible.reset(stats.implausible)
 
@@ -100,10 +104,12 @@ class FrameGuard:
         if not in_range(self.angles, self.rates):
             return False
         if self._trusted_valid:
-            allowed = self.max_jump * max(1.0, gap / self.dt)  # after a gap the platform may have moved
+            # after a gap the platform may have moved: but only a gap right after a trusted frame
+            allowed = self.max_jump * (max(1.0, gap / self.dt) if self._last_trusted else 1.0)
             if any(angle_gap(self.angles[i], self._trusted[i]) > allowed for i in range(3)):
                 self.implausible_frames += 1
+                self._last_trusted = False
                 return False
         self._trusted[:] = self.angles
-        self._trusted_valid = True
+        self._trusted_valid = self._last_trusted = True
         return True

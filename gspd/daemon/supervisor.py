@@ -1,26 +1,33 @@
-"""The mode machine: STARTING → RUNNING ⇄ SAFE, and STOPPING; its transitions as a table.
+"""The mode machine: STARTING → RUNNING ⇄ SAFE, RUNNING → DEGRADED ⇄ SAFE, and STOPPING; its
+transitions as a table.
 
 Pure: each tick it takes the time, the fault bits and whether a fresh frame came, and answers what
 the servos do (`control`, `hold` the last pulses, or slew to the `safe_pose`) and what happened
 (events for the journal and telemetry). Faults latch until recovery, and a fault is reported as new
 once per episode, not on every flicker. In SAFE the last pulses are held for `safe.hold_s`, then the
 servos go to the safe pose; once the data has been good for `safe.recover_s`, RUNNING resumes.
+DEGRADED (the loop guard handed the gimbal to the fallback baseline) is left only by a restart:
+a fault in it goes to SAFE as from RUNNING, and recovery comes back to DEGRADED.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .faults import fault_names
+from .faults import FAULTS, fault_names
 
-# (from, trigger, to, reason); "*" is any mode; a reason of None is the triggering faults' names.
+# (from, trigger, to, reason); "*" is any mode; a reason of None is the trigger's own.
 TRANSITIONS = (
     ("STARTING", "healthy", "RUNNING", "start-up complete"),
     ("RUNNING", "fault", "SAFE", None),
+    ("DEGRADED", "fault", "SAFE", None),
+    ("RUNNING", "degrade", "DEGRADED", None),
     ("SAFE", "recovered", "RUNNING", "data good for recover_s"),
+    ("SAFE", "recovered_degraded", "DEGRADED", "data good for recover_s (degraded until a restart)"),
     ("*", "stop", "STOPPING", None),
 )
-OUTPUT = {"STARTING": "hold", "RUNNING": "control", "SAFE": "hold", "STOPPING": "safe_pose"}
+OUTPUT = {"STARTING": "hold", "RUNNING": "control", "DEGRADED": "control", "SAFE": "hold", "STOPPING": "safe_pose"}
+CONTROLLING = ("RUNNING", "DEGRADED")
 
 
 @dataclass
@@ -34,6 +41,7 @@ class Supervisor:
         self.hold_s, self.recover_s = safe["hold_s"], safe["recover_s"]
         self.mode = "STARTING"
         self.faults = 0  # latched since the last recovery
+        self.degraded = False  # latched until a restart
         self._good_since: float | None = None
         self._fault_since = 0.0
 
@@ -55,7 +63,7 @@ class Supervisor:
             self._good_since = None
             if newly:
                 events.append(Event("fault", {"new": fault_names(newly)}))
-            if self.mode == "RUNNING":
+            if self.mode in CONTROLLING:
                 self._fire("fault", ",".join(fault_names(bits)), events)
                 self._fault_since = now
         elif self.mode == "SAFE" and self._good_since is None:
@@ -64,9 +72,20 @@ class Supervisor:
             self.faults = 0
             self._fire("healthy", None, events)
         elif self.mode == "SAFE" and self._good_since is not None and now - self._good_since >= self.recover_s:
-            events.append(Event("recovered", {"cleared": fault_names(self.faults)}))
-            self.faults = 0
-            self._fire("recovered", None, events)
+            sticky = FAULTS["degraded"] if self.degraded else 0
+            events.append(Event("recovered", {"cleared": fault_names(self.faults & ~sticky)}))
+            self.faults = sticky
+            self._fire("recovered_degraded" if self.degraded else "recovered", None, events)
+        return events
+
+    def degrade(self, reason: str) -> list[Event]:
+        """The loop guard tripped: the fallback takes over, for good (until a restart)."""
+        events: list[Event] = []
+        if self.mode == "RUNNING":
+            self.degraded = True
+            self.faults |= FAULTS["degraded"]
+            events.append(Event("fault", {"new": ["degraded"]}))
+            self._fire("degrade", reason, events)
         return events
 
     def output(self, now: float) -> str:
