@@ -298,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
     rb.add_argument("--controllers", default=None, help="judge the controller-mixed.json and controller-hinf.json in this folder "
                     "instead of designing them (default: design for the config)")
+    rb.add_argument("--guarded", action="store_true", help="run the double loops with the daemon's loop guard and its "
+                    "fallback (guard.*), as `gspd run` does; the 'guard' column is how often it took over")
     rb.add_argument("--no-progress", action="store_true", help="no progress bar")
     rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")

@@ -98,13 +98,22 @@ def stable(err_deg: np.ndarray) -> bool:
     return rms(err_deg[3 * n // 4:]) <= 1.5 * rms(err_deg[n // 4: n // 2]) + 0.5 and float(np.abs(err_deg).max()) < 45.0
 
 
-def run_one(cfg: Config, scenario, name: str, artifact, duration: float) -> dict:
-    """One configuration on one sampled rig: the compare metrics and stability."""
+def run_one(cfg: Config, scenario, name: str, artifact, duration: float, guarded: bool = False) -> dict:
+    """One configuration on one sampled rig: the compare metrics and stability; `guarded`: with the
+    daemon's loop guard and its fallback, as `gspd run` runs a double loop (`guard_trip_s`: when it tripped)."""
     from .closedloop import metrics, pulses_in_limits, reference_of, run
     from .control.pipeline import Pipeline
+    from .daemon.loopguard import LoopGuard
 
-    r = run(cfg, scenario, Pipeline(cfg, name, artifact, reference=reference_of(scenario)), duration)
+    ref = reference_of(scenario)
+    pipe = Pipeline(cfg, name, artifact, reference=ref)
+    guard = None
+    if guarded and pipe.double:
+        guard = (LoopGuard(cfg["guard"], pipe.dt), Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
+    r = run(cfg, scenario, pipe, duration, guard=guard)
     m = metrics(r)
+    trip = r.stats.get("guard_trip")
+    m["guard_trip_s"] = None if trip is None else float(trip[0])
     err = np.degrees(r.attitude - r.reference)[r.t >= 1.0]
     m["stable"] = stable(err)
     m["pulses_in_limits"] = pulses_in_limits(r, cfg)
@@ -112,9 +121,9 @@ def run_one(cfg: Config, scenario, name: str, artifact, duration: float) -> dict
 
 
 def _task(args) -> tuple[int, str, dict, float]:
-    i, name, cfg, scenario, artifact, duration = args
+    i, name, cfg, scenario, artifact, duration, guarded = args
     t0 = time.perf_counter()
-    return i, name, run_one(cfg, scenario, name, artifact, duration), time.perf_counter() - t0
+    return i, name, run_one(cfg, scenario, name, artifact, duration, guarded), time.perf_counter() - t0
 
 
 @dataclass
@@ -138,7 +147,8 @@ class Campaign:
                    "ratio_to_pid_worst": float(ratio.max()),
                    "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
                    "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
-                   "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in self.results))}
+                   "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in self.results)),
+                   "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in self.results]))}
             if name in DOUBLE_LOOPS:
                 row["meets_issue_10"] = bool(row["stable_pct"] == 100 and row["le_0p6_pid_pct"] >= 95 and row["le_1p0_pid_pct"] == 100
                                              and row["max_le_10deg_pct"] == 100)
@@ -165,7 +175,7 @@ def controllers_in(cfg: Config, directory: Path) -> dict:
 
 
 def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, duration: float, workdir: Path,
-             progress: bool = True, log=print, controllers: dict | None = None) -> Campaign:
+             progress: bool = True, log=print, controllers: dict | None = None, guarded: bool = False) -> Campaign:
     from .bench import design_artifacts
     from .control.pipeline import CONFIGURATIONS
 
@@ -175,7 +185,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
     log(f"{'the given controllers' if controllers else 'designing the inner loops for the nominal model'}; then {samples} "
         f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each, on {workers} worker process(es)")
     arts = controllers or design_artifacts(cfg, workdir)
-    tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration)
+    tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration, guarded)
              for i, rig in enumerate(rigs) for name in CONFIGURATIONS]
     results: list[dict] = [{} for _ in rigs]
     cpu = 0.0
@@ -245,7 +255,8 @@ def main(args) -> int:
     try:
         given = controllers_in(cfg, Path(args.controllers)) if args.controllers else None
         c = campaign(cfg, sc, samples=args.samples, workers=args.workers, seed=args.seed, duration=args.duration,
-                     workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress, controllers=given)
+                     workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress, controllers=given,
+                     guarded=args.guarded)
     except RobustError as exc:
         from .cli import UsageError
 
@@ -255,14 +266,15 @@ def main(args) -> int:
     print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {c.wall_s:.0f} s on {c.workers} worker(s): "
           f"{len(c.rigs) / c.wall_s:.3f} rigs/s, {runs / c.cpu_s:.2f} runs/s per worker")
     print(f"{'configuration':13s} {'stable':>7s} {'≤0.6×PID':>9s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'RMS med':>8s} "
-          f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s}")
+          f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s}" + (f" {'guard':>6s}" if args.guarded else ""))
     for name, r in s.items():
         flag = "" if "meets_issue_10" not in r else ("  meets issue 10" if r["meets_issue_10"] else "  fails issue 10")
         print(f"{name:13s} {r['stable_pct']:6.0f}% {r['le_0p6_pid_pct']:8.0f}% {r['le_1p0_pid_pct']:8.0f}% "
               f"{r['max_le_10deg_pct']:7.0f}% {r['tracking_rms_median']:7.2f}° {r['tracking_rms_worst']:8.2f}° "
-              f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f}{flag}")
+              f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f}"
+              + (f" {r['guard_tripped_pct']:5.0f}%" if args.guarded else "") + flag)
     if json_out:
-        json_out.write_text(json.dumps({"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration,
+        json_out.write_text(json.dumps({"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,
                                         "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},
                                         "wall_s": c.wall_s, "workers": c.workers, "summary": s,
                                         "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.rigs, c.results)]},

@@ -68,3 +68,22 @@ def test_a_small_campaign_runs_every_configuration_and_is_seeded(tmp_path):
     assert all(r["pulses_in_limits"] for r in s.values())
     b = campaign(CFG, sc, samples=2, workers=1, seed=3, duration=3.0, workdir=tmp_path, progress=False, log=lambda s: None)
     assert [r["idmpc/mixed"]["tracking_rms"] for r in a.results] == [r["idmpc/mixed"]["tracking_rms"] for r in b.results]
+
+
+@pytest.mark.design
+def test_a_guarded_campaign_hands_a_swinging_loop_to_the_pid(tmp_path):
+    """--guarded: on a rig far outside the design (slow servos, 16 ms, pitched 40°) the guard trips and
+    keeps the double loop's error under guard.max_error_deg; the PID rows never have a guard."""
+    from gspd.robust import run_one
+    from gspd.bench import design_artifacts
+
+    arts = design_artifacts(CFG, tmp_path)
+    base = load_scenario(SCENARIO_DIR / "compare.toml")
+    bad = {"servo_freq_scale": dict.fromkeys(AXES, 0.6), "servo_damping": dict.fromkeys(AXES, 0.5), "slew_scale": dict.fromkeys(AXES, 1.0),
+           "ahrs_latency_s": 0.016, "extra_delay_s": 0.0, "noise_scale": 1.0, "operating_pitch_deg": 40.0}
+    sc = rig_scenario(CFG, base, bad)
+    free = run_one(CFG, sc, "idmpc/mixed", arts["mixed"], 6.0)
+    held = run_one(CFG, sc, "idmpc/mixed", arts["mixed"], 6.0, guarded=True)
+    assert free["guard_trip_s"] is None and free["tracking_max"] > CFG["guard"]["max_error_deg"]
+    assert held["guard_trip_s"] is not None and held["tracking_max"] < CFG["guard"]["max_error_deg"]
+    assert run_one(CFG, sc, "pid", None, 3.0, guarded=True)["guard_trip_s"] is None
