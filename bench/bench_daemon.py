@@ -59,6 +59,9 @@ def main() -> None:
     ap.add_argument("--spin-us", type=float, default=200.0, help="realtime.spin_us")
     ap.add_argument("--switch-s", type=float, default=0.0005, help="realtime.switch_interval_s")
     ap.add_argument("--telemetry", default="peer", choices=("peer", "off"))
+    ap.add_argument("--guard", default="on", choices=("on", "off"),
+                    help="guard.enabled: on the demo scenario the loop guard hands the double loop to the PID within a second; "
+                         "off times the double loop itself")
     ap.add_argument("--pin", action="store_true", help="control thread on CPU 0, the simulator on CPU 1 (an isolated core, as on the lab PC)")
     ap.add_argument("--baseline-s", type=float, default=10.0,
                     help="first measure the machine itself: oslat (rt-tests) spins a C thread at SCHED_FIFO on CPU 0 "
@@ -73,7 +76,8 @@ def main() -> None:
     subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(art)], check=True, capture_output=True)
     (tmp / "rig.toml").write_text(f'[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nartifact = "{art}"\n'
                                   f'configuration = "{a.configuration}"\n[telemetry]\nlisten = "tcp/127.0.0.1:17511"\nmode = "{a.telemetry}"\n'
-                                  f'[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {0 if a.pin else -1}\nspin_us = {a.spin_us}\nswitch_interval_s = {a.switch_s}\n')
+                                  f'[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {0 if a.pin else -1}\nspin_us = {a.spin_us}\nswitch_interval_s = {a.switch_s}\n'
+                                  f'[guard]\nenabled = {"true" if a.guard == "on" else "false"}\n')
     sim_log = (tmp / "sim.log").open("w")  # a file, not a pipe: a full pipe would stall the simulator
     sim = subprocess.Popen((["taskset", "-c", "1"] if a.pin else []) + [sys.executable, "-m", "gspd", "sim", "--scenario", str(ROOT / "sim/scenarios/demo.toml"),
                             "--run-dir", str(tmp / "run"), "--duration", "0"], stdout=sim_log, stderr=subprocess.STDOUT, text=True)
@@ -98,6 +102,10 @@ def main() -> None:
     safes = [l.split("reason=", 1)[1].split()[0] for l in err.splitlines() if "gspd: transition:" in l and "to=SAFE" in l]
     if safes:
         print(f"  SAFE episodes: {len(safes)} ({', '.join(sorted(set(safes)))})")
+    degraded = [l for l in err.splitlines() if "gspd: transition:" in l and "to=DEGRADED" in l]
+    if degraded:
+        t = degraded[0].split("t=", 1)[1].split()[0]
+        print(f"  DEGRADED at t = {t} s: the loop guard handed the gimbal to the PID (the figures after it are the PID's)")
     if a.verbose:
         print("\n".join(l for l in err.splitlines() if "gspd: overrun:" in l))
     sim.send_signal(signal.SIGTERM)
