@@ -81,6 +81,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.artifact import write_artifact
     from .design.lmi import SynthesisError
+    from .design import wholeloop
     from .design.rig import design_rig
 
     cfg = load_config(args.config)
@@ -95,10 +96,26 @@ def _cmd_design(args: argparse.Namespace) -> int:
             from .design import pareto
 
             front = pareto.sweep(cfg, axis="pitch", n=args.pareto_points)
+        print("gspd design: checking the whole double loop (estimator + MPC law + inner loop + servo + delays) "
+              f"on the nominal plant, the uncertainty set's vertices and {cfg['verify']['samples']} sampled rigs", file=sys.stderr, flush=True)
+        whole = wholeloop.check(cfg, rd.K, samples=cfg["verify"]["samples"], seed=cfg["verify"]["seed"])
     except SynthesisError as exc:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN
+    for line in wholeloop.describe(whole):
+        print(line)
+    if not whole["nominal_stable"]:
+        print("gspd: design failed: the whole double loop is unstable on the config's own plant (see above); nothing written", file=sys.stderr)
+        return EXIT_DESIGN
+    if not whole["set_stable"]:
+        if cfg["verify"]["require_set_stable"]:
+            print("gspd: design failed: the whole double loop is unstable in the uncertainty set (see above) and "
+                  "verify.require_set_stable is true; nothing written", file=sys.stderr)
+            return EXIT_DESIGN
+        print("gspd design: warning: the whole double loop is unstable on part of the uncertainty set (see above): on such a rig "
+              "the daemon's loop guard hands the gimbal to the PID", file=sys.stderr)
     summary = rd.summary()
+    summary["whole_loop"] = whole
     summary["design_time_s"] = time.perf_counter() - t0
     write_artifact(out, rd.K, fingerprint=cfg.design_fingerprint(), rig=cfg["rig"]["name"], kind=cfg["design"]["kind"], summary=summary)
     for a in rd.axes:

@@ -81,6 +81,13 @@ CONFIG = Table(
                 "disturbance_hz": Field(float, 2.0, 0.05, 50.0, doc="bandwidth of the base-motion disturbance model"),
             }
         ),
+        "verify": Table(
+            {
+                "samples": Field(int, 50, 0, 100000, doc="plants drawn from [uncertainty] (Latin hypercube) on which `gspd design` checks the whole double loop, besides the set's vertices"),
+                "seed": Field(int, 0, 0, 2**31 - 1, doc="seed of that sample"),
+                "require_set_stable": Field(bool, False, doc="`gspd design` refuses (exit 65) a controller whose whole loop is unstable anywhere on the checked set; false: it says where and writes the artifact (a nominally unstable loop is always refused)"),
+            }
+        ),
         "design": Table(
             {
                 "kind": Field(str, "mixed", choices=("mixed", "hinf", "h2"), doc="inner-loop synthesis"),
@@ -177,7 +184,7 @@ CONFIG = Table(
             {
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (control.md §5)"),
                 "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through)"),
-                "delay_s": Field(float, 0.0, 0.0, 0.5, doc="measurement delay; 0 = the AHRS latency from [ahrs]"),
+                "delay_s": Field(float, 0.0, 0.0, 0.5, doc="the delay the estimator predicts over; 0 = the loop's transport delay (SSC-32 frame hold + serial string + ahrs.latency_s, gspd.delays)"),
                 "disturbance_accel": Field(float, 0.1, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
                 "gyro_noise": Field(float, 5.2e-4, 1e-9, 1.0, doc="gyro noise density, rad/s/√Hz (0.03 °/s/√Hz, Table 3)"),

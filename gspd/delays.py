@@ -20,8 +20,15 @@ class LoopDelay:
     sample: float  # half a control period (the zero-order hold of the loop itself)
 
     @property
+    def transport(self) -> float:
+        """From a command leaving the host to the measurement that shows it: the loop's one delay model.
+        The estimator sees its measurements this late and predicts them forward, so its estimate
+        (servo and base) is for the moment the command now sent reaches the servo."""
+        return self.frame_hold + self.serial + self.ahrs
+
+    @property
     def total(self) -> float:
-        return self.frame_hold + self.serial + self.ahrs + self.sample
+        return self.transport + self.sample
 
 
 def loop_delay(cfg: Config) -> LoopDelay:

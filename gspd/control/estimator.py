@@ -18,6 +18,7 @@ import numpy as np
 import scipy.linalg
 
 from ..config import AXES, Config
+from ..delays import loop_delay
 from ..design.delay_filter import TargetModel, hinf_delay_filter
 
 MAX_RATE = math.radians(2000.0) * 1.25  # beyond the widest gyro range (±2000 °/s): impossible
@@ -57,7 +58,7 @@ class Estimator:
     def __init__(self, cfg: Config):
         e = cfg["estimator"]
         dt = 1.0 / cfg["loop"]["rate_hz"]
-        delay = e["delay_s"] or cfg["ahrs"]["latency_s"]
+        delay = e["delay_s"] or loop_delay(cfg).transport
         delay = max(delay, dt)  # at least one sample: the frame read this tick was sampled before it
         # Scale to the noise-to-disturbance ratio the filter is normalized by (seed000.md §5.1).
         q = e["disturbance_accel"]

@@ -28,6 +28,7 @@ class Limits:
         # The servo cannot follow faster than its slew (seed 003 Table 2): bound the command's rate too.
         self.step = [math.radians(s["slew_deg_s"]) * s["us_per_rad"] * dt for s in sv]
         self.last = list(self.center)  # the pulses last sent; the safe pose sets it before the first tick
+        self.cut = [0, 0, 0]  # per axis: +1 / −1 when the slew or the range cut the last command down / up, else 0
         self.stats = LimitStats()
 
     def pulse_of(self, axis: int, angle: float) -> float:
@@ -37,7 +38,9 @@ class Limits:
         return (pulse - self.center[axis]) / self.scale[axis]
 
     def apply(self, angles, out: list[int]) -> list[int]:
-        """Servo angles (rad) → integer pulses (µs) into `out`; the realized angles are `realized()`."""
+        """Servo angles (rad) → integer pulses (µs) into `out`; the realized angles are `realized()`,
+        and `cut` says on which axes the slew or the range (not the rounding to 1 µs) cut the command:
+        what the controllers' anti-windup must see."""
         st = self.stats
         for i in range(3):
             a = angles[i]
@@ -47,6 +50,7 @@ class Limits:
                 pw = last
             else:
                 pw = self.pulse_of(i, a)
+            want = pw
             if pw > last + self.step[i]:
                 pw, st.slewed = last + self.step[i], st.slewed + 1
             elif pw < last - self.step[i]:
@@ -55,6 +59,8 @@ class Limits:
                 pw, st.clamped = self.hi[i], st.clamped + 1
             elif pw < self.lo[i]:
                 pw, st.clamped = self.lo[i], st.clamped + 1
+            # the sign in angle terms: the pulse scale may be negative (servos.<axis>.direction = -1)
+            self.cut[i] = 0 if pw == want else (1 if (want - pw) * self.scale[i] > 0 else -1)
             p = int(round(pw))
             p = min(max(p, int(math.ceil(self.lo[i]))), int(math.floor(self.hi[i])))
             self.last[i] = p

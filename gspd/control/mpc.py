@@ -81,10 +81,11 @@ class IDMPC:
         self.soft = math.radians(m["attitude_limit_deg"])
         self.max_iter = m["max_iter"]
         self.stats = MPCStats()
-        # A command acts after the SSC-32 frame hold, the serial string and half a loop period: the
-        # disturbance is predicted that far ahead of each step (the AHRS latency is the estimator's).
-        d = loop_delay(cfg)
-        self.lead = d.frame_hold + d.serial + d.sample
+        # One delay model (`gspd.delays`): the estimator takes the whole transport delay (frame hold,
+        # serial string, AHRS latency), so its state is for the moment the command now sent reaches
+        # the servo; what is left is the loop's own hold, half a period, by which the disturbance is
+        # predicted ahead of each step.
+        self.lead = loop_delay(cfg).sample
         Ts = self.Ts
         self.Ad, self.Bd = [], []
         for a in AXES:
@@ -297,7 +298,13 @@ class IDMPC:
         in force. The feedback phase of a solve made ahead (Diehl's real-time iteration: prepare
         before the measurement, correct linearly after it) moves the plan by this times the
         innovation of the newest frame; exact while no constraint is active, the limits clip it."""
-        N, Ts, out = self.N, self.Ts, np.zeros((3, 2, 5))
+        return self.law()[:, :, :5]
+
+    def law(self) -> np.ndarray:
+        """(3, 2, 6): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, u_{−1}], the unconstrained optimum (the linear
+        law (35)) at the T_i weights in force and zero reference: what the whole-loop analysis
+        (`gspd.design.wholeloop`) closes the loop with."""
+        N, Ts, out = self.N, self.Ts, np.zeros((3, 2, 6))
         dtarget = np.zeros(((N + 1) * NX, 5))  # −∂target/∂z: target θ_k = −(d + ḋ·t_lead,k − r_k), ω_k = −(ḋ − ṙ_k)
         dtarget[0::NX, 3] = 1.0
         dtarget[0::NX, 4] = self._t_lead
@@ -308,9 +315,11 @@ class IDMPC:
             dfree[:, 3] = self.Sc[a] @ np.full(N, Ts)  # the ξ offsets Ts·(d + ḋ·t_lead − r)
             dfree[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
             Hb = self._hessian(a)[: self.nb, : self.nb]  # also sets the weights vector in force
-            dV = -np.linalg.solve(Hb, 2.0 * self.HE[a].T @ (self._w(a)[:, None] * (dfree + dtarget)))  # the gradient's ∂/∂z
+            dgrad = np.hstack([2.0 * self.HE[a].T @ (self._w(a)[:, None] * (dfree + dtarget)), -2.0 * self.r_d * self.e1[:, None]])
+            dV = -np.linalg.solve(Hb, dgrad)  # the gradient's ∂/∂z and ∂/∂u_{−1}
             out[a, 0] = self.E[0] @ dV
-            out[a, 1] = (dfree + self.HE[a] @ dV)[NX]  # θ at step 1
+            out[a, 1, :5] = (dfree + self.HE[a] @ dV[:, :5])[NX]  # θ at step 1
+            out[a, 1, 5] = (self.HE[a] @ dV[:, 5])[NX]
         return out
 
     def starve(self, on: bool) -> None:

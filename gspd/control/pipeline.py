@@ -12,7 +12,6 @@ with the sign folded into K).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -182,8 +181,7 @@ class Pipeline:
         self.limits.apply(self.u, self.pulses)
         for i in range(3):
             self.u_real[i] = self.limits.realized(i)
-            diff = self.u[i] - self.u_real[i]
-            self.sat[i] = 0.0 if abs(diff) < 1e-9 or not math.isfinite(self.u[i]) else math.copysign(1.0, diff)
+            self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
         self._k += 1
         self.t += self.dt
         if prof:

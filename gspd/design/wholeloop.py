@@ -1,0 +1,360 @@
+"""The whole double loop as a linear system, per axis: estimator + MPC law (35) + inner K + servo + delays.
+
+With no constraint active the MPC is its unconstrained optimum, a linear law (`IDMPC.law`), so the
+loop the daemon runs is linear; with the outer loop every `loop.outer_every` ticks it is periodic,
+and the product of one outer period's tick maps (the monodromy matrix) decides its stability:
+spectral radius below one. The model mirrors `gspd.control.pipeline.Pipeline.tick` term by term
+(the estimator's update with the last command, the outer plan at phase 0, the inner loop's error
+against the interpolated plan, the servo with ZOH), on a plant that may differ from the config's:
+servo natural frequency and damping, the transport delay (SSC-32 frame hold + serial string + AHRS
+latency + any unmodelled delay, lumped at the servo's input: one loop, one delay), and the gain the
+axis coupling gives the axis at the operating pitch (1/cos θ on roll). Not modelled: the slew and
+travel limits, the 1 µs rounding, the AHRS's own 250 Hz sampling, the ID-MPC weights away from
+zero error (the law is taken at the weights for zero error).
+
+Per axis it reports the closed loop's spectral radius, the gain margin (the plant gain factors,
+down and up, at which it goes unstable), the delay margin (the extra delay it takes), and the
+H∞ norm from the base attitude to the attitude error (the disturbance channel, lifted over the
+outer period).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from ..config import AXES, Config
+from ..delays import loop_delay
+
+
+@dataclass(frozen=True)
+class AxisPlant:
+    """One axis of a rig as it really is (the loop's view of it)."""
+
+    natural_freq_hz: float
+    damping: float
+    delay_s: float  # transport delay from command to measurement, excluding the loop's own ZOH
+    gain: float = 1.0  # platform angle per servo angle (the coupling's diagonal at the operating pitch)
+
+
+def nominal_plant(cfg: Config, axis: str) -> AxisPlant:
+    d = loop_delay(cfg)
+    s = cfg["servos"][axis]
+    return AxisPlant(s["natural_freq_hz"], s["damping"], d.frame_hold + d.serial + d.ahrs)
+
+
+@dataclass
+class Controller:
+    """The linear parts of one axis's controller, taken from the objects the daemon runs."""
+
+    dt: float
+    every: int
+    Ts: float
+    est: object  # DelayFilter of the axis
+    law: np.ndarray  # (2, 6) ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, u_{−1}]
+    AK: np.ndarray
+    BK: np.ndarray  # (n, 3) from [e, ė, ξ] of the axis
+    CK: np.ndarray  # (1, n)
+    DK: np.ndarray  # (1, 3)
+
+
+def _reachable(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """States reachable from B's columns through A's pattern: one axis's part of a block-diagonal K."""
+    seen = np.any(B != 0, axis=1)
+    while True:
+        new = seen | np.any(A[:, seen] != 0, axis=1)
+        if (new == seen).all():
+            return seen
+        seen = new
+
+
+def controllers(cfg: Config, artifact, id_weights: bool = True) -> list[Controller]:
+    """Per axis, the estimator's filter, the MPC's law at zero error and the inner K's axis block."""
+    from ..control.estimator import Estimator
+    from ..control.limits import Limits
+    from ..control.mpc import IDMPC
+
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    est = Estimator(cfg)
+    mpc = IDMPC(cfg, Limits(cfg), id_weights=id_weights)
+    if mpc.id_weights:
+        mpc.refresh_weights(np.zeros(3), np.zeros(3))
+    law = mpc.law()
+    out = []
+    for i in range(3):
+        cols = [i, 3 + i, 6 + i]
+        B = artifact.B[:, cols]
+        keep = _reachable(artifact.A, B)
+        A = artifact.A[np.ix_(keep, keep)]
+        out.append(Controller(dt, cfg["loop"]["outer_every"], mpc.Ts, est.filters[i], law[i], A, B[keep],
+                              artifact.C[i:i + 1, keep], artifact.D[i:i + 1, cols]))
+    return out
+
+
+def _plant_discrete(p: AxisPlant, dt: float):
+    """Servo with ZOH at dt and the delay τ = m·dt + δ: x⁺ = Φx + Γ0·u_{k−m} + Γ1·u_{k−m−1}."""
+    wn = 2 * math.pi * p.natural_freq_hz
+    A = np.array([[0.0, 1.0], [-wn * wn, -2 * p.damping * wn]])
+    B = np.array([[0.0], [wn * wn]])
+
+    def zoh(h: float):
+        M = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
+        return M[:2, :2], M[:2, 2]
+
+    m = int(math.floor(p.delay_s / dt + 1e-12))
+    delta = p.delay_s - m * dt
+    Phi, _ = zoh(dt)
+    Ph1, G0 = zoh(dt - delta)  # the new input acts over the last dt − δ
+    _, Gd = zoh(delta)
+    G1 = Ph1 @ Gd  # the older input over the first δ
+    return Phi, G0, G1, m
+
+
+class _Layout:
+    """Index bookkeeping for the loop's state vector."""
+
+    def __init__(self, sizes: dict[str, int]):
+        self.slices, k = {}, 0
+        for name, n in sizes.items():
+            self.slices[name] = slice(k, k + n)
+            k += n
+        self.n = k
+
+    def __getitem__(self, name: str) -> slice:
+        return self.slices[name]
+
+
+def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, _Layout]:
+    """Per phase of the outer period, [A_p | B_p] of s⁺ = A_p s + B_p w (w the base angle this tick),
+    and the error e = C s + D w (the platform's attitude error, reference zero)."""
+    Phi, G0, G1, m = _plant_discrete(p, c.dt)
+    f = c.est
+    nf, nK = f.F.shape[0], c.AK.shape[0]
+    L = _Layout({"x": 2, "buf": m + 1, "dprev": 1, "xi": nf, "xK": nK, "xi_in": 1, "xi_out": 1, "plan": 5})
+    n = L.n
+    W = n  # column of the exogenous input in the row vectors below
+    row = lambda: np.zeros(n + 1)  # noqa: E731
+
+    def unit(name: str, k: int = 0) -> np.ndarray:
+        r = row()
+        r[L[name].start + k] = 1.0
+        return r
+
+    g = p.gain
+    th, om = unit("x", 0), unit("x", 1)
+    w = row()
+    w[W] = 1.0
+    y = np.vstack([g * th + w, g * om + (w - unit("dprev")) / c.dt])  # [angle, rate] rows
+    xi = np.zeros((nf, n + 1))
+    xi[:, L["xi"]] = np.eye(nf)
+    u_prev = unit("buf", 0)
+    innov = y - f.H @ xi
+    xhat = f.L @ xi + f.M @ innov  # θ_s, ω_s, d, ḋ
+    xi_next = f.F @ xi + np.outer(f.Fu[:, 0], u_prev) + f.K @ innov
+    maps_A, maps_B = [], []
+    for phase in range(c.every):
+        nxt = np.zeros((n, n + 1))
+        nxt[L["xi"]] = xi_next
+        plan = [unit("plan", j) for j in range(5)]  # u0, θp0, θp1, dp0, dp1
+        xi_out = unit("xi_out")
+        if phase == 0:
+            xi_out = xi_out + c.Ts * (xhat[0] + xhat[2])
+            z = np.vstack([xhat[0], xhat[1], xi_out, xhat[2], xhat[3], u_prev])
+            plan = [c.law[0] @ z, xhat[0], c.law[1] @ z, xhat[2], xhat[3]]
+        nxt[L["xi_out"]] = xi_out
+        nxt[L["plan"]] = np.vstack(plan)
+        u0, th0, th1, d0, d1 = plan
+        tau = phase * c.dt
+        e_in = y[0] - (th0 + (th1 - th0) * (tau / c.Ts) + d0 + d1 * tau)
+        edot_in = y[1] - ((th1 - th0) / c.Ts + d1)
+        xi_in = unit("xi_in") + c.dt * e_in
+        nxt[L["xi_in"]] = xi_in
+        yK = np.vstack([e_in, edot_in, xi_in])
+        xK = np.zeros((nK, n + 1))
+        xK[:, L["xK"]] = np.eye(nK)
+        v = c.CK @ xK + c.DK @ yK
+        nxt[L["xK"]] = c.AK @ xK + c.BK @ yK
+        u = u0 + v[0]
+        buf = [unit("buf", j) for j in range(m + 1)]
+        nxt[L["buf"]] = np.vstack([u] + buf[:-1])
+        u_m = u if m == 0 else buf[m - 1]
+        nxt[L["x"]] = Phi @ np.vstack([th, om])[:, :] + np.outer(G0, u_m) + np.outer(G1, buf[m])
+        nxt[L["dprev"]] = w
+        maps_A.append(nxt[:, :n])
+        maps_B.append(nxt[:, n:])
+    e = g * th + w
+    return maps_A, maps_B, e[None, :n], e[None, n:], L
+
+
+def lifted(c: Controller, p: AxisPlant):
+    """The loop over one outer period: s(k+P) = Φ s(k) + Γ w̄, ē = Ψ s(k) + Δ w̄ (w̄, ē: P ticks each)."""
+    A, B, C, D = tick_maps(c, p)[:4]
+    P, n = len(A), A[0].shape[0]
+    Phi, Gam = np.eye(n), np.zeros((n, P))
+    Psi, Dl = np.zeros((P, n)), np.zeros((P, P))
+    for k in range(P):
+        Psi[k] = (C @ Phi)[0]
+        Dl[k] = (C @ Gam)[0]
+        Dl[k, k] += D[0, 0]
+        Gam = A[k] @ Gam
+        Gam[:, k] += B[k][:, 0]
+        Phi = A[k] @ Phi
+    return Phi, Gam, Psi, Dl
+
+
+def spectral_radius(c: Controller, p: AxisPlant) -> float:
+    """Per tick: ρ(monodromy)^(1/P); below 1 is stable."""
+    Phi = lifted(c, p)[0]
+    return float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / c.every)
+
+
+def stable(c: Controller, p: AxisPlant, margin: float = 1e-9) -> bool:
+    return spectral_radius(c, p) < 1.0 - margin
+
+
+def _bisect(ok, lo: float, hi: float, tol: float) -> float:
+    """The largest x in [lo, hi] with ok(x), given ok(lo); hi if ok(hi)."""
+    if ok(hi):
+        return hi
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
+def gain_margin(c: Controller, p: AxisPlant, limit: float = 10.0) -> tuple[float, float]:
+    """(down, up): the plant gain may be divided by `down` or multiplied by `up` and stay stable."""
+    def at(k: float) -> AxisPlant:
+        return AxisPlant(p.natural_freq_hz, p.damping, p.delay_s, p.gain * k)
+    if not stable(c, p):
+        return 0.0, 0.0
+    up = _bisect(lambda k: stable(c, at(k)), 1.0, limit, 1e-3)
+    down = _bisect(lambda k: stable(c, at(1.0 / k)), 1.0, limit, 1e-3)
+    return down, up
+
+
+def delay_margin(c: Controller, p: AxisPlant, limit: float = 0.1) -> float:
+    """The extra transport delay (s) the loop takes before it goes unstable (limit when it takes more)."""
+    if not stable(c, p):
+        return 0.0
+    return _bisect(lambda x: stable(c, AxisPlant(p.natural_freq_hz, p.damping, p.delay_s + x, p.gain)), 0.0, limit, 2e-4)
+
+
+def disturbance_hinf(c: Controller, p: AxisPlant) -> float:
+    """H∞ from the base attitude to the attitude error (lifted over the outer period; inf if unstable)."""
+    import warnings
+
+    import control
+
+    from .verify import hinf_norm
+
+    Phi, Gam, Psi, Dl = lifted(c, p)
+    with warnings.catch_warnings():  # the sweep's last point is Nyquist itself, which python-control flags
+        warnings.filterwarnings("ignore", message=".*above Nyquist")
+        return hinf_norm(control.ss(Phi, Gam, Psi, Dl, c.Ts))
+
+
+@dataclass
+class AxisReport:
+    axis: str
+    plant: AxisPlant
+    spectral_radius: float
+    stable: bool
+    gain_margin: tuple[float, float] | None = None
+    delay_margin_s: float | None = None
+    disturbance_hinf: float | None = None
+
+
+def analyse(c: Controller, p: AxisPlant, axis: str, full: bool = True) -> AxisReport:
+    rho = spectral_radius(c, p)
+    rep = AxisReport(axis, p, rho, rho < 1 - 1e-9)
+    if full and rep.stable:
+        rep.gain_margin = gain_margin(c, p)
+        rep.delay_margin_s = delay_margin(c, p)
+        rep.disturbance_hinf = disturbance_hinf(c, p)
+    return rep
+
+
+def vertex_plants(cfg: Config, axis: str) -> list[AxisPlant]:
+    """The uncertainty set's vertices for one axis: servo frequency and damping, the transport delay
+    (the config's frame hold and serial plus the AHRS latency and extra delay ranges), and the gain of
+    the operating pitch's range (1 at level, 1/cos θ on roll at the widest pitch)."""
+    unc = cfg["uncertainty"]
+    d = loop_delay(cfg)
+    s = cfg["servos"][axis]
+    fixed = d.frame_hold + d.serial
+    lat, ext = unc["ahrs_latency_s"], unc["extra_delay_s"]
+    pitch = max(abs(x) for x in unc["operating_pitch_deg"])
+    gains = (1.0, 1.0 / math.cos(math.radians(pitch))) if axis == "roll" and pitch > 0 else (1.0,)
+    out = []
+    for fs in unc["servo_freq_scale"]:
+        for z in unc["servo_damping"]:
+            for delay in (fixed + lat[0] + ext[0], fixed + lat[1] + ext[1]):
+                for g in gains:
+                    out.append(AxisPlant(s["natural_freq_hz"] * fs, z, delay, g))
+    return out
+
+
+def sampled_plants(cfg: Config, axis: str, n: int, seed: int) -> list[AxisPlant]:
+    """`n` plants of one axis from the set, by the campaign's own Latin hypercube (`gspd.robust`)."""
+    from ..robust import sample_rigs
+
+    d = loop_delay(cfg)
+    s = cfg["servos"][axis]
+    out = []
+    for rig in sample_rigs(cfg, n, seed):
+        pitch = math.radians(rig["operating_pitch_deg"])
+        g = 1.0 / math.cos(pitch) if axis == "roll" else 1.0
+        out.append(AxisPlant(s["natural_freq_hz"] * rig["servo_freq_scale"][axis], rig["servo_damping"][axis],
+                             d.frame_hold + d.serial + rig["ahrs_latency_s"] + rig["extra_delay_s"], g))
+    return out
+
+
+__all__ = ["AXES", "AxisPlant", "AxisReport", "Controller", "analyse", "controllers", "delay_margin", "disturbance_hinf",
+           "gain_margin", "lifted", "nominal_plant", "sampled_plants", "spectral_radius", "stable", "tick_maps",
+           "vertex_plants"]
+
+
+def check(cfg: Config, K, samples: int = 50, seed: int = 0) -> dict:
+    """The designed K in the whole loop, per axis: at the config's nominal plant (spectral radius,
+    margins, disturbance H∞), on every vertex of `[uncertainty]` and on `samples` plants drawn from
+    it. Axes with the same servo share their numbers."""
+    out: dict = {"axes": {}, "samples": samples, "seed": seed}
+    cs = controllers(cfg, K, id_weights=cfg["mpc"]["id_weights"])
+    for axis, c in zip(AXES, cs):
+        rep = analyse(c, nominal_plant(cfg, axis), axis)
+        verts = vertex_plants(cfg, axis)
+        vr = [spectral_radius(c, p) for p in verts]
+        sr = [spectral_radius(c, p) for p in sampled_plants(cfg, axis, samples, seed)] if samples else []
+        worst = int(np.argmax(vr))
+        out["axes"][axis] = {
+            "nominal": {"spectral_radius": rep.spectral_radius, "stable": rep.stable, "gain_margin": rep.gain_margin,
+                        "delay_margin_s": rep.delay_margin_s, "disturbance_hinf": rep.disturbance_hinf},
+            "vertices": len(verts), "vertices_stable": int(sum(r < 1 - 1e-9 for r in vr)),
+            "worst_vertex": {**verts[worst].__dict__, "spectral_radius": vr[worst]},
+            "sampled_stable": int(sum(r < 1 - 1e-9 for r in sr)),
+        }
+    out["nominal_stable"] = all(a["nominal"]["stable"] for a in out["axes"].values())
+    out["set_stable"] = all(a["vertices_stable"] == a["vertices"] and a["sampled_stable"] == samples for a in out["axes"].values())
+    return out
+
+
+def describe(chk: dict) -> list[str]:
+    """The check as the lines `gspd design` prints."""
+    lines = []
+    for axis, a in chk["axes"].items():
+        n = a["nominal"]
+        if n["stable"]:
+            gd, gu = n["gain_margin"]
+            lines.append(f"{axis:5s} whole loop, nominal: spectral radius {n['spectral_radius']:.5f}, gain margin ÷{gd:.2f} / ×{gu:.2f}, "
+                         f"delay margin {1e3 * n['delay_margin_s']:.1f} ms, disturbance H-inf {n['disturbance_hinf']:.3g}")
+        else:
+            lines.append(f"{axis:5s} whole loop, nominal: UNSTABLE (spectral radius {n['spectral_radius']:.5f})")
+        w = a["worst_vertex"]
+        lines.append(f"{'':5s} uncertainty set: {a['vertices_stable']}/{a['vertices']} vertices and {a['sampled_stable']}/{chk['samples']} "
+                     f"sampled rigs stable; worst vertex servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay "
+                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['spectral_radius']:.4f}")
+    return lines

@@ -1,0 +1,141 @@
+"""The whole-loop linear model: it mirrors the pipeline the daemon runs, and its verdicts agree with
+the lockstep rig's closed loop."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gspd.closedloop import reference_of, run
+from gspd.config import AXES, Config, load_config
+from gspd.control.pipeline import Pipeline
+from gspd.design import wholeloop as wl
+from gspd.robust import rig_scenario, stable
+from sim.scenario import SCENARIO_DIR, load_scenario
+
+pytestmark = pytest.mark.design
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    from gspd.bench import design_artifacts
+
+    return design_artifacts(CFG, tmp_path_factory.mktemp("wholeloop"))
+
+
+class FloatLimits:
+    """The limits without the 1 µs rounding, the range or the slew: the pipeline's linear regime."""
+
+    def __init__(self, limits):
+        self.inner = limits
+        self.last = [0.0, 0.0, 0.0]
+        self.cut = [0, 0, 0]
+        self._u = [0.0, 0.0, 0.0]
+
+    def apply(self, angles, out):
+        for i in range(3):
+            self._u[i] = float(angles[i])
+            out[i] = int(round(self.inner.pulse_of(i, angles[i])))
+        return out
+
+    def realized(self, axis):
+        return self._u[axis]
+
+
+def pipeline_error(cfg: Config, art, plant: wl.AxisPlant, axis: int, w: np.ndarray) -> np.ndarray:
+    """The real Pipeline (plain MPC, solved tight) on the model's own discrete plant, base angle `w` on `axis`."""
+    pipe = Pipeline(cfg, "mpc/hinf", art)
+    pipe.mpc.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
+    pipe.inner.fade_steps = 1
+    pipe.limits = FloatLimits(pipe.limits)
+    pipe.start([1500, 1500, 1500], np.zeros(3), np.zeros(3))
+    Phi, G0, G1, m = wl._plant_discrete(plant, pipe.dt)
+    x = np.zeros(2)
+    buf = [0.0] * (m + 2)  # u_{k-1}, u_{k-2}, ...
+    angles, rates, e = np.zeros(3), np.zeros(3), []
+    prev = 0.0
+    for k in range(len(w)):
+        angles[axis] = plant.gain * x[0] + w[k]
+        rates[axis] = plant.gain * x[1] + (w[k] - prev) / pipe.dt
+        e.append(angles[axis])
+        pipe.tick(angles, rates, True)
+        pipe.after_send()
+        u = pipe.u_real[axis]
+        um = u if m == 0 else buf[m - 1]
+        x = Phi @ x + G0 * um + G1 * buf[m]
+        buf = [u] + buf[:-1]
+        prev = w[k]
+    return np.array(e)
+
+
+def model_error(c: wl.Controller, plant: wl.AxisPlant, w: np.ndarray) -> np.ndarray:
+    A, B, C, D, _ = wl.tick_maps(c, plant)
+    s, e = np.zeros(A[0].shape[0]), []
+    for k in range(len(w)):
+        e.append(float(C[0] @ s + D[0, 0] * w[k]))
+        s = A[k % len(A)] @ s + B[k % len(A)][:, 0] * w[k]
+    return np.array(e)
+
+
+def test_the_model_is_the_pipeline_in_its_linear_regime(artifacts):
+    """Same plant, same base motion: the linear model's attitude error is the real pipeline's."""
+    art = artifacts["hinf"]
+    plant = wl.AxisPlant(7.0, 0.6, 0.019, 1.2)  # not the config's: the plant is the model's input
+    t = np.arange(600) * (1.0 / CFG["loop"]["rate_hz"])
+    w = 0.05 * np.sin(2 * math.pi * 1.2 * t) + 0.02 * np.sin(2 * math.pi * 3.1 * t + 0.5)
+    c = wl.controllers(CFG, art, id_weights=False)[1]
+    got, want = pipeline_error(CFG, art, plant, 1, w), model_error(c, plant, w)
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.01 * np.sqrt(np.mean(want ** 2)), np.abs(got - want).max()
+
+
+def test_margins_are_where_the_loop_goes_unstable(artifacts):
+    c = wl.controllers(CFG, artifacts["mixed"])[0]
+    nom = wl.nominal_plant(CFG, "pitch")
+    rep = wl.analyse(c, nom, "pitch")
+    assert rep.stable and rep.delay_margin_s > 0.005
+    down, up = rep.gain_margin
+    assert 1.0 < up < 10.0 and down > 1.0
+    at = lambda **kw: wl.AxisPlant(**{**nom.__dict__, **kw})  # noqa: E731
+    assert wl.stable(c, at(gain=up * 0.98)) and not wl.stable(c, at(gain=up * 1.02))
+    dm = rep.delay_margin_s
+    assert wl.stable(c, at(delay_s=nom.delay_s + dm - 0.0005)) and not wl.stable(c, at(delay_s=nom.delay_s + dm + 0.0005))
+
+
+def rig(latency_s, freq_scale=1.0, damping=0.8):
+    return {"servo_freq_scale": dict.fromkeys(AXES, freq_scale), "servo_damping": dict.fromkeys(AXES, damping),
+            "slew_scale": dict.fromkeys(AXES, 1.0), "ahrs_latency_s": latency_s, "extra_delay_s": 0.0, "noise_scale": 1.0,
+            "operating_pitch_deg": 0.0}
+
+
+def test_verdicts_agree_with_the_lockstep_rig(artifacts):
+    """Rigs the model calls clearly stable hold on the lockstep rig; rigs it calls clearly unstable swing."""
+    c = wl.controllers(CFG, artifacts["mixed"])[0]
+    base = load_scenario(SCENARIO_DIR / "compare.toml")
+    fixed = wl.nominal_plant(CFG, "pitch").delay_s - CFG["ahrs"]["latency_s"]
+    checked = {"stable": 0, "unstable": 0}
+    for latency, fs, z in [(0.004, 1.0, 0.8), (0.0, 1.2, 0.9), (0.004, 1.45, 0.4), (0.016, 0.55, 0.4), (0.05, 1.0, 0.8)]:
+        p = wl.AxisPlant(CFG["servos"]["pitch"]["natural_freq_hz"] * fs, z, fixed + latency)
+        rho = wl.spectral_radius(c, p)
+        if rho < 1:
+            if wl.delay_margin(c, p) < 0.003:
+                continue  # too close to call for a nonlinear rig (the inner integral's mode sits at ρ ≈ 1 always)
+        elif rho < 1.005:
+            continue
+        sc = rig_scenario(CFG, base, rig(latency, fs, z))
+        r = run(CFG, sc, Pipeline(CFG, "mpc/mixed", artifacts["mixed"], reference=reference_of(sc)), 8.0)
+        err = np.degrees(r.attitude - r.reference)[r.t >= 1.0]
+        calm = stable(err) and float(np.sqrt(np.mean(err ** 2))) < 2.0
+        assert calm == (rho < 1), (latency, fs, z, rho, float(np.sqrt(np.mean(err ** 2))))
+        checked["stable" if rho < 1 else "unstable"] += 1
+    assert checked["stable"] >= 1 and checked["unstable"] >= 1, checked
+
+
+def test_the_set_check_reports_every_axis(artifacts):
+    chk = wl.check(CFG, artifacts["mixed"], samples=5, seed=1)
+    assert set(chk["axes"]) == set(AXES)
+    for a in chk["axes"].values():
+        assert a["vertices"] == (16 if a is chk["axes"]["roll"] else 8)
+        assert 0 <= a["sampled_stable"] <= 5
+    lines = wl.describe(chk)
+    assert len(lines) == 6 and all("whole loop" in ln or "uncertainty set" in ln for ln in lines)
