@@ -313,3 +313,20 @@ def test_bench_compare_cli_writes_the_table(tmp_path):
         assert row["seeds"] == 2 and lo <= row["tracking_rms"] <= hi
     assert next(r for r in doc["rows"] if r["configuration"] == "nlpid")["improvement_pct"] == 0.0
     assert (tmp_path / "t.png").stat().st_size > 10_000
+
+
+@given(st.floats(-0.05, 0.05), st.sampled_from([1, -1]))
+def test_limits_cut_is_the_slew_or_the_range_never_the_rounding(delta, direction):
+    """What the anti-windup sees: a command inside one tick's slew and the travel is not cut (the 1 µs
+    rounding moves it, and must not freeze an integral); one beyond is cut, with the sign of the
+    angle it asked past, whichever way the servo is mounted."""
+    raw = config_from_dict({})
+    raw = config_from_dict({"servos": {a: {**raw["servos"][a], "direction": direction} for a in ("pitch", "yaw", "roll")}})
+    lim = Limits(raw)
+    out = [0, 0, 0]
+    step_rad = lim.step[0] / abs(lim.scale[0])
+    lim.apply([delta * step_rad * 10, 0.0, 0.0], out)  # from the centre: within ±0.5 step when |delta| ≤ 0.05
+    assert lim.cut == [0, 0, 0]
+    lim.last[:] = list(lim.center)
+    lim.apply([3 * step_rad, -3 * step_rad, 0.0], out)
+    assert lim.cut == [1, -1, 0]

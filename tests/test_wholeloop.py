@@ -139,3 +139,29 @@ def test_the_set_check_reports_every_axis(artifacts):
         assert 0 <= a["sampled_stable"] <= 5
     lines = wl.describe(chk)
     assert len(lines) == 6 and all("whole loop" in ln or "uncertainty set" in ln for ln in lines)
+
+
+@pytest.mark.cli
+def test_design_refuses_a_loop_unstable_in_the_set_when_asked(tmp_path):
+    """verify.require_set_stable: exit 65, one line naming why, nothing written; without it the
+    artifact is written with the check in its summary and a warning."""
+    import json
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "strict.toml"
+    cfg.write_text("[verify]\nsamples = 4\nrequire_set_stable = true\n")
+    out = tmp_path / "c.json"
+    p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 65, p.stderr
+    assert "Traceback" not in p.stderr and not out.exists()
+    assert "unstable in the uncertainty set" in p.stderr.strip().splitlines()[-1]
+    assert "uncertainty set:" in p.stdout
+    cfg.write_text("[verify]\nsamples = 4\n")
+    p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "warning: the whole double loop is unstable on part of the uncertainty set" in p.stderr
+    whole = json.loads(out.read_text())["design"]["whole_loop"]
+    assert not whole["set_stable"] and whole["nominal_stable"] and whole["samples"] == 4
