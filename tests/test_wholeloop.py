@@ -1,6 +1,7 @@
 """The whole-loop linear model: it mirrors the pipeline the daemon runs, and its verdicts agree with
 the lockstep rig's closed loop."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -96,7 +97,7 @@ def test_margins_are_where_the_loop_goes_unstable(artifacts):
     assert rep.stable and rep.delay_margin_s > 0.005
     down, up = rep.gain_margin
     assert 1.0 < up < 10.0 and down > 1.0
-    at = lambda **kw: wl.AxisPlant(**{**nom.__dict__, **kw})  # noqa: E731
+    at = lambda **kw: dataclasses.replace(nom, **kw)  # noqa: E731
     assert wl.stable(c, at(gain=up * 0.98)) and not wl.stable(c, at(gain=up * 1.02))
     dm = rep.delay_margin_s
     assert wl.stable(c, at(delay_s=nom.delay_s + dm - 0.0005)) and not wl.stable(c, at(delay_s=nom.delay_s + dm + 0.0005))

@@ -21,12 +21,11 @@ outer period).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
-
 from ..config import AXES, Config
+from ..control.mpc import servo_discrete
 from ..delays import loop_delay
 
 
@@ -96,21 +95,12 @@ def controllers(cfg: Config, artifact, id_weights: bool = True) -> list[Controll
 
 def _plant_discrete(p: AxisPlant, dt: float):
     """Servo with ZOH at dt and the delay τ = m·dt + δ: x⁺ = Φx + Γ0·u_{k−m} + Γ1·u_{k−m−1}."""
-    wn = 2 * math.pi * p.natural_freq_hz
-    A = np.array([[0.0, 1.0], [-wn * wn, -2 * p.damping * wn]])
-    B = np.array([[0.0], [wn * wn]])
-
-    def zoh(h: float):
-        M = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
-        return M[:2, :2], M[:2, 2]
-
     m = int(math.floor(p.delay_s / dt + 1e-12))
     delta = p.delay_s - m * dt
-    Phi, _ = zoh(dt)
-    Ph1, G0 = zoh(dt - delta)  # the new input acts over the last dt − δ
-    _, Gd = zoh(delta)
-    G1 = Ph1 @ Gd  # the older input over the first δ
-    return Phi, G0, G1, m
+    Phi, _ = servo_discrete(p.natural_freq_hz, p.damping, dt)
+    Ph1, G0 = servo_discrete(p.natural_freq_hz, p.damping, dt - delta)  # the new input acts over the last dt − δ
+    _, Gd = servo_discrete(p.natural_freq_hz, p.damping, delta)
+    return Phi, G0[:, 0], (Ph1 @ Gd)[:, 0], m  # the older input over the first δ
 
 
 class _Layout:
@@ -181,7 +171,7 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
         buf = [unit("buf", j) for j in range(m + 1)]
         nxt[L["buf"]] = np.vstack([u] + buf[:-1])
         u_m = u if m == 0 else buf[m - 1]
-        nxt[L["x"]] = Phi @ np.vstack([th, om])[:, :] + np.outer(G0, u_m) + np.outer(G1, buf[m])
+        nxt[L["x"]] = Phi @ np.vstack([th, om]) + np.outer(G0, u_m) + np.outer(G1, buf[m])
         nxt[L["dprev"]] = w
         maps_A.append(nxt[:, :n])
         maps_B.append(nxt[:, n:])
@@ -227,12 +217,10 @@ def _bisect(ok, lo: float, hi: float, tol: float) -> float:
 
 def gain_margin(c: Controller, p: AxisPlant, limit: float = 10.0) -> tuple[float, float]:
     """(down, up): the plant gain may be divided by `down` or multiplied by `up` and stay stable."""
-    def at(k: float) -> AxisPlant:
-        return AxisPlant(p.natural_freq_hz, p.damping, p.delay_s, p.gain * k)
     if not stable(c, p):
         return 0.0, 0.0
-    up = _bisect(lambda k: stable(c, at(k)), 1.0, limit, 1e-3)
-    down = _bisect(lambda k: stable(c, at(1.0 / k)), 1.0, limit, 1e-3)
+    up = _bisect(lambda k: stable(c, replace(p, gain=p.gain * k)), 1.0, limit, 1e-3)
+    down = _bisect(lambda k: stable(c, replace(p, gain=p.gain / k)), 1.0, limit, 1e-3)
     return down, up
 
 
@@ -240,7 +228,7 @@ def delay_margin(c: Controller, p: AxisPlant, limit: float = 0.1) -> float:
     """The extra transport delay (s) the loop takes before it goes unstable (limit when it takes more)."""
     if not stable(c, p):
         return 0.0
-    return _bisect(lambda x: stable(c, AxisPlant(p.natural_freq_hz, p.damping, p.delay_s + x, p.gain)), 0.0, limit, 2e-4)
+    return _bisect(lambda x: stable(c, replace(p, delay_s=p.delay_s + x)), 0.0, limit, 2e-4)
 
 
 def disturbance_hinf(c: Controller, p: AxisPlant) -> float:
@@ -312,10 +300,6 @@ def sampled_plants(cfg: Config, axis: str, n: int, seed: int) -> list[AxisPlant]
                              d.frame_hold + d.serial + rig["ahrs_latency_s"] + rig["extra_delay_s"], g))
     return out
 
-
-__all__ = ["AXES", "AxisPlant", "AxisReport", "Controller", "analyse", "controllers", "delay_margin", "disturbance_hinf",
-           "gain_margin", "lifted", "nominal_plant", "sampled_plants", "spectral_radius", "stable", "tick_maps",
-           "vertex_plants"]
 
 
 def check(cfg: Config, K, samples: int = 50, seed: int = 0) -> dict:
