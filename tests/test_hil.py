@@ -251,7 +251,11 @@ duration = 0.5
 device = "ahrs"
 kind = "nonfinite"
 """
+# The loop guard is off here: this test needs the MPC running through every window, and a guard
+# trip (to the PID, until a restart) would hide the solver fault. The guard has its own HIL test.
 INJECT = """
+[guard]
+enabled = false
 [safe]
 recover_s = 0.5
 hold_s = 0.2

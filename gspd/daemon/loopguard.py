@@ -53,8 +53,3 @@ class LoopGuard:
                 rms = math.degrees(math.sqrt(max(self._sum[i], 0.0) / self.n))
                 return f"{AXES[i]} oscillating: high-passed error {rms:.2f}° RMS over guard.window_s"
         return None
-        for i in range(3):
-            if self._sum[i] / self.n > self.limit_sq:
-                rms = math.degrees(math.sqrt(self._sum[i] / self.n))
-                return f"{AXES[i]} oscillating: high-passed error {rms:.2f}° RMS over guard.window_s"
-        return None
