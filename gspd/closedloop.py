@@ -142,7 +142,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
         out["attitude"][k] = rig.plant.platform_euler()
         out["reference"][k] = pipeline.reference(pipeline.t - dt)[0]
         out["base"][k] = rig.plant.base_state()[0]
-        out["command"][k] = pipeline.u_real
+        out["command"][k] = pipeline.servo
         out["pulses"][k] = pulses
         out["measured"][k] = angles
     stats = {"decoder": dec.stats, "estimator": pipeline.estimator.stats, "limits": pipeline.limits.stats,

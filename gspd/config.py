@@ -76,7 +76,7 @@ CONFIG = Table(
         ),
         "model": Table(
             {
-                "operating_pitch_deg": Field(float, 0.0, -80.0, 80.0, doc="pitch angle the axis coupling is linearized at"),
+                "operating_pitch_deg": Field(float, 0.0, -80.0, 80.0, doc="pitch angle the axis coupling is linearized at for the inner-loop design when controller.decouple is false (with it, the daemon maps through the Jacobian at the pitch servo's angle each tick and the design sees decoupled axes)"),
                 "pade_order": Field(int, 2, 1, 6, doc="order of the Padé approximant of the loop delay"),
                 "disturbance_hz": Field(float, 2.0, 0.05, 50.0, doc="bandwidth of the base-motion disturbance model"),
             }
@@ -110,6 +110,7 @@ CONFIG = Table(
                 "artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)"),
                 "configuration": Field(str, "idmpc/mixed", choices=("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"),
                                        doc="what runs: the double loop (an artifact of the matching kind) or a baseline"),
+                "decouple": Field(bool, True, doc="command in platform coordinates and map to the servos through the gimbal's kinematic Jacobian at the pitch servo's angle (roll keeps its gain at any pitch; yaw no longer sees roll moves); false: each servo on its own axis"),
             }
         ),
         "safe": Table(
@@ -250,6 +251,7 @@ class Config:
         """Hash of every parameter the design model and synthesis are built from."""
         keys = ("servos", "ahrs", "servo", "loop", "model", "design")
         blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk != "port"} for k in keys}  # paths do not shape K
+        blob["decouple"] = self.raw["controller"]["decouple"]  # the coupling the design sees (gspd.model.design_coupling)
         return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 
 

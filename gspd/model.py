@@ -33,6 +33,15 @@ def coupling(pitch0: float) -> np.ndarray:
     return np.column_stack([(euler(j0 + h * e) - euler(j0 - h * e)) / (2 * h) for e in np.eye(3)])
 
 
+def design_coupling(cfg) -> np.ndarray:
+    """The coupling the inner-loop design sees: the identity when the daemon decouples at run time
+    (`controller.decouple`, at the pitch servo's angle each tick), else `coupling` at
+    `model.operating_pitch_deg`."""
+    if cfg["controller"]["decouple"]:
+        return np.eye(3)
+    return coupling(math.radians(cfg["model"]["operating_pitch_deg"]))
+
+
 def servo_axis(natural_freq_hz: float, damping: float) -> control.StateSpace:
     """θ̈ = ωn²(u − θ) − 2ζωn θ̇; states (θ, θ̇), input u (commanded angle), outputs (θ, θ̇)."""
     wn = 2 * math.pi * natural_freq_hz
@@ -95,7 +104,7 @@ def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_s
     k = len(axes)
     servos = rig_servos(cfg, axes, bandwidth_scale=bandwidth_scale, delay_scale=delay_scale)
     idx = [AXES.index(a) for a in axes]
-    J = coupling(math.radians(cfg["model"]["operating_pitch_deg"]))[np.ix_(idx, idx)] if k == 3 else np.eye(k)
+    J = design_coupling(cfg)[np.ix_(idx, idx)] if k == 3 else np.eye(k)
     wd = 2 * math.pi * cfg["model"]["disturbance_hz"]
     ns = servos.nstates
     As, Bs, Cs = (np.asarray(M) for M in (servos.A, servos.B, servos.C))

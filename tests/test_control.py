@@ -330,3 +330,21 @@ def test_limits_cut_is_the_slew_or_the_range_never_the_rounding(delta, direction
     lim.last[:] = list(lim.center)
     lim.apply([3 * step_rad, -3 * step_rad, 0.0], out)
     assert lim.cut == [1, -1, 0]
+
+
+@given(st.floats(-1.3, 1.3), st.lists(st.floats(-0.5, 0.5), min_size=3, max_size=3))
+def test_decoupler_is_the_gimbal_jacobian_and_its_inverse(pitch, u):
+    """Servo angles J(θ)⁻¹·u move the platform by u (to first order: gspd.model.coupling's Jacobian),
+    and the inverse map gives u back exactly."""
+    from gspd.control.decoupler import Decoupler
+    from gspd.model import coupling
+
+    d = Decoupler(True)
+    servo, back = [0.0] * 3, [0.0] * 3
+    d.to_servo(u, pitch, servo)
+    d.to_platform(servo, pitch, back)
+    assert np.allclose(back, u, atol=1e-12)
+    assert np.allclose(coupling(pitch) @ np.array(servo), u, atol=1e-6)
+    off = Decoupler(False)
+    off.to_servo(u, pitch, servo)
+    assert servo == list(u)

@@ -43,14 +43,15 @@ def guarded(artifacts, name, sample, duration=8.0):
 
 
 @pytest.mark.parametrize("name", ["mpc/hinf", "idmpc/mixed"])
-def test_quiet_on_the_nominal_rig_and_at_8_ms(artifacts, name):
-    for sample in (rig(), rig(latency_s=0.008)):
+def test_quiet_on_the_nominal_rig_at_8_ms_and_pitched_45_deg(artifacts, name):
+    """Pitched 45°, roll's gain would be 1.41 without the decoupler (gspd.control.decoupler): it swung."""
+    for sample in (rig(), rig(latency_s=0.008), rig(pitch_deg=45.0)):
         t, peak = guarded(artifacts, name, sample)
         assert t is None, (sample["ahrs_latency_s"], t)
 
 
-@pytest.mark.parametrize("sample", [rig(latency_s=0.020), rig(latency_s=0.030), rig(freq_scale=0.55), rig(pitch_deg=45.0)],
-                         ids=["20 ms latency", "30 ms latency", "servos at 0.55x", "pitched 45 deg"])
+@pytest.mark.parametrize("sample", [rig(latency_s=0.020), rig(latency_s=0.030), rig(freq_scale=0.55)],
+                         ids=["20 ms latency", "30 ms latency", "servos at 0.55x"])
 def test_trips_before_the_swing_reaches_the_bound(artifacts, sample):
     t, peak = guarded(artifacts, "idmpc/mixed", sample)
     assert t is not None and peak < CFG["guard"]["max_error_deg"], (t, peak)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gspd.closedloop import reference_of, run
-from gspd.config import AXES, Config, load_config
+from gspd.config import AXES, Config, config_from_dict, load_config
 from gspd.control.pipeline import Pipeline
 from gspd.design import wholeloop as wl
 from gspd.robust import rig_scenario, stable
@@ -136,8 +136,10 @@ def test_the_set_check_reports_every_axis(artifacts):
     chk = wl.check(CFG, artifacts["mixed"], samples=5, seed=1)
     assert set(chk["axes"]) == set(AXES)
     for a in chk["axes"].values():
-        assert a["vertices"] == (16 if a is chk["axes"]["roll"] else 8)
+        assert a["vertices"] == 8  # the decoupler takes roll's 1/cos θ gain out of the set
         assert 0 <= a["sampled_stable"] <= 5
+    coupled = config_from_dict({"controller": {"decouple": False}})
+    assert wl.check(coupled, artifacts["mixed"], samples=1, seed=1)["axes"]["roll"]["vertices"] == 16
     lines = wl.describe(chk)
     assert len(lines) == 6 and all("whole loop" in ln or "uncertainty set" in ln for ln in lines)
 

@@ -21,6 +21,7 @@ import numpy as np
 from ..config import Config
 from ..design.artifact import Artifact
 from .baselines import PID
+from .decoupler import Decoupler
 from .estimator import Estimator
 from .inner import InnerLoop
 from .limits import Limits
@@ -91,8 +92,11 @@ class Pipeline:
             self.pid = PID(cfg, nonlinear=configuration == "nlpid")
         self.profile = profile
         self.stats = TickStats()
-        self.u = np.zeros(3)  # commanded servo angles before limits
-        self.u_real = np.zeros(3)  # what the pulses command
+        self.decoupler = Decoupler(cfg["controller"]["decouple"])
+        self.u = np.zeros(3)  # the controllers' command before limits, platform coordinates (gspd.control.decoupler)
+        self.u_real = np.zeros(3)  # what the pulses command, in the same coordinates
+        self.servo = np.zeros(3)  # the servo angles the pulses command, rad
+        self._us = np.zeros(3)  # the servo angles asked for
         self.pulses = [0, 0, 0]
         self.sat = np.zeros(3)
         self.error = np.zeros(3)  # attitude − reference, rad
@@ -113,7 +117,8 @@ class Pipeline:
         usable frame when none is given: an estimate from before a fault is stale."""
         lim = self.limits
         lim.last[:] = list(pulses_now)
-        self.u_real[:] = [lim.realized(i) for i in range(3)]
+        self.servo[:] = [lim.realized(i) for i in range(3)]
+        self.decoupler.to_platform(self.servo, self.servo[0], self.u_real)
         self.u[:] = self.u_real
         if angles is not None:
             self.estimator.reset(angles, rates, self.u_real)
@@ -178,10 +183,13 @@ class Pipeline:
             t2 = t1
             self.u[:] = self.pid.step(self.error, self._rates - rdot, self.sat)
         t3 = time.perf_counter_ns() if prof else 0
-        self.limits.apply(self.u, self.pulses)
+        pitch = self.servo[0]  # one Jacobian both ways: u_real is u wherever the limits let it through
+        self.decoupler.to_servo(self.u, pitch, self._us)
+        self.limits.apply(self._us, self.pulses)
         for i in range(3):
-            self.u_real[i] = self.limits.realized(i)
+            self.servo[i] = self.limits.realized(i)
             self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
+        self.decoupler.to_platform(self.servo, pitch, self.u_real)
         self._k += 1
         self.t += self.dt
         if prof:

@@ -18,7 +18,7 @@ import control
 import numpy as np
 
 from ..config import AXES, Config
-from ..model import coupling, inner_plant
+from ..model import design_coupling, inner_plant
 from .lmi import Design, Disk, SynthesisError, hinf_lmi, mixed_h2hinf, h2_lmi
 from .verify import Verification, verify_closed_loop
 
@@ -92,7 +92,7 @@ def assemble(cfg: Config, Ks: list[control.StateSpace]) -> control.StateSpace:
     for j in range(k):
         for m in range(3):
             perm[3 * j + m, m * k + j] = 1.0
-    Jinv = np.linalg.inv(coupling(math.radians(cfg["model"]["operating_pitch_deg"])))
+    Jinv = np.linalg.inv(design_coupling(cfg))
     return control.ss(blk.A, np.asarray(blk.B) @ perm, Jinv @ np.asarray(blk.C), Jinv @ np.asarray(blk.D) @ perm, blk.dt)
 
 

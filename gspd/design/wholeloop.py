@@ -8,9 +8,9 @@ spectral radius below one. The model mirrors `gspd.control.pipeline.Pipeline.tic
 against the interpolated plan, the servo with ZOH), on a plant that may differ from the config's:
 servo natural frequency and damping, the transport delay (SSC-32 frame hold + serial string + AHRS
 latency + any unmodelled delay, lumped at the servo's input: one loop, one delay), and the gain the
-axis coupling gives the axis at the operating pitch (1/cos θ on roll). Not modelled: the slew and
-travel limits, the 1 µs rounding, the AHRS's own 250 Hz sampling, the ID-MPC weights away from
-zero error (the law is taken at the weights for zero error).
+axis coupling gives the axis at the operating pitch (1/cos θ on roll, unless `controller.decouple`
+takes it out). Not modelled: the slew and travel limits, the 1 µs rounding, the AHRS's own 250 Hz
+sampling, the ID-MPC weights away from zero error (the law is taken at the weights for zero error).
 
 Per axis it reports the closed loop's spectral radius, the gain margin (the plant gain factors,
 down and up, at which it goes unstable), the delay margin (the extra delay it takes), and the
@@ -276,7 +276,8 @@ def vertex_plants(cfg: Config, axis: str) -> list[AxisPlant]:
     fixed = d.frame_hold + d.serial
     lat, ext = unc["ahrs_latency_s"], unc["extra_delay_s"]
     pitch = max(abs(x) for x in unc["operating_pitch_deg"])
-    gains = (1.0, 1.0 / math.cos(math.radians(pitch))) if axis == "roll" and pitch > 0 else (1.0,)
+    coupled = axis == "roll" and pitch > 0 and not cfg["controller"]["decouple"]
+    gains = (1.0, 1.0 / math.cos(math.radians(pitch))) if coupled else (1.0,)
     out = []
     for fs in unc["servo_freq_scale"]:
         for z in unc["servo_damping"]:
@@ -295,7 +296,7 @@ def sampled_plants(cfg: Config, axis: str, n: int, seed: int) -> list[AxisPlant]
     out = []
     for rig in sample_rigs(cfg, n, seed):
         pitch = math.radians(rig["operating_pitch_deg"])
-        g = 1.0 / math.cos(pitch) if axis == "roll" else 1.0
+        g = 1.0 / math.cos(pitch) if axis == "roll" and not cfg["controller"]["decouple"] else 1.0
         out.append(AxisPlant(s["natural_freq_hz"] * rig["servo_freq_scale"][axis], rig["servo_damping"][axis],
                              d.frame_hold + d.serial + rig["ahrs_latency_s"] + rig["extra_delay_s"], g))
     return out
