@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -110,7 +111,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if not whole["set_stable"]:
         if cfg["verify"]["require_set_stable"]:
             print("gspd: design failed: the whole double loop is unstable in the uncertainty set (see above) and "
-                  "verify.require_set_stable is true; nothing written", file=sys.stderr)
+                  "verify.require_set_stable is true; nothing written (`gspd tune` finds knobs stable on the set)", file=sys.stderr)
             return EXIT_DESIGN
         print("gspd design: warning: the whole double loop is unstable on part of the uncertainty set (see above): on such a rig "
               "the daemon's loop guard hands the gimbal to the PID", file=sys.stderr)
@@ -248,6 +249,67 @@ class _Help(argparse.HelpFormatter):
         return f"{text} (default: {action.default})"
 
 
+def _cmd_tune(args: argparse.Namespace) -> int:
+    import warnings
+
+    from .config import load_config
+    from .design.lmi import SynthesisError
+    from .design.rig import design_rig
+    from .design.tune import _with, tune
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    if args.budget < 1:
+        raise UsageError(f"--budget must be at least 1, got {args.budget}")
+    if not 0.0 <= args.margin_ms <= 100.0:
+        raise UsageError(f"--margin-ms must be in [0, 100], got {args.margin_ms:g}")
+    cfg = load_config(args.config)
+    out = out_file(args.out, "--out") if args.out else None
+    sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    if args.pid:
+        from .baseline_tune import tune_pid
+
+        res = tune_pid(cfg, sc, budget=args.budget, progress=lambda k, best: print(
+            f"\rgspd tune: {k}/{args.budget} runs, PID tracking RMS {best:.3f}°", end="", file=sys.stderr, flush=True))
+        print(file=sys.stderr)
+        for name in res.start:
+            print(f"pid.{name:28s} {res.start[name]:>10.4g} -> {res.tuned[name]:.4g}")
+        print(f"PID tracking RMS on the nominal rig: {res.start_rms:.3f}° -> {res.tuned_rms:.3f}°; NLPID with these gains "
+              f"{res.nlpid_rms:.3f}°; {res.evaluations} runs")
+        return _write_fragment(res.fragment(), out)
+    try:
+        K = design_rig(_with(cfg, {"design.inner_gain": 1.0})).K
+    except SynthesisError as exc:
+        print(f"gspd: design failed: {exc}", file=sys.stderr)
+        return EXIT_DESIGN
+    try:
+        res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3,
+                   progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, worst-case disturbance error "
+                                                  + ("unstable somewhere" if best >= 100 else f"{math.degrees(best):.3f}° RMS"),
+                                                  end="", file=sys.stderr, flush=True))
+    except ValueError as exc:
+        raise UsageError(f"--scenario {args.scenario or 'compare.toml'}: {exc}") from None
+    print(file=sys.stderr)
+    for name in res.start:
+        print(f"{name:32s} {res.start[name]:>10.4g} -> {res.tuned[name]:.4g}")
+    fmt = lambda v: "unstable somewhere" if not math.isfinite(v) else f"{math.degrees(v):.3f}° RMS"  # noqa: E731
+    print(f"worst case over the set: {fmt(res.start_worst)} -> {fmt(res.tuned_worst)}; nominal plant {fmt(res.tuned_nominal)}; "
+          f"{res.evaluations} evaluations")
+    if not math.isfinite(res.tuned_worst):
+        print("gspd: tune failed: no candidate was stable on every vertex of the set; nothing written", file=sys.stderr)
+        return EXIT_DESIGN
+    return _write_fragment(res.fragment(), out)
+
+
+def _write_fragment(text: str, out: Path | None) -> int:
+    if out is None:
+        print(text, end="")
+    else:
+        out.write_text(text)
+        print(f"wrote {out}: `gspd design --config` with it, then `gspd bench robust --config` to judge it in closed loop")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
                                 formatter_class=_Help)
@@ -274,6 +336,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
     d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep")
     d.set_defaults(func=_cmd_design)
+    tu = sub.add_parser("tune", help="min-max tuning of the double loop's knobs over the uncertainty set (whole-loop model)")
+    tu.add_argument("--config", type=Path, default=None, help="gspd config TOML: the start point and the set (default: built-in defaults)")
+    tu.add_argument("--scenario", type=Path, default=None, help="training scenario: its base sinusoids and steps are the disturbance to reject "
+                    "(default: sim/scenarios/compare.toml)")
+    tu.add_argument("--budget", type=int, default=150, help="whole-loop evaluations of the search (each ≈ 1 s here)")
+    tu.add_argument("--margin-ms", type=float, default=3.0, help="the set's vertices are also checked with this much extra delay")
+    tu.add_argument("--out", default=None, help="write the tuned knobs as a config fragment (TOML) here (default: print it)")
+    tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead: lockstep runs of the training "
+                    "scenario on the config's nominal rig (each ≈ 3 s here; --budget 60 is plenty)")
+    tu.set_defaults(func=_cmd_tune)
     mo = sub.add_parser("monitor", help="live view of a running daemon from zenoh")
     mo.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
     mo.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
@@ -308,6 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--scenario", type=Path, default=None, help="trajectory, base motion and noise (default: sim/scenarios/compare.toml)")
     rb.add_argument("--samples", type=int, default=40, help="rigs drawn from the set (Latin hypercube)")
     rb.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
+    rb.add_argument("--scheduler", default=None, help="run on the dask.distributed cluster at this scheduler address "
+                    "(tcp://host:8786; the optional `cluster` extra) instead of local processes")
     rb.add_argument("--seed", type=int, default=1, help="seed of the hypercube")
     rb.add_argument("--duration", type=float, default=10.0, help="seconds of closed loop per run")
     rb.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")

@@ -85,7 +85,7 @@ CONFIG = Table(
             {
                 "samples": Field(int, 50, 0, 100000, doc="plants drawn from [uncertainty] (Latin hypercube) on which `gspd design` checks the whole double loop, besides the set's vertices"),
                 "seed": Field(int, 0, 0, 2**31 - 1, doc="seed of that sample"),
-                "require_set_stable": Field(bool, False, doc="`gspd design` refuses (exit 65) a controller whose whole loop is unstable anywhere on the checked set; false: it says where and writes the artifact (a nominally unstable loop is always refused)"),
+                "require_set_stable": Field(bool, True, doc="`gspd design` refuses (exit 65) a controller whose whole loop is unstable anywhere on the checked set (`gspd tune` finds knobs that are not); false: it says where, warns and writes the artifact (a nominally unstable loop is always refused)"),
             }
         ),
         "design": Table(
@@ -95,6 +95,7 @@ CONFIG = Table(
                 "gamma_factor": Field(float, 1.5, 1.0, 100.0, doc="γ = factor × γ_opt(H∞) when gamma = 0: close to the H∞ optimum (the knee of the bounds in docs/pareto.png is at ≈ 6.8×, but the actual loops cluster there)"),
                 "backoff": Field(float, 0.02, 0.001, 0.5, doc="relative back-off from each LMI optimum (conditioning)"),
                 "pole_radius_hz": Field(float, 25.0, 0.5, 500.0, doc="closed-loop poles inside |s| < 2π·this (realizable at the loop rate)"),
+                "inner_gain": Field(float, 0.324, 0.01, 10.0, doc="the synthesized inner loop's output scaled by this in the artifact: how hard the inner loop pushes against the rest of the double loop, chosen by `gspd tune` over the uncertainty set (1 = the LMI controller as synthesized, the default before the tuning; its bounds in the design summary are the unscaled ones)"),
                 "w_error": Field(float, 1.0, 0.0, 1e6, doc="H∞ weight on attitude error (per rad)"),
                 "w_effort": Field(float, 0.5, 0.0, 1e6, doc="H∞ weight on servo command (per rad); 0.5 keeps the default rig stable under ±30 % bandwidth, ±50 % delay"),
                 "q_error": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on attitude error"),
@@ -143,6 +144,7 @@ CONFIG = Table(
                 "enabled": Field(bool, True, doc="watch a double loop while it runs and hand the gimbal to the fallback baseline before it swings (mode DEGRADED; left only by a restart)"),
                 "fallback": Field(str, "pid", choices=("pid", "nlpid"), doc="the baseline that takes over, started bumplessly from the pulses the servos hold"),
                 "window_s": Field(float, 0.25, 0.02, 5.0, doc="window of the oscillation check"),
+                "arm_s": Field(float, 0.3, 0.0, 60.0, doc="after a (re)start the oscillation check waits this long (the first pull-in of the base's offset is a step, not a swing); the max_error_deg check is armed at once"),
                 "highpass_hz": Field(float, 3.0, 0.1, 50.0, doc="the error is high-passed above this before its RMS is taken (reference moves and base sway are slower)"),
                 "oscillation_deg": Field(float, 1.5, 0.01, 45.0, doc="trip when the high-passed error's RMS over window_s exceeds this on any axis (nominal ≤ 0.84° on the compare scenario)"),
                 "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
@@ -186,7 +188,7 @@ CONFIG = Table(
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (control.md §5)"),
                 "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through)"),
                 "delay_s": Field(float, 0.0, 0.0, 0.5, doc="the delay the estimator predicts over; 0 = the loop's transport delay (SSC-32 frame hold + serial string + ahrs.latency_s, gspd.delays)"),
-                "disturbance_accel": Field(float, 0.1, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise)"),
+                "disturbance_accel": Field(float, 0.002, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise; (`gspd tune`: min–max over [uncertainty] on the whole-loop model; was 0.1); much below, the estimate lags fast sway past max_jump_deg)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
                 "gyro_noise": Field(float, 5.2e-4, 1e-9, 1.0, doc="gyro noise density, rad/s/√Hz (0.03 °/s/√Hz, Table 3)"),
                 "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample more than this from the estimate, or a tick's move from the last trusted frame (scaled up over a gap), is implausible"),
@@ -197,11 +199,11 @@ CONFIG = Table(
                 "horizon_s": Field(float, 0.5, 0.05, 5.0, doc="prediction horizon (outer rate × this = steps)"),
                 "solve_ahead": Field(bool, True, doc="solve an outer tick's QP one tick early, after the servo write, from the estimator's one-tick prediction: the QP leaves the frame-to-servo path"),
                 "id_weights": Field(bool, True, doc="ID-MPC: the nonlinear T_i weights of eqs. (26)–(28); false = plain MPC"),
-                "q_error": Field(float, 100.0, 0.0, 1e9, doc="weight on attitude error"),
+                "q_error": Field(float, 792.0, 0.0, 1e9, doc="weight on attitude error (`gspd tune`: min–max over [uncertainty] on the whole-loop model; was 100)"),
                 "q_rate": Field(float, 1.0, 0.0, 1e9, doc="weight on error rate"),
-                "q_integral": Field(float, 10.0, 0.0, 1e9, doc="weight on error integral"),
+                "q_integral": Field(float, 9.25, 0.0, 1e9, doc="weight on error integral (`gspd tune`: min–max over [uncertainty] on the whole-loop model; was 10)"),
                 "r_effort": Field(float, 1.0, 1e-9, 1e9, doc="weight on servo command (effort)"),
-                "r_rate": Field(float, 10.0, 0.0, 1e9, doc="weight on command change per step"),
+                "r_rate": Field(float, 7.1, 0.0, 1e9, doc="weight on command change per step (`gspd tune`: min–max over [uncertainty] on the whole-loop model; was 10)"),
                 "attitude_limit_deg": Field(float, 0.0, 0.0, 180.0, doc="soft |error| limit with slacks; 0 = off"),
                 "free_moves": Field(int, 0, 0, 1000, doc="move blocking: this many single-step moves, then doubling blocks; 0 = every move free"),
                 "max_iter": Field(int, 60, 10, 10000, doc="OSQP iteration bound (repeatable tick time)"),
@@ -224,9 +226,9 @@ CONFIG = Table(
         ),
         "pid": Table(
             {
-                "kp": Field(float, 0.3, 0.0, 1e3, doc="classic PID proportional gain (rad/rad)"),
-                "ki": Field(float, 10.0, 0.0, 1e4, doc="integral gain, 1/s"),
-                "kd": Field(float, 0.005, 0.0, 1e2, doc="derivative gain, s"),
+                "kp": Field(float, 0.359, 0.0, 1e3, doc="classic PID proportional gain (rad/rad); the three gains from `gspd tune --pid` (best tracking on the compare scenario for the nominal rig, stable on every vertex of [uncertainty]; were 0.3, 10, 0.005)"),
+                "ki": Field(float, 20.9, 0.0, 1e4, doc="integral gain, 1/s"),
+                "kd": Field(float, 0.011, 0.0, 1e2, doc="derivative gain, s"),
                 "d_filter_hz": Field(float, 20.0, 0.1, 500.0, doc="derivative low-pass"),
             }
         ),

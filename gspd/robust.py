@@ -39,6 +39,46 @@ BASELINE = "pid"
 class RobustError(ValueError):
     """Bad campaign arguments; the message names the option."""
 
+    code = 64  # sysexits.h EX_USAGE
+
+
+class SchedulerError(RobustError):
+    """The dask scheduler given is not there."""
+
+    code = 69  # sysexits.h EX_UNAVAILABLE
+
+
+def _dask_client(address: str):
+    """A dask.distributed client on `address` (the optional `cluster` extra)."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise RobustError("--scheduler needs dask.distributed: pip install 'gspd[cluster]'") from None
+    try:
+        return Client(address, timeout="10s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise SchedulerError(f"--scheduler {address}: no dask scheduler reachable there ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else 'no answer'})") from None
+
+
+def _results(tasks: list, workers: int, scheduler: str | None):
+    """Each task's result as it completes: local worker processes, or the dask cluster at `scheduler`."""
+    if scheduler:
+        from distributed import as_completed as completed
+
+        client = _dask_client(scheduler)
+        try:
+            with client.as_current():
+                futures = client.map(_task, tasks, pure=False)
+                for fut in completed(futures):
+                    yield fut.result()
+        finally:
+            client.close()
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for fut in as_completed([pool.submit(_task, t) for t in tasks]):
+            yield fut.result()
+
 
 def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
     """`n` rigs from the uncertainty set by Latin hypercube: each a dict of parameter → value (per axis
@@ -175,15 +215,19 @@ def controllers_in(cfg: Config, directory: Path) -> dict:
 
 
 def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, duration: float, workdir: Path,
-             progress: bool = True, log=print, controllers: dict | None = None, guarded: bool = False) -> Campaign:
+             progress: bool = True, log=print, controllers: dict | None = None, guarded: bool = False,
+             scheduler: str | None = None) -> Campaign:
     from .bench import design_artifacts
     from .control.pipeline import CONFIGURATIONS
 
     if workers < 1:
         raise RobustError(f"--workers must be at least 1, got {workers}")
     rigs = sample_rigs(cfg, samples, seed)
+    if scheduler:
+        _dask_client(scheduler).close()  # before the design: an unreachable scheduler says so at once
+    where = f"the dask cluster at {scheduler}" if scheduler else f"{workers} worker process(es)"
     log(f"{'the given controllers' if controllers else 'designing the inner loops for the nominal model'}; then {samples} "
-        f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each, on {workers} worker process(es)")
+        f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each, on {where}")
     arts = controllers or design_artifacts(cfg, workdir)
     tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration, guarded)
              for i, rig in enumerate(rigs) for name in CONFIGURATIONS]
@@ -199,13 +243,11 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for fut in as_completed([pool.submit(_task, t) for t in tasks]):
-                i, name, m, dt = fut.result()
-                results[i][name] = m
-                cpu += dt
-                if bar is not None:
-                    bar.update()
+        for i, name, m, dt in _results(tasks, workers, scheduler):
+            results[i][name] = m
+            cpu += dt
+            if bar is not None:
+                bar.update()
     finally:
         if bar is not None:
             bar.close()
@@ -256,11 +298,11 @@ def main(args) -> int:
         given = controllers_in(cfg, Path(args.controllers)) if args.controllers else None
         c = campaign(cfg, sc, samples=args.samples, workers=args.workers, seed=args.seed, duration=args.duration,
                      workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress, controllers=given,
-                     guarded=args.guarded)
+                     guarded=args.guarded, scheduler=args.scheduler)
     except RobustError as exc:
         from .cli import UsageError
 
-        raise UsageError(str(exc)) from None
+        raise UsageError(str(exc), exc.code) from None
     s = c.summary()
     runs = len(c.rigs) * len(c.results[0])
     print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {c.wall_s:.0f} s on {c.workers} worker(s): "
@@ -269,8 +311,8 @@ def main(args) -> int:
           f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s}" + (f" {'guard':>6s}" if args.guarded else ""))
     for name, r in s.items():
         flag = "" if "meets_issue_10" not in r else ("  meets issue 10" if r["meets_issue_10"] else "  fails issue 10")
-        print(f"{name:13s} {r['stable_pct']:6.0f}% {r['le_0p6_pid_pct']:8.0f}% {r['le_1p0_pid_pct']:8.0f}% "
-              f"{r['max_le_10deg_pct']:7.0f}% {r['tracking_rms_median']:7.2f}° {r['tracking_rms_worst']:8.2f}° "
+        print(f"{name:13s} {r['stable_pct']:6.1f}% {r['le_0p6_pid_pct']:8.1f}% {r['le_1p0_pid_pct']:8.1f}% "  # 99.5 is not 100
+              f"{r['max_le_10deg_pct']:7.1f}% {r['tracking_rms_median']:7.2f}° {r['tracking_rms_worst']:8.2f}° "
               f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f}"
               + (f" {r['guard_tripped_pct']:5.0f}%" if args.guarded else "") + flag)
     if json_out:

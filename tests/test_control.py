@@ -251,11 +251,18 @@ def test_every_configuration_closes_the_loop_within_limits(compare_runs, name):
     assert r.stats["estimator"].rejected == 0 and r.stats["fresh"] > 0.9 * r.stats["ticks"]
 
 
-def test_double_loops_track_better_than_the_single_loops(compare_runs):
-    pid = compare_runs["pid"][1]["tracking_rms"]
-    nlpid = compare_runs["nlpid"][1]["tracking_rms"]
+def test_tuned_double_loops_track_close_to_the_tuned_pid_at_a_calm_command(compare_runs):
+    """Both tuned for stability over the uncertainty set (`gspd tune`, `gspd tune --pid`), the double
+    loops track within 35 % of the PID on the nominal compare scenario (not better: docs/control.md),
+    the mixed inner loop better than the pure H∞ one, and at a command rate under 2× the PID's
+    (before the tuning it was 4–10×)."""
+    pid = compare_runs["pid"][1]
     for name in ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"):
-        assert compare_runs[name][1]["tracking_rms"] < 0.6 * min(pid, nlpid), name
+        m = compare_runs[name][1]
+        assert m["tracking_rms"] < 1.35 * pid["tracking_rms"], name
+        assert m["effort_rate_rms"] < 2.0 * pid["effort_rate_rms"], name
+    for outer in ("mpc", "idmpc"):
+        assert compare_runs[f"{outer}/mixed"][1]["tracking_rms"] < compare_runs[f"{outer}/hinf"][1]["tracking_rms"]
 
 
 def test_corrupt_frames_are_counted_and_never_reach_the_servos(artifacts):

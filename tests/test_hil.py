@@ -441,12 +441,28 @@ def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
     assert "Traceback" not in p.stderr and "run summary" not in p.stderr
 
 
-def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig, artifact):
-    """An AHRS with 30 ms latency (the uncertainty set ends at 21 ms): the double loop oscillates; the
-    guard hands the gimbal to the PID (DEGRADED) within 1 s, the error's peak stays within
+# The double loop's knobs before `gspd tune`: unstable on much of the uncertainty set
+DETUNED = ("[estimator]\ndisturbance_accel = 0.1\n[mpc]\nq_error = 100.0\nq_integral = 10.0\nr_rate = 10.0\n"
+           "[design]\ninner_gain = 1.0\n[verify]\nrequire_set_stable = false\nsamples = 0\n")
+
+
+@pytest.fixture(scope="module")
+def detuned_artifact(tmp_path_factory):
+    d = tmp_path_factory.mktemp("detuned")
+    (d / "detuned.toml").write_text(DETUNED)
+    r = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(d / "detuned.toml"), "--out", str(d / "c.json")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return d / "c.json"
+
+
+def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig, detuned_artifact):
+    """An AHRS with 30 ms latency (the uncertainty set ends at 21 ms) and a double loop whose
+    knobs are those before `gspd tune` (the tuned loop holds there): it oscillates; the guard
+    hands the gimbal to the PID (DEGRADED) within 1 s, the error's peak stays within
     guard.max_error_deg, and DEGRADED is not left by itself."""
     r = rig(scenario="[ahrs]\nlatency_s = 0.03\n[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
-            configuration="idmpc/mixed", artifact=artifact)
+            configuration="idmpc/mixed", artifact=detuned_artifact, config=DETUNED)
     r.start()
     running = r.wait_mode("RUNNING", 20)
     degraded = r.wait_mode("DEGRADED", 5)

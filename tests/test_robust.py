@@ -72,18 +72,48 @@ def test_a_small_campaign_runs_every_configuration_and_is_seeded(tmp_path):
 
 @pytest.mark.design
 def test_a_guarded_campaign_hands_a_swinging_loop_to_the_pid(tmp_path):
-    """--guarded: on a rig far outside the design (slow servos, 16 ms, pitched 40°) the guard trips and
-    keeps the double loop's error under guard.max_error_deg; the PID rows never have a guard."""
+    """--guarded: a double loop with the knobs of before `gspd tune`, on a rig it was not tuned for (slow servos, 16 ms, pitched 40°): the guard trips and keeps the double loop's error
+    under guard.max_error_deg; the PID rows never have a guard."""
     from gspd.robust import run_one
     from gspd.bench import design_artifacts
 
-    arts = design_artifacts(CFG, tmp_path)
+    from gspd.design.tune import BEFORE
+
+    detuned = config_from_dict(BEFORE)
+    arts = design_artifacts(detuned, tmp_path)
     base = load_scenario(SCENARIO_DIR / "compare.toml")
     bad = {"servo_freq_scale": dict.fromkeys(AXES, 0.6), "servo_damping": dict.fromkeys(AXES, 0.5), "slew_scale": dict.fromkeys(AXES, 1.0),
            "ahrs_latency_s": 0.016, "extra_delay_s": 0.0, "noise_scale": 1.0, "operating_pitch_deg": 40.0}
-    sc = rig_scenario(CFG, base, bad)
-    free = run_one(CFG, sc, "idmpc/mixed", arts["mixed"], 6.0)
-    held = run_one(CFG, sc, "idmpc/mixed", arts["mixed"], 6.0, guarded=True)
-    assert free["guard_trip_s"] is None and free["tracking_max"] > CFG["guard"]["max_error_deg"]
-    assert held["guard_trip_s"] is not None and held["tracking_max"] < CFG["guard"]["max_error_deg"]
-    assert run_one(CFG, sc, "pid", None, 3.0, guarded=True)["guard_trip_s"] is None
+    sc = rig_scenario(detuned, base, bad)
+    free = run_one(detuned, sc, "idmpc/mixed", arts["mixed"], 6.0)
+    held = run_one(detuned, sc, "idmpc/mixed", arts["mixed"], 6.0, guarded=True)
+    assert free["guard_trip_s"] is None and free["tracking_max"] > detuned["guard"]["max_error_deg"]
+    assert held["guard_trip_s"] is not None and held["tracking_max"] < detuned["guard"]["max_error_deg"]
+    assert run_one(detuned, sc, "pid", None, 3.0, guarded=True)["guard_trip_s"] is None
+
+
+def test_a_campaign_on_a_dask_cluster_gives_the_local_figures(tmp_path):
+    """--scheduler: the same tasks on a dask.distributed LocalCluster, the same numbers."""
+    distributed = pytest.importorskip("distributed")
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    local = campaign(CFG, sc, samples=1, workers=1, seed=5, duration=2.0, workdir=tmp_path, progress=False, log=lambda s: None)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        remote = campaign(CFG, sc, samples=1, workers=1, seed=5, duration=2.0, workdir=tmp_path, progress=False,
+                          log=lambda s: None, scheduler=cluster.scheduler_address)
+    assert remote.results == local.results
+
+
+@pytest.mark.cli
+def test_an_unreachable_scheduler_is_one_line_naming_the_address():
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    addr = f"tcp://127.0.0.1:{port}"
+    p = subprocess.run([sys.executable, "-m", "gspd", "bench", "robust", "--samples", "1", "--scheduler", addr, "--no-progress"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 69, p.stderr
+    assert addr in p.stderr and "Traceback" not in p.stderr and p.stderr.strip().count("\n") == 0

@@ -115,7 +115,8 @@ def test_verdicts_agree_with_the_lockstep_rig(artifacts):
     base = load_scenario(SCENARIO_DIR / "compare.toml")
     fixed = wl.nominal_plant(CFG, "pitch").delay_s - CFG["ahrs"]["latency_s"]
     checked = {"stable": 0, "unstable": 0}
-    for latency, fs, z in [(0.004, 1.0, 0.8), (0.0, 1.2, 0.9), (0.004, 1.45, 0.4), (0.016, 0.55, 0.4), (0.05, 1.0, 0.8)]:
+    for latency, fs, z in [(0.004, 1.0, 0.8), (0.0, 1.2, 0.9), (0.004, 1.45, 0.4), (0.016, 0.55, 0.4), (0.05, 1.0, 0.8),
+                           (0.08, 1.0, 0.8), (0.1, 0.8, 0.6)]:  # the tuned loop swings only far outside the set
         p = wl.AxisPlant(CFG["servos"]["pitch"]["natural_freq_hz"] * fs, z, fixed + latency)
         rho = wl.spectral_radius(c, p)
         if rho < 1:
@@ -146,14 +147,15 @@ def test_the_set_check_reports_every_axis(artifacts):
 
 @pytest.mark.cli
 def test_design_refuses_a_loop_unstable_in_the_set_when_asked(tmp_path):
-    """verify.require_set_stable: exit 65, one line naming why, nothing written; without it the
-    artifact is written with the check in its summary and a warning."""
+    """verify.require_set_stable (the default): exit 65, one line naming why, nothing written; without
+    it the artifact is written with the check in its summary and a warning."""
     import json
     import subprocess
     import sys
 
     cfg = tmp_path / "strict.toml"
-    cfg.write_text("[verify]\nsamples = 4\nrequire_set_stable = true\n")
+    detuned = "[estimator]\ndisturbance_accel = 0.1\n[design]\ninner_gain = 1.0\n"  # the knobs before `gspd tune`
+    cfg.write_text(detuned + "[verify]\nsamples = 4\n")
     out = tmp_path / "c.json"
     p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
@@ -161,7 +163,7 @@ def test_design_refuses_a_loop_unstable_in_the_set_when_asked(tmp_path):
     assert "Traceback" not in p.stderr and not out.exists()
     assert "unstable in the uncertainty set" in p.stderr.strip().splitlines()[-1]
     assert "uncertainty set:" in p.stdout
-    cfg.write_text("[verify]\nsamples = 4\n")
+    cfg.write_text(detuned + "[verify]\nsamples = 4\nrequire_set_stable = false\n")
     p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr

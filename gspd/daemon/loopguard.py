@@ -4,7 +4,9 @@ A rig whose delay or servos are outside what the controller was designed for osc
 inner loop's crossover (5–6 Hz on the lockstep rig at 12 ms of AHRS latency). The guard high-passes
 the measured attitude error per axis (first order, `guard.highpass_hz`: reference moves and base
 sway are slower) and trips when its RMS over the last `guard.window_s` exceeds
-`guard.oscillation_deg`, or at once when any |error| exceeds `guard.max_error_deg`. On the compare
+`guard.oscillation_deg`, or at once when any |error| exceeds `guard.max_error_deg`. The
+oscillation check counts from `guard.arm_s` after a (re)start: the loop's first pull-in of the
+base's offset (5° in 0.1 s on the compare scenario) high-passes to ≈ 1.5° RMS by itself. On the compare
 scenario the nominal double loops stay at ≤ 0.84° of that RMS (0.98° at 8 ms latency); rigs that go
 on to swing past 10° cross 1.5° 0.4–4 s before they do (docs/daemon.md). O(1) a tick, no allocation.
 """
@@ -22,6 +24,7 @@ class LoopGuard:
         self.alpha = 1.0 / (1.0 + 2.0 * math.pi * guard["highpass_hz"] * dt)
         self.limit_sq = math.radians(guard["oscillation_deg"]) ** 2
         self.max_error = math.radians(guard["max_error_deg"])
+        self.arm = int(round(guard["arm_s"] / dt))  # ticks after a (re)start before the oscillation check counts
         self._hp = [0.0, 0.0, 0.0]
         self._prev = [0.0, 0.0, 0.0]
         self._ring = [[0.0] * self.n for _ in range(3)]
@@ -44,7 +47,7 @@ class LoopGuard:
                 return f"{AXES[i]} error {math.degrees(e):+.1f}° beyond guard.max_error_deg"
             hp = self.alpha * (self._hp[i] + e - self._prev[i]) if self._k else 0.0
             self._hp[i], self._prev[i] = hp, e
-            sq = hp * hp
+            sq = hp * hp if self._k >= self.arm else 0.0  # the start-up pull-in is a step, not a swing
             self._sum[i] += sq - self._ring[i][j]
             self._ring[i][j] = sq
         self._k += 1

@@ -115,6 +115,8 @@ def design_rig(cfg: Config, progress: Callable[[str], None] = lambda s: None) ->
         ad = cache[key]
         axes.append(AxisDesign(axis, ad.design, ad.gamma_opt))
     Kc = assemble(cfg, [a.design.K for a in axes])
+    g = cfg["design"]["inner_gain"]  # the whole-loop tuning's gain (gspd.design.tune); verified as it is deployed
+    Kc = control.ss(Kc.A, Kc.B, g * np.asarray(Kc.C), g * np.asarray(Kc.D))
     vc = verify_rig(cfg, Kc)
     if not vc.stable:
         raise SynthesisError(f"coupled continuous closed loop is unstable (abscissa {vc.abscissa:.4g}): "

@@ -341,5 +341,90 @@ def describe(chk: dict) -> list[str]:
         w = a["worst_vertex"]
         lines.append(f"{'':5s} uncertainty set: {a['vertices_stable']}/{a['vertices']} vertices and {a['sampled_stable']}/{chk['samples']} "
                      f"sampled rigs stable; worst vertex servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay "
-                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['spectral_radius']:.4f}")
+                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['spectral_radius']:.5f}")
     return lines
+
+
+@dataclass
+class PIDController:
+    """The PID baseline's linear law (`gspd.control.baselines.PID` without its anti-windup)."""
+
+    dt: float
+    kp: float
+    ki: float
+    kd: float
+    d_filter_hz: float
+    every: int = 1
+
+
+def pid_controller(cfg: Config) -> PIDController:
+    p = cfg["pid"]
+    return PIDController(1.0 / cfg["loop"]["rate_hz"], p["kp"], p["ki"], p["kd"], p["d_filter_hz"])
+
+
+def pid_tick_maps(c: PIDController, p: AxisPlant):
+    """The PID loop's one tick, as `tick_maps` gives the double loop's: ([A], [B], C, D)."""
+    Phi, G0, G1, m = _plant_discrete(p, c.dt)
+    L = _Layout({"x": 2, "buf": m + 1, "dprev": 1, "xi": 1, "edot": 1})
+    n = L.n
+    a = math.exp(-2 * math.pi * c.d_filter_hz * c.dt)
+
+    def unit(name: str, k: int = 0) -> np.ndarray:
+        r = np.zeros(n + 1)
+        r[L[name].start + k] = 1.0
+        return r
+
+    th, om, w = unit("x", 0), unit("x", 1), np.zeros(n + 1)
+    w[n] = 1.0
+    e = p.gain * th + w
+    rate = p.gain * om + (w - unit("dprev")) / c.dt
+    edot = a * unit("edot") + (1 - a) * rate
+    xi = unit("xi") + c.dt * e
+    u = -(c.kp * e + c.ki * xi + c.kd * edot)
+    buf = [unit("buf", j) for j in range(m + 1)]
+    u_m = u if m == 0 else buf[m - 1]
+    nxt = np.zeros((n, n + 1))
+    nxt[L["x"]] = Phi @ np.vstack([th, om]) + np.outer(G0, u_m) + np.outer(G1, buf[m])
+    nxt[L["buf"]] = np.vstack([u] + buf[:-1])
+    nxt[L["dprev"]] = w
+    nxt[L["xi"]] = xi
+    nxt[L["edot"]] = edot
+    return [nxt[:, :n]], [nxt[:, n:]], e[None, :n], e[None, n:]
+
+
+def _maps(c, p: AxisPlant):
+    return pid_tick_maps(c, p) if isinstance(c, PIDController) else tick_maps(c, p)[:4]
+
+
+def pid_spectral_radius(c: PIDController, p: AxisPlant) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(pid_tick_maps(c, p)[0][0]))))
+
+
+def response_error(c, p: AxisPlant, w_of: np.ndarray, skip: int = 0) -> float:
+    """RMS attitude error (rad) of the loop (a double loop's `Controller` or a `PIDController`) for
+    the base-angle sequence `w_of` (one value a tick, rad), simulated tick by tick from rest; the
+    first `skip` ticks do not count."""
+    A, B, C, D = _maps(c, p)
+    s = np.zeros(A[0].shape[0])
+    acc = 0.0
+    for k, w in enumerate(w_of):
+        if k >= skip:
+            e = float(C[0] @ s) + D[0, 0] * w
+            acc += e * e
+        ph = k % c.every
+        s = A[ph] @ s + B[ph][:, 0] * w
+    return math.sqrt(acc / max(1, len(w_of) - skip))
+
+
+def sinusoid_error(c, p: AxisPlant, freq_hz: float, amplitude: float, secs: float = 5.0) -> float:
+    """Steady-state RMS error for base sway amplitude·sin(2π f t) (the second half of `secs` counts)."""
+    n = int(round(secs / c.dt))
+    return response_error(c, p, amplitude * np.sin(2 * math.pi * freq_hz * c.dt * np.arange(n)), skip=n // 2)
+
+
+def step_error(c, p: AxisPlant, amplitude: float, rise_s: float, secs: float = 2.0) -> float:
+    """RMS error over `secs` after a base bump of `amplitude` with a raised-cosine rise (the
+    scenario's `[[base.step]]` shape): how fast the loop takes a new base attitude out."""
+    t = c.dt * np.arange(int(round(secs / c.dt)))
+    x = np.clip(t / rise_s, 0.0, 1.0)
+    return response_error(c, p, amplitude * 0.5 * (1.0 - np.cos(np.pi * x)))

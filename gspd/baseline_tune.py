@@ -1,0 +1,105 @@
+"""A fair baseline: the PID's gains tuned by optimization on a training scenario for the nominal rig.
+
+The comparison in `gspd bench compare` and `gspd bench robust` is only as honest as the PID it is
+made against. Here (kp, ki, kd) minimize the PID's tracking RMS on the training scenario (its
+trajectory, base motion and noise) with the config's own servos and AHRS latency, on the lockstep rig
+(Nelder–Mead in log space, scipy.optimize), under the constraint the double loop's tuning has too:
+stable on every vertex of `[uncertainty]` and with 3 ms more delay (the PID's linear loop,
+`gspd.design.wholeloop.pid_tick_maps`). Unconstrained, the nominal optimum (0.50° here, ki ≈ 52/s) is
+unstable on 5 of the 8 vertices: not a baseline a lab would run. A candidate unstable on the set
+scores 1000 + its excess spectral radius without a run; a run that is not stable
+(`gspd.robust.stable`) scores 100° + its RMS. The NLPID shares the gains (its shaping weights act on
+top of them).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .config import AXES, Config, config_from_dict
+
+GAINS = (("kp", 1e-3, 10.0), ("ki", 0.1, 200.0), ("kd", 1e-5, 1.0))
+
+
+@dataclass
+class PIDTune:
+    start: dict
+    tuned: dict
+    start_rms: float  # deg
+    tuned_rms: float
+    nlpid_rms: float  # the NLPID with the tuned gains
+    evaluations: int
+
+    def fragment(self) -> str:
+        kv = "\n".join(f"{k} = {v:.4g}" for k, v in self.tuned.items())
+        return ("# gspd tune --pid: the PID's gains, tuned on the training scenario for the nominal rig\n"
+                f"# tracking RMS {self.start_rms:.3f}° -> {self.tuned_rms:.3f}° (NLPID with them {self.nlpid_rms:.3f}°)\n\n[pid]\n{kv}\n")
+
+
+def nominal_rig(cfg: Config) -> dict:
+    """The config's own rig in the campaign's terms (`gspd.robust.rig_scenario`)."""
+    return {"servo_freq_scale": dict.fromkeys(AXES, 1.0), "servo_damping": {a: cfg["servos"][a]["damping"] for a in AXES},
+            "slew_scale": dict.fromkeys(AXES, 1.0), "ahrs_latency_s": cfg["ahrs"]["latency_s"], "extra_delay_s": 0.0,
+            "noise_scale": 1.0, "operating_pitch_deg": 0.0}
+
+
+def _with_pid(cfg: Config, gains: dict) -> Config:
+    raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
+    raw["pid"].update({k: float(v) for k, v in gains.items()})
+    return config_from_dict(raw, cfg.source)
+
+
+def tracking(cfg: Config, scenario, configuration: str, duration: float | None, seed: int) -> float:
+    """Tracking RMS (deg) of a baseline on the training scenario; 100° + it when not stable."""
+    from .closedloop import metrics, reference_of, run
+    from .control.pipeline import Pipeline
+    from .robust import rig_scenario, stable
+
+    sc = rig_scenario(cfg, scenario, nominal_rig(cfg))
+    ref = reference_of(sc)
+    r = run(cfg, sc, Pipeline(cfg, configuration, reference=ref), duration or sc["duration"], seed=seed)
+    rms = metrics(r)["tracking_rms"]
+    ok = stable(np.degrees(np.abs(r.attitude - r.reference)).max(axis=1)) and math.isfinite(rms)
+    return rms if ok else 100.0 + (rms if math.isfinite(rms) else 100.0)
+
+
+def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None = None, seed: int = 0,
+             progress: Callable[[int, float], None] = lambda k, best: None) -> PIDTune:
+    from scipy.optimize import minimize
+
+    names = [n for n, _, _ in GAINS]
+    lo = np.log10([b for _, b, _ in GAINS])
+    hi = np.log10([b for _, _, b in GAINS])
+    start = {n: float(cfg["pid"][n]) for n in names}
+    count, best = [0], [math.inf]
+
+    def gains(x: np.ndarray) -> dict:
+        return dict(zip(names, 10 ** np.clip(x, lo, hi)))
+
+    from dataclasses import replace
+
+    from .design import wholeloop as wl
+    from .design.tune import STABLE_BELOW, set_plants
+
+    plants = set_plants(cfg)
+    law = wl.pid_controller(cfg)
+
+    def objective(x: np.ndarray) -> float:
+        count[0] += 1
+        g = gains(x)
+        excess = max(wl.pid_spectral_radius(replace(law, **g), p) for p in plants) - STABLE_BELOW
+        val = 1000.0 + 1000.0 * excess if excess > 0 else tracking(_with_pid(cfg, g), scenario, "pid", duration, seed)
+        best[0] = min(best[0], val)
+        progress(count[0], best[0])
+        return val
+
+    x0 = np.clip(np.log10([max(start[n], 10 ** lo[i]) for i, n in enumerate(names)]), lo, hi)
+    f0 = objective(x0)
+    res = minimize(objective, x0, method="Nelder-Mead", options={"maxfev": max(1, budget - 1), "xatol": 0.01, "fatol": 1e-3})
+    x, fx = (res.x, res.fun) if res.fun <= f0 else (x0, f0)
+    tuned = {n: float(v) for n, v in gains(x).items()}
+    return PIDTune(start, tuned, f0, fx, tracking(_with_pid(cfg, tuned), scenario, "nlpid", duration, seed), count[0])

@@ -1,0 +1,162 @@
+"""Min–max tuning of the double loop over the uncertainty set, on the whole-loop model.
+
+The knobs that set how hard the loop pushes — the estimator's bandwidth, the MPC's weights and the
+inner loop's gain — are chosen so that the worst rig of `[uncertainty]` rejects the training
+scenario's base sway and bumps best, subject to the loop being stable on every vertex of the set and on the
+same vertices with `margin_s` of extra delay. This is multi-model tuning in the sense of MATLAB's
+`systune` with several plants: the nominal plant is one member of the set, not the design point.
+The search is Nelder–Mead in log space (scipy.optimize), each candidate judged by
+`gspd.design.wholeloop` (milliseconds per plant); an unstable candidate scores 100 + its excess
+spectral radius, so the search walks back into the stable region. The result is a config fragment,
+to be judged in closed loop with `gspd bench robust`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from ..config import Config, config_from_dict
+from . import wholeloop as wl
+
+# (section, key, lower, upper): what the search may move, and how far (log-space bounds).
+KNOBS = (
+    ("estimator", "disturbance_accel", 2e-3, 10.0),  # below, the estimate lags the base by more than
+    # estimator.max_jump_deg on fast sway and the plausibility gate rejects good samples (not in the linear model)
+    ("mpc", "q_error", 1.0, 1e5),
+    ("mpc", "q_integral", 0.01, 1e4),
+    ("mpc", "r_rate", 0.01, 1e4),
+    ("design", "inner_gain", 0.05, 2.0),
+)
+# The knobs before the tuning, from which the config's defaults were tuned (`gspd tune` from these
+# gives them back): a double loop unstable on most of the set, which the tests use as the loop the
+# run-time guard must catch.
+BEFORE = {"estimator": {"disturbance_accel": 0.1}, "mpc": {"q_error": 100.0, "q_integral": 10.0, "r_rate": 10.0},
+          "design": {"inner_gain": 1.0}}
+
+# log10 steps of (estimator.disturbance_accel, design.inner_gain) from the start point, looked at first
+START_GRID = [(dq, dg) for dq in (-1.0, -1.5, -2.0) for dg in (0.0, -0.3, -0.6)]
+STABLE_BELOW = 1.0 - 1e-5  # spectral radius per tick the search accepts (the inner integral mode sits at ≈ 0.99997)
+
+
+@dataclass
+class TuneResult:
+    start: dict  # knob "section.key" -> value
+    tuned: dict
+    start_worst: float  # worst-case disturbance error over the set, rad RMS (inf: unstable somewhere)
+    tuned_worst: float
+    tuned_nominal: float
+    evaluations: int
+    sway: list  # (frequency Hz, amplitude rad) the objective rejects
+
+    def fragment(self) -> str:
+        """The tuned knobs as a TOML fragment for `--config`."""
+        lines = ["# gspd tune: the double loop's knobs, min–max over [uncertainty] on the whole-loop model",
+                 f"# worst-case disturbance error {math.degrees(self.tuned_worst):.3f}° RMS (was "
+                 f"{'unstable' if not math.isfinite(self.start_worst) else f'{math.degrees(self.start_worst):.3f}°'}); "
+                 "judge it in closed loop with `gspd bench robust`"]
+        by_section: dict[str, list[str]] = {}
+        for name, v in self.tuned.items():
+            sec, key = name.split(".")
+            by_section.setdefault(sec, []).append(f"{key} = {v:.4g}")
+        for sec, kv in by_section.items():
+            lines += ["", f"[{sec}]"] + kv
+        return "\n".join(lines) + "\n"
+
+
+def set_plants(cfg: Config, axis: str = "pitch", margin_s: float = 0.003) -> list:
+    """The plants a tuned loop must be stable on: the set's vertices, and the same with `margin_s`
+    more delay."""
+    verts = wl.vertex_plants(cfg, axis)
+    return verts + [replace(p, delay_s=p.delay_s + margin_s) for p in verts]
+
+
+def sway_of(scenario) -> list[tuple[float, float]]:
+    """The training scenario's base sinusoids as (frequency Hz, amplitude rad)."""
+    out = [(s["frequency_hz"], math.radians(s["amplitude_deg"])) for s in scenario["base"]["sinusoid"]]
+    if not out:
+        raise ValueError("the training scenario has no [[base.sinusoid]]: nothing to reject")
+    return out
+
+
+def bumps_of(scenario) -> list[tuple[float, float]]:
+    """The training scenario's base steps as (amplitude rad, rise s)."""
+    return [(math.radians(s["amplitude_deg"]), s["rise_s"]) for s in scenario["base"]["step"]]
+
+
+def _with(cfg: Config, values: dict) -> Config:
+    raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
+    for name, v in values.items():
+        sec, key = name.split(".")
+        raw[sec][key] = float(v)
+    return config_from_dict(raw, cfg.source)
+
+
+def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 150, margin_s: float = 0.003,
+         progress: Callable[[int, float], None] = lambda k, best: None) -> TuneResult:
+    """Tune KNOBS for `axis` (the axes share servos by default) against the set's vertices. `K` is the
+    synthesized inner loop at design.inner_gain = 1 (its gain is one of the knobs)."""
+    sway = sway_of(scenario)
+    plants = set_plants(cfg, axis, margin_s)
+    nominal = wl.nominal_plant(cfg, axis)
+    names = [f"{s}.{k}" for s, k, _, _ in KNOBS]
+    lo = np.log10([b for _, _, b, _ in KNOBS])
+    hi = np.log10([b for _, _, _, b in KNOBS])
+    start = {n: float(cfg[n.split(".")[0]][n.split(".")[1]]) for n in names}
+    ai = ["pitch", "yaw", "roll"].index(axis)
+
+    def controller(x: np.ndarray):
+        vals = dict(zip(names, 10 ** np.clip(x, lo, hi)))
+        c = wl.controllers(_with(cfg, vals), K, id_weights=cfg["mpc"]["id_weights"])[ai]
+        g = vals["design.inner_gain"]
+        return vals, replace(c, CK=c.CK * g, DK=c.DK * g)
+
+    bumps = bumps_of(scenario)
+
+    def error(c, p) -> float:
+        """The plant's error on the training disturbances: each sway in steady state and each bump's
+        2 s after it, root-sum-square (the scenario has them on different axes; here all on one)."""
+        return math.sqrt(sum(wl.sinusoid_error(c, p, f, a) ** 2 for f, a in sway)
+                         + sum(wl.step_error(c, p, a, r) ** 2 for a, r in bumps))
+
+    def worst(c) -> float:
+        return max(error(c, p) for p in plants)
+
+    count = [0]
+    best = [math.inf]
+
+    def objective(x: np.ndarray) -> float:
+        count[0] += 1
+        _, c = controller(x)
+        excess = max(wl.spectral_radius(c, p) for p in plants) - STABLE_BELOW
+        val = 100.0 + 100.0 * excess if excess > 0 else worst(c)
+        best[0] = min(best[0], val)
+        progress(count[0], best[0])
+        return val
+
+    from scipy.optimize import minimize
+
+    x0 = np.clip(np.log10([start[n] for n in names]), lo, hi)
+    f0 = objective(x0)
+    # A coarse look first along the two knobs that trade robustness most (the estimator's bandwidth and
+    # the inner gain): the search starts from the best of them, stable if any is.
+    xs, fs = [x0], [f0]
+    for dq, dg in START_GRID[: max(0, budget // 3)]:
+        x = np.clip(x0 + np.array([dq, 0.0, 0.0, 0.0, dg]), lo, hi)
+        xs.append(x)
+        fs.append(objective(x))
+    k = int(np.argmin(fs))
+    res = minimize(objective, xs[k], method="Nelder-Mead",
+                   options={"maxfev": max(1, budget - len(xs)), "xatol": 0.01, "fatol": 1e-5, "adaptive": True})
+    x, fx = (res.x, res.fun) if res.fun <= fs[k] else (xs[k], fs[k])
+    vals, c = controller(x)
+    tuned_worst = fx
+    stable_everywhere = tuned_worst < 100.0
+    return TuneResult(start=start, tuned={n: float(v) for n, v in vals.items()},
+                      start_worst=f0 if f0 < 100 else math.inf,
+                      tuned_worst=tuned_worst if stable_everywhere else math.inf,
+                      tuned_nominal=error(c, nominal),
+                      evaluations=count[0], sway=sway)

@@ -1,0 +1,75 @@
+"""`gspd tune`: min–max tuning over the uncertainty set on the whole-loop model."""
+
+import math
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from gspd.config import config_from_dict
+from gspd.design import wholeloop as wl
+from gspd.design.rig import design_rig
+from gspd.design.tune import BEFORE, KNOBS, bumps_of, tune
+from sim.scenario import SCENARIO_DIR, load_scenario
+
+pytestmark = pytest.mark.design
+DETUNED = BEFORE  # the knobs before the tuning: unstable on most of the set's vertices
+COMPARE = load_scenario(SCENARIO_DIR / "compare.toml")
+
+
+def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
+    start = config_from_dict(DETUNED)
+    K = design_rig(start).K
+    assert not wl.check(start, K, samples=0)["set_stable"]
+    res = tune(start, K, COMPARE, budget=25)
+    assert math.isfinite(res.tuned_worst) and not math.isfinite(res.start_worst)
+    assert set(res.tuned) == {f"{s}.{k}" for s, k, _, _ in KNOBS}
+    assert all(lo <= res.tuned[f"{s}.{k}"] <= hi for s, k, lo, hi in KNOBS)
+    # The fragment is a config, and the design made from it is the loop the search judged.
+    frag = tomllib.loads(res.fragment())
+    merged = {sec: {**DETUNED.get(sec, {}), **frag.get(sec, {})} for sec in set(DETUNED) | set(frag)}
+    cfg = config_from_dict(merged)
+    chk = wl.check(cfg, design_rig(cfg).K, samples=0)
+    assert all(a["vertices_stable"] == a["vertices"] for a in chk["axes"].values()), chk["axes"]
+    # Every rig of the set rejects the training disturbance: the worst vertex's error is well below
+    # the disturbance itself (the error with no control: the sway's RMS, each bump's over its 2 s).
+    t = np.arange(400) / 200.0
+    bumps = [a * 0.5 * (1 - np.cos(np.pi * np.clip(t / r, 0, 1))) for a, r in bumps_of(COMPARE)]
+    uncontrolled = math.sqrt(sum(a * a / 2 for _, a in res.sway) + sum(float(np.mean(b * b)) for b in bumps))
+    assert res.tuned_nominal <= res.tuned_worst < 0.5 * uncontrolled, (res.tuned_worst, uncontrolled)
+
+
+@pytest.mark.cli
+@pytest.mark.parametrize("args, needle", [(["--budget", "0"], "--budget"), (["--margin-ms", "-1"], "--margin-ms")])
+def test_tune_bad_arguments_are_one_line_errors(args, needle):
+    p = subprocess.run([sys.executable, "-m", "gspd", "tune", *args], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 64 and needle in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.cli
+def test_tune_refuses_a_scenario_with_no_sway(tmp_path):
+    sc = tmp_path / "still.toml"
+    sc.write_text('name = "still"\n')
+    p = subprocess.run([sys.executable, "-m", "gspd", "tune", "--scenario", str(sc), "--budget", "2"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 64 and "base.sinusoid" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_the_pid_is_tuned_on_the_nominal_rig_and_stays_stable_on_the_set():
+    """`gspd tune --pid`: no worse than its start on the training scenario, stable on every vertex;
+    the unconstrained nominal optimum (ki ≈ 52/s, 0.50° on the nominal rig) is not."""
+    from dataclasses import replace
+
+    from gspd.baseline_tune import tune_pid
+    from gspd.design.tune import STABLE_BELOW, set_plants
+
+    start = config_from_dict({"pid": {"kp": 0.3, "ki": 10.0, "kd": 0.005}})  # the gains before the tuning
+    res = tune_pid(start, COMPARE, budget=8, duration=6.0)
+    assert res.tuned_rms <= res.start_rms < 100.0
+    law = wl.pid_controller(start)
+    plants = set_plants(start)
+    assert all(wl.pid_spectral_radius(replace(law, **res.tuned), p) < STABLE_BELOW for p in plants)
+    nominal_optimum = replace(law, kp=0.393, ki=52.35, kd=0.0346)
+    assert sum(wl.pid_spectral_radius(nominal_optimum, p) >= 1.0 for p in wl.vertex_plants(start, "pitch")) >= 4
