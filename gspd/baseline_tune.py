@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import AXES, Config, config_from_dict
+from .config import AXES, Config
 
 GAINS = (("kp", 1e-3, 10.0), ("ki", 0.1, 200.0), ("kd", 1e-5, 1.0))
 
@@ -48,9 +48,9 @@ def nominal_rig(cfg: Config) -> dict:
 
 
 def _with_pid(cfg: Config, gains: dict) -> Config:
-    raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
-    raw["pid"].update({k: float(v) for k, v in gains.items()})
-    return config_from_dict(raw, cfg.source)
+    from .design.tune import _with
+
+    return _with(cfg, {f"pid.{k}": v for k, v in gains.items()})
 
 
 def tracking(cfg: Config, scenario, configuration: str, duration: float | None, seed: int) -> float:
@@ -63,7 +63,7 @@ def tracking(cfg: Config, scenario, configuration: str, duration: float | None, 
     ref = reference_of(sc)
     r = run(cfg, sc, Pipeline(cfg, configuration, reference=ref), duration or sc["duration"], seed=seed)
     rms = metrics(r)["tracking_rms"]
-    ok = stable(np.degrees(np.abs(r.attitude - r.reference)).max(axis=1)) and math.isfinite(rms)
+    ok = stable(np.degrees(r.attitude - r.reference)[r.t >= 1.0]) and math.isfinite(rms)  # as the campaign judges
     return rms if ok else 100.0 + (rms if math.isfinite(rms) else 100.0)
 
 

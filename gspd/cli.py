@@ -283,8 +283,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN
     try:
-        res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3,
-                   progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, worst-case disturbance error "
+        res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3, objective_of=args.objective,
+                   progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, {args.objective} disturbance error "
                                                   + ("unstable somewhere" if best >= 100 else f"{math.degrees(best):.3f}° RMS"),
                                                   end="", file=sys.stderr, flush=True))
     except ValueError as exc:
@@ -336,11 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
     d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep")
     d.set_defaults(func=_cmd_design)
-    tu = sub.add_parser("tune", help="min-max tuning of the double loop's knobs over the uncertainty set (whole-loop model)")
+    tu = sub.add_parser("tune", help="tune the double loop's knobs for stability over the uncertainty set (whole-loop model), or the PID's gains")
     tu.add_argument("--config", type=Path, default=None, help="gspd config TOML: the start point and the set (default: built-in defaults)")
     tu.add_argument("--scenario", type=Path, default=None, help="training scenario: its base sinusoids and steps are the disturbance to reject "
                     "(default: sim/scenarios/compare.toml)")
     tu.add_argument("--budget", type=int, default=150, help="whole-loop evaluations of the search (each ≈ 1 s here)")
+    tu.add_argument("--objective", choices=("worst", "nominal", "balanced"), default="balanced",
+                    help="minimize the worst vertex's error, the nominal plant's, or their mean; stable on the whole set in every case")
     tu.add_argument("--margin-ms", type=float, default=3.0, help="the set's vertices are also checked with this much extra delay")
     tu.add_argument("--out", default=None, help="write the tuned knobs as a config fragment (TOML) here (default: print it)")
     tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead: lockstep runs of the training "

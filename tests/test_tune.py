@@ -23,7 +23,7 @@ def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
     start = config_from_dict(DETUNED)
     K = design_rig(start).K
     assert not wl.check(start, K, samples=0)["set_stable"]
-    res = tune(start, K, COMPARE, budget=25)
+    res = tune(start, K, COMPARE, budget=25, objective_of="worst")
     assert math.isfinite(res.tuned_worst) and not math.isfinite(res.start_worst)
     assert set(res.tuned) == {f"{s}.{k}" for s, k, _, _ in KNOBS}
     assert all(lo <= res.tuned[f"{s}.{k}"] <= hi for s, k, lo, hi in KNOBS)
