@@ -10,7 +10,7 @@ ARGS   ?=
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,peers,cluster]'
+	$(PY) -m pip install --quiet -e '.[test,peers,cluster,foxglove]'
 	touch $(STAMP)
 
 # The virtual rig on ptys (build/run/ahrs, build/run/servo) plus the daemon with the designed

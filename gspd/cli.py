@@ -215,6 +215,44 @@ def _cmd_record(args: argparse.Namespace) -> int:
 EXIT_NO_DATA = 66  # sysexits.h EX_NOINPUT: the input (the rig's telemetry) never came
 
 
+def _cmd_foxglove(args: argparse.Namespace) -> int:
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port must be in 0..65535, got {args.port}")
+    rig, connect = _rig_and_connect(args)
+    if args.layout:
+        out = out_file(args.layout, "--layout")
+        if rig == "*":
+            from .config import load_config
+
+            rig = load_config(None)["rig"]["name"]
+        from .foxglove_layout import layout_json
+
+        try:
+            text = layout_json(rig)
+        except ImportError:
+            print("gspd: foxglove: --layout needs the foxglove-sdk: pip install 'gspd[foxglove]'", file=sys.stderr)
+            return EXIT_UNAVAILABLE
+        out.write_text(text + "\n")
+        print(f"wrote {out}: the Foxglove layout for rig {rig!r} (Foxglove: Layouts → Import from file)")
+        return 0
+    try:
+        from .foxglove_bridge import serve
+
+        counts = serve(rig, connect, "", args.host, args.port, args.duration)
+    except (RuntimeError, OSError) as exc:  # the optional SDK missing, or the port taken
+        print(f"gspd: foxglove: {exc}", file=sys.stderr)
+        return EXIT_UNAVAILABLE
+    if not counts:
+        print(f"gspd: foxglove: nothing received from rig {rig!r} at {connect}: is the daemon running, with telemetry on, "
+              "and reachable there?", file=sys.stderr)
+        return EXIT_NO_DATA
+    print("gspd foxglove: forwarded " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return 0
+
+
+EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from .report import ReportError, report
 
@@ -362,6 +400,16 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
     rc.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     rc.set_defaults(func=_cmd_record)
+    fx = sub.add_parser("foxglove", help="serve the rig's telemetry and 3-D frames to Foxglove (WebSocket, foxglove-sdk)")
+    fx.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
+    fx.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
+    fx.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
+    fx.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (0.0.0.0: every interface)")
+    fx.add_argument("--port", type=int, default=8765, help="WebSocket port (Foxglove's default 8765; 0: any free port)")
+    fx.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    fx.add_argument("--layout", default=None, help="write the Foxglove layout for the rig (3-D frames, error and command "
+                    "plots, mode) to this file and exit (the repo's docs/foxglove-layout.json is the default rig's)")
+    fx.set_defaults(func=_cmd_foxglove)
     rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run")
     rp.add_argument("file", help="a recording of `gspd record` (MCAP)")
     rp.add_argument("--out", required=True, help="folder for the plots and summary (created if missing)")

@@ -1,4 +1,7 @@
-"""`gspd record`: every gspd/<rig>/** sample to an MCAP file, JSON channels with their JSON Schemas."""
+"""`gspd record`: every gspd/<rig>/** sample to an MCAP file, JSON channels with their JSON Schemas,
+and per rig the 3-D frames `gspd foxglove` serves live (`gspd/<rig>/tf`, `foxglove.FrameTransforms`
+in protobuf, from `gspd.frames`), so a recording replays in the same Foxglove layout. The frames need
+the optional foxglove-sdk; without it the recording says so and holds the JSON channels alone."""
 
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
         schemas = {kind: w.register_schema(name=f"gspd.{kind}", encoding="jsonschema", data=json.dumps(schema).encode())
                    for kind, schema in BY_KIND.items()}
         channels: dict[str, int] = {}
+        tf_schema = _frames_schema(w, log)
+        counts["tf"] = 0
         sub = Subscriber(rig, connect=connect)
         old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -41,6 +46,8 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
                     now = time.time_ns()
                     w.add_message(channels[key], log_time=now, data=payload, publish_time=now, sequence=counts[kind])
                     counts[kind] += 1
+                    if kind == "telemetry" and tf_schema is not None:
+                        _add_frames(w, channels, tf_schema, key, payload, now, counts)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
@@ -48,3 +55,27 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
             w.finish()
     log(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return counts
+
+
+def _frames_schema(w, log):
+    try:
+        from foxglove.messages import FrameTransforms
+    except ImportError:
+        log("gspd record: the 3-D frames (gspd/<rig>/tf) are not recorded: pip install 'gspd[foxglove]' for them")
+        return None
+    sch = FrameTransforms.get_schema()
+    return w.register_schema(name=sch.name, encoding=sch.encoding, data=sch.data)
+
+
+def _add_frames(w, channels: dict, schema_id: int, key: str, payload: bytes, now: int, counts: dict) -> None:
+    from .frames import foxglove_message
+
+    try:
+        data = foxglove_message(json.loads(payload), now).encode()
+    except (ValueError, KeyError, TypeError):
+        return  # a telemetry record without attitudes has no frames
+    topic = key.rsplit("/", 1)[0] + "/tf"
+    if topic not in channels:
+        channels[topic] = w.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
+    w.add_message(channels[topic], log_time=now, data=data, publish_time=now, sequence=counts["tf"])
+    counts["tf"] += 1

@@ -47,16 +47,23 @@ def test_mcap_channels_schemas_and_counts(recording):
         reader = make_reader(fh)
         summary = reader.get_summary()
         topics = {c.topic: c for c in summary.channels.values()}
-        assert set(topics) == {"gspd/hil/telemetry", "gspd/hil/status", "gspd/hil/event"}
-        for c in topics.values():
-            assert c.message_encoding == "json"
+        assert set(topics) == {"gspd/hil/telemetry", "gspd/hil/status", "gspd/hil/event", "gspd/hil/tf"}
+        for topic, c in topics.items():
             schema = summary.schemas[c.schema_id]
+            if topic.endswith("/tf"):  # the 3-D frames, as `gspd foxglove` serves them live
+                assert c.message_encoding == "protobuf" and schema.name == "foxglove.FrameTransforms"
+                continue
+            assert c.message_encoding == "json"
             assert schema.encoding == "jsonschema" and json.loads(schema.data)["type"] == "object"
         counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
+        tf = [m for _, ch, m in reader.iter_messages(topics=["gspd/hil/tf"])]
     # 200 Hz, decimation 4: 50 a second over ~6 s (the stall's SAFE ticks are published too)
     assert counts["gspd/hil/telemetry"] == pytest.approx(50 * 6, rel=0.15)
     assert counts["gspd/hil/status"] == pytest.approx(6, abs=2)
     assert counts["gspd/hil/event"] >= 2  # the stall: SAFE and back
+    assert counts["gspd/hil/tf"] == counts["gspd/hil/telemetry"]
+    from foxglove.messages import FrameTransforms  # noqa: F401 - the SDK that wrote them
+    assert tf and all(len(m.data) > 100 for m in tf[:5])  # four transforms each
     assert "telemetry" in rec.stdout
 
 
