@@ -179,3 +179,49 @@ def test_without_the_sdk_the_bridge_and_the_layout_say_so_in_one_line(tmp_path):
         p = subprocess.run([sys.executable, "-c", stub, *args], capture_output=True, text=True, timeout=60)
         assert p.returncode == 69, (args, p.stderr)
         assert "gspd[foxglove]" in p.stderr and "Traceback" not in p.stderr and p.stderr.strip().count("\n") == 0
+
+
+@pytest.mark.hil
+def test_the_bridge_serves_the_real_daemon_across_a_restart(tmp_path):
+    """`gspd run` on the virtual rig, connecting to the bridge's zenoh endpoint: its telemetry reaches
+    a Foxglove client; the daemon stops and starts again, and the same channel carries it again."""
+    pytest.importorskip("foxglove")
+    import signal
+
+    from test_hil import Rig
+
+    from gspd.foxglove_bridge import Bridge
+
+    r = Rig(tmp_path)
+    r.sub.close()  # the bridge listens where the test's subscriber did: the daemon connects to it
+    bridge = Bridge("hil", listen=f"tcp/127.0.0.1:{r.port}", port=0)
+    stop = threading.Event()
+    pump = threading.Thread(target=lambda: [bridge.pump() for _ in iter(stop.is_set, True)], daemon=True)
+    pump.start()
+    try:
+        client = Client(bridge.port)
+        seen = []
+        for run in range(2):
+            r.start()
+            end = time.monotonic() + 25
+            while time.monotonic() < end and "gspd/hil/telemetry" not in [c["topic"] for c in client.channels.values()]:
+                client.poll(0.2)
+            ch = client.channel("gspd/hil/telemetry")
+            if run == 0:
+                client.subscribe(1, ch["id"])
+            n0 = len(client.messages)
+            client.poll(2.0)
+            got = [json.loads(p) for s, _, p in client.messages[n0:] if s == 1]
+            assert got and all(m["mode"] in ("STARTING", "RUNNING", "SAFE") for m in got), run
+            seen.append(ch["id"])
+            r.daemon.send_signal(signal.SIGTERM)
+            assert r.daemon.wait(10) == 0
+        assert seen[0] == seen[1]  # one channel across the restart
+        assert bridge.counts["tf"] > 0 and bridge.counts["bad_telemetry"] == 0
+        client.close()
+    finally:
+        stop.set()
+        pump.join(2)
+        bridge.close()
+        r.sub = type("Closed", (), {"close": lambda self: None})()
+        r.close()
