@@ -15,12 +15,14 @@ top of them).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from .config import AXES, Config
+from .design import wholeloop as wl
+from .design.tune import STABLE_BELOW, set_plants, with_values
 
 GAINS = (("kp", 1e-3, 10.0), ("ki", 0.1, 200.0), ("kd", 1e-5, 1.0))
 
@@ -48,9 +50,7 @@ def nominal_rig(cfg: Config) -> dict:
 
 
 def _with_pid(cfg: Config, gains: dict) -> Config:
-    from .design.tune import _with
-
-    return _with(cfg, {f"pid.{k}": v for k, v in gains.items()})
+    return with_values(cfg, {f"pid.{k}": v for k, v in gains.items()})
 
 
 def tracking(cfg: Config, scenario, configuration: str, duration: float | None, seed: int) -> float:
@@ -79,11 +79,6 @@ def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None 
 
     def gains(x: np.ndarray) -> dict:
         return dict(zip(names, 10 ** np.clip(x, lo, hi)))
-
-    from dataclasses import replace
-
-    from .design import wholeloop as wl
-    from .design.tune import STABLE_BELOW, set_plants
 
     plants = set_plants(cfg)
     law = wl.pid_controller(cfg)

@@ -293,7 +293,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.lmi import SynthesisError
     from .design.rig import design_rig
-    from .design.tune import _with, tune
+    from .design.tune import tune, with_values
     from sim.scenario import SCENARIO_DIR, load_scenario
 
     if args.budget < 1:
@@ -316,7 +316,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
               f"{res.nlpid_rms:.3f}°; {res.evaluations} runs")
         return _write_fragment(res.fragment(), out)
     try:
-        K = design_rig(_with(cfg, {"design.inner_gain": 1.0})).K
+        K = design_rig(with_values(cfg, {"design.inner_gain": 1.0})).K
     except SynthesisError as exc:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN

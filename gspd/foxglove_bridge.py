@@ -17,6 +17,7 @@ import signal
 import threading
 import time
 
+from .frames import foxglove_message
 from .schemas import BY_KIND
 
 MISSING = "gspd foxglove needs the foxglove-sdk: pip install 'gspd[foxglove]'"
@@ -75,8 +76,6 @@ class Bridge:
         return n
 
     def _log_frames(self, key: str, payload: bytes, t_ns: int) -> None:
-        from .frames import foxglove_message
-
         try:
             tel = json.loads(payload)
             msg = foxglove_message(tel, t_ns)

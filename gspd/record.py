@@ -10,6 +10,7 @@ import signal
 import time
 from pathlib import Path
 
+from .frames import foxglove_message
 from .schemas import BY_KIND
 from .telemetry import Subscriber
 
@@ -68,8 +69,6 @@ def _frames_schema(w, log):
 
 
 def _add_frames(w, channels: dict, schema_id: int, key: str, payload: bytes, now: int, counts: dict) -> None:
-    from .frames import foxglove_message
-
     try:
         data = foxglove_message(json.loads(payload), now).encode()
     except (ValueError, KeyError, TypeError):

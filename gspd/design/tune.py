@@ -40,8 +40,8 @@ KNOBS = (
 BEFORE = {"estimator": {"disturbance_accel": 0.1}, "mpc": {"q_error": 100.0, "q_integral": 10.0, "r_rate": 10.0},
           "design": {"inner_gain": 1.0}}
 
-# log10 steps of (estimator.disturbance_accel, design.inner_gain) from the start point, looked at first
-START_GRID = [(dq, dg) for dq in (-1.0, -1.5, -2.0) for dg in (0.0, -0.3, -0.6)]
+# log10 steps from the start point, looked at first, along the two knobs that trade robustness most
+START_GRID = [{"estimator.disturbance_accel": dq, "design.inner_gain": dg} for dq in (-1.0, -1.5, -2.0) for dg in (0.0, -0.3, -0.6)]
 STABLE_BELOW = 1.0 - 1e-5  # spectral radius per tick the search accepts (the inner integral mode sits at ≈ 0.99997)
 
 
@@ -93,7 +93,8 @@ def bumps_of(scenario) -> list[tuple[float, float]]:
     return [(math.radians(s["amplitude_deg"]), s["rise_s"]) for s in scenario["base"]["step"]]
 
 
-def _with(cfg: Config, values: dict) -> Config:
+def with_values(cfg: Config, values: dict) -> Config:
+    """`cfg` with the \"section.key\" → value pairs of `values` set (validated as a config file is)."""
     raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
     for name, v in values.items():
         sec, key = name.split(".")
@@ -120,7 +121,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 150, ma
 
     def controller(x: np.ndarray):
         vals = dict(zip(names, 10 ** np.clip(x, lo, hi)))
-        c = wl.controllers(_with(cfg, vals), K, id_weights=cfg["mpc"]["id_weights"])[ai]
+        c = wl.controllers(with_values(cfg, vals), K, id_weights=cfg["mpc"]["id_weights"])[ai]
         g = vals["design.inner_gain"]
         return vals, replace(c, CK=c.CK * g, DK=c.DK * g)
 
@@ -161,8 +162,8 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 150, ma
     # A coarse look first along the two knobs that trade robustness most (the estimator's bandwidth and
     # the inner gain): the search starts from the best of them, stable if any is.
     xs, fs = [x0], [f0]
-    for dq, dg in START_GRID[: max(0, budget // 3)]:
-        x = np.clip(x0 + np.array([dq, 0.0, 0.0, 0.0, dg]), lo, hi)
+    for step in START_GRID[: max(0, budget // 3)]:
+        x = np.clip(x0 + np.array([step.get(n, 0.0) for n in names]), lo, hi)
         xs.append(x)
         fs.append(objective(x))
     k = int(np.argmin(fs))
