@@ -443,6 +443,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "fallback (guard.*), as `gspd run` does; the 'guard' column is how often it took over")
     rb.add_argument("--no-progress", action="store_true", help="no progress bar")
     rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
+    pp = bsub.add_parser("paper", help="seed 003's Table 1 and Fig. 9 on the paper's own gyro-platform model (its five "
+                         "controllers designed by gspd's toolchain), claim by claim, with a sensitivity table")
+    pp.add_argument("--model", type=Path, default=None, help="the case TOML: platform parameters, trajectory, disturbance, "
+                    "weights (docs/paper.md; default: built-in defaults)")
+    pp.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
+    pp.add_argument("--plot", type=Path, default=None, help="write the tracking and control-moment figure (PNG) here")
+    pp.add_argument("--no-sensitivity", action="store_true", help="skip the sensitivity table (one redesign per row)")
+    pp.set_defaults(func=lambda a: __import__("gspd.paper.bench", fromlist=["x"]).main(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")
     t.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
     t.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of closed loop to time")

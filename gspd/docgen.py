@@ -20,8 +20,10 @@ def blocks() -> dict[str, tuple[Path, Table]]:
     from sim.scenario import SCENARIO
 
     from .config import CONFIG
+    from .paper.params import PAPER
 
-    return {"scenario-reference": (DOCS / "scenario.md", SCENARIO), "config-reference": (DOCS / "config.md", CONFIG)}
+    return {"scenario-reference": (DOCS / "scenario.md", SCENARIO), "config-reference": (DOCS / "config.md", CONFIG),
+            "paper-reference": (DOCS / "paper.md", PAPER)}
 
 
 def render_toml(spec: Table, header: str) -> str:

@@ -157,24 +157,29 @@ def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_s
 
 @dataclass(frozen=True)
 class GyroParams:
-    """Defaults: physically plausible for a 250 g platform with a small control-moment gyro.
+    """J, I, D, K, H of eqs. (2)–(7); SI units. The defaults are gspd.paper.params's (the paper gives
+    no numbers: a 250 g platform with a small control-moment gyro per axis)."""
 
-    The paper gives no numbers (control.md §2); these are documented choices, kept in one place.
-    """
-
-    J: float = 2.0e-3  # platform inertia about each axis, kg·m² (250 g at ~9 cm radius of gyration)
+    J: float = 2.0e-3  # platform inertia about each axis, kg·m²
     I: float = 1.0e-4  # gimbal (precession) inertia, kg·m²
     D: float = 5.0e-3  # precession damping, N·m·s/rad
     K: float = 2.0e-2  # precession stiffness, N·m/rad
-    H: float = 2.0e-2  # rotor angular momentum, N·m·s (≈ 1e-5 kg·m² at 2000 rad/s)
+    H: float = 2.0e-2  # rotor angular momentum, N·m·s
+
+
+# Channel c of eqs. (2)–(7) holds the platform angle f_c and the precession angle of the gyro whose
+# input axis is c: X → q_z, Y → q_x, Z → q_y. The outputs (8)–(10) mix two channels each:
+# s_x = q_z + f_z, s_y = q_x + f_x, s_z = q_y + f_y, i.e. s_x = q(X) + f(Z), s_y = q(Y) + f(X),
+# s_z = q(Z) + f(Y) — the input/output axis coupling the paper names as the 3-axis GSP's main problem.
+GYRO_OUTPUTS = ((0, 2), (1, 0), (2, 1))  # output i = q of channel a + f of channel b
 
 
 def gyro_gsp(p: GyroParams = GyroParams()) -> control.StateSpace:
     """Three channels of (2)–(10): J f̈ = T_d − H q̇ (T_n = T_d − T_s, T_s = H q̇, eq. 11),
-    (I s² + D s + K) q = H s f + U_p; outputs s_x = q_z + f_z, s_y = q_x + f_x, s_z = q_y + f_y (8)–(10).
+    (I s² + D s + K) q = H s f + U_p, coupled through the outputs (8)–(10) (GYRO_OUTPUTS).
 
-    States per channel (f, ḟ, q, q̇), channels x, y, z. Inputs [U_p (x, y, z), T_d (x, y, z)];
-    outputs [s_x, s_y, s_z].
+    States per channel (f, ḟ, q, q̇), channels X, Y, Z. Inputs [U_p (X, Y, Z), T_d (x, y, z)], N·m;
+    outputs [s_x, s_y, s_z, ṡ_x, ṡ_y, ṡ_z], rad and rad/s (the AHRS's angles and gyro rates).
     """
     A1 = np.array([
         [0, 1, 0, 0],
@@ -186,8 +191,17 @@ def gyro_gsp(p: GyroParams = GyroParams()) -> control.StateSpace:
     Bd1 = np.array([[0], [1 / p.J], [0], [0]])
     A = np.kron(np.eye(3), A1)
     B = np.hstack([np.kron(np.eye(3), Bu1), np.kron(np.eye(3), Bd1)])
-    f = lambda ch: np.eye(12)[4 * ch]  # noqa: E731  f of channel ch
-    q = lambda ch: np.eye(12)[4 * ch + 2]  # noqa: E731
-    x, y, z = 0, 1, 2
-    C = np.vstack([q(z) + f(z), q(x) + f(x), q(y) + f(y)])
-    return control.ss(A, B, C, np.zeros((3, 6)))
+    E = np.eye(12)
+    C = np.vstack([E[4 * a + 2] + E[4 * b] for a, b in GYRO_OUTPUTS]
+                  + [E[4 * a + 3] + E[4 * b + 1] for a, b in GYRO_OUTPUTS])
+    return control.ss(A, B, C, np.zeros((6, 6)))
+
+
+def effort_rolloff(k: int, weight: float, corner_hz: float, gain: float) -> control.StateSpace:
+    """W(s) = weight·(1 + s/ω₁)/(1 + s/ω₂) on k channels, ω₂ = gain·ω₁: the effort weight is `weight`
+    below the corner and `gain` times that far above it, so an H2 design pays for the command's
+    high-frequency content (sensor noise, vibration) and leaves it out (seed 003's claim for its H2
+    part, control.md §8)."""
+    w2 = 2 * math.pi * corner_hz * gain
+    I = np.eye(k)
+    return control.ss(-w2 * I, w2 * I, weight * (1 - gain) * I, weight * gain * I)

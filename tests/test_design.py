@@ -185,11 +185,17 @@ def test_inner_plant_shapes():
 
 def test_gyro_gsp_model():
     G = gyro_gsp()
-    assert (G.ninputs, G.noutputs, G.nstates) == (6, 3, 12)
+    assert (G.ninputs, G.noutputs, G.nstates) == (6, 6, 12)
     assert np.all(np.real(G.poles()) <= 1e-9)  # marginal: the platform angle integrates torque
-    # s_x = q_z + f_z: a torque about z moves s_x only (cross-coupling of eqs. 8–10)
-    step = control.forced_response(G, T=np.linspace(0, 0.2, 50), U=np.vstack([np.zeros((5, 50)), np.ones((1, 50))]))
-    assert np.abs(step.outputs[0, -1]) > 0 and np.allclose(step.outputs[1:, -1], 0)
+    # eqs. (2)-(10): channel X holds f_x and q_z, and s_x = q_z + f_z, s_y = q_x + f_x, s_z = q_y + f_y.
+    # A precession torque on channel X moves q_z (s_x) and, through -H q_z', f_x (s_y), never s_z.
+    T = np.linspace(0, 0.2, 50)
+    U = np.zeros((6, 50))
+    U[0] = 1e-3
+    step = control.forced_response(G, T=T, U=U)
+    assert abs(step.outputs[0, -1]) > 1e-4 and abs(step.outputs[1, -1]) > 1e-4 and np.allclose(step.outputs[2], 0)
+    # and the platform turns against the gyro's precession: f_x < 0 for a positive torque
+    assert step.states[0, -1] < 0
 
 
 def test_knee_of_a_synthetic_front():
