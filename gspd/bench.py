@@ -33,7 +33,8 @@ def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
     return out
 
 
-METRICS = ("effort_rms", "effort_rate_rms", "tracking_rms", "tracking_max", "disturbance_rms")
+METRICS = ("effort_rms", "effort_rate_rms", "control_moment_rms", "power_mean", "tracking_rms", "tracking_max",
+           "disturbance_rms")
 
 
 def compare(cfg: Config, scenario, *, duration: float | None = None, seeds: int = 3, json_out: Path | None = None,
@@ -75,7 +76,8 @@ def compare(cfg: Config, scenario, *, duration: float | None = None, seeds: int 
             m["mpc"] = mpc
         rows.append(m)
         tr = m["tracking_rms_range"]
-        log(f"{name:12s} effort_rms {m['effort_rms']:6.3f} deg  tracking_rms {m['tracking_rms']:6.3f} [{tr[0]:.3f}, {tr[1]:.3f}]  "
+        log(f"{name:12s} effort_rms {m['effort_rms']:6.3f} deg  moment_rms {m['control_moment_rms']:6.2f} mN·m  "
+            f"power {m['power_mean']:6.3f} W  rate_rms {m['effort_rate_rms']:6.1f} deg/s  tracking_rms {m['tracking_rms']:6.3f} [{tr[0]:.3f}, {tr[1]:.3f}]  "
             f"tracking_max {m['tracking_max']:6.3f}  disturbance_rms {m['disturbance_rms']:6.3f}")
     base = next(r for r in rows if r["configuration"] == "nlpid")
     for r in rows:

@@ -257,8 +257,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
     from .report import ReportError, report
 
     out = out_dir(args.out, "--out")
+    from .config import load_config
+
+    load_table = load_config(args.config)["load"]
     try:
-        report(Path(args.file), out)
+        report(Path(args.file), out, load_table=load_table)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)
         return EXIT_DATA
@@ -413,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run")
     rp.add_argument("file", help="a recording of `gspd record` (MCAP)")
     rp.add_argument("--out", required=True, help="folder for the plots and summary (created if missing)")
+    rp.add_argument("--config", type=Path, default=None, help="gspd config TOML whose [load] gives the control moment "
+                    "and power figures (default: built-in defaults)")
     rp.set_defaults(func=_cmd_report)
     b = sub.add_parser("bench", help="controller benchmarks on the lockstep rig")
     bsub = b.add_subparsers(dest="bench", required=True)

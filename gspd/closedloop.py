@@ -19,6 +19,7 @@ from sim.lockstep import Lockstep
 from sim.plant import BaseMotion
 from sim.scenario import Scenario
 
+from . import effort
 from .config import AXES, Config
 from .control.pipeline import Pipeline
 from .io.devices import SLOTS, SessionRunner
@@ -75,6 +76,9 @@ class Run:
     pulses: np.ndarray
     measured: np.ndarray
     stats: dict
+    platform_rate: np.ndarray | None = None  # platform body rate (pitch, yaw, roll axes), rad/s
+    joint_rate: np.ndarray | None = None  # servo angle rates, rad/s
+    load: dict | None = None  # what the servos turn (gspd.effort): with the rates, the moment figures
 
 
 def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
@@ -117,7 +121,8 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
     centre = [int(round(cfg["servos"][a]["center_us"])) for a in AXES]
     pipeline.start(centre)
     n = int(round(duration / dt))
-    out = {k: np.zeros((n, 3)) for k in ("attitude", "reference", "base", "command", "pulses", "measured")}
+    out = {k: np.zeros((n, 3)) for k in ("attitude", "reference", "base", "command", "pulses", "measured",
+                                         "platform_rate", "joint_rate")}
     t = np.zeros(n)
     angles, rates = np.zeros(3), np.zeros(3)
     t_start = rig.t
@@ -139,7 +144,8 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
         rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
         pipeline.after_send()
         t[k] = rig.t - t_start
-        out["attitude"][k] = rig.plant.platform_euler()
+        out["attitude"][k], out["platform_rate"][k] = rig.plant.platform_state()
+        out["joint_rate"][k] = rig.plant.rate
         out["reference"][k] = pipeline.reference(pipeline.t - dt)[0]
         out["base"][k] = rig.plant.base_state()[0]
         out["command"][k] = pipeline.servo
@@ -151,12 +157,14 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
         stats["mpc"] = pipeline.mpc.stats
     if guard is not None:
         stats["guard_trip"] = trip
-    return Run(t, **out, stats=stats)
+    return Run(t, **out, stats=stats, load=scenario["load"])
 
 
 def metrics(run: Run, disturbance_window: tuple[float, float] | None = None, settle_s: float = 1.0) -> dict:
     """The comparison metrics (degrees; the same definitions in `gspd bench compare` and reports):
-    effort_rms — RMS servo command about its mean; effort_rate_rms — RMS command rate (deg/s);
+    effort_rms — RMS servo command about its mean (the position effort); effort_rate_rms — RMS
+    command rate (deg/s); with the run's load and rates (gspd.effort) control_moment_rms — the
+    servos' moment (mN·m) — and power_mean — the electrical power proxy (W);
     tracking_rms / tracking_max — attitude error against the reference after `settle_s`;
     disturbance_rms — the stabilization error: per axis, the samples where that axis's reference is
     steady (|ṙ| < 0.5°/s) and its base moves (|base rate| > 1°/s), or all samples in the window."""
@@ -173,7 +181,11 @@ def metrics(run: Run, disturbance_window: tuple[float, float] | None = None, set
         mask = (base_rate > 1.0) & (ref_rate < 0.5)
     mask &= keep[:, None]
     dist_err = err_all[mask] if mask.any() else err.ravel()
+    moment = {}
+    if run.load is not None and run.platform_rate is not None and run.joint_rate is not None:
+        moment = effort.figures(run.t, run.platform_rate, run.joint_rate, run.load, keep)
     return {
+        **moment,
         "effort_rms": float(np.sqrt(np.mean((cmd - cmd.mean(axis=0)) ** 2))),
         "effort_rate_rms": float(np.sqrt(np.mean(np.diff(cmd, axis=0) ** 2)) / dt),
         "tracking_rms": float(np.sqrt(np.mean(err ** 2))),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .effort import LOAD
 from .tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 
 AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
@@ -100,7 +101,9 @@ CONFIG = Table(
                 "w_effort": Field(float, 0.5, 0.0, 1e6, doc="H∞ weight on servo command (per rad); 0.5 keeps the default rig stable under ±30 % bandwidth, ±50 % delay"),
                 "q_error": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on attitude error"),
                 "q_integral": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on the error integral"),
-                "r_effort": Field(float, 0.3, 1e-6, 1e6, doc="H2 weight on servo command (effort)"),
+                "r_effort": Field(float, 0.3, 1e-6, 1e6, doc="H2 weight on servo command (effort) below rolloff_hz"),
+                "rolloff_hz": Field(float, 2.0, 0.01, 500.0, doc="the H2 effort weight rises above this (gspd.model.effort_rolloff): the inner loop pays for the command's high-frequency content, AHRS noise and vibration"),
+                "rolloff_gain": Field(float, 1.0, 1.0, 1e4, doc="how many times higher the H2 effort weight is far above rolloff_hz (1 = flat, no roll-off); rolloff_hz × this must stay below pole_radius_hz (the weight's pole is a closed-loop pole)"),
                 "disturbance_deg": Field(float, 5.0, 0.0, 90.0, doc="scale of the base disturbance input w∞"),
                 "noise_deg": Field(float, 0.08, 1e-6, 10.0, doc="AHRS angle noise scale (seed 003 Table 3: 0.08°)"),
                 "gyro_noise_dps": Field(float, 0.34, 1e-6, 100.0, doc="gyro noise scale (0.03 °/s/√Hz at 250 Hz ≈ 0.34 °/s)"),
@@ -150,6 +153,7 @@ CONFIG = Table(
                 "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
             }
         ),
+        "load": LOAD,  # the real rig's, for `gspd report`'s moment figures (not part of the design model)
         "uncertainty": Table(
             {
                 "servo_freq_scale": Field(tuple, (0.55, 1.45), 0.05, 10.0, doc="servo natural frequency, × each axis's servos.<axis>.natural_freq_hz"),
@@ -276,6 +280,10 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
         raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")
+    d = raw["design"]
+    if d["rolloff_gain"] > 1 and d["rolloff_hz"] * d["rolloff_gain"] >= d["pole_radius_hz"]:
+        raise ConfigError(source, "design.rolloff_gain", f"rolloff_hz × rolloff_gain = {d['rolloff_hz'] * d['rolloff_gain']:g} Hz "
+                          f"must stay below design.pole_radius_hz = {d['pole_radius_hz']:g} Hz (the weight's pole is a closed-loop pole)")
     return raw
 
 

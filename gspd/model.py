@@ -90,14 +90,18 @@ class InnerPlant:
     w_2: list[int]
 
 
-def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0) -> InnerPlant:
+def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0,
+                rolloff: bool = True) -> InnerPlant:
     """Generalized plant of control.md §4 for the rig (continuous time).
 
     States: delayed servos, base disturbance d (first-order filtered w∞), error integral ξ.
     e = J·θ + d (attitude error against the outer loop's trajectory; J the axis coupling),
     ė = J·θ̇ + ḋ, ξ̇ = e.
     Inputs: w∞ = base disturbance drive (k), w2 = AHRS angle and gyro noise (2k), u = servo commands (k).
-    Outputs: z∞ = [w_e·e, w_u·u], z2 = [q_e·e, q_ξ·ξ, r_u·u], y = [e + n_e, ė + n_ω, ξ] (3k).
+    Outputs: z∞ = [w_e·e, w_u·u], z2 = [q_e·e, q_ξ·ξ, W(s)·u], y = [e + n_e, ė + n_ω, ξ] (3k);
+    W(s) = r_u flat, or with `rolloff` and design.rolloff_gain > 1 rising that many times above
+    design.rolloff_hz (effort_rolloff: the H2 part pays for the command's noise and vibration; its
+    states come last, and the pure H∞ problem, which does not see them, is built without).
     One axis (k = 1) or all three (k = 3, coupled through J at the operating pitch).
     """
     d = cfg["design"]
@@ -145,6 +149,14 @@ def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_s
         [zk, zk, zk, zk],
     ])
     B = np.hstack([Bw_inf, np.zeros((n, 2 * k)), Bu])
+    if rolloff and d["rolloff_gain"] > 1:  # z2's effort rows through W(s): W's states appended
+        W = effort_rolloff(k, d["r_effort"], d["rolloff_hz"], d["rolloff_gain"])
+        nw = W.nstates
+        A = np.block([[A, np.zeros((n, nw))], [np.zeros((nw, n)), np.asarray(W.A)]])
+        B = np.vstack([B, np.hstack([np.zeros((nw, 3 * k)), np.asarray(W.B)])])
+        C = np.hstack([C, np.zeros((8 * k, nw))])
+        C[4 * k:5 * k, n:] = np.asarray(W.C)
+        D[4 * k:5 * k, 3 * k:] = np.asarray(W.D)
     P = control.ss(A, B, C, D)
     r = lambda a, b: list(range(a, b))  # noqa: E731
     return InnerPlant(P, nmeas=3 * k, ncon=k, z_inf=r(0, 2 * k), w_inf=r(0, k), z_2=r(2 * k, 5 * k), w_2=r(k, 3 * k))

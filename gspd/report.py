@@ -54,22 +54,28 @@ def load(path: Path) -> Recording:
     return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels))
 
 
-def as_run(rec: Recording) -> Run:
+def as_run(rec: Recording, load: dict | None = None) -> Run:
+    """The recording as a Run; with `load` (a config's [load]) the moment figures come from the
+    AHRS's gyro rates and the rate of the commanded servo angles (a real rig reports no joint angle)."""
     tel = rec.telemetry
     arr = lambda k: np.array([m[k] for m in tel], dtype=float)  # noqa: E731
     att = arr("attitude")
     base = arr("base") if all("base" in m for m in tel) else None  # recordings before telemetry had a base have none
-    return Run(t=arr("t"), attitude=att, reference=arr("reference"), base=base, command=arr("command"),
-               pulses=arr("pulse_us"), measured=att, stats={})
+    t, command = arr("t"), arr("command")
+    joint = np.gradient(command, t, axis=0) if len(t) > 1 else np.zeros_like(command)
+    return Run(t=t, attitude=att, reference=arr("reference"), base=base, command=command,
+               pulses=arr("pulse_us"), measured=att, stats={}, platform_rate=arr("rate"), joint_rate=joint, load=load)
 
 
-def report(path: Path, out: Path, log=print) -> dict:
+def report(path: Path, out: Path, log=print, load_table: dict | None = None) -> dict:
+    """`load_table`: the rig's [load] (a config's; default the built-in one) for the moment figures."""
     from . import plots
+    from .config import load_config
 
     rec = load(path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = as_run(rec)
+    run = as_run(rec, load_table if load_table is not None else load_config()["load"])
     running = np.array([m["mode"] in ("RUNNING", "DEGRADED") for m in rec.telemetry])  # a pipeline in command
     m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
     axis = "daemon time (s)"  # the telemetry's t: the same clock as the summary's transitions
@@ -91,11 +97,12 @@ def report(path: Path, out: Path, log=print) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, daemon time {run.t[0]:.1f}–{run.t[-1]:.1f} s (the plots' "
              f"time axis), {len(rec.telemetry)} telemetry messages, "
-             f"{len(rec.status)} status, {len(rec.events)} events.", "", "## Metrics (while RUNNING; degrees)", "",
+             f"{len(rec.status)} status, {len(rec.events)} events.", "", "## Metrics (while RUNNING; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
     lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; `disturbance_rms`",
-              "is taken over the whole RUNNING time.", "", "## Transitions (daemon time)", ""]
+              "is taken over the whole RUNNING time; the moment and power from the gyro rates, the commanded servo angles'",
+              "rate and the config's [load] (gspd.effort).", "", "## Transitions (daemon time)", ""]
     lines += [f"- t = {e['t']:.2f} s: {e.get('from')} → {e.get('to')} ({e.get('reason')})" for e in transitions] or ["- none"]
     lines += ["", "## Plots", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
@@ -106,7 +113,8 @@ def report(path: Path, out: Path, log=print) -> dict:
 def _metrics_running(run: Run, running: np.ndarray) -> dict:
     sub = Run(t=run.t[running], attitude=run.attitude[running], reference=run.reference[running],
               base=None if run.base is None else run.base[running],
-              command=run.command[running], pulses=run.pulses[running], measured=run.measured[running], stats={})
+              command=run.command[running], pulses=run.pulses[running], measured=run.measured[running], stats={},
+              platform_rate=run.platform_rate[running], joint_rate=run.joint_rate[running], load=run.load)
     sub.t = sub.t - sub.t[0]
     return metrics(sub, disturbance_window=(0.0, float("inf")), settle_s=0.0)
 

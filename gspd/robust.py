@@ -188,7 +188,9 @@ class Campaign:
                    "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
                    "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
                    "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in self.results)),
-                   "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in self.results]))}
+                   "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in self.results])),
+                   "control_moment_median": float(np.median([r[name]["control_moment_rms"] for r in self.results])),
+                   "command_rate_median": float(np.median([r[name]["effort_rate_rms"] for r in self.results]))}
             if name in DOUBLE_LOOPS:
                 row["meets_issue_10"] = bool(row["stable_pct"] == 100 and row["le_0p6_pid_pct"] >= 95 and row["le_1p0_pid_pct"] == 100
                                              and row["max_le_10deg_pct"] == 100)
@@ -308,12 +310,14 @@ def main(args) -> int:
     print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {c.wall_s:.0f} s on {c.workers} worker(s): "
           f"{len(c.rigs) / c.wall_s:.3f} rigs/s, {runs / c.cpu_s:.2f} runs/s per worker")
     print(f"{'configuration':13s} {'stable':>7s} {'≤0.6×PID':>9s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'RMS med':>8s} "
-          f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s}" + (f" {'guard':>6s}" if args.guarded else ""))
+          f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s} {'moment med':>10s} {'rate med':>8s}"
+          + (f" {'guard':>6s}" if args.guarded else ""))
     for name, r in s.items():
         flag = "" if "meets_issue_10" not in r else ("  meets issue 10" if r["meets_issue_10"] else "  fails issue 10")
         print(f"{name:13s} {r['stable_pct']:6.1f}% {r['le_0p6_pid_pct']:8.1f}% {r['le_1p0_pid_pct']:8.1f}% "  # 99.5 is not 100
               f"{r['max_le_10deg_pct']:7.1f}% {r['tracking_rms_median']:7.2f}° {r['tracking_rms_worst']:8.2f}° "
-              f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f}"
+              f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f} {r['control_moment_median']:6.1f} mN·m "
+              f"{r['command_rate_median']:4.0f}°/s"
               + (f" {r['guard_tripped_pct']:5.0f}%" if args.guarded else "") + flag)
     if json_out:
         json_out.write_text(json.dumps({"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,

@@ -191,6 +191,11 @@ class Plant:
 
     def platform_euler(self) -> np.ndarray:
         """True platform Euler angles (pitch, yaw, roll) by the YXZ decomposition, rad."""
-        rot, _ = self.platform()
+        return self.platform_state()[0]
+
+    def platform_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """True platform Euler angles (pitch, yaw, roll; YXZ decomposition) and body rate (about the
+        platform's X, Y, Z: pitch, yaw, roll), rad and rad/s."""
+        rot, w = self.platform()
         yaw, pitch, roll = rot.as_euler(BASE_SEQ)
-        return np.array([pitch, yaw, roll])
+        return np.array([pitch, yaw, roll]), w

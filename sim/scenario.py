@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from gspd.config import AXES, SERVOS
+from gspd.effort import LOAD
 from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset", "implausible", "nonfinite")
 AHRS_ONLY_FAULTS = ("implausible", "nonfinite")  # well-framed packets with impossible values
@@ -66,6 +67,7 @@ SCENARIO = Table(
         "duration": Field(float, 0.0, 0.0, 1e6, doc="default run length in s for `gspd sim` (0 = until Ctrl-C)"),
         "plant": Table({"rate_hz": Field(float, 1000.0, 500.0, 20000.0, doc="plant integration rate")}),
         "servos": SERVOS,  # the same servo keys the daemon's design model uses
+        "load": LOAD,  # what the servos turn: the control moment and power of a lockstep run
         "ahrs": Table(
             {
                 "baud": Field(int, 115200, choices=BAUDS, doc="line rate used for byte pacing (protocols.md §1.1)"),

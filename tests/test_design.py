@@ -280,3 +280,17 @@ def test_gspd_design_exports_its_public_functions_without_loading_the_solvers_fo
     code = "import sys, gspd.design, gspd.design.artifact; assert 'cvxpy' not in sys.modules, 'cvxpy loaded'"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+def test_effort_rolloff_takes_high_frequencies_out_of_the_inner_command():
+    """design.rolloff_*: the H2 part pays for the command above the corner, so the synthesized K passes
+    less of the measured error's high-frequency content (AHRS noise, vibration) to the servo."""
+    from gspd.design.rig import design_axis
+
+    flat = design_axis(load_config(), "yaw").design.K
+    cfg = config_from_dict({"design": {"rolloff_hz": 2.0, "rolloff_gain": 10.0}})
+    ip = inner_plant(cfg, ("yaw",))
+    assert ip.P.nstates == inner_plant(load_config(), ("yaw",)).P.nstates + 1
+    rolled = design_axis(cfg, "yaw").design.K
+    hf = lambda K: abs(control.evalfr(K[0, 0], 2j * math.pi * 40.0))  # noqa: E731  e → u at 40 Hz
+    assert hf(rolled) < 0.7 * hf(flat)

@@ -85,6 +85,10 @@ def test_report_renders_and_its_metrics_are_the_recordings(recording, tmp_path):
     assert summary["metrics_while_running"]["tracking_rms"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-9)
     assert summary["metrics_while_running"]["tracking_max"] == pytest.approx(float(np.abs(err).max()), rel=1e-9)
     assert summary["telemetry_messages"] == len(tel)
+    # the servos' moment and power from the gyro rates and the commanded angles' rate, the default [load]
+    mw = summary["metrics_while_running"]
+    assert 0 < mw["control_moment_rms"] < 1180 and mw["power_mean"] > 0  # mN·m, below the yaw servo's stall
+    assert "control_moment_rms" in md
     # one clock: the plots' time axis is the telemetry's daemon time, the transitions' too
     assert summary["t_start_s"] == tel[0]["t"] and summary["t_end_s"] == tel[-1]["t"]
     assert all(summary["t_start_s"] - 1.0 <= e["t"] <= summary["t_end_s"] + 1.0 for e in summary["transitions"])

@@ -52,7 +52,8 @@ def sweep(cfg: Config, axis: str = "pitch", n: int = 20, max_factor: float = 20.
     d = cfg["design"]
     ip = inner_plant(cfg, (axis,))
     region = [Disk(2 * math.pi * d["pole_radius_hz"])]
-    sub = subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
+    flat = inner_plant(cfg, (axis,), rolloff=False)  # the H∞ channel does not see the effort roll-off
+    sub = subplant(flat.P, flat.z_inf, flat.w_inf, flat.nmeas, flat.ncon)
     g_opt = hinf_lmi(sub, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True).gamma_bound
     gammas = g_opt * np.geomspace(1.0 + 2 * d["backoff"], max_factor, n)
     points, failed = [], []

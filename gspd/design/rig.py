@@ -63,7 +63,8 @@ def design_axis(cfg: Config, axis: str) -> AxisDesign:
     d = cfg["design"]
     ip = inner_plant(cfg, (axis,))
     region = [Disk(2 * math.pi * d["pole_radius_hz"])]
-    hinf_part = subplant(ip.P, ip.z_inf, ip.w_inf, ip.nmeas, ip.ncon)
+    flat = inner_plant(cfg, (axis,), rolloff=False)  # the H∞ channel does not see the effort roll-off
+    hinf_part = subplant(flat.P, flat.z_inf, flat.w_inf, flat.nmeas, flat.ncon)
     if d["kind"] == "hinf":
         return AxisDesign(axis, hinf_lmi(hinf_part, ip.nmeas, ip.ncon, region=region, backoff=d["backoff"], design=True), None)
     if d["kind"] == "h2":
