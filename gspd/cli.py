@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -190,6 +191,29 @@ def _rig_and_connect(args: argparse.Namespace) -> tuple[str, str]:
 
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def _cmd_cmd(args: argparse.Namespace) -> int:
+    from . import cmd
+    from .commands import SCHEMAS
+
+    if args.verb == "schema":
+        if args.name not in SCHEMAS:
+            raise UsageError(f"no verb {args.name!r} (verbs: {', '.join(SCHEMAS)})")
+        print(json.dumps(SCHEMAS[args.name], indent=1))
+        return 0
+    if args.user:
+        os.environ["GSPD_ZENOH_USER"] = args.user
+    if args.password_file:
+        try:
+            os.environ["GSPD_ZENOH_PASSWORD"] = Path(args.password_file).read_text().strip()
+        except OSError as exc:
+            raise UsageError(f"--password-file {args.password_file}: {exc.strerror}", EXIT_NO_DATA) from None
+    rig, connect = _rig_and_connect(args)
+    if rig == "*":
+        raise UsageError("name the rig: --rig NAME or --config FILE")
+    verb, body = cmd.payload_of(args)
+    return cmd.main(rig, connect, verb, body, timeout=args.timeout)
 
 
 def _cmd_monitor(args: argparse.Namespace) -> int:
@@ -396,6 +420,39 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
     mo.set_defaults(func=_cmd_monitor)
+    cm = sub.add_parser("cmd", help="command a running daemon (commands.enabled): point, rate, follow, neutral, retract, "
+                        "configuration, tare, reset; the reply is printed (exit 0 accepted, 77 denied, 70 failed, 69 no reply)")
+    cm.add_argument("--rig", default=None, help="rig name (default: the rig of --config)")
+    cm.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
+    cm.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
+    cm.add_argument("--user", default=None, help="zenoh user (commands.users; default: $GSPD_ZENOH_USER)")
+    cm.add_argument("--password-file", default=None, help="file holding that user's password (default: $GSPD_ZENOH_PASSWORD)")
+    cm.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the reply")
+    cv = cm.add_subparsers(dest="verb", required=True)
+    pt = cv.add_parser("point", help="attitude target (deg): pitch and roll locked to the horizon, yaw with the vehicle unless --yaw-frame earth")
+    for a in ("pitch", "yaw", "roll"):
+        pt.add_argument(f"--{a}", type=float, default=None, help=f"{a} target, deg (left out: unchanged)")
+    pt.add_argument("--quaternion", type=float, nargs=4, metavar=("W", "X", "Y", "Z"), default=None, help="target as a quaternion instead")
+    pt.add_argument("--yaw-frame", choices=("vehicle", "earth"), default=None, help="yaw relative to the vehicle or locked in the earth frame")
+    pt.add_argument("--pitch-follow", action="store_true", help="pitch relative to the vehicle instead of the horizon")
+    pt.add_argument("--roll-follow", action="store_true", help="roll relative to the vehicle instead of the horizon")
+    rt = cv.add_parser("rate", help="angular rate per axis (deg/s), held for commands.rate_timeout_s")
+    for a in ("pitch", "yaw", "roll"):
+        rt.add_argument(f"--{a}", type=float, default=None, help=f"{a} rate, deg/s")
+    fo = cv.add_parser("follow", help="follow the vehicle on one axis, with a dead band and a speed")
+    fo.add_argument("--axis", required=True, choices=("pitch", "yaw", "roll"), help="the axis")
+    fo.add_argument("--deadband", type=float, default=0.0, help="dead band, deg")
+    fo.add_argument("--speed", type=float, default=None, help="follow speed, deg/s (default: as fast as the generator allows)")
+    fo.add_argument("--offset", type=float, default=0.0, help="angle relative to the vehicle, deg")
+    fo.add_argument("--off", action="store_true", help="stop following: lock the axis where it points")
+    cf = cv.add_parser("configuration", help="switch the running controller, bumplessly")
+    cf.add_argument("name", help="nlpid, pid, or mpc/<kind>, idmpc/<kind> of the loaded artifact")
+    for v, h in (("neutral", "level, yaw with the vehicle"), ("retract", "the safe pose relative to the vehicle"),
+                 ("tare", "tare the AHRS"), ("reset", "leave DEGRADED, or SAFE when no fault is active")):
+        cv.add_parser(v, help=h)
+    sc = cv.add_parser("schema", help="print a verb's JSON Schema and exit")
+    sc.add_argument("name", help="attitude, rate, neutral, retract, follow, configuration, tare, reset")
+    cm.set_defaults(func=_cmd_cmd)
     rc = sub.add_parser("record", help="record every gspd key to MCAP (JSON channels with JSON Schemas)")
     rc.add_argument("--out", required=True, help="MCAP file to write (its folder must exist)")
     rc.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")

@@ -176,6 +176,24 @@ CONFIG = Table(
                 "queue": Field(int, 1024, 16, 1_000_000, doc="telemetry queue length; the oldest records are dropped (counted)"),
             }
         ),
+        "commands": Table(
+            {
+                "enabled": Field(bool, False, doc="answer commands (zenoh queries on gspd/<rig>/cmd/<verb>: attitude, rate, neutral, retract, follow, configuration, tare, reset; docs/telemetry.md); off by default: the first way into the service from the network"),
+                "credentials_file": Field(str, "", doc="zenoh user/password dictionary (one user:password per line; relative to the config file): every zenoh peer must then authenticate, and only commands.users may query cmd/** (zenoh access control); required for commands on any endpoint that is not loopback"),
+                "user": Field(str, "gspd", doc="the daemon's own zenoh user name in credentials_file"),
+                "users": Field(list, [], doc="who may command (user names in credentials_file); the others in it can still read the telemetry"),
+                "rate_per_s": Field(float, 20.0, 0.1, 1000.0, doc="commands accepted per second on average (token bucket); the rest are denied"),
+                "burst": Field(int, 20, 1, 10000, doc="commands accepted at once"),
+                "reply_timeout_s": Field(float, 0.5, 0.01, 10.0, doc="a command not taken by the control loop within this is answered failed"),
+                "max_rate_dps": Field(float, 90.0, 1.0, 2000.0, doc="the reference generator's rate bound"),
+                "max_accel_dps2": Field(float, 400.0, 1.0, 1e5, doc="the reference generator's acceleration bound"),
+                "rate_timeout_s": Field(float, 0.5, 0.02, 60.0, doc="a rate command holds this long; then the axis holds where it is"),
+                "pitch_limit_deg": Field(float, 60.0, 0.0, 90.0, doc="targets are clamped to ± this on pitch (earth frame)"),
+                "yaw_limit_deg": Field(float, 90.0, 0.0, 180.0, doc="... on yaw"),
+                "roll_limit_deg": Field(float, 30.0, 0.0, 90.0, doc="... on roll"),
+            },
+            doc="the command channel and the reference generator (docs/telemetry.md, gspd cmd)",
+        ),
         "realtime": Table(
             {
                 "sched_fifo_priority": Field(int, 0, 0, 99, doc="SCHED_FIFO priority of the control thread only; 0 = normal scheduling"),
@@ -277,6 +295,7 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
             why = endpoint_problem(raw["telemetry"][key])
             if why:
                 raise ConfigError(source, f"telemetry.{key}", why)
+    _check_commands(raw, source)
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
         raise ConfigError(source, "design.pole_radius_hz", f"must be below the loop's Nyquist frequency {nyquist} Hz")
@@ -285,6 +304,51 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
         raise ConfigError(source, "design.rolloff_gain", f"rolloff_hz × rolloff_gain = {d['rolloff_hz'] * d['rolloff_gain']:g} Hz "
                           f"must stay below design.pole_radius_hz = {d['pole_radius_hz']:g} Hz (the weight's pole is a closed-loop pole)")
     return raw
+
+
+def credentials(path: Path) -> dict[str, str]:
+    """A zenoh usrpwd dictionary file: user → password (one `user:password` a line)."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            user, sep, pw = line.strip().partition(":")
+            if not sep or not user or not pw:
+                raise ValueError(f"a line is not user:password: {line.strip()[:40]!r}")
+            out[user] = pw
+    return out
+
+
+def _check_commands(raw: dict[str, Any], source: str) -> None:
+    c, tel = raw["commands"], raw["telemetry"]
+    if not c["enabled"]:
+        return
+    if tel["mode"] == "off":
+        raise ConfigError(source, "commands.enabled", "commands come over zenoh: telemetry.mode must be peer or client")
+    from .telemetry import endpoint_list, is_loopback
+
+    remote = [e for key in ("listen", "connect") for e in endpoint_list(tel[key]) if not is_loopback(e)]
+    if not c["credentials_file"]:
+        if remote or tel["multicast_scouting"]:
+            why = f"endpoint {remote[0]}" if remote else "telemetry.multicast_scouting"
+            raise ConfigError(source, "commands.credentials_file", f"required: commands are enabled and {why} reaches "
+                              "beyond this machine; give a zenoh user/password dictionary (or keep the endpoints on loopback)")
+        return
+    path = Path(c["credentials_file"])
+    if not path.is_absolute() and not source.startswith("<"):
+        path = Path(source).parent / path
+    try:
+        creds = credentials(path)
+    except OSError as exc:
+        raise ConfigError(source, "commands.credentials_file", f"cannot read {path}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ConfigError(source, "commands.credentials_file", f"{path}: {exc}") from None
+    if c["user"] not in creds:
+        raise ConfigError(source, "commands.user", f"{c['user']!r} is not in {path}")
+    if not c["users"]:
+        raise ConfigError(source, "commands.users", "name the users who may command (user names in credentials_file)")
+    missing = [u for u in c["users"] if u not in creds]
+    if missing:
+        raise ConfigError(source, "commands.users", f"{missing[0]!r} is not in {path}")
 
 
 def load_config(path: str | Path | None = None) -> Config:

@@ -29,11 +29,14 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
         where = f"gspd/{rig}/status" + (f" at {connect}" if connect else "")
         lines.append(f"waiting for {where} … rigs alive: {', '.join(alive) if alive else 'none seen'}")
     if tel:
-        lines.append(f"{'axis':6s} {'attitude':>9s} {'reference':>10s} {'error':>8s} {'command':>8s} {'pulse':>6s}   (deg, µs)")
+        pointing = "target" in tel  # the reference generator's mode and goal per axis
+        lines.append(f"{'axis':6s} {'attitude':>9s} {'reference':>10s} {'error':>8s} {'command':>8s} {'pulse':>6s}"
+                     + (f" {'mode':>7s} {'target':>7s}" if pointing else "") + "   (deg, µs)")
         for i, a in enumerate(AXES):
             d = math.degrees
             lines.append(f"{a:6s} {d(tel['attitude'][i]):9.2f} {d(tel['reference'][i]):10.2f} {d(tel['error'][i]):8.2f} "
-                         f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}")
+                         f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}"
+                         + (f" {tel['axis_modes'][i]:>7s} {d(tel['target'][i]):7.2f}" if pointing else ""))
     for e in events[-3:]:
         lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "reason", "device", "state") if k in e))
     return "\n".join(lines)

@@ -21,6 +21,9 @@ TELEMETRY = {
         "command": {**_VEC3, "description": "servo angles commanded, rad"},
         "pulse_us": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3},
         "tick": {"type": "object", "properties": {"compute_us": {"type": "number"}, "jitter_us": {"type": "number"}}},
+        "target": {**_VEC3, "description": "the reference generator's goal per axis (earth frame), rad"},
+        "axis_modes": {"type": "array", "items": {"type": "string", "enum": ["lock", "follow", "rate"]}, "minItems": 3,
+                       "maxItems": 3, "description": "per axis: lock (earth frame), follow (the vehicle), rate"},
     },
     "required": ["v", "t", "seq", "mode", "attitude", "rate", "reference", "error", "command", "pulse_us"],
 }

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import collections
 import errno
+import ipaddress
 import json
+import os
 import socket
 import threading
 import time
@@ -62,7 +64,25 @@ def listen_conflicts(endpoints: list[str]) -> list[str]:
     return taken
 
 
-def zenoh_config(tel: dict):
+def is_loopback(endpoint: str) -> bool:
+    """An endpoint no other machine can reach: a Unix socket, or TCP/UDP/QUIC on a loopback address."""
+    proto, _, addr = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    host = addr.rsplit(":", 1)[0].strip("[]").split("#")[0]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def zenoh_config(tel: dict, auth: dict | None = None):
+    """The session's config. `auth` (the daemon's, with commands secured): {"user", "password",
+    "dictionary_file", "deny_commands": [users], "rig"}: zenoh's usrpwd transport authentication, and
+    an access-control rule that drops queries on gspd/<rig>/cmd/** from every user but the commanders.
+    A client's: {"user", "password"}."""
     import zenoh
 
     conf = zenoh.Config()
@@ -70,7 +90,26 @@ def zenoh_config(tel: dict):
     conf.insert_json5("listen/endpoints", json.dumps(endpoint_list(tel["listen"])))
     conf.insert_json5("connect/endpoints", json.dumps(endpoint_list(tel["connect"])))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(tel["multicast_scouting"])))
+    if auth:
+        usrpwd = {"user": auth["user"], "password": auth["password"]}
+        if auth.get("dictionary_file"):
+            usrpwd["dictionary_file"] = str(auth["dictionary_file"])
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if auth.get("deny_commands"):
+            conf.insert_json5("access_control", json.dumps({
+                "enabled": True, "default_permission": "allow",
+                "rules": [{"id": "gspd-commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+                           "key_exprs": [f"gspd/{auth['rig']}/cmd/**"]}],
+                "subjects": [{"id": "readers", "usernames": list(auth["deny_commands"])}],
+                "policies": [{"rules": ["gspd-commands"], "subjects": ["readers"]}]}))
     return conf
+
+
+def client_auth() -> dict | None:
+    """A tool's zenoh credentials, for a daemon whose commands are secured: GSPD_ZENOH_USER and
+    GSPD_ZENOH_PASSWORD (as PGPASSWORD is for psql; `gspd cmd --user --password-file` sets them)."""
+    user = os.environ.get("GSPD_ZENOH_USER")
+    return {"user": user, "password": os.environ.get("GSPD_ZENOH_PASSWORD", "")} if user else None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -88,9 +127,11 @@ class Telemetry:
 
     RETRY_S, RETRY_MAX_S = 1.0, 10.0
 
-    def __init__(self, rig: str, tel: dict, on_state=None):
+    def __init__(self, rig: str, tel: dict, on_state=None, *, auth: dict | None = None, commands=None):
         self.prefix = f"gspd/{rig}"
         self.tel = tel
+        self.auth = auth  # zenoh_config's: usrpwd and the commands' access control
+        self.commands = commands  # gspd.daemon.commands.CommandServer: its queryable rides on this session
         self.enabled = tel["mode"] != "off"
         self.queue: collections.deque = collections.deque(maxlen=tel["queue"])
         self.dropped = 0
@@ -117,7 +158,7 @@ class Telemetry:
         import zenoh
 
         try:
-            session = zenoh.open(zenoh_config(self.tel))
+            session = zenoh.open(zenoh_config(self.tel, self.auth))
         except Exception as exc:  # noqa: BLE001 - zenoh's ZError; the loop must not see it
             self._set_state("down", _one_line(exc))
             return False
@@ -125,6 +166,8 @@ class Telemetry:
         for kind in ("telemetry", "status", "event"):
             self._pubs[kind] = session.declare_publisher(f"{self.prefix}/{kind}")
         self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
+        if self.commands is not None:
+            self.commands.attach(session, self.prefix)
         self._set_state("up", "")
         return True
 
@@ -180,6 +223,8 @@ class Telemetry:
         self._thread.join(timeout)
         if self._session is None:
             return
+        if self.commands is not None:
+            self.commands.close()
         for p in self._pubs.values():
             p.undeclare()
         if self._token is not None:
@@ -194,7 +239,7 @@ class Subscriber:
     def __init__(self, rig: str, connect: str = "", keys: str = "**", listen: str = ""):
         import zenoh
 
-        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False})
+        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth())
         self.session = zenoh.open(conf)
         self.samples: collections.deque = collections.deque(maxlen=1_000_000)
         self._sub = self.session.declare_subscriber(f"gspd/{rig}/{keys}", self._on)

@@ -23,7 +23,10 @@ import time
 
 from .. import service
 from ..config import AXES, Config
-from ..control.pipeline import Pipeline
+from ..commands import Reply
+from ..config import credentials
+from ..control.pipeline import CONFIGURATIONS, Pipeline
+from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
 from ..io.devices import AhrsLink, ServoLink
 from ..io.ports import Port, PortLost
@@ -32,6 +35,7 @@ from .faults import Observations, detect, fault_names
 from .guard import FrameGuard
 from .injector import Injector
 from .loopguard import LoopGuard
+from .commands import CommandServer, apply as apply_command
 from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
 from .supervisor import CONTROLLING, Supervisor
@@ -42,6 +46,19 @@ EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE: a resource the daemon needs 
 
 class ListenInUse(Exception):
     """A telemetry listen endpoint is taken (another gspd on this machine?)."""
+
+
+def zenoh_auth(cfg: Config) -> dict | None:
+    """With commands secured (commands.credentials_file): the daemon's usrpwd identity, the dictionary
+    every peer must authenticate against, and the users whose queries on cmd/** zenoh drops."""
+    c = cfg["commands"]
+    if not (c["enabled"] and c["credentials_file"]):
+        return None
+    path = cfg.path_of(c["credentials_file"])
+    creds = credentials(path)
+    readers = sorted(u for u in creds if u not in c["users"] and u != c["user"])
+    return {"user": c["user"], "password": creds[c["user"]], "dictionary_file": str(path.resolve()),
+            "deny_commands": readers, "rig": cfg["rig"]["name"]}
 
 
 class Daemon:
@@ -61,13 +78,25 @@ class Daemon:
                              int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
         self.servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff),
                                [cfg["servos"][a]["channel"] for a in AXES], self.log)
-        self.pipeline = self.primary = Pipeline(cfg, self.configuration, self.artifact)  # `pipeline`: the one running
+        c = cfg["commands"]
+        self.reference = ReferenceGenerator(Limits(
+            travel=tuple(math.radians(c[f"{a}_limit_deg"]) for a in AXES), vmax=math.radians(c["max_rate_dps"]),
+            amax=math.radians(c["max_accel_dps2"]), rate_timeout_s=c["rate_timeout_s"]))
+        # every configuration a command may switch to, built now (an OSQP setup mid-run would overrun a tick)
+        kind = self.artifact.meta.get("kind") if self.artifact else None
+        names = [n for n in CONFIGURATIONS if "/" not in n or (kind and n.endswith("/" + kind))]
+        if not c["enabled"]:
+            names = [self.configuration]
+        self.pipelines = {n: Pipeline(cfg, n, self.artifact if "/" in n else None, reference=self.reference) for n in names}
+        self.pipeline = self.primary = self.pipelines[self.configuration]  # `pipeline`: the one running
         self.limits = self.pipeline.limits
         g = cfg["guard"]
-        self.loopguard = LoopGuard(g, self.dt) if g["enabled"] and self.primary.double else None
-        self.fallback = Pipeline(cfg, g["fallback"]) if self.loopguard else None  # built now, not mid-run
+        self.loopguard = LoopGuard(g, self.dt) if g["enabled"] and (self.primary.double or c["enabled"]) else None
+        self.fallback = Pipeline(cfg, g["fallback"], reference=self.reference) if self.loopguard else None  # not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
-        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state)
+        self.commands = CommandServer(c) if c["enabled"] else None
+        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=zenoh_auth(cfg),
+                                   commands=self.commands)
         self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
         self.supervisor = Supervisor(cfg["safe"])
         self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])
@@ -253,6 +282,12 @@ class Daemon:
         return o
 
     def _tick(self, now: float) -> None:
+        if self.commands is not None and self.commands.inbox:
+            for p in self.commands.take():
+                reply = apply_command(self, p.command)
+                p.finish(reply)
+                self.event("command", verb=reply.verb, result=reply.result, reason=reply.reason,
+                           args={k: v for k, v in p.command.args.items()})
         self._poll_links(now)
         fresh = self._read_ahrs(now)
         bits = detect(self._observe(fresh), self.cfg["safe"])
@@ -266,10 +301,11 @@ class Daemon:
         out = self.supervisor.output(now)
         g = self.guard
         if out == "control":
+            self.reference.update(self.pipeline.t, self.pipeline.base_estimate())
             if self.injector:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
-            if self.pipeline is self.primary and self.loopguard is not None:
+            if self.pipeline is self.primary and self.primary.double and self.loopguard is not None:
                 why = self.loopguard.update(self.pipeline.error)
                 if why is not None:
                     self._degrade(why)
@@ -303,6 +339,45 @@ class Daemon:
                 service.notify(f"STATUS=DEGRADED: {why}")
         self.fallback.take_over(self.primary, list(self._pulses), self.guard.angles, self.guard.rates)
         self.pipeline, self.limits = self.fallback, self.fallback.limits
+
+    def switch_configuration(self, name: str) -> Reply:
+        """The `configuration` command: another prebuilt pipeline takes the gimbal bumplessly."""
+        if name == self.pipeline.configuration:
+            return Reply("configuration", "accepted", f"{name} is already running")
+        if name not in self.pipelines:
+            kind = self.artifact.meta.get("kind") if self.artifact else None
+            return Reply("configuration", "failed", f"{name} needs a {name.split('/')[1]} artifact; the loaded one is "
+                         f"{kind or 'none'} (gspd design --kind, controller.artifact)")
+        if self.mode == "DEGRADED":
+            return Reply("configuration", "denied", "DEGRADED: the loop guard holds the gimbal; send reset first")
+        new = self.pipelines[name]
+        if self.controlling:
+            new.take_over(self.pipeline, list(self._pulses), self.guard.angles, self.guard.rates)
+        self.pipeline = self.primary = new
+        self.limits = new.limits
+        self.configuration = name
+        if self.loopguard is not None:
+            self.loopguard.reset()
+        return Reply("configuration", "accepted", f"{name} runs now (bumpless)")
+
+    def reset(self) -> Reply:
+        """The `reset` command: DEGRADED → RUNNING (the double loop takes the gimbal back); SAFE → RUNNING
+        once no fault is active (as the supervisor's recovery would, now)."""
+        mode = self.mode
+        for e in self.supervisor.reset():
+            self.event(e.kind, **e.fields)
+        if mode == "DEGRADED" and self.mode == "RUNNING":
+            self.primary.take_over(self.pipeline, list(self._pulses), self.guard.angles, self.guard.rates)
+            self.pipeline, self.limits = self.primary, self.primary.limits
+            if self.loopguard is not None:
+                self.loopguard.reset()
+            return Reply("reset", "accepted", f"{self.configuration} has the gimbal again")
+        if mode == "SAFE":
+            if self.mode == "SAFE":
+                return Reply("reset", "failed", "faults still active: " + (",".join(fault_names(self.supervisor.active)) or "none"))
+            self._begin_running()
+            return Reply("reset", "accepted", "no fault active: RUNNING")
+        return Reply("reset", "accepted", f"nothing to reset ({mode})")
 
     def _to_safe_pose(self) -> None:
         """One slew-limited step toward the safe pose (through the same limits as every command)."""

@@ -56,6 +56,7 @@ class Reporter:
             "base": pipeline.base_estimate().tolist(),
             "command": [lim.realized(i) for i in range(3)], "pulse_us": list(pulses),
             "tick": {"compute_us": compute_us, "jitter_us": jitter_us},
+            **_pointing(pipeline.reference),
         })
 
     def status(self, status: dict, angles: np.ndarray, pipeline, pulses: list[int]) -> None:
@@ -110,3 +111,12 @@ class Stabilization:
         b, p = self.base[:m], self.plat[:m]
         sb, sp = b.std(axis=0), p.std(axis=0)
         return {a: (float(sp[i] / sb[i]) if sb[i] >= self.min_base else None) for i, a in enumerate(AXES)}
+
+
+def _pointing(reference) -> dict:
+    """The reference generator's modes and commanded goals per axis (none for a fixed reference)."""
+    state = getattr(reference, "state", None)
+    if state is None:
+        return {}
+    st = state()
+    return {"target": st["target"], "axis_modes": st["modes"]}

@@ -6,8 +6,9 @@ the servos do (`control`, `hold` the last pulses, or slew to the `safe_pose`) an
 (events for the journal and telemetry). Faults latch until recovery, and a fault is reported as new
 once per episode, not on every flicker. In SAFE the last pulses are held for `safe.hold_s`, then the
 servos go to the safe pose; once the data has been good for `safe.recover_s`, RUNNING resumes.
-DEGRADED (the loop guard handed the gimbal to the fallback baseline) is left only by a restart:
-a fault in it goes to SAFE as from RUNNING, and recovery comes back to DEGRADED.
+DEGRADED (the loop guard handed the gimbal to the fallback baseline) is left by a reset command or
+a restart: a fault in it goes to SAFE as from RUNNING, and recovery comes back to DEGRADED. A reset
+in SAFE with no fault active resumes RUNNING at once.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ TRANSITIONS = (
     ("DEGRADED", "fault", "SAFE", None),
     ("RUNNING", "degrade", "DEGRADED", None),
     ("SAFE", "recovered", "RUNNING", "data good for recover_s"),
-    ("SAFE", "recovered_degraded", "DEGRADED", "data good for recover_s (degraded until a restart)"),
+    ("SAFE", "recovered_degraded", "DEGRADED", "data good for recover_s (degraded until a reset or a restart)"),
+    ("DEGRADED", "reset", "RUNNING", "reset command"),
+    ("SAFE", "reset", "RUNNING", "reset command, no fault active"),
     ("*", "stop", "STOPPING", None),
 )
 OUTPUT = {"STARTING": "hold", "RUNNING": "control", "DEGRADED": "control", "SAFE": "hold", "STOPPING": "safe_pose"}
@@ -44,6 +47,7 @@ class Supervisor:
         self.degraded = False  # latched until a restart
         self._good_since: float | None = None
         self._fault_since = 0.0
+        self.active = 0  # this tick's fault bits
 
     def _fire(self, trigger: str, reason: str | None, events: list[Event]) -> bool:
         for frm, trig, to, why in TRANSITIONS:
@@ -57,6 +61,7 @@ class Supervisor:
         """One tick's faults; the events it causes, in order. `self.mode` and `output()` then say
         what the daemon does this tick (a transition to RUNNING: restart the pipeline bumplessly)."""
         events: list[Event] = []
+        self.active = bits
         newly = bits & ~self.faults
         if bits:
             self.faults |= bits
@@ -86,6 +91,20 @@ class Supervisor:
             self.faults |= FAULTS["degraded"]
             events.append(Event("fault", {"new": ["degraded"]}))
             self._fire("degrade", reason, events)
+        return events
+
+    def reset(self) -> list[Event]:
+        """The reset command: DEGRADED → RUNNING; SAFE → RUNNING when no fault is active this tick."""
+        events: list[Event] = []
+        if self.mode == "DEGRADED":
+            self.degraded = False
+            self.faults &= ~FAULTS["degraded"]
+            self._fire("reset", None, events)
+        elif self.mode == "SAFE" and not self.active and not self.degraded:
+            events.append(Event("recovered", {"cleared": fault_names(self.faults)}))
+            self.faults = 0
+            self._good_since = None
+            self._fire("reset", None, events)
         return events
 
     def output(self, now: float) -> str:

@@ -1,0 +1,187 @@
+"""The reference generator between the commands and the pipeline: where the camera should point.
+
+Per axis a mode and a target, with the semantics of the MAVLink gimbal protocol v2
+(GIMBAL_DEVICE_SET_ATTITUDE) and the STorM32 / SimpleBGC follow modes:
+
+- lock: hold an earth-frame angle (ROLL_LOCK, PITCH_LOCK, YAW_LOCK / YAW_IN_EARTH_FRAME);
+- follow: an angle relative to the vehicle, the base attitude as the estimator sees it
+  (YAW_IN_VEHICLE_FRAME), through a dead band and at a bounded follow speed (STorM32 / SimpleBGC);
+- rate: move at a commanded rate until the travel limit, and hold where it is when the rate
+  commands stop for `rate_timeout_s`.
+
+Targets are clamped to the travel limits. The reference moves to them on a time-optimal profile
+with bounded rate and acceleration (an analytic trapezoid, re-planned when the target moves), so
+the MPC always sees a smooth, feasible horizon: `__call__(t)` and `horizon(ts)` evaluate that
+profile, at any time, with no allocation per call beyond the result. Sans-I/O: no clock, no zenoh;
+the daemon calls `update(t, base)` once a tick. Radians and seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+AXES = ("pitch", "yaw", "roll")
+LOCK, FOLLOW, RATE = "lock", "follow", "rate"
+
+
+@dataclass
+class Profile:
+    """Time-optimal move of one axis from (p0, v0) at t0 to rest at p1: accelerate, cruise, brake."""
+
+    t0: float = 0.0
+    p0: float = 0.0
+    v0: float = 0.0
+    p1: float = 0.0
+    s: float = 1.0
+    a1: float = 0.0  # signed acceleration of the first phase (along s)
+    vp: float = 0.0  # peak speed along s
+    t1: float = 0.0
+    t2: float = 0.0
+    t3: float = 0.0
+    amax: float = 1.0
+
+    @classmethod
+    def plan(cls, t0: float, p0: float, v0: float, p1: float, vmax: float, amax: float) -> "Profile":
+        stop = p0 + v0 * abs(v0) / (2 * amax)  # where braking now ends
+        s = 1.0 if p1 >= stop else -1.0
+        d, u0 = s * (p1 - p0), s * v0
+        vp = min(vmax, math.sqrt(max(amax * d + 0.5 * u0 * u0, 0.0)))
+        a1 = amax if vp >= u0 else -amax
+        t1 = abs(vp - u0) / amax
+        d1 = (vp * vp - u0 * u0) / (2 * a1)
+        t3 = vp / amax
+        d3 = vp * vp / (2 * amax)
+        t2 = max(0.0, (d - d1 - d3) / vp) if vp > 0 else 0.0
+        return cls(t0, p0, v0, p1, s, a1, vp, t1, t2, t3, amax)
+
+    def at(self, t: float) -> tuple[float, float]:
+        tau = t - self.t0
+        s, u0 = self.s, self.s * self.v0
+        if tau <= 0:
+            return self.p0, self.v0
+        if tau < self.t1:
+            return self.p0 + s * (u0 * tau + 0.5 * self.a1 * tau * tau), s * (u0 + self.a1 * tau)
+        p = self.p0 + s * (u0 * self.t1 + 0.5 * self.a1 * self.t1 * self.t1)
+        tau -= self.t1
+        if tau < self.t2:
+            return p + s * self.vp * tau, s * self.vp
+        p += s * self.vp * self.t2
+        tau -= self.t2
+        if tau < self.t3:
+            return p + s * (self.vp * tau - 0.5 * self.amax * tau * tau), s * (self.vp - self.amax * tau)
+        return self.p1, 0.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    travel: tuple[float, float, float]  # |target| per axis, rad
+    vmax: float  # rad/s
+    amax: float  # rad/s²
+    rate_timeout_s: float
+
+
+class ReferenceGenerator:
+    """The commanded target per axis and the smooth reference that reaches it."""
+
+    def __init__(self, limits: Limits):
+        self.lim = limits
+        self.mode = [LOCK, FOLLOW, LOCK]  # level, yaw with the vehicle (MAVLink's default gimbal)
+        self.target = np.zeros(3)  # the target as commanded: earth frame (lock), offset from the vehicle (follow)
+        self.goal = np.zeros(3)  # the earth-frame angle the profile goes to now
+        self.deadband = np.zeros(3)
+        self.follow_speed = np.full(3, math.inf)
+        self.center = np.zeros(3)  # follow: the vehicle angle the camera follows (dead band applied)
+        self.rate = np.zeros(3)
+        self._rate_until = np.zeros(3)
+        self._vmax = np.full(3, limits.vmax)
+        self._prof = [Profile() for _ in range(3)]
+        self._base = np.zeros(3)
+        self._t = 0.0
+        self._started = False
+
+    # ---- commands (control thread) ------------------------------------------------------------
+    def clamp(self, i: int, angle: float) -> float:
+        lim = self.lim.travel[i]
+        return min(max(angle, -lim), lim)
+
+    def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf) -> None:
+        """Lock axis i at an earth angle, or follow the vehicle at an offset (dead band, speed)."""
+        self.mode[i] = mode
+        self.target[i] = angle
+        if mode == FOLLOW:
+            self.deadband[i], self.follow_speed[i] = deadband, speed
+            if not self._started:
+                self.center[i] = self._base[i]
+        self._vmax[i] = self.lim.vmax
+        self._replan(i)
+
+    def set_rate(self, i: int, rate: float) -> None:
+        """Move axis i at `rate` (rad/s, bounded by vmax) toward its travel limit; a rate of 0 holds."""
+        self.mode[i] = RATE
+        self.rate[i] = max(-self.lim.vmax, min(self.lim.vmax, rate))
+        self._rate_until[i] = self._t + self.lim.rate_timeout_s
+        self._replan(i)
+
+    def follow_params(self, i: int, deadband: float, speed: float) -> None:
+        self.deadband[i], self.follow_speed[i] = deadband, speed
+
+    # ---- per tick -----------------------------------------------------------------------------
+    def update(self, t: float, base: np.ndarray) -> None:
+        """Once a tick: the vehicle's attitude (the estimator's base), the follow centres, rate timeouts."""
+        dt = t - self._t if self._started else 0.0
+        self._t = t
+        self._base[:] = base
+        if not self._started:
+            self.center[:] = base
+            self._started = True
+        for i in range(3):
+            if self.mode[i] == FOLLOW:
+                err = base[i] - self.center[i]
+                db = self.deadband[i]
+                if abs(err) > db:
+                    step = err - math.copysign(db, err)
+                    lim = self.follow_speed[i] * dt
+                    self.center[i] += max(-lim, min(lim, step)) if math.isfinite(lim) else step
+                goal = self.clamp(i, self.center[i] + self.target[i])
+                if abs(goal - self.goal[i]) > 1e-9:
+                    self._replan(i, goal)
+            elif self.mode[i] == RATE and self.rate[i] != 0.0 and t >= self._rate_until[i]:
+                self.rate[i] = 0.0  # the rate commands stopped: hold
+                self._replan(i)
+
+    def _replan(self, i: int, goal: float | None = None) -> None:
+        p, v = self._prof[i].at(self._t)
+        if self.mode[i] == RATE:
+            if self.rate[i] == 0.0:
+                goal = p + v * abs(v) / (2 * self.lim.amax)  # brake and hold where that ends
+                self._vmax[i] = self.lim.vmax
+            else:
+                goal = math.copysign(self.lim.travel[i], self.rate[i])
+                self._vmax[i] = abs(self.rate[i])
+        elif goal is None:
+            goal = self.target[i] if self.mode[i] == LOCK else self.center[i] + self.target[i]
+        self.goal[i] = goal = self.clamp(i, goal)
+        self._prof[i] = Profile.plan(self._t, p, v, goal, self._vmax[i], self.lim.amax)
+
+    # ---- the pipeline's Reference -------------------------------------------------------------
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        r, rd = np.empty(3), np.empty(3)
+        for i in range(3):
+            r[i], rd[i] = self._prof[i].at(t)
+        return r, rd
+
+    def horizon(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The profile at the times `ts`, the target held (3 × len(ts))."""
+        r, rd = np.empty((3, len(ts))), np.empty((3, len(ts)))
+        for i in range(3):
+            at = self._prof[i].at
+            for k, t in enumerate(ts):
+                r[i, k], rd[i, k] = at(t)
+        return r, rd
+
+    def state(self) -> dict:
+        """For the telemetry: per axis the mode and the commanded goal (earth frame, rad)."""
+        return {"modes": list(self.mode), "target": [float(g) for g in self.goal]}

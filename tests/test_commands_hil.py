@@ -1,0 +1,174 @@
+"""HIL: the real daemon on the virtual rig, pointed over zenoh (gspd cmd's code path), secured by
+zenoh's authentication and access control, refusing bad input and floods."""
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gspd import cmd
+from gspd.telemetry import Subscriber, zenoh_config
+from test_hil import free_port, pulses_ok
+
+pytestmark = pytest.mark.hil
+
+PAN = "[[base.step]]\naxis = 'yaw'\nat = 12.0\namplitude_deg = 20.0\nrise_s = 2.0\n"
+
+
+class CmdRig:
+    """`gspd sim` and `gspd run` with commands on; the daemon listens where clients command it."""
+
+    def __init__(self, tmp: Path, commands: str = "", env=None):
+        self.tmp, self.port = tmp, free_port()
+        self.ep = f"tcp/127.0.0.1:{self.port}"
+        (tmp / "sc.toml").write_text(PAN)
+        self.sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir",
+                                     str(tmp / "run"), "--duration", "90"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        while self.sim.stdout.readline().strip() != "ready":
+            assert self.sim.poll() is None, self.sim.stderr.read()
+        self.t0 = time.monotonic()
+        (tmp / "rig.toml").write_text(
+            f'[rig]\nname = "cmd"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nconfiguration = "pid"\n'
+            f'[telemetry]\nlisten = "{self.ep}"\n[commands]\nenabled = true\n{commands}')
+        self.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(1.0)
+        self.sub = Subscriber("cmd", connect=self.ep)
+
+    def sim_time(self) -> float:
+        return time.monotonic() - self.t0
+
+    def last(self) -> dict:
+        tel = self.sub.decoded("telemetry")
+        return tel[-1] if tel else {}
+
+    def wait(self, pred, timeout: float, what: str) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            t = self.last()
+            if t and pred(t):
+                return t
+            assert self.daemon.poll() is None, self.daemon.stderr.read()
+            time.sleep(0.05)
+        raise AssertionError(f"{what}: not within {timeout} s; last telemetry {self.last()}")
+
+    def close(self) -> None:
+        for p in (self.daemon, self.sim):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        self.sub.close()
+
+
+def deg(t: dict, key: str, i: int) -> float:
+    return math.degrees(t[key][i])
+
+
+def send(r: CmdRig, verb: str, body) -> dict | None:
+    return cmd.send("cmd", r.ep, verb, body if isinstance(body, bytes) else json.dumps(body).encode(), 2.0)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = CmdRig(tmp_path)
+    yield r
+    r.close()
+
+
+def test_point_follow_and_neutral_through_commands(rig):
+    r = rig
+    r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+    assert send(r, "attitude", {"pitch": -20})["result"] == "accepted"
+    t = r.wait(lambda t: abs(deg(t, "attitude", 0) + 20) < 1.0, 5, "pitch at -20°")
+    assert t["axis_modes"] == ["lock", "follow", "lock"] and deg(t, "target", 0) == pytest.approx(-20, abs=1e-6)
+    assert send(r, "follow", {"axis": "yaw", "deadband_deg": 5, "speed_dps": 30})["result"] == "accepted"
+    while r.sim_time() < 16.5:  # the base pans 20° in yaw from 12 s to 14 s
+        time.sleep(0.1)
+    t = r.wait(lambda t: abs(deg(t, "reference", 1) - 15) < 1.0 and abs(deg(t, "attitude", 1) - 15) < 1.5, 5,
+               "yaw follows the 20° pan less the 5° dead band")
+    assert t["axis_modes"][1] == "follow"
+    assert send(r, "attitude", {"yaw": 30, "yaw_frame": "earth"})["result"] == "accepted"
+    t = r.wait(lambda t: abs(deg(t, "attitude", 1) - 30) < 1.5, 5, "yaw locked at 30°")
+    assert t["axis_modes"][1] == "lock"
+    assert send(r, "neutral", {})["result"] == "accepted"
+    r.wait(lambda t: abs(deg(t, "attitude", 0)) < 1.0 and abs(deg(t, "attitude", 1) - 20) < 1.5, 5,
+           "neutral: level, yaw with the vehicle (20°)")
+    ev = [e for e in r.sub.decoded("event") if e["kind"] == "command"]
+    assert [e["verb"] for e in ev] == ["attitude", "follow", "attitude", "neutral"]
+    assert pulses_ok(r.sub.decoded("telemetry"))
+
+
+def test_bad_commands_and_a_flood_are_denied_and_cost_the_loop_nothing(rig):
+    r = rig
+    r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+    for verb, body, result in (("attitude", b"{pitch: ", "denied"), ("attitude", b'{"pitch": NaN}', "denied"),
+                               ("attitude", b'{"pitch": 1e9}', "denied"), ("launch", b"{}", "unsupported"),
+                               ("attitude", b"{" + b" " * 1_000_000 + b"}", "denied"), ("tare", b"{}", "unsupported")):
+        rep = send(r, verb, body)
+        assert rep["result"] == result and rep["reason"], (verb, rep)
+    # 1 kHz for 1 s from one session: the rate limiter answers, the loop keeps its rate
+    n_tel = len(r.sub.decoded("telemetry"))
+    import zenoh
+
+    with zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": r.ep, "multicast_scouting": False})) as s:
+        handlers, t0 = [], time.monotonic()
+        for k in range(1000):
+            while time.monotonic() < t0 + k / 1000:
+                pass
+            handlers.append(s.get("gspd/cmd/cmd/rate", payload=b'{"pitch": 1.0}', timeout=3.0))
+        results = [json.loads(x.ok.payload.to_bytes())["result"] for h in handlers for x in h if x.ok is not None]
+        elapsed = time.monotonic() - t0
+    assert len(results) == 1000
+    assert 20 <= results.count("accepted") <= 20 + 20 * elapsed + 5 and results.count("denied") == 1000 - results.count("accepted")
+    tel = r.sub.decoded("telemetry")[n_tel:]
+    assert all(t["mode"] == "RUNNING" for t in tel) and pulses_ok(tel)
+    status = r.sub.decoded("status")[-1]
+    assert status["timing"]["overruns"] == 0 or status["timing"]["jitter_us"]["p99"] < 5000
+
+
+def test_commands_need_authentication_and_the_acl(tmp_path, monkeypatch):
+    creds = tmp_path / "creds.txt"
+    creds.write_text("gspd:daemon-pw\noperator:op-pw\nviewer:view-pw\n")
+    monkeypatch.setenv("GSPD_ZENOH_USER", "viewer")
+    monkeypatch.setenv("GSPD_ZENOH_PASSWORD", "view-pw")
+    r = CmdRig(tmp_path, commands=f'credentials_file = "{creds}"\nusers = ["operator"]\n')
+    try:
+        r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING: the viewer reads the telemetry")
+        time.sleep(0.5)
+        pitch_pulse = r.last()["pulse_us"][0]
+        assert send(r, "attitude", {"pitch": -25}) is None  # the viewer: dropped by the ACL, no reply
+        monkeypatch.delenv("GSPD_ZENOH_USER")
+        assert send(r, "attitude", {"pitch": -25}) is None  # no credentials: no link at all
+        monkeypatch.setenv("GSPD_ZENOH_USER", "operator")
+        monkeypatch.setenv("GSPD_ZENOH_PASSWORD", "wrong")
+        assert send(r, "attitude", {"pitch": -25}) is None  # a wrong password: no link
+        time.sleep(0.5)
+        assert abs(r.last()["pulse_us"][0] - pitch_pulse) <= 20  # nothing moved (a -25° target is ≈ 280 µs)
+        assert not [e for e in r.sub.decoded("event") if e["kind"] == "command"]
+        monkeypatch.setenv("GSPD_ZENOH_PASSWORD", "op-pw")
+        assert send(r, "attitude", {"pitch": -25})["result"] == "accepted"
+        r.wait(lambda t: abs(deg(t, "attitude", 0) + 25) < 1.0, 5, "the operator points the camera")
+        assert abs(r.last()["pulse_us"][0] - pitch_pulse) > 100
+    finally:
+        r.close()
+
+
+def test_gspd_cmd_cli_prints_the_reply_and_exits_by_result(rig):
+    r = rig
+    r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+    ok = subprocess.run([sys.executable, "-m", "gspd", "cmd", "--config", str(r.tmp / "rig.toml"), "point", "--pitch", "-10"],
+                        capture_output=True, text=True, timeout=30)
+    assert ok.returncode == 0 and ok.stdout.startswith("accepted: attitude"), ok.stderr
+    bad = subprocess.run([sys.executable, "-m", "gspd", "cmd", "--config", str(r.tmp / "rig.toml"), "configuration", "mpc/mixed"],
+                         capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 70 and "needs a mixed artifact" in bad.stdout
+    mon = subprocess.run([sys.executable, "-m", "gspd", "monitor", "--config", str(r.tmp / "rig.toml"), "--duration", "1.5"],
+                         capture_output=True, text=True, timeout=30)
+    assert "mode" in mon.stdout and " lock " in mon.stdout and "target" in mon.stdout

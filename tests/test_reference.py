@@ -1,0 +1,94 @@
+"""The reference generator (gspd.control.reference): profiles that stay inside their rate and
+acceleration bounds and reach their targets; lock, follow with a dead band, rate with a timeout."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from gspd.control.reference import FOLLOW, LOCK, Limits, Profile, ReferenceGenerator
+
+VMAX, AMAX = 1.0, 5.0
+
+
+def sample(prof: Profile, t_end: float, dt: float = 1e-3):
+    t = np.arange(0.0, t_end, dt)
+    pv = np.array([prof.at(x) for x in t])
+    return t, pv[:, 0], pv[:, 1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-2, 2), st.floats(-1.5, 1.5), st.floats(-2, 2))
+def test_profile_is_bounded_continuous_and_arrives(p0, v0, p1):
+    prof = Profile.plan(0.0, p0, v0, p1, VMAX, AMAX)
+    total = prof.t1 + prof.t2 + prof.t3
+    t, p, v = sample(prof, total + 0.05)
+    assert p[0] == pytest.approx(p0) and v[0] == pytest.approx(v0)
+    assert np.all(np.abs(np.diff(p)) <= max(abs(v0), VMAX) * 1e-3 + 1e-9)  # continuous position
+    acc = np.diff(v) / 1e-3
+    assert np.all(np.abs(acc) <= AMAX * 1.001 + 1e-6)  # continuous rate, bounded acceleration
+    if abs(v0) <= VMAX:
+        assert np.all(np.abs(v) <= VMAX + 1e-9)
+    assert prof.at(total + 1.0) == (p1, 0.0)
+    end_p, end_v = prof.at(total - 1e-9)
+    assert end_p == pytest.approx(p1, abs=1e-6) and abs(end_v) < 1e-6
+
+
+def gen(**kw) -> ReferenceGenerator:
+    return ReferenceGenerator(Limits(travel=(math.radians(60), math.radians(90), math.radians(30)), vmax=math.radians(60),
+                                     amax=math.radians(300), rate_timeout_s=0.5, **kw))
+
+
+def run(g: ReferenceGenerator, base_of_t, t_end: float, dt: float = 0.005):
+    out = []
+    for k in range(int(t_end / dt)):
+        t = k * dt
+        g.update(t, base_of_t(t))
+        out.append(g(t)[0].copy())
+    return np.array(out)
+
+
+def test_lock_reaches_the_target_within_the_bounds_and_clamps_to_travel():
+    g = gen()
+    g.update(0.0, np.zeros(3))
+    g.set_axis(0, LOCK, math.radians(-20))
+    g.set_axis(2, LOCK, math.radians(50))  # beyond roll's 30° travel
+    r = run(g, lambda t: np.zeros(3), 2.0)
+    assert math.degrees(r[-1, 0]) == pytest.approx(-20, abs=1e-6)
+    assert math.degrees(r[-1, 2]) == pytest.approx(30, abs=1e-6)
+    rate = np.degrees(np.abs(np.diff(r, axis=0))) / 0.005
+    assert rate.max() <= 60 + 1e-6
+
+
+def test_yaw_follow_tracks_a_pan_outside_the_dead_band_only():
+    g = gen()
+    g.set_axis(1, FOLLOW, 0.0, deadband=math.radians(5), speed=math.radians(30))
+    small = run(g, lambda t: np.array([0, math.radians(3) * math.sin(2 * t), 0]), 3.0)
+    assert np.degrees(np.abs(small[:, 1])).max() < 1e-6  # a 3° wobble stays inside the 5° band
+    g2 = gen()
+    g2.set_axis(1, FOLLOW, 0.0, deadband=math.radians(5), speed=math.radians(30))
+    pan = run(g2, lambda t: np.array([0, math.radians(min(40.0, 20 * t)), 0]), 6.0)
+    assert math.degrees(pan[-1, 1]) == pytest.approx(35.0, abs=0.5)  # 40° pan less the band
+    assert np.degrees(np.abs(np.diff(pan[:, 1]))).max() / 0.005 <= 30.0 + 1e-6  # the follow speed
+
+
+def test_rate_moves_then_holds_when_the_commands_stop():
+    g = gen()
+    g.update(0.0, np.zeros(3))
+    g.set_rate(0, math.radians(20))
+    r = run(g, lambda t: np.zeros(3), 3.0)
+    end = math.degrees(r[-1, 0])
+    assert 8.0 < end < 12.0  # ≈ 20°/s for the 0.5 s timeout, then braking
+    assert np.degrees(np.abs(r[-100:, 0] - r[-1, 0])).max() < 1e-9  # held
+
+
+def test_horizon_is_the_profile(case=None):
+    g = gen()
+    g.update(0.0, np.zeros(3))
+    g.set_axis(0, LOCK, math.radians(10))
+    ts = np.linspace(0, 0.5, 26)
+    r, rd = g.horizon(ts)
+    for k, t in enumerate(ts):
+        a, b = g(t)
+        assert np.allclose(r[:, k], a) and np.allclose(rd[:, k], b)
