@@ -1,8 +1,11 @@
 """The command room: zenoh queries in, replies out, the control loop never waits.
 
 A thread of its own takes the queries on gspd/<rig>/cmd/** from the queryable's channel (never in a
-zenoh callback), parses them (gspd.commands), rate-limits them, and hands what passes to the
-control thread through a bounded deque. The control thread takes at most `PER_TICK` a tick, applies
+zenoh callback), rate-limits them, parses them (gspd.commands), and hands what passes to the
+control thread through a bounded deque. It works in the loop's idle time: the loop kicks it after
+each tick (as it kicks the telemetry thread), and it then spends at most `BUDGET_S` before waiting
+for the next kick, so its share of the GIL never lands on a tick's start; queries wait meanwhile in
+zenoh's own channel, outside Python. The control thread takes at most `PER_TICK` a tick, applies
 them (`apply`: the reference generator, the pipelines, the supervisor) and sets each one's reply;
 the command thread waits for that reply at most `commands.reply_timeout_s`. A flood is refused at
 the rate limiter, in the command thread, and costs the loop nothing but the GIL it takes.
@@ -19,6 +22,7 @@ from ..commands import Command, RateLimiter, Reply, parse
 from ..control.reference import FOLLOW, LOCK
 
 PER_TICK = 4  # commands the control thread applies in one tick
+BUDGET_S = 0.001  # the command thread's work per kick
 
 
 class Pending:
@@ -43,6 +47,8 @@ class CommandServer:
         self.counts = collections.Counter()
         self._queryable = None
         self._thread: threading.Thread | None = None
+        self._kick = threading.Event()
+        self._stop = False
 
     # ---- command thread -----------------------------------------------------------------------
     def attach(self, session, prefix: str) -> None:
@@ -51,32 +57,46 @@ class CommandServer:
         self._thread = threading.Thread(target=self._serve, args=(self._queryable, prefix), name="gspd-commands", daemon=True)
         self._thread.start()
 
+    def kick(self) -> None:
+        """The loop has finished a tick: the command thread may use the idle time."""
+        self._kick.set()
+
     def _serve(self, queryable, prefix: str) -> None:
-        while True:
-            try:
-                query = queryable.recv()
-            except Exception:  # noqa: BLE001 - undeclared at close: the channel ends
-                return
-            key = str(query.key_expr)
-            verb = key[len(prefix) + 5:] if key.startswith(prefix + "/cmd/") else key
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            reply = self.handle(verb, payload)
-            try:
-                query.reply(query.key_expr, reply.to_json())
-            except Exception:  # noqa: BLE001 - the querier left; nothing to answer
-                self.counts["reply_errors"] += 1
+        while not self._stop:
+            self._kick.wait(0.05)  # a loop that is not ticking (STARTING, a stall) still gets answers
+            self._kick.clear()
+            end = time.monotonic() + BUDGET_S
+            while time.monotonic() < end:
+                try:
+                    query = queryable.try_recv()
+                except Exception:  # noqa: BLE001 - undeclared at close: the channel ends
+                    return
+                if query is None:
+                    break
+                self._answer(query, prefix)
+
+    def _answer(self, query, prefix: str) -> None:
+        key = str(query.key_expr)
+        verb = key[len(prefix) + 5:] if key.startswith(prefix + "/cmd/") else key
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        reply = self.handle(verb, payload)
+        try:
+            query.reply(query.key_expr, reply.to_json())
+        except Exception:  # noqa: BLE001 - the querier left; nothing to answer
+            self.counts["reply_errors"] += 1
 
     def handle(self, verb: str, payload: bytes | None) -> Reply:
-        """Parse, rate-limit, hand over, wait for the loop's answer (bounded)."""
+        """Rate-limit (before any parsing: a flood costs a token check each), parse, hand over, wait
+        for the loop's answer (bounded)."""
         self.counts["received"] += 1
+        if not self.limiter.allow(self.clock()):
+            self.counts["denied"] += 1
+            return Reply(verb[:40], "denied", f"rate limited: more than {self.limiter.rate:g} commands a second "
+                                              f"(burst {self.limiter.burst:g}; commands.rate_per_s)")
         parsed = parse(verb, payload)
         if isinstance(parsed, Reply):
             self.counts[parsed.result] += 1
             return parsed
-        if not self.limiter.allow(self.clock()):
-            self.counts["denied"] += 1
-            return Reply(verb, "denied", f"rate limited: more than {self.limiter.rate:g} commands a second "
-                                         f"(burst {self.limiter.burst:g}; commands.rate_per_s)")
         pending = Pending(parsed)
         self.inbox.append(pending)
         if not pending.done.wait(self.timeout):
@@ -86,6 +106,8 @@ class CommandServer:
         return pending.reply
 
     def close(self) -> None:
+        self._stop = True
+        self._kick.set()
         if self._queryable is not None:
             try:
                 self._queryable.undeclare()

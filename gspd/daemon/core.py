@@ -214,6 +214,8 @@ class Daemon:
             self._tick(start)
             end = time.perf_counter()
             self.telemetry.kick()
+            if self.commands is not None:
+                self.commands.kick()
             latency = (self._sent_at - fresh_arrival) * 1e6 if fresh_arrival is not None and self._sent_at >= start else math.nan
             self._tick_compute_us, self._tick_jitter_us = (end - start) * 1e6, jitter * 1e6  # telemetry: every mode
             if was_running:  # only RUNNING ticks are the loop's timing

@@ -1,0 +1,99 @@
+"""The command channel under a flood: the loop's start jitter with and without 1 kHz of commands.
+
+Runs `gspd sim` and `gspd run` (commands on, loopback) on the virtual rig, records every tick's
+jitter from the telemetry (decimation 1) for `--seconds` quietly, then for `--seconds` while one
+zenoh session fires `--rate` queries a second at gspd/<rig>/cmd/rate, and prints the p50/p99 of
+both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without.
+Prints figures; not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--rate", type=float, default=1000.0, help="commands a second in the flood")
+    ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
+    a = ap.parse_args()
+    import zenoh
+
+    from gspd.telemetry import Subscriber, zenoh_config
+
+    tmp = Path(tempfile.mkdtemp(prefix="gspd-bench-cmd-"))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    art = ""
+    if "/" in a.configuration:
+        subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(tmp / "c.json")], check=True, capture_output=True)
+        art = f'artifact = "{tmp / "c.json"}"\n'
+    (tmp / "sc.toml").write_text("[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n")
+    (tmp / "rig.toml").write_text(f'[rig]\nname = "bench"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
+                                  f'[controller]\nconfiguration = "{a.configuration}"\n{art}[telemetry]\nlisten = "{ep}"\n'
+                                  f'[commands]\nenabled = true\n')
+    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir", str(tmp / "run"),
+                            "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    while sim.stdout.readline().strip() != "ready":
+        pass
+    daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        sub = Subscriber("bench", connect=ep, keys="telemetry")
+        while not sub.decoded("telemetry") or sub.decoded("telemetry")[-1]["mode"] != "RUNNING":
+            time.sleep(0.2)
+        time.sleep(1.0)
+
+        def window(flood: bool) -> tuple[np.ndarray, dict]:
+            n0 = len(sub.decoded("telemetry"))
+            t0, results, handlers = time.monotonic(), {}, []
+            if flood:
+                with zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": ep, "multicast_scouting": False})) as s:
+                    k = 0
+                    while time.monotonic() < t0 + a.seconds:  # 10 ms batches: the flood, not a spinning client, is measured
+                        time.sleep(max(0.0, t0 + k / a.rate - time.monotonic()))
+                        for _ in range(max(1, int(a.rate / 100))):
+                            handlers.append(s.get("gspd/bench/cmd/rate", payload=b'{"roll": 0.5}', timeout=3.0))
+                            k += 1
+                    for h in handlers:
+                        for x in h:
+                            if x.ok is not None:
+                                r = json.loads(x.ok.payload.to_bytes())["result"]
+                                results[r] = results.get(r, 0) + 1
+            else:
+                time.sleep(a.seconds)
+            tel = sub.decoded("telemetry")[n0:]
+            return np.array([m["tick"]["jitter_us"] for m in tel]), {"sent": len(handlers), **results}
+
+        quiet, _ = window(False)
+        flood, answered = window(True)
+        for name, j in (("quiet", quiet), (f"flood {a.rate:.0f}/s", flood)):
+            print(f"{name:12s} ticks {len(j):5d}  jitter p50 {np.percentile(j, 50):6.0f} µs  p99 {np.percentile(j, 99):6.0f} µs  "
+                  f"max {j.max():6.0f} µs")
+        print(f"flood answered: {answered}")
+        print(f"p99 with the flood / without: {np.percentile(flood, 99) / np.percentile(quiet, 99):.2f}")
+        sub.close()
+    finally:
+        for p in (daemon, sim):
+            p.terminate()
+            p.wait(10)
+
+
+if __name__ == "__main__":
+    main()
