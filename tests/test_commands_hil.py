@@ -12,7 +12,7 @@ import pytest
 
 from gspd import cmd
 from gspd.telemetry import Subscriber, zenoh_config
-from test_hil import free_port, pulses_ok
+from test_hil import DETUNED, detuned_artifact, free_port, pulses_ok  # noqa: F401 - the fixture
 
 pytestmark = pytest.mark.hil
 
@@ -22,18 +22,20 @@ PAN = "[[base.step]]\naxis = 'yaw'\nat = 12.0\namplitude_deg = 20.0\nrise_s = 2.
 class CmdRig:
     """`gspd sim` and `gspd run` with commands on; the daemon listens where clients command it."""
 
-    def __init__(self, tmp: Path, commands: str = "", env=None):
+    def __init__(self, tmp: Path, commands: str = "", scenario: str = PAN, configuration: str = "pid", extra: str = "",
+                 artifact: Path | None = None):
         self.tmp, self.port = tmp, free_port()
         self.ep = f"tcp/127.0.0.1:{self.port}"
-        (tmp / "sc.toml").write_text(PAN)
+        (tmp / "sc.toml").write_text(scenario)
         self.sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir",
                                      str(tmp / "run"), "--duration", "90"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         while self.sim.stdout.readline().strip() != "ready":
             assert self.sim.poll() is None, self.sim.stderr.read()
         self.t0 = time.monotonic()
         (tmp / "rig.toml").write_text(
-            f'[rig]\nname = "cmd"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n[controller]\nconfiguration = "pid"\n'
-            f'[telemetry]\nlisten = "{self.ep}"\n[commands]\nenabled = true\n{commands}')
+            f'[rig]\nname = "cmd"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
+            f'[controller]\nconfiguration = "{configuration}"\n' + (f'artifact = "{artifact}"\n' if artifact else "") +
+            f'[telemetry]\nlisten = "{self.ep}"\n[commands]\nenabled = true\n{commands}{extra}')
         self.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         time.sleep(1.0)
@@ -169,6 +171,32 @@ def test_gspd_cmd_cli_prints_the_reply_and_exits_by_result(rig):
     bad = subprocess.run([sys.executable, "-m", "gspd", "cmd", "--config", str(r.tmp / "rig.toml"), "configuration", "mpc/mixed"],
                          capture_output=True, text=True, timeout=30)
     assert bad.returncode == 70 and "needs a mixed artifact" in bad.stdout
+    assert send(r, "configuration", {"name": "nlpid"})["result"] == "accepted"  # bumpless, between prebuilt pipelines
+    time.sleep(2.2)
+    assert r.sub.decoded("status")[-1]["configuration"] == "nlpid" and r.last()["mode"] == "RUNNING"
+    r.wait(lambda t: abs(deg(t, "attitude", 0) + 10) < 1.0, 3, "the NLPID holds the -10° target")
     mon = subprocess.run([sys.executable, "-m", "gspd", "monitor", "--config", str(r.tmp / "rig.toml"), "--duration", "1.5"],
                          capture_output=True, text=True, timeout=30)
     assert "mode" in mon.stdout and " lock " in mon.stdout and "target" in mon.stdout
+
+
+
+def test_reset_out_of_degraded(tmp_path, detuned_artifact):  # noqa: F811 - the fixture imported from test_hil
+    """A double loop that swings (30 ms AHRS latency, the knobs before gspd tune) is handed to the PID
+    (DEGRADED); `reset` gives it back and the re-armed guard takes it away again."""
+    r = CmdRig(tmp_path, scenario="[ahrs]\nlatency_s = 0.03\n[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\n"
+               "frequency_hz = 1.2\n", configuration="idmpc/mixed", extra=DETUNED, artifact=detuned_artifact)
+    try:
+        r.wait(lambda t: t["mode"] == "DEGRADED", 25, "the guard hands the swinging loop to the PID")
+        assert send(r, "configuration", {"name": "mpc/mixed"})["result"] == "denied"  # reset first
+        rep = send(r, "reset", {})
+        assert rep["result"] == "accepted" and "idmpc/mixed" in rep["reason"]
+        r.wait(lambda t: t["mode"] == "RUNNING", 2, "RUNNING again")
+        r.wait(lambda t: t["mode"] == "DEGRADED", 5, "the re-armed guard trips again")
+        assert send(r, "configuration", {"name": "mpc/hinf"})["result"] == "failed"  # a mixed artifact is loaded
+        tel = r.sub.decoded("telemetry")
+        assert pulses_ok(tel)
+        kinds = [(e["from"], e["to"]) for e in r.sub.decoded("event") if e["kind"] == "transition"]
+        assert ("DEGRADED", "RUNNING") in kinds
+    finally:
+        r.close()
