@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from .design.errors import SynthesisError
+from .identify import IdentifyError
 from .tomlschema import EXIT_CONFIG, ConfigError
 
 EXIT_USAGE = 64  # sysexits.h EX_USAGE: a command-line argument is wrong
@@ -420,6 +421,15 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
     mo.set_defaults(func=_cmd_monitor)
+    idf = sub.add_parser("identify", help="measure each servo (natural frequency, damping, slew) and the loop delay on the "
+                         "rig, with intervals, and write the design model's numbers (a config fragment)")
+    idf.add_argument("--config", type=Path, default=None, help="gspd config TOML: the pulse mapping and the start values (default: built-in defaults)")
+    idf.add_argument("--scenario", type=Path, default=None, help="the virtual rig to identify (its servo and latency values are not told to the fit)")
+    idf.add_argument("--axis", default="all", choices=("all", "pitch", "yaw", "roll"), help="which axis")
+    idf.add_argument("--out", default="build/ident", help="folder for the records, the fragment and the plots (created if missing)")
+    idf.add_argument("--from", dest="from_", default=None, help="fit records of an earlier run (a folder of *.npz, or one) instead of running")
+    idf.add_argument("--apply", action="store_true", help="also write <config>.identified.toml beside --config with the values (never over it)")
+    idf.set_defaults(func=lambda a: __import__("gspd.identify", fromlist=["x"]).main(a))
     cm = sub.add_parser("cmd", help="command a running daemon (commands.enabled): point, rate, follow, neutral, retract, "
                         "configuration, tare, reset; the reply is printed (exit 0 accepted, 77 denied, 70 failed, 69 no reply)")
     cm.add_argument("--rig", default=None, help="rig name (default: the rig of --config)")
@@ -542,6 +552,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"gspd {args.command}: {exc}", file=sys.stderr)
         return exc.code
+    except IdentifyError as exc:
+        print(f"gspd {args.command}: refused: {exc}", file=sys.stderr)
+        return EXIT_DESIGN
     except SynthesisError as exc:  # a design inside any command (bench compare, tick, robust)
         print(f"gspd {args.command}: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN

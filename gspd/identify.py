@@ -1,0 +1,432 @@
+"""`gspd identify`: measure each servo and the loop delay through the devices' bytes, and write the
+design model's numbers.
+
+The excitation, one axis at a time with the base still: a hold, steps up and down (sent as steps,
+so the servo's own slew shows), then a multisine from 0.2 to 20 Hz (Schroeder phases, amplitudes
+falling above 2 Hz so its rate stays below half the configured slew; the SSC-32's 50 Hz frames
+cannot carry more than 25 Hz). Every pulse is clamped to the axis's pulse limits. The AHRS is read
+every millisecond and each frame stamped with its arrival.
+
+The fit, per axis, by nonlinear least squares (scipy) on the simulated response: the commands held
+by the SSC-32's frames (the frame period from the config, its phase searched), the servo's
+θ̈ = ωn²(u − θ) − 2ζωn θ̇ with |θ̇| ≤ slew at 1 kHz, and a pure delay from the servo to the host's
+attitude. Intervals are
+±1.96 σ from the Jacobian at the optimum (the residuals are coloured: they are optimistic, and
+said so in the report). The frames' own timestamps say when each was sampled: the fit puts those
+instants on the host's clock, so the AHRS latency (sample to arrival at the host: filter output,
+frame transmission, reading) comes out separate from the servo's phase. The total loop delay is the
+one gspd.delays models: half a frame, the servo string, the AHRS latency.
+
+Here the rig is the lockstep virtual rig (`--scenario`: values the tool is not told). Refused, with
+the reason: an axis that does not follow its commands (a servo unplugged), a base that moves during
+the run, a stalled AHRS.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_protocol import ssc32
+
+from .config import AXES, Config
+from .delays import SSC32_STRING_BYTES
+
+READ_DT = 0.001  # s between AHRS reads during the run
+
+
+class IdentifyError(Exception):
+    """A run or a fit refused, with the reason."""
+
+
+@dataclass
+class Record:
+    axis: int
+    t_cmd: np.ndarray  # command issue times, s
+    u: np.ndarray  # the commanded angle of the excited axis (after the pulse clamp), rad
+    t_meas: np.ndarray  # AHRS frame arrival times, s
+    y: np.ndarray  # (n, 3) measured attitude, rad
+    t_sensor: np.ndarray  # the frames' own timestamps (the AHRS's clock, s): when each was sampled
+    truth: dict | None = None  # the virtual rig's own timing (its frame phase, each frame's sample time): benches only
+
+
+def step_size(servo: dict, travel_rad: float) -> float:
+    """A step whose response would peak at 1.5× the configured slew on the configured servo (a second
+    order's step peaks at ≈ 0.5·ωn·A), so the servo's own slew limit shows; at most 80 % of the
+    travel the pulse limits allow, rad."""
+    wn = 2 * math.pi * servo["natural_freq_hz"]
+    return min(3.0 * math.radians(servo["slew_deg_s"]) / wn, 0.8 * travel_rad)
+
+
+def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, amp_deg: float = 3.0) -> np.ndarray:
+    """The command sequence at the loop rate, rad: 0.5 s hold, ±step, then two 5 s multisine periods."""
+    dt = 1.0 / rate_hz
+    step_deg = math.degrees(step_rad)
+    seg = lambda v, s: np.full(int(round(s / dt)), math.radians(v))  # noqa: E731
+    steps = np.concatenate([seg(0, 0.5), seg(step_deg, 1.0), seg(0, 1.0), seg(-step_deg, 1.0), seg(0, 1.0)])
+    T = 5.0
+    f = np.unique(np.round(np.geomspace(0.2, 20.0, 30) * T) / T)  # lines on the 0.2 Hz grid
+    a = 1.0 / np.maximum(1.0, f / 2.0)
+    phase = -np.pi * np.arange(1, len(f) + 1) * np.arange(len(f)) / len(f)  # Schroeder: a low crest factor
+    t = np.arange(int(round(2 * T / dt))) * dt
+    ms = np.sum(a[:, None] * np.sin(2 * np.pi * f[:, None] * t + phase[:, None]), axis=0)
+    ms *= math.radians(amp_deg) / np.max(np.abs(ms))
+    rate = np.max(np.abs(np.diff(ms))) / dt
+    if rate > 0.5 * slew_rad_s:
+        ms *= 0.5 * slew_rad_s / rate
+    return np.concatenate([steps, ms, seg(0, 0.5)])
+
+
+def run(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> Record:
+    """One axis's excitation on the lockstep rig, through the SSC-32's and the AHRS's bytes."""
+    from sim.lockstep import Lockstep
+
+    from .closedloop import host_setup
+    from .control.limits import Limits
+
+    rig = Lockstep(scenario)
+    dec = host_setup(rig, cfg)
+    lim = Limits(cfg)
+    rate = cfg["loop"]["rate_hz"]
+    s = cfg["servos"][AXES[axis]]
+    travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
+    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=step_size(s, travel))
+    channels = [cfg["servos"][a]["channel"] for a in AXES]
+    t0 = rig.t
+    t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
+    per_tick = int(round(1.0 / rate / READ_DT))
+    last_frame = t0
+    for k, angle in enumerate(u):
+        pulses = [int(round(lim.center[i])) for i in range(3)]
+        p = lim.pulse_of(axis, angle)
+        pulses[axis] = int(round(min(max(p, lim.lo[axis]), lim.hi[axis])))  # the pulse limits, always
+        rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
+        t_cmd.append(rig.t - t0)
+        sent.append(lim.angle_of(axis, pulses[axis]))
+        for _ in range(per_tick):
+            rig.advance(READ_DT)
+            for f in dec.feed(rig.read("ahrs")):
+                t_meas.append(rig.t - t0)
+                ys.append(f.slots[0])
+                ts.append(f.timestamp_us)
+                last_frame = rig.t
+            if rig.t - last_frame > 0.1:
+                raise IdentifyError(f"{AXES[axis]}: the AHRS stopped sending at {rig.t - t0:.2f} s into the run; aborted "
+                                    "(the servos are left at the last pulses)")
+        if k % 200 == 0:
+            progress(k / len(u))
+    progress(1.0)
+    if not ts or any(x is None for x in ts):
+        raise IdentifyError("the AHRS frames carry no timestamp: the start-up session must program the timestamp header")
+    sensor = np.unwrap(np.array(ts, dtype=float), period=2.0 ** 32) * 1e-6
+    ts_start = rig.ahrs.timestamp_us(t0)
+    truth = {"frame_phase_s": (-t0) % (cfg["servo"]["frame_ms"] * 1e-3),
+             "sample_t": np.array([((x - ts_start + 2 ** 31) % 2 ** 32 - 2 ** 31) * 1e-6 for x in ts])}
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor, truth)
+
+
+def check(rec: Record) -> None:
+    """Refuse data that would give a confident number from nothing."""
+    a = AXES[rec.axis]
+    others = [i for i in range(3) if i != rec.axis]
+    drift = np.degrees(np.ptp(rec.y[:, others], axis=0)).max()
+    if drift > 1.0:
+        raise IdentifyError(f"{a}: the base moved during the run (the other axes' attitude moved {drift:.1f}°; "
+                            "identification needs the base still)")
+    resp = np.degrees(np.ptp(rec.y[:, rec.axis]))
+    if resp < 0.2 * np.degrees(np.ptp(rec.u)):
+        raise IdentifyError(f"{a}: the attitude moved {resp:.2f}° for {np.degrees(np.ptp(rec.u)):.1f}° of command: the "
+                            "axis does not respond (servo unplugged, unpowered, or on another channel?)")
+
+
+def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, phase_s: float, serial_s: float,
+             deadband_us: float, us_per_rad: float, dt: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+    """The servo angle at 1 kHz for the record's commands: frames, dead band (compared in µs, as a
+    servo's electronics see pulse widths), second order, slew."""
+    n = int(math.ceil((rec.t_meas[-1] + 0.1) / dt))
+    t = np.arange(n) * dt
+    arrive = rec.t_cmd + serial_s
+    frames = np.arange(phase_s, t[-1], frame_s)
+    idx = np.searchsorted(arrive, frames, side="right") - 1
+    held = np.where(idx >= 0, rec.u[np.maximum(idx, 0)], 0.0)
+    which = np.searchsorted(frames, t, side="right") - 1
+    goal_per_step = np.where(which >= 0, held[np.maximum(which, 0)], 0.0)
+    th = np.empty(n)
+    a = r = target = 0.0
+    w2, c = wn * wn, 2.0 * zeta * wn
+    for k in range(n):
+        g = goal_per_step[k]
+        if abs(g - target) * us_per_rad > deadband_us:
+            target = g
+        r += (w2 * (target - a) - c * r) * dt
+        r = slew if r > slew else (-slew if r < -slew else r)
+        a += r * dt
+        th[k] = a
+    return t, th
+
+
+def command_wait(t_cmd: np.ndarray, serial_s: float, frame_s: float, phase_s: float) -> float:
+    """Mean time from a command's issue to the SSC-32 frame that takes it (string, then the next frame)."""
+    arrive = t_cmd + serial_s
+    nxt = phase_s + np.ceil((arrive - phase_s) / frame_s) * frame_s
+    return float(np.mean(nxt - t_cmd))
+
+
+@dataclass
+class Fit:
+    axis: str
+    natural_freq_hz: float
+    damping: float
+    slew_deg_s: float
+    ahrs_latency_s: float
+    ci: dict  # 95 % half-widths, same keys
+    residual_rms_deg: float
+    frame_phase_ms: float
+    total_delay_s: float  # command issue → the attitude that shows it at the host: the command's wait + the AHRS's latency
+
+    def design_latency_s(self, cfg: Config) -> float:
+        """ahrs.latency_s for the design model, whose delay is half a frame + the string + this
+        (gspd.delays): the total delay identified, less what the model already counts."""
+        return max(0.0, self.total_delay_s - cfg["servo"]["frame_ms"] * 1e-3 / 2 - SSC32_STRING_BYTES * 10 / cfg["servo"]["baud"])
+
+
+def fit(rec: Record, cfg: Config) -> Fit:
+    import scipy.optimize
+
+    a = AXES[rec.axis]
+    s = cfg["servos"][a]
+    frame_s = cfg["servo"]["frame_ms"] * 1e-3
+    serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
+    y = rec.y[:, rec.axis]
+    # Each frame's sample instant on the host's clock is t_sensor + c: the response fits c, and the
+    # AHRS latency is then what is left between that instant and the frame's arrival (c0 − c).
+    c0 = float(np.mean(rec.t_meas - rec.t_sensor))
+    x0 = np.array([s["natural_freq_hz"], s["damping"], s["slew_deg_s"] / 100.0, cfg["ahrs"]["latency_s"] * 100.0])
+    lo, hi = np.array([0.5, 0.05, 0.1, 0.0]), np.array([100.0, 5.0, 50.0, 10.0])
+    x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
+    period = 1.0 / cfg["loop"]["rate_hz"]
+
+    def solve(phase: float, x_start: np.ndarray):
+        def resid(x):
+            t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2] * 100.0), frame_s, phase, serial_s,
+                             s["deadband_us"], s["us_per_rad"])
+            return np.interp(rec.t_sensor + c0 - x[3] / 100.0, t, th) - y
+
+        return scipy.optimize.least_squares(resid, x_start, bounds=(lo, hi), diff_step=1e-3, x_scale="jac", max_nfev=60)
+
+    # the frames' phase against the ticks: a tick-period grid, then 1 ms around the best
+    best = min(((solve(ph, x0), ph) for ph in np.arange(0.0, frame_s - 1e-9, period)), key=lambda rp: rp[0].cost)
+    fine = [best[1] + d for d in (-0.002, -0.001, 0.001, 0.002)]
+    best = min([best] + [(solve(ph % frame_s, best[0].x), ph % frame_s) for ph in fine], key=lambda rp: rp[0].cost)
+    res, phase = best
+    r = res.fun
+    dof = max(1, len(r) - len(res.x))
+    s2 = float(r @ r) / dof
+    JtJ = res.jac.T @ res.jac
+    half = np.full(4, math.inf)  # a parameter the data does not move has no interval
+    live = np.abs(np.diag(JtJ)) > 1e-12 * max(1.0, float(np.max(np.abs(np.diag(JtJ)))))
+    if live.any():
+        try:
+            cov = s2 * np.linalg.inv(JtJ[np.ix_(live, live)])
+            half[live] = 1.96 * np.sqrt(np.clip(np.diag(cov), 0, None))
+        except np.linalg.LinAlgError:
+            pass
+    scale = np.array([1.0, 1.0, 100.0, 0.01])
+    x, h = res.x * scale, half * scale
+    total = command_wait(rec.t_cmd, serial_s, frame_s, phase) + float(x[3])
+    return Fit(a, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
+               {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3])},
+               float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total)
+
+
+def fragment(fits: list[Fit], cfg: Config) -> str:
+    """A config fragment with the identified values; intervals and the fit's quality as comments."""
+    lines = ["# gspd identify: values measured on the rig (95 % intervals from the fit's Jacobian: coloured residuals",
+             "# make them optimistic). Merge into a config (gspd identify --apply writes a new file beside the old).", ""]
+    lat = float(np.median([f.design_latency_s(cfg) for f in fits]))
+    lines += ["[ahrs]", f"latency_s = {lat:.4f}  # the total loop delay less half a frame and the string; total per axis: "
+              + ", ".join(f"{f.axis} {f.total_delay_s * 1e3:.2f} ± {f.ci['ahrs_latency_s'] * 1e3:.2f} ms" for f in fits), ""]
+    for f in fits:
+        lines += [f"[servos.{f.axis}]",
+                  f"natural_freq_hz = {f.natural_freq_hz:.3f}  # ± {f.ci['natural_freq_hz']:.3f}",
+                  f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}",
+                  f"slew_deg_s = {f.slew_deg_s:.1f}  # ± {f.ci['slew_deg_s']:.1f}; fit residual {f.residual_rms_deg:.3f}° RMS", ""]
+    return "\n".join(lines)
+
+
+def apply(cfg_path, fragment_text: str):
+    """The config at `cfg_path` with the fragment's values, written beside it as <name>.identified.toml
+    (never over it); the new file is checked like any config."""
+    import tomllib
+    from pathlib import Path
+
+    from .config import load_config
+
+    src = Path(cfg_path)
+    base = tomllib.loads(src.read_text())
+    frag = tomllib.loads(fragment_text)
+    for table, vals in frag.items():
+        if table == "servos":
+            for ax, kv in vals.items():
+                base.setdefault("servos", {}).setdefault(ax, {}).update(kv)
+        else:
+            base.setdefault(table, {}).update(vals)
+    out = src.with_name(src.stem + ".identified.toml")
+    out.write_text(_toml(base))
+    load_config(out)
+    return out
+
+
+def _toml(d: dict, prefix: str = "") -> str:
+    scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+    out = []
+    if scalars:
+        if prefix:
+            out.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            out.append(f"{k} = {_value(v)}")
+        out.append("")
+    for k, v in tables.items():
+        out.append(_toml(v, f"{prefix}.{k}" if prefix else k))
+    return "\n".join(out)
+
+
+def _value(v) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        if v and isinstance(v[0], dict):
+            raise IdentifyError("arrays of tables in the config are not merged here; remove them or merge by hand")
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return json.dumps(v)
+
+
+def save(rec: Record, path) -> None:
+    """The raw record (commands, frames, their timestamps) for `gspd identify --from`."""
+    np.savez(path, axis=rec.axis, t_cmd=rec.t_cmd, u=rec.u, t_meas=rec.t_meas, y=rec.y, t_sensor=rec.t_sensor)
+
+
+def load(path) -> Record:
+    try:
+        d = np.load(path)
+        return Record(int(d["axis"]), d["t_cmd"], d["u"], d["t_meas"], d["y"], d["t_sensor"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise IdentifyError(f"{path}: not a gspd identify record (axis, t_cmd, u, t_meas, y, t_sensor): {exc}") from None
+
+
+def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Measured and model frequency response of the multisine part: (f, measured H, model H)."""
+    a = AXES[rec.axis]
+    s = cfg["servos"][a]
+    frame_s = cfg["servo"]["frame_ms"] * 1e-3
+    serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
+    t, th = simulate(rec, 2 * math.pi * fit_.natural_freq_hz, fit_.damping, math.radians(fit_.slew_deg_s), frame_s,
+                     fit_.frame_phase_ms * 1e-3, serial_s, s["deadband_us"], s["us_per_rad"])
+    c0 = float(np.mean(rec.t_meas - rec.t_sensor))
+    grid = np.arange(rec.t_cmd[0], rec.t_cmd[-1], 1.0 / cfg["loop"]["rate_hz"])
+    sample = rec.t_sensor + c0 - fit_.ahrs_latency_s  # each frame's sample instant, host clock
+    ms0, T = 5.0, 10.0  # the multisine: after the steps (4.5 s) and one settling period
+    keep = (grid >= ms0 + 4.5) & (grid < ms0 + 4.5 + 5.0)
+    u = np.interp(grid, rec.t_cmd, rec.u)[keep]
+    y_meas = np.interp(grid, sample, rec.y[:, rec.axis])[keep]
+    y_mod = np.interp(grid, t, th)[keep]
+    f = np.fft.rfftfreq(len(u), grid[1] - grid[0])
+    U = np.fft.rfft(u - u.mean())
+    lines = np.abs(U) > 0.05 * np.abs(U).max()
+    del T
+    return f[lines], (np.fft.rfft(y_meas - y_meas.mean()) / U)[lines], (np.fft.rfft(y_mod - y_mod.mean()) / U)[lines]
+
+
+def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
+    """Per axis: Bode (measured and model), the time-domain fit and its residuals (PNG)."""
+    from .plots import _plt, _save
+
+    plt = _plt()
+    files = []
+    for rec, f in zip(recs, fits):
+        fig, ax = plt.subplots(2, 2, figsize=(12, 7))
+        fr, Hm, Hmod = bode(rec, f, cfg)
+        ax[0, 0].semilogx(fr, 20 * np.log10(np.abs(Hm)), "o", ms=3, label="measured")
+        ax[0, 0].semilogx(fr, 20 * np.log10(np.abs(Hmod)), "-", label="model")
+        ax[0, 0].set_ylabel("gain (dB)")
+        ax[0, 0].legend()
+        ax[1, 0].semilogx(fr, np.degrees(np.unwrap(np.angle(Hm))), "o", ms=3)
+        ax[1, 0].semilogx(fr, np.degrees(np.unwrap(np.angle(Hmod))), "-")
+        ax[1, 0].set_ylabel("phase (deg)")
+        ax[1, 0].set_xlabel("Hz (servo only: the AHRS latency is taken out)")
+        s = cfg["servos"][f.axis]
+        frame_s = cfg["servo"]["frame_ms"] * 1e-3
+        serial_s = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
+        t, th = simulate(rec, 2 * math.pi * f.natural_freq_hz, f.damping, math.radians(f.slew_deg_s), frame_s,
+                         f.frame_phase_ms * 1e-3, serial_s, s["deadband_us"], s["us_per_rad"])
+        c0 = float(np.mean(rec.t_meas - rec.t_sensor))
+        model = np.interp(rec.t_sensor + c0 - f.ahrs_latency_s, t, th)
+        ax[0, 1].plot(rec.t_cmd, np.degrees(rec.u), "k:", lw=0.8, label="command")
+        ax[0, 1].plot(rec.t_meas, np.degrees(rec.y[:, rec.axis]), lw=0.8, label="measured")
+        ax[0, 1].plot(rec.t_meas, np.degrees(model), lw=0.8, label="model")
+        ax[0, 1].set_ylabel(f"{f.axis} (deg)")
+        ax[0, 1].legend(fontsize=8)
+        ax[1, 1].plot(rec.t_meas, np.degrees(rec.y[:, rec.axis] - model), lw=0.6)
+        ax[1, 1].set_ylabel(f"residual (deg), RMS {f.residual_rms_deg:.3f}")
+        ax[1, 1].set_xlabel("t (s)")
+        fig.suptitle(f"{f.axis}: ωn {f.natural_freq_hz:.2f} Hz, ζ {f.damping:.3f}, slew {f.slew_deg_s:.0f} °/s, "
+                     f"total delay {f.total_delay_s * 1e3:.1f} ms")
+        files.append(_save(fig, out / f"{f.axis}.png"))
+    return files
+
+
+def main(args) -> int:
+    from pathlib import Path
+
+    from .cli import UsageError, out_dir
+    from .config import load_config
+    from sim.scenario import load_scenario
+
+    cfg = load_config(args.config)
+    out = out_dir(args.out, "--out")
+    axes = list(AXES) if args.axis == "all" else [args.axis]
+    recs = []
+    if args.from_:
+        src = Path(args.from_)
+        paths = sorted(src.glob("*.npz")) if src.is_dir() else [src]
+        if not paths or not all(p.exists() for p in paths):
+            raise UsageError(f"--from {src}: no identify records (*.npz) there", 66)
+        recs = [load(p) for p in paths]
+        recs = [r for r in recs if AXES[r.axis] in axes]
+        if not recs:
+            raise UsageError(f"--from {src}: no record of {', '.join(axes)}", 66)
+    else:
+        scenario = load_scenario(args.scenario) if args.scenario else load_scenario()
+        for a in axes:
+            print(f"identifying {a}: steps, then a 0.2-20 Hz multisine (15 s of rig time)", flush=True)
+            rec = run(cfg, scenario, AXES.index(a),
+                      progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
+            print()
+            save(rec, out / f"{a}.npz")
+            recs.append(rec)
+    fits = []
+    for rec in recs:
+        check(rec)
+        f = fit(rec, cfg)
+        fits.append(f)
+        print(f"{f.axis:5s} ωn {f.natural_freq_hz:6.3f} ± {f.ci['natural_freq_hz']:.3f} Hz  ζ {f.damping:5.3f} ± "
+              f"{f.ci['damping']:.3f}  slew {f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
+              f"{f.total_delay_s * 1e3:5.2f} ms  residual {f.residual_rms_deg:.3f}°")
+    frag = fragment(fits, cfg)
+    (out / "identified.toml").write_text(frag)
+    report(recs, fits, cfg, out)
+    print(f"wrote {out / 'identified.toml'} and a plot per axis in {out}")
+    if args.apply:
+        if args.config is None:
+            raise UsageError("--apply needs --config: the file the identified one is written beside")
+        print(f"wrote {apply(args.config, frag)} (checked; {args.config} is untouched)")
+    return 0

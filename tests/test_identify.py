@@ -1,0 +1,101 @@
+"""`gspd identify` on the virtual rig: servo and delay values the tool is not told, through the
+devices' bytes; refusals for data that cannot be fitted; the fragment, --from and --apply."""
+
+import math
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from firmware_protocol import ssc32
+from gspd import identify as idn
+from gspd.config import AXES, load_config
+from sim.scenario import scenario_from_dict
+
+pytestmark = pytest.mark.design  # simulated rig time and least-squares fits: seconds each
+
+TRUE = {"pitch": (7.3, 0.62, 700.0), "yaw": (11.0, 0.9, 300.0), "roll": (8.5, 0.5, 420.0)}
+LATENCY = 0.009
+
+
+def scenario(**extra):
+    servos = {a: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for a, (f, z, s) in TRUE.items()}
+    return scenario_from_dict({"seed": 5, "servos": servos, "ahrs": {"latency_s": LATENCY}, **extra})
+
+
+@pytest.fixture(scope="module")
+def identified():
+    cfg = load_config()
+    sc = scenario()
+    out = {}
+    for i, a in enumerate(AXES):
+        rec = idn.run(cfg, sc, i)
+        idn.check(rec)
+        out[a] = (rec, idn.fit(rec, cfg))
+    return cfg, out
+
+
+def test_each_axis_within_the_issue_figures(identified):
+    cfg, out = identified
+    serial = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
+    for a, (rec, f) in out.items():
+        wn, z, slew = TRUE[a]
+        assert f.natural_freq_hz == pytest.approx(wn, rel=0.05), a
+        assert f.damping == pytest.approx(z, rel=0.10), a
+        assert f.slew_deg_s == pytest.approx(slew, rel=0.10), a
+        # the virtual rig's own timing: the frame that takes each command, the instant each AHRS frame sampled
+        truth = idn.command_wait(rec.t_cmd, serial, cfg["servo"]["frame_ms"] * 1e-3, rec.truth["frame_phase_s"]) + \
+            float(np.mean(rec.t_meas - rec.truth["sample_t"]))
+        assert abs(f.total_delay_s - truth) < 0.002, (a, f.total_delay_s, truth)
+        assert all(math.isfinite(v) and v > 0 for v in f.ci.values())
+        assert rec.t_cmd[-1] <= 60.0  # one axis in at most a minute of rig time
+
+
+def test_the_excitation_never_leaves_the_pulse_limits(identified):
+    cfg, out = identified
+    for a, (rec, _) in out.items():
+        s = cfg["servos"][a]
+        pulses = s["center_us"] + s["direction"] * rec.u * s["us_per_rad"]
+        assert pulses.min() >= s["pulse_min_us"] - 0.5 and pulses.max() <= s["pulse_max_us"] + 0.5
+
+
+def test_a_servo_that_does_not_respond_is_refused():
+    cfg = load_config()
+    sc = scenario(**{"servos": {"yaw": {"channel": 7}}})  # the yaw servo is not where the config says
+    rec = idn.run(cfg, sc, 1)
+    with pytest.raises(idn.IdentifyError, match="does not respond"):
+        idn.check(rec)
+
+
+def test_a_moving_base_is_refused():
+    cfg = load_config()
+    sc = scenario(base={"sinusoid": [{"axis": "roll", "amplitude_deg": 2.0, "frequency_hz": 0.5}]})
+    rec = idn.run(cfg, sc, 0)
+    with pytest.raises(idn.IdentifyError, match="base moved"):
+        idn.check(rec)
+
+
+@pytest.mark.cli
+def test_cli_run_from_and_apply(tmp_path):
+    (tmp_path / "sc.toml").write_text("[servos.roll]\nnatural_freq_hz = 8.5\ndamping = 0.5\nslew_deg_s = 420.0\n")
+    (tmp_path / "rig.toml").write_text('[rig]\nname = "lab"\n')
+    run = [sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis", "roll"]
+    r = subprocess.run(run + ["--scenario", str(tmp_path / "sc.toml"), "--out", str(tmp_path / "a"), "--apply"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    frag = tomllib.loads((tmp_path / "a" / "identified.toml").read_text())
+    assert frag["servos"]["roll"]["natural_freq_hz"] == pytest.approx(8.5, rel=0.05)
+    new = load_config(tmp_path / "rig.identified.toml")
+    assert new["servos"]["roll"]["slew_deg_s"] == pytest.approx(420, rel=0.1) and new["rig"]["name"] == "lab"
+    assert (tmp_path / "rig.toml").read_text() == '[rig]\nname = "lab"\n'  # never written over
+    assert (tmp_path / "a" / "roll.png").stat().st_size > 10_000
+    again = subprocess.run(run + ["--from", str(tmp_path / "a"), "--out", str(tmp_path / "b")], capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "b" / "identified.toml").read_text() == (tmp_path / "a" / "identified.toml").read_text()
+    (tmp_path / "junk.npz").write_bytes(b"not a record")
+    bad = subprocess.run(run + ["--from", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "c")], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 65 and "not a gspd identify record" in bad.stderr and "Traceback" not in bad.stderr
