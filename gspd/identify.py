@@ -79,7 +79,7 @@ def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, amp_deg: f
     return np.concatenate([steps, ms, seg(0, 0.5)])
 
 
-def run(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> Record:
+def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: float | None = None) -> Record:
     """One axis's excitation on the lockstep rig, through the SSC-32's and the AHRS's bytes."""
     from sim.lockstep import Lockstep
 
@@ -92,7 +92,7 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> Record:
     rate = cfg["loop"]["rate_hz"]
     s = cfg["servos"][AXES[axis]]
     travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
-    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=step_size(s, travel))
+    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel))
     channels = [cfg["servos"][a]["channel"] for a in AXES]
     t0 = rig.t
     t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
@@ -185,6 +185,7 @@ class Fit:
     residual_rms_deg: float
     frame_phase_ms: float
     total_delay_s: float  # command issue → the attitude that shows it at the host: the command's wait + the AHRS's latency
+    slew_reached: bool = True  # False: the steps never drove the servo to its slew limit: slew_deg_s is a lower bound
 
     def design_latency_s(self, cfg: Config) -> float:
         """ahrs.latency_s for the design model, whose delay is half a frame + the string + this
@@ -236,9 +237,36 @@ def fit(rec: Record, cfg: Config) -> Fit:
     scale = np.array([1.0, 1.0, 100.0, 0.01])
     x, h = res.x * scale, half * scale
     total = command_wait(rec.t_cmd, serial_s, frame_s, phase) + float(x[3])
+    # did the fitted servo run at its slew limit long enough to pin it (≥ 10 ms on each of ≥ 2 steps)?
+    # A model that only grazes the limit fits a servo that never reached it as well: a lower bound then.
+    t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2]), frame_s, phase, serial_s, s["deadband_us"], s["us_per_rad"])
+    at = np.abs(np.diff(th)) / (t[1] - t[0]) >= 0.999 * math.radians(x[2])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], at.astype(int), [0]])))
+    runs = (edges[1::2] - edges[::2]) * (t[1] - t[0])
+    reached = int(np.sum(runs >= 0.010)) >= 2
+    if not reached:
+        h[2] = math.inf
     return Fit(a, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
                {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3])},
-               float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total)
+               float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total, reached)
+
+
+def identify_axis(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> tuple[Record, Fit]:
+    """Run, check, fit; when the steps did not reach the servo's slew (a servo slower than the config
+    says), run again with steps sized from the identified natural frequency for 1.5× the configured
+    slew (within the travel), and keep the run that shows it."""
+    rec = run(cfg, scenario, axis, progress)
+    check(rec)
+    f = fit(rec, cfg)
+    if not f.slew_reached:
+        s = cfg["servos"][AXES[axis]]
+        step = 3.0 * 1.5 * math.radians(s["slew_deg_s"]) / (2 * math.pi * f.natural_freq_hz)
+        rec2 = run(cfg, scenario, axis, progress, step_rad=step)
+        check(rec2)
+        f2 = fit(rec2, cfg)
+        if f2.slew_reached or f2.slew_deg_s > f.slew_deg_s:
+            rec, f = rec2, f2
+    return rec, f
 
 
 def fragment(fits: list[Fit], cfg: Config) -> str:
@@ -251,8 +279,13 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
     for f in fits:
         lines += [f"[servos.{f.axis}]",
                   f"natural_freq_hz = {f.natural_freq_hz:.3f}  # ± {f.ci['natural_freq_hz']:.3f}",
-                  f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}",
-                  f"slew_deg_s = {f.slew_deg_s:.1f}  # ± {f.ci['slew_deg_s']:.1f}; fit residual {f.residual_rms_deg:.3f}° RMS", ""]
+                  f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}; fit residual {f.residual_rms_deg:.3f}° RMS"]
+        if f.slew_reached:
+            lines.append(f"slew_deg_s = {f.slew_deg_s:.1f}  # ± {f.ci['slew_deg_s']:.1f}")
+        else:
+            lines.append(f"# slew_deg_s: not reached within the travel; the servo is at least {f.slew_deg_s:.0f} °/s "
+                         "(the config's value is kept)")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -408,8 +441,8 @@ def main(args) -> int:
         scenario = load_scenario(args.scenario) if args.scenario else load_scenario()
         for a in axes:
             print(f"identifying {a}: steps, then a 0.2-20 Hz multisine (15 s of rig time)", flush=True)
-            rec = run(cfg, scenario, AXES.index(a),
-                      progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
+            rec, f = identify_axis(cfg, scenario, AXES.index(a),
+                                   progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
             print()
             save(rec, out / f"{a}.npz")
             recs.append(rec)
@@ -419,7 +452,7 @@ def main(args) -> int:
         f = fit(rec, cfg)
         fits.append(f)
         print(f"{f.axis:5s} ωn {f.natural_freq_hz:6.3f} ± {f.ci['natural_freq_hz']:.3f} Hz  ζ {f.damping:5.3f} ± "
-              f"{f.ci['damping']:.3f}  slew {f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
+              f"{f.ci['damping']:.3f}  slew {'' if f.slew_reached else '≥ '}{f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
               f"{f.total_delay_s * 1e3:5.2f} ms  residual {f.residual_rms_deg:.3f}°")
     frag = fragment(fits, cfg)
     (out / "identified.toml").write_text(frag)

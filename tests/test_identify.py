@@ -31,9 +31,7 @@ def identified():
     sc = scenario()
     out = {}
     for i, a in enumerate(AXES):
-        rec = idn.run(cfg, sc, i)
-        idn.check(rec)
-        out[a] = (rec, idn.fit(rec, cfg))
+        out[a] = idn.identify_axis(cfg, sc, i)
     return cfg, out
 
 
@@ -44,7 +42,7 @@ def test_each_axis_within_the_issue_figures(identified):
         wn, z, slew = TRUE[a]
         assert f.natural_freq_hz == pytest.approx(wn, rel=0.05), a
         assert f.damping == pytest.approx(z, rel=0.10), a
-        assert f.slew_deg_s == pytest.approx(slew, rel=0.10), a
+        assert f.slew_reached and f.slew_deg_s == pytest.approx(slew, rel=0.10), a
         # the virtual rig's own timing: the frame that takes each command, the instant each AHRS frame sampled
         truth = idn.command_wait(rec.t_cmd, serial, cfg["servo"]["frame_ms"] * 1e-3, rec.truth["frame_phase_s"]) + \
             float(np.mean(rec.t_meas - rec.truth["sample_t"]))
@@ -99,3 +97,15 @@ def test_cli_run_from_and_apply(tmp_path):
     bad = subprocess.run(run + ["--from", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "c")], capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 65 and "not a gspd identify record" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number():
+    """A slow servo with a fast slew (6 Hz, 1100 °/s): no step within the travel drives it to its
+    slew limit, so the fit says so and the fragment keeps the config's value."""
+    cfg = load_config()
+    sc = scenario_from_dict({"seed": 2, "servos": {"pitch": {"natural_freq_hz": 6.0, "damping": 0.75, "slew_deg_s": 1100.0}}})
+    rec, f = idn.identify_axis(cfg, sc, 0)
+    assert not f.slew_reached and f.slew_deg_s < 1100 and math.isinf(f.ci["slew_deg_s"])
+    assert f.natural_freq_hz == pytest.approx(6.0, rel=0.05)
+    frag = tomllib.loads(idn.fragment([f], cfg))
+    assert "slew_deg_s" not in frag["servos"]["pitch"]

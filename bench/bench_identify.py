@@ -1,0 +1,95 @@
+"""`gspd identify` over seeds: how close it comes to servo and delay values it is not told, and
+whether a design from its numbers tracks as well as one from the truth.
+
+Per seed, a virtual rig drawn from the config's [uncertainty] (servo frequency, damping and slew
+scales, AHRS latency) is identified axis by axis; the errors against the drawn values are printed
+(targets, issue 13: ωn within 5 %, ζ within 10 %, slew within 10 %, total delay within 2 ms). With
+--design, the controller designed from the identified values and the one designed from the true
+values run the compare scenario's trajectory on that rig (targets: within 10 % tracking). Prints
+figures; not a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--design", action="store_true", help="also design from identified and true values and compare tracking")
+    a = ap.parse_args()
+    from firmware_protocol import ssc32
+    from gspd import identify as idn
+    from gspd.config import AXES, config_from_dict, load_config
+    from sim.scenario import scenario_from_dict
+
+    cfg = load_config()
+    u = cfg["uncertainty"]
+    serial = len(ssc32.encode_pulses({cfg["servos"][x]["channel"]: 1500 for x in AXES})) * 10 / cfg["servo"]["baud"]
+    worst = {"wn": 0.0, "zeta": 0.0, "slew": 0.0, "delay_ms": 0.0}
+    t0 = time.perf_counter()
+    for seed in range(a.seeds):
+        rng = np.random.default_rng(100 + seed)
+        true = {x: (cfg["servos"][x]["natural_freq_hz"] * rng.uniform(*u["servo_freq_scale"]), rng.uniform(*u["servo_damping"]),
+                    cfg["servos"][x]["slew_deg_s"] * rng.uniform(*u["slew_scale"])) for x in AXES}
+        lat = rng.uniform(*u["ahrs_latency_s"])
+        sc = scenario_from_dict({"seed": seed + 1, "ahrs": {"latency_s": lat},
+                                 "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for x, (f, z, s) in true.items()}})
+        fits = []
+        for i, x in enumerate(AXES):
+            rec, f = idn.identify_axis(cfg, sc, i)
+            fits.append(f)
+            truth = idn.command_wait(rec.t_cmd, serial, cfg["servo"]["frame_ms"] * 1e-3, rec.truth["frame_phase_s"]) + \
+                float(np.mean(rec.t_meas - rec.truth["sample_t"]))
+            e = {"wn": f.natural_freq_hz / true[x][0] - 1, "zeta": f.damping / true[x][1] - 1,
+                 "slew": f.slew_deg_s / true[x][2] - 1, "delay_ms": (f.total_delay_s - truth) * 1e3}
+            for k, v in e.items():
+                if k != "slew" or f.slew_reached:
+                    worst[k] = max(worst[k], abs(v))
+            print(f"seed {seed} {x:5s} ωn {f.natural_freq_hz:6.2f} (true {true[x][0]:6.2f}, {100 * e['wn']:+5.1f} %)  "
+                  f"ζ {f.damping:5.3f} ({true[x][1]:5.3f}, {100 * e['zeta']:+5.1f} %)  slew {'' if f.slew_reached else '≥'}{f.slew_deg_s:6.1f} "
+                  f"({true[x][2]:6.1f}, {100 * e['slew']:+5.1f} %)  delay {f.total_delay_s * 1e3:5.2f} ms ({truth * 1e3:5.2f}, "
+                  f"{e['delay_ms']:+.2f} ms)", flush=True)
+        if a.design:
+            from gspd.bench import design_artifacts
+            from gspd.closedloop import metrics, reference_of, run
+            from gspd.control.pipeline import Pipeline
+            from sim.scenario import SCENARIO_DIR, load_scenario
+            import tomllib
+
+            compare = load_scenario(SCENARIO_DIR / "compare.toml")
+            rig = scenario_from_dict({**{k: v for k, v in compare.raw.items() if k in ("reference", "base", "seed")},
+                                      "ahrs": {"latency_s": lat},
+                                      "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for x, (f, z, s) in true.items()}})
+            frag = tomllib.loads(idn.fragment(fits, cfg))
+            ident_cfg = config_from_dict({"ahrs": frag["ahrs"], "servos": frag["servos"]})
+            true_cfg = config_from_dict({"ahrs": {"latency_s": lat}, "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s}
+                                                                                for x, (f, z, s) in true.items()}})
+            out = {}
+            for name, c in (("identified", ident_cfg), ("true", true_cfg), ("defaults", cfg)):
+                with tempfile.TemporaryDirectory() as d:
+                    try:
+                        art = design_artifacts(c, Path(d))["mixed"]
+                    except Exception as exc:  # noqa: BLE001 - a bench reports, it does not stop
+                        print(f"  design from the {name} values failed: {exc}")
+                        continue
+                r = run(c, rig, Pipeline(c, "idmpc/mixed", art, reference=reference_of(rig)), 20.0)
+                out[name] = metrics(r)["tracking_rms"]
+            print("  tracking RMS on this rig: " + ", ".join(f"designed from the {k} values {v:.3f}°" for k, v in out.items())
+                  + (f"; identified ÷ true {out['identified'] / out['true']:.3f}" if {"identified", "true"} <= set(out) else ""))
+    print(f"worst over {a.seeds} seeds × 3 axes (slew: where reached): ωn {100 * worst['wn']:.1f} %, ζ {100 * worst['zeta']:.1f} %, slew "
+          f"{100 * worst['slew']:.1f} %, total delay {worst['delay_ms']:.2f} ms ({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
