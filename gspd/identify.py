@@ -286,6 +286,19 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
             lines.append(f"# slew_deg_s: not reached within the travel; the servo is at least {f.slew_deg_s:.0f} °/s "
                          "(the config's value is kept)")
         lines.append("")
+    # The robust design's set around what was measured: twice each interval, at least ±5 % (the
+    # intervals are optimistic, and a rig drifts with temperature and load)
+    w_f = max([0.05] + [2 * f.ci["natural_freq_hz"] / f.natural_freq_hz for f in fits])
+    w_s = max([0.05] + [2 * f.ci["slew_deg_s"] / f.slew_deg_s for f in fits if f.slew_reached])
+    z_lo = min(f.damping - max(2 * f.ci["damping"], 0.05 * f.damping) for f in fits)
+    z_hi = max(f.damping + max(2 * f.ci["damping"], 0.05 * f.damping) for f in fits)
+    noise = float(np.median([f.residual_rms_deg for f in fits]))
+    lines += ["[uncertainty]  # centred on the identified values: twice the intervals, at least ±5 %",
+              f"servo_freq_scale = [{1 - w_f:.3f}, {1 + w_f:.3f}]",
+              f"servo_damping = [{max(0.05, z_lo):.3f}, {z_hi:.3f}]",
+              f"slew_scale = [{1 - w_s:.3f}, {1 + w_s:.3f}]",
+              f"ahrs_latency_s = [{max(0.0, lat - 0.002):.4f}, {lat + 0.002:.4f}]",
+              f"# AHRS angle noise (the fits' residual RMS): {noise:.3f}° (design.noise_deg is {cfg['design']['noise_deg']:g}°)", ""]
     return "\n".join(lines)
 
 
@@ -301,7 +314,9 @@ def apply(cfg_path, fragment_text: str):
     base = tomllib.loads(src.read_text())
     frag = tomllib.loads(fragment_text)
     for table, vals in frag.items():
-        if table == "servos":
+        if table == "uncertainty":
+            base[table] = {**base.get(table, {}), **vals}
+        elif table == "servos":
             for ax, kv in vals.items():
                 base.setdefault("servos", {}).setdefault(ax, {}).update(kv)
         else:
