@@ -424,7 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     idf = sub.add_parser("identify", help="measure each servo (natural frequency, damping, slew) and the loop delay on the "
                          "rig, with intervals, and write the design model's numbers (a config fragment)")
     idf.add_argument("--config", type=Path, default=None, help="gspd config TOML: the pulse mapping and the start values (default: built-in defaults)")
-    idf.add_argument("--scenario", type=Path, default=None, help="the virtual rig to identify (its servo and latency values are not told to the fit)")
+    idf.add_argument("--scenario", type=Path, default=None, help="identify this virtual rig in simulated time (its servo and latency "
+                     "values are not told to the fit) instead of the rig on the config's ports")
     idf.add_argument("--axis", default="all", choices=("all", "pitch", "yaw", "roll"), help="which axis")
     idf.add_argument("--out", default="build/ident", help="folder for the records, the fragment and the plots (created if missing)")
     idf.add_argument("--from", dest="from_", default=None, help="fit records of an earlier run (a folder of *.npz, or one) instead of running")

@@ -17,8 +17,9 @@ instants on the host's clock, so the AHRS latency (sample to arrival at the host
 frame transmission, reading) comes out separate from the servo's phase. The total loop delay is the
 one gspd.delays models: half a frame, the servo string, the AHRS latency.
 
-Here the rig is the lockstep virtual rig (`--scenario`: values the tool is not told). Refused, with
-the reason: an axis that does not follow its commands (a servo unplugged), a base that moves during
+The rig is the config's serial ports (the real rig, or `gspd sim`'s ptys), in wall-clock time, or
+with `--scenario` the lockstep virtual rig in simulated time (values the tool is not told). Refused,
+with the reason: an axis that does not follow its commands (a servo unplugged), a base that moves during
 the run, a stalled AHRS.
 """
 
@@ -125,6 +126,78 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
     truth = {"frame_phase_s": (-t0) % (cfg["servo"]["frame_ms"] * 1e-3),
              "sample_t": np.array([((x - ts_start + 2 ** 31) % 2 ** 32 - 2 ** 31) * 1e-6 for x in ts])}
     return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor, truth)
+
+
+def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: float | None = None,
+              log=lambda s: None, connect_s: float = 10.0) -> Record:
+    """The same excitation on the config's serial ports (the real rig, or `gspd sim`'s ptys), in
+    wall-clock time: the daemon's links and hand-shakes, commands at the loop rate, the AHRS read
+    every millisecond. A lost port or a stalled AHRS aborts to the safe pose ([safe]) with the reason."""
+    import time
+
+    from .control.limits import Limits
+    from .io.devices import AhrsLink, ServoLink
+    from .io.ports import Port, PortLost
+
+    rate = cfg["loop"]["rate_hz"]
+    back = cfg["safe"]["reopen_backoff_s"]
+    ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], back), int(round(1e6 / rate)), False, log)
+    servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], back),
+                      [cfg["servos"][a]["channel"] for a in AXES], log)
+    lim = Limits(cfg)
+    safe = [int(round(lim.pulse_of(i, math.radians(cfg["safe"][f"{a}_deg"])))) for i, a in enumerate(AXES)]
+    end = time.monotonic() + connect_s
+    while not (ahrs.ready and servo.ready):
+        now = time.monotonic()
+        if now > end:
+            why = ", ".join(f"{link.name}: {link.port.path} ({link.port.last_error or 'no hand-shake'})"
+                            for link in (ahrs, servo) if not link.ready)
+            raise IdentifyError(f"the rig's devices are not ready after {connect_s:g} s: {why}")
+        ahrs.poll(now)
+        servo.poll(now)
+        time.sleep(0.002)
+    s = cfg["servos"][AXES[axis]]
+    travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
+    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel))
+    t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
+    t0 = time.monotonic()
+    last_frame = t0
+    try:
+        for k, angle in enumerate(u):
+            deadline = t0 + k / rate
+            while (now := time.monotonic()) < deadline:
+                if ahrs.pump():
+                    for f in ahrs.take():
+                        t_meas.append(now - t0)
+                        ys.append(f.slots[0])
+                        ts.append(f.timestamp_us)
+                        last_frame = now
+                time.sleep(READ_DT / 2)
+            if now - last_frame > 0.1:
+                raise IdentifyError(f"{AXES[axis]}: the AHRS stopped sending at {now - t0:.2f} s into the run; "
+                                    "aborted to the safe pose")
+            pulses = list(safe)
+            pulses[axis] = int(round(min(max(lim.pulse_of(axis, angle), lim.lo[axis]), lim.hi[axis])))
+            servo.send(pulses)
+            t_cmd.append(time.monotonic() - t0)
+            sent.append(lim.angle_of(axis, pulses[axis]))
+            if k % 200 == 0:
+                progress(k / len(u))
+    except PortLost as exc:
+        raise IdentifyError(f"{AXES[axis]}: a port was lost mid-run ({exc}); aborted") from None
+    finally:
+        try:
+            servo.send(safe)  # the safe pose, whatever happened
+        except PortLost:
+            pass
+        ahrs.stop()
+        ahrs.close()
+        servo.close()
+    progress(1.0)
+    if not ts or any(x is None for x in ts):
+        raise IdentifyError("the AHRS frames carry no timestamp: the start-up session must program the timestamp header")
+    sensor = np.unwrap(np.array(ts, dtype=float), period=2.0 ** 32) * 1e-6
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor)
 
 
 def check(rec: Record) -> None:
@@ -254,14 +327,19 @@ def fit(rec: Record, cfg: Config) -> Fit:
 def identify_axis(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> tuple[Record, Fit]:
     """Run, check, fit; when the steps did not reach the servo's slew (a servo slower than the config
     says), run again with steps sized from the identified natural frequency for 1.5× the configured
-    slew (within the travel), and keep the run that shows it."""
-    rec = run(cfg, scenario, axis, progress)
+    slew (within the travel), and keep the run that shows it. `scenario` None: the config's ports."""
+    def run_(step_rad=None):
+        if scenario is None:
+            return run_ports(cfg, axis, progress, step_rad=step_rad)
+        return run(cfg, scenario, axis, progress, step_rad=step_rad)
+
+    rec = run_()
     check(rec)
     f = fit(rec, cfg)
     if not f.slew_reached:
         s = cfg["servos"][AXES[axis]]
         step = 3.0 * 1.5 * math.radians(s["slew_deg_s"]) / (2 * math.pi * f.natural_freq_hz)
-        rec2 = run(cfg, scenario, axis, progress, step_rad=step)
+        rec2 = run_(step)
         check(rec2)
         f2 = fit(rec2, cfg)
         if f2.slew_reached or f2.slew_deg_s > f.slew_deg_s:
@@ -453,7 +531,10 @@ def main(args) -> int:
         if not recs:
             raise UsageError(f"--from {src}: no record of {', '.join(axes)}", 66)
     else:
-        scenario = load_scenario(args.scenario) if args.scenario else load_scenario()
+        scenario = load_scenario(args.scenario) if args.scenario else None  # None: the config's ports
+        where = f"the virtual rig of {args.scenario} (simulated time)" if args.scenario else \
+            f"the rig on {cfg['ahrs']['port']} and {cfg['servo']['port']}"
+        print(f"identifying on {where}; the base must stay still", flush=True)
         for a in axes:
             print(f"identifying {a}: steps, then a 0.2-20 Hz multisine (15 s of rig time)", flush=True)
             rec, f = identify_axis(cfg, scenario, AXES.index(a),

@@ -109,3 +109,33 @@ def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number():
     assert f.natural_freq_hz == pytest.approx(6.0, rel=0.05)
     frag = tomllib.loads(idn.fragment([f], cfg))
     assert "slew_deg_s" not in frag["servos"]["pitch"]
+
+
+@pytest.mark.hil
+def test_identify_on_the_ports_of_gspd_sim(tmp_path):
+    """As deployed: the virtual rig behind ptys, the daemon's links and hand-shakes, wall-clock time."""
+    (tmp_path / "sc.toml").write_text("[servos.roll]\nnatural_freq_hz = 8.5\ndamping = 0.5\nslew_deg_s = 420.0\n")
+    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp_path / "sc.toml"), "--run-dir",
+                            str(tmp_path / "run"), "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while sim.stdout.readline().strip() != "ready":
+            assert sim.poll() is None, sim.stderr.read()
+        (tmp_path / "rig.toml").write_text('[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n')
+        r = subprocess.run([sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis", "roll",
+                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        frag = tomllib.loads((tmp_path / "out" / "identified.toml").read_text())["servos"]["roll"]
+        assert frag["natural_freq_hz"] == pytest.approx(8.5, rel=0.05)
+        assert frag["damping"] == pytest.approx(0.5, rel=0.10)
+        assert frag["slew_deg_s"] == pytest.approx(420.0, rel=0.10)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+
+
+@pytest.mark.hil
+def test_identify_without_a_rig_says_which_port(tmp_path):
+    (tmp_path / "rig.toml").write_text('[ahrs]\nport = "nowhere/ahrs"\n[servo]\nport = "nowhere/servo"\n')
+    r = subprocess.run([sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis", "roll",
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 65 and "nowhere/ahrs" in r.stderr and "Traceback" not in r.stderr
