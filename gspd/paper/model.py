@@ -16,7 +16,7 @@ import numpy as np
 
 from ..design.lmi import Design, Disk, hinf_lmi, mixed_h2hinf
 from ..design.rig import subplant
-from ..model import GYRO_OUTPUTS, GyroParams, effort_rolloff, gyro_gsp
+from ..model import GYRO_OUTPUTS, GyroParams, InnerPlant, effort_rolloff, gyro_gsp
 
 MNM = 1e-3  # N·m per mN·m
 
@@ -59,18 +59,7 @@ def design_gyro(p: GyroParams, leak_hz: float) -> control.StateSpace:
     return control.ss(A, S @ np.asarray(G.B), np.asarray(G.C) @ Si, np.asarray(G.D))
 
 
-@dataclass
-class GeneralizedPlant:
-    P: control.StateSpace
-    nmeas: int
-    ncon: int
-    z_inf: list[int]
-    w_inf: list[int]
-    z_2: list[int]
-    w_2: list[int]
-
-
-def inner_plant(case: dict, rolloff: bool = True) -> GeneralizedPlant:
+def inner_plant(case: dict, rolloff: bool = True) -> InnerPlant:
     """The inner loop's generalized plant for one channel of the gyro platform, as
     gspd.model.inner_plant is the rig's per axis: the design is decentralized (output s_i steered by
     the torque of channel b, pairing) and verified on the coupled platform (coupled_loop).
@@ -108,7 +97,7 @@ def inner_plant(case: dict, rolloff: bool = True) -> GeneralizedPlant:
     C = np.vstack([d["w_error"] * E, np.zeros(n), d["q_error"] * E, d["q_integral"] * Xi, Wx, E, Ed, Xi])
     D = np.zeros((8, 4))
     D[1, 3], D[4, 3], D[5, 1], D[6, 2] = d["w_effort"], Dw, se, sw
-    return GeneralizedPlant(control.ss(A, B, C, D), nmeas=3, ncon=1, z_inf=[0, 1], w_inf=[0], z_2=[2, 3, 4], w_2=[1, 2])
+    return InnerPlant(control.ss(A, B, C, D), nmeas=3, ncon=1, z_inf=[0, 1], w_inf=[0], z_2=[2, 3, 4], w_2=[1, 2])
 
 
 @dataclass
