@@ -45,12 +45,13 @@ def main() -> None:
         lat = rng.uniform(*u["ahrs_latency_s"])
         sc = scenario_from_dict({"seed": seed + 1, "ahrs": {"latency_s": lat},
                                  "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for x, (f, z, s) in true.items()}})
-        fits = []
+        fits, truths = [], []
         for i, x in enumerate(AXES):
             rec, f = idn.identify_axis(cfg, sc, i)
             fits.append(f)
             truth = idn.command_wait(rec.t_cmd, serial, cfg["servo"]["frame_ms"] * 1e-3, rec.truth["frame_phase_s"]) + \
                 float(np.mean(rec.t_meas - rec.truth["sample_t"]))
+            truths.append(truth)
             e = {"wn": f.natural_freq_hz / true[x][0] - 1, "zeta": f.damping / true[x][1] - 1,
                  "slew": f.slew_deg_s / true[x][2] - 1, "delay_ms": (f.total_delay_s - truth) * 1e3}
             for k, v in e.items():
@@ -73,8 +74,11 @@ def main() -> None:
                                       "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for x, (f, z, s) in true.items()}})
             frag = tomllib.loads(idn.fragment(fits, cfg))
             ident_cfg = config_from_dict({"ahrs": frag["ahrs"], "servos": frag["servos"]})
-            true_cfg = config_from_dict({"ahrs": {"latency_s": lat}, "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s}
-                                                                                for x, (f, z, s) in true.items()}})
+            # the true delay in the design model's terms: the rig's own total less half a frame and the string
+            # (its AHRS latency alone leaves out the frame's transmission and the stream's phase)
+            true_lat = float(np.mean(truths)) - cfg["servo"]["frame_ms"] * 1e-3 / 2 - idn.SSC32_STRING_BYTES * 10 / cfg["servo"]["baud"]
+            true_cfg = config_from_dict({"ahrs": {"latency_s": true_lat},
+                                         "servos": {x: {"natural_freq_hz": f, "damping": z, "slew_deg_s": s} for x, (f, z, s) in true.items()}})
             out = {}
             for name, c in (("identified", ident_cfg), ("true", true_cfg), ("defaults", cfg)):
                 with tempfile.TemporaryDirectory() as d:
