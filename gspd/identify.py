@@ -2,9 +2,9 @@
 design model's numbers.
 
 The excitation, one axis at a time with the base still: a hold, steps up and down (sent as steps,
-so the servo's own slew shows), then a multisine from 0.2 to 20 Hz (Schroeder phases, amplitudes
+so the servo's own slew shows), a multisine from 0.2 to 20 Hz (Schroeder phases, amplitudes
 falling above 2 Hz so its rate stays below half the configured slew; the SSC-32's 50 Hz frames
-cannot carry more than 25 Hz). Every pulse is clamped to the axis's pulse limits. The AHRS is read
+cannot carry more than 25 Hz), then a staircase of 1 µs stairs for the dead band. Every pulse is clamped to the axis's pulse limits. The AHRS is read
 every millisecond and each frame stamped with its arrival.
 
 The fit, per axis, by nonlinear least squares (scipy) on the simulated response: the commands held
@@ -61,8 +61,12 @@ def step_size(servo: dict, travel_rad: float) -> float:
     return min(3.0 * math.radians(servo["slew_deg_s"]) / wn, 0.8 * travel_rad)
 
 
-def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, amp_deg: float = 3.0) -> np.ndarray:
-    """The command sequence at the loop rate, rad: 0.5 s hold, ±step, then two 5 s multisine periods."""
+DEADBAND_STAIRS = 12  # 1 µs stairs, 0.25 s each: where the servo first moves is its dead band
+
+
+def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, pulse_rad: float, amp_deg: float = 3.0) -> np.ndarray:
+    """The command sequence at the loop rate, rad: 0.5 s hold, ±step, two 5 s multisine periods, and a
+    staircase of 1 µs stairs (`pulse_rad` = one µs of pulse, rad) for the dead band."""
     dt = 1.0 / rate_hz
     step_deg = math.degrees(step_rad)
     seg = lambda v, s: np.full(int(round(s / dt)), math.radians(v))  # noqa: E731
@@ -77,7 +81,9 @@ def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, amp_deg: f
     rate = np.max(np.abs(np.diff(ms))) / dt
     if rate > 0.5 * slew_rad_s:
         ms *= 0.5 * slew_rad_s / rate
-    return np.concatenate([steps, ms, seg(0, 0.5)])
+    stairs = np.concatenate([np.full(int(round(0.25 / dt)), k * pulse_rad) for k in range(1, DEADBAND_STAIRS + 1)])
+    # -2° and back first: whatever the dead band, the servo's target is then exactly 0 when the stairs start
+    return np.concatenate([steps, ms, seg(-2.0, 0.3), seg(0, 0.5), stairs, seg(0, 0.5)])
 
 
 def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: float | None = None) -> Record:
@@ -93,7 +99,8 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
     rate = cfg["loop"]["rate_hz"]
     s = cfg["servos"][AXES[axis]]
     travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
-    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel))
+    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel),
+                   pulse_rad=1.0 / s["us_per_rad"])
     channels = [cfg["servos"][a]["channel"] for a in AXES]
     t0 = rig.t
     t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
@@ -158,7 +165,8 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
         time.sleep(0.002)
     s = cfg["servos"][AXES[axis]]
     travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
-    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel))
+    u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel),
+                   pulse_rad=1.0 / s["us_per_rad"])
     t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
     t0 = time.monotonic()
     last_frame = t0
@@ -198,6 +206,24 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
         raise IdentifyError("the AHRS frames carry no timestamp: the start-up session must program the timestamp header")
     sensor = np.unwrap(np.array(ts, dtype=float), period=2.0 ** 32) * 1e-6
     return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor)
+
+
+def deadband_from_stairs(rec: Record, us_per_rad: float) -> tuple[float, float]:
+    """[lo, hi) µs: the dead band between the last stair that left the servo still and the first that
+    moved it (each stair's settled attitude, the last 0.15 s of its 0.25 s, against the hold before)."""
+    t_end = rec.t_cmd[-1] + (rec.t_cmd[1] - rec.t_cmd[0])
+    t0 = t_end - 0.5 - 0.25 * DEADBAND_STAIRS  # the stairs' start (the excitation's last 0.5 s is a hold)
+    y = rec.y[:, rec.axis] * us_per_rad
+    hold = y[(rec.t_meas >= t0 - 0.3) & (rec.t_meas < t0)]
+    if len(hold) < 10:
+        raise IdentifyError("the record has no dead-band staircase (an older record?)")
+    ref = float(np.mean(hold))
+    for k in range(1, DEADBAND_STAIRS + 1):
+        w = y[(rec.t_meas >= t0 + 0.25 * (k - 1) + 0.1) & (rec.t_meas < t0 + 0.25 * k)]
+        if len(w) and abs(float(np.mean(w)) - ref) > 0.5:
+            return float(k - 1), float(k)
+    raise IdentifyError(f"the servo did not move on a {DEADBAND_STAIRS} µs staircase: a dead band above "
+                        f"{DEADBAND_STAIRS} µs, or a servo that does not follow small commands")
 
 
 def check(rec: Record) -> None:
@@ -259,6 +285,8 @@ class Fit:
     frame_phase_ms: float
     total_delay_s: float  # command issue → the attitude that shows it at the host: the command's wait + the AHRS's latency
     slew_reached: bool = True  # False: the steps never drove the servo to its slew limit: slew_deg_s is a lower bound
+    deadband_us: float = math.nan
+    deadband_ci_us: tuple[float, float] = (math.nan, math.nan)  # [lo, hi): between the last still and the first moving stair
 
     def design_latency_s(self, cfg: Config) -> float:
         """ahrs.latency_s for the design model, whose delay is half a frame + the string + this
@@ -290,11 +318,21 @@ def fit(rec: Record, cfg: Config) -> Fit:
 
         return scipy.optimize.least_squares(resid, x_start, bounds=(lo, hi), diff_step=1e-3, x_scale="jac", max_nfev=60)
 
-    # the frames' phase against the ticks: a tick-period grid, then 1 ms around the best
-    best = min(((solve(ph, x0), ph) for ph in np.arange(0.0, frame_s - 1e-9, period)), key=lambda rp: rp[0].cost)
-    fine = [best[1] + d for d in (-0.002, -0.001, 0.001, 0.002)]
-    best = min([best] + [(solve(ph % frame_s, best[0].x), ph % frame_s) for ph in fine], key=lambda rp: rp[0].cost)
-    res, phase = best
+    def search(x_start: np.ndarray):
+        """The frames' phase against the ticks: a tick-period grid, then 1 ms around the best."""
+        best = min(((solve(ph, x_start), ph) for ph in np.arange(0.0, frame_s - 1e-9, period)), key=lambda rp: rp[0].cost)
+        fine = [best[1] + d for d in (-0.002, -0.001, 0.001, 0.002)]
+        return min([best] + [(solve(ph % frame_s, best[0].x), ph % frame_s) for ph in fine], key=lambda rp: rp[0].cost)
+
+    # The dead band from the staircase: its first stair that moves the servo is the dead band plus
+    # one (a servo moves when the pulse changed by more than it), then everything refitted at it.
+    lo_db, hi_db = deadband_from_stairs(rec, s["us_per_rad"])
+    res, phase = search(x0)
+    db = 0.5 * (lo_db + hi_db)
+    if db != s["deadband_us"]:
+        s = {**s, "deadband_us": db}
+        res, phase = search(res.x)
+    inside = np.array([lo_db, hi_db])
     r = res.fun
     dof = max(1, len(r) - len(res.x))
     s2 = float(r @ r) / dof
@@ -321,7 +359,8 @@ def fit(rec: Record, cfg: Config) -> Fit:
         h[2] = math.inf
     return Fit(a, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
                {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3])},
-               float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total, reached)
+               float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total, reached, db,
+               (float(inside.min()), float(inside.max())))
 
 
 def identify_axis(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> tuple[Record, Fit]:
@@ -357,6 +396,7 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
     for f in fits:
         lines += [f"[servos.{f.axis}]",
                   f"natural_freq_hz = {f.natural_freq_hz:.3f}  # ± {f.ci['natural_freq_hz']:.3f}",
+                  f"deadband_us = {f.deadband_us:.1f}  # in [{f.deadband_ci_us[0]:.0f}, {f.deadband_ci_us[1]:.0f}) µs (1 µs stairs)",
                   f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}; fit residual {f.residual_rms_deg:.3f}° RMS"]
         if f.slew_reached:
             lines.append(f"slew_deg_s = {f.slew_deg_s:.1f}  # ± {f.ci['slew_deg_s']:.1f}")
@@ -456,7 +496,7 @@ def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, n
     frame_s = cfg["servo"]["frame_ms"] * 1e-3
     serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
     t, th = simulate(rec, 2 * math.pi * fit_.natural_freq_hz, fit_.damping, math.radians(fit_.slew_deg_s), frame_s,
-                     fit_.frame_phase_ms * 1e-3, serial_s, s["deadband_us"], s["us_per_rad"])
+                     fit_.frame_phase_ms * 1e-3, serial_s, fit_.deadband_us, s["us_per_rad"])
     c0 = float(np.mean(rec.t_meas - rec.t_sensor))
     grid = np.arange(rec.t_cmd[0], rec.t_cmd[-1], 1.0 / cfg["loop"]["rate_hz"])
     sample = rec.t_sensor + c0 - fit_.ahrs_latency_s  # each frame's sample instant, host clock
@@ -493,7 +533,7 @@ def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
         frame_s = cfg["servo"]["frame_ms"] * 1e-3
         serial_s = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
         t, th = simulate(rec, 2 * math.pi * f.natural_freq_hz, f.damping, math.radians(f.slew_deg_s), frame_s,
-                         f.frame_phase_ms * 1e-3, serial_s, s["deadband_us"], s["us_per_rad"])
+                         f.frame_phase_ms * 1e-3, serial_s, f.deadband_us, s["us_per_rad"])
         c0 = float(np.mean(rec.t_meas - rec.t_sensor))
         model = np.interp(rec.t_sensor + c0 - f.ahrs_latency_s, t, th)
         ax[0, 1].plot(rec.t_cmd, np.degrees(rec.u), "k:", lw=0.8, label="command")
@@ -536,7 +576,7 @@ def main(args) -> int:
             f"the rig on {cfg['ahrs']['port']} and {cfg['servo']['port']}"
         print(f"identifying on {where}; the base must stay still", flush=True)
         for a in axes:
-            print(f"identifying {a}: steps, then a 0.2-20 Hz multisine (15 s of rig time)", flush=True)
+            print(f"identifying {a}: steps, a 0.2-20 Hz multisine, a 1 µs staircase (19 s of rig time)", flush=True)
             rec, f = identify_axis(cfg, scenario, AXES.index(a),
                                    progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
             print()
@@ -549,7 +589,7 @@ def main(args) -> int:
         fits.append(f)
         print(f"{f.axis:5s} ωn {f.natural_freq_hz:6.3f} ± {f.ci['natural_freq_hz']:.3f} Hz  ζ {f.damping:5.3f} ± "
               f"{f.ci['damping']:.3f}  slew {'' if f.slew_reached else '≥ '}{f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
-              f"{f.total_delay_s * 1e3:5.2f} ms  residual {f.residual_rms_deg:.3f}°")
+              f"{f.total_delay_s * 1e3:5.2f} ms  dead band {f.deadband_us:.1f} µs  residual {f.residual_rms_deg:.3f}°")
     frag = fragment(fits, cfg)
     (out / "identified.toml").write_text(frag)
     report(recs, fits, cfg, out)

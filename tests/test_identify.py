@@ -48,6 +48,7 @@ def test_each_axis_within_the_issue_figures(identified):
             float(np.mean(rec.t_meas - rec.truth["sample_t"]))
         assert abs(f.total_delay_s - truth) < 0.002, (a, f.total_delay_s, truth)
         assert all(math.isfinite(v) and v > 0 for v in f.ci.values())
+        assert f.deadband_ci_us[0] <= 4.0 < f.deadband_ci_us[1]  # the scenario's dead band (Hitec: a few µs)
         assert rec.t_cmd[-1] <= 60.0  # one axis in at most a minute of rig time
 
 
@@ -57,6 +58,15 @@ def test_the_excitation_never_leaves_the_pulse_limits(identified):
         s = cfg["servos"][a]
         pulses = s["center_us"] + s["direction"] * rec.u * s["us_per_rad"]
         assert pulses.min() >= s["pulse_min_us"] - 0.5 and pulses.max() <= s["pulse_max_us"] + 0.5
+
+
+def test_a_wide_dead_band_is_found_on_the_staircase():
+    cfg = load_config()
+    sc = scenario_from_dict({"seed": 3, "servos": {"roll": {"natural_freq_hz": 8.5, "damping": 0.5, "slew_deg_s": 420.0,
+                                                            "deadband_us": 9.0}}})
+    rec, f = idn.identify_axis(cfg, sc, 2)
+    assert f.deadband_ci_us == (9.0, 10.0) and f.natural_freq_hz == pytest.approx(8.5, rel=0.05)
+    assert tomllib.loads(idn.fragment([f], cfg))["servos"]["roll"]["deadband_us"] == 9.5
 
 
 def test_a_servo_that_does_not_respond_is_refused():
