@@ -428,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "values are not told to the fit) instead of the rig on the config's ports")
     idf.add_argument("--axis", default="all", choices=("all", "pitch", "yaw", "roll"), help="which axis")
     idf.add_argument("--out", default="build/ident", help="folder for the records, the fragment and the plots (created if missing)")
-    idf.add_argument("--from", dest="from_", default=None, help="fit records of an earlier run (a folder of *.npz, or one) instead of running")
+    idf.add_argument("--from", dest="from_", default=None, help="fit the recordings of an earlier run (a folder of *.mcap, "
+                     "or one, as gspd identify wrote them) instead of running")
     idf.add_argument("--apply", action="store_true", help="also write <config>.identified.toml beside --config with the values (never over it)")
     idf.set_defaults(func=lambda a: __import__("gspd.identify", fromlist=["x"]).main(a))
     cm = sub.add_parser("cmd", help="command a running daemon (commands.enabled): point, rate, follow, neutral, retract, "

@@ -476,17 +476,69 @@ def _value(v) -> str:
     return json.dumps(v)
 
 
-def save(rec: Record, path) -> None:
-    """The raw record (commands, frames, their timestamps) for `gspd identify --from`."""
-    np.savez(path, axis=rec.axis, t_cmd=rec.t_cmd, u=rec.u, t_meas=rec.t_meas, y=rec.y, t_sensor=rec.t_sensor)
+SCHEMAS = {
+    "command": {"title": "gspd.identify.command", "type": "object", "required": ["t", "axis", "angle"],
+                "properties": {"t": {"type": "number", "description": "issue time, s from the run's start"},
+                               "axis": {"type": "string"}, "angle": {"type": "number", "description": "commanded, rad"}}},
+    "frame": {"title": "gspd.identify.frame", "type": "object", "required": ["t", "attitude", "t_sensor"],
+              "properties": {"t": {"type": "number", "description": "arrival at the host, s from the run's start"},
+                             "attitude": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                             "t_sensor": {"type": "number", "description": "the frame's own timestamp, s (the AHRS's clock)"}}},
+}
+
+
+def save(rec: Record, path, rig: str = "rig") -> None:
+    """The run as MCAP: JSON channels gspd/<rig>/identify/command and .../frame with their JSON
+    Schemas (as `gspd record` writes its channels), for `gspd identify --from` and Foxglove."""
+    import json
+
+    from mcap.writer import Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="gspd identify")
+        ch = {}
+        for kind, schema in SCHEMAS.items():
+            sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            ch[kind] = w.register_channel(topic=f"gspd/{rig}/identify/{kind}", message_encoding="json", schema_id=sid)
+        msgs = [(t, "command", {"t": float(t), "axis": AXES[rec.axis], "angle": float(a)}) for t, a in zip(rec.t_cmd, rec.u)]
+        msgs += [(t, "frame", {"t": float(t), "attitude": [float(v) for v in y], "t_sensor": float(ts)})
+                 for t, y, ts in zip(rec.t_meas, rec.y, rec.t_sensor)]
+        for seq, (t, kind, body) in enumerate(sorted(msgs, key=lambda m: m[0])):
+            ns = int(round(t * 1e9))
+            w.add_message(ch[kind], log_time=ns, data=json.dumps(body).encode(), publish_time=ns, sequence=seq)
+        w.finish()
 
 
 def load(path) -> Record:
+    """A run saved by `save`; a file without its channels is refused, naming what is missing."""
+    import json
+
+    from mcap.reader import make_reader
+
+    cmds, frames = [], []
+    seen = set()
     try:
-        d = np.load(path)
-        return Record(int(d["axis"]), d["t_cmd"], d["u"], d["t_meas"], d["y"], d["t_sensor"])
-    except (OSError, ValueError, KeyError) as exc:
-        raise IdentifyError(f"{path}: not a gspd identify record (axis, t_cmd, u, t_meas, y, t_sensor): {exc}") from None
+        with open(path, "rb") as fh:
+            for _, channel, message in make_reader(fh).iter_messages():
+                seen.add(channel.topic)
+                if channel.topic.endswith("/identify/command"):
+                    cmds.append(json.loads(message.data))
+                elif channel.topic.endswith("/identify/frame"):
+                    frames.append(json.loads(message.data))
+    except Exception as exc:  # noqa: BLE001 - mcap raises its own errors for a file that is not MCAP
+        raise IdentifyError(f"{path}: not an MCAP recording ({type(exc).__name__}: {exc})") from None
+    if not cmds or not frames:
+        missing = [k for k, v in (("identify/command", cmds), ("identify/frame", frames)) if not v]
+        raise IdentifyError(f"{path}: no gspd/<rig>/{' or '.join(missing)} channel (present: {', '.join(sorted(seen)) or 'none'}); "
+                            "a gspd record recording holds the daemon's telemetry, without the AHRS frames' own timestamps: "
+                            "record an identification with gspd identify")
+    axes = {c["axis"] for c in cmds}
+    if len(axes) != 1 or next(iter(axes)) not in AXES:
+        raise IdentifyError(f"{path}: the commands name {sorted(axes)}: one axis per recording")
+    return Record(AXES.index(axes.pop()), np.array([c["t"] for c in cmds]), np.array([c["angle"] for c in cmds]),
+                  np.array([f["t"] for f in frames]), np.array([f["attitude"] for f in frames], dtype=float),
+                  np.array([f["t_sensor"] for f in frames]))
 
 
 def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -563,9 +615,9 @@ def main(args) -> int:
     recs = []
     if args.from_:
         src = Path(args.from_)
-        paths = sorted(src.glob("*.npz")) if src.is_dir() else [src]
+        paths = sorted(src.glob("*.mcap")) if src.is_dir() else [src]
         if not paths or not all(p.exists() for p in paths):
-            raise UsageError(f"--from {src}: no identify records (*.npz) there", 66)
+            raise UsageError(f"--from {src}: no identification recordings (*.mcap) there", 66)
         recs = [load(p) for p in paths]
         recs = [r for r in recs if AXES[r.axis] in axes]
         if not recs:
@@ -580,7 +632,7 @@ def main(args) -> int:
             rec, f = identify_axis(cfg, scenario, AXES.index(a),
                                    progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
             print()
-            save(rec, out / f"{a}.npz")
+            save(rec, out / f"{a}.mcap", cfg["rig"]["name"])
             recs.append(rec)
     fits = []
     for rec in recs:

@@ -103,10 +103,28 @@ def test_cli_run_from_and_apply(tmp_path):
                            timeout=300)
     assert again.returncode == 0, again.stderr
     assert (tmp_path / "b" / "identified.toml").read_text() == (tmp_path / "a" / "identified.toml").read_text()
-    (tmp_path / "junk.npz").write_bytes(b"not a record")
-    bad = subprocess.run(run + ["--from", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "c")], capture_output=True,
+    (tmp_path / "junk.mcap").write_bytes(b"not a record")
+    bad = subprocess.run(run + ["--from", str(tmp_path / "junk.mcap"), "--out", str(tmp_path / "c")], capture_output=True,
                          text=True, timeout=60)
-    assert bad.returncode == 65 and "not a gspd identify record" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 65 and "not an MCAP recording" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_recording_without_the_identify_channels_is_refused(tmp_path):
+    """A gspd record file (the daemon's telemetry) has no frame timestamps: refused, naming what is missing."""
+    import json
+
+    from mcap.writer import Writer
+
+    path = tmp_path / "run.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="test")
+        sid = w.register_schema(name="gspd.telemetry", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="gspd/lab/telemetry", message_encoding="json", schema_id=sid)
+        w.add_message(cid, log_time=1, data=json.dumps({"t": 0.0}).encode(), publish_time=1)
+        w.finish()
+    with pytest.raises(idn.IdentifyError, match=r"no gspd/<rig>/identify/command or identify/frame channel.*gspd/lab/telemetry"):
+        idn.load(path)
 
 
 def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number():
