@@ -602,6 +602,25 @@ def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
     return files
 
 
+class Progress:
+    """One line per axis: a bar, the share done and an estimate of the time left (from the time so far)."""
+
+    def __init__(self, axis: str, width: int = 30):
+        import time
+
+        self.axis, self.width, self.clock = axis, width, time.monotonic
+        self.t0 = None
+
+    def __call__(self, frac: float) -> None:
+        now = self.clock()
+        if self.t0 is None or frac == 0:
+            self.t0 = now
+        left = (now - self.t0) * (1 - frac) / frac if frac > 0 else float("nan")
+        bar = "#" * int(round(frac * self.width))
+        eta = "" if frac >= 1 or not math.isfinite(left) else f", about {left:.0f} s left"
+        print(f"\r  {self.axis:5s} [{bar:{self.width}s}] {100 * frac:3.0f} %{eta}   ", end="", flush=True)
+
+
 def main(args) -> int:
     from pathlib import Path
 
@@ -629,8 +648,7 @@ def main(args) -> int:
         print(f"identifying on {where}; the base must stay still", flush=True)
         for a in axes:
             print(f"identifying {a}: steps, a 0.2-20 Hz multisine, a 1 µs staircase (19 s of rig time)", flush=True)
-            rec, f = identify_axis(cfg, scenario, AXES.index(a),
-                                   progress=lambda x, a=a: print(f"\r  {a}: {100 * x:3.0f} %", end="", flush=True))
+            rec, f = identify_axis(cfg, scenario, AXES.index(a), progress=Progress(a))
             print()
             save(rec, out / f"{a}.mcap", cfg["rig"]["name"])
             recs.append(rec)
