@@ -9,15 +9,20 @@ import warnings
 import numpy as np
 import pytest
 from hypothesis import given, strategies as st
+from scipy.spatial.transform import Rotation
 
 from gspd.closedloop import metrics, pulses_in_limits, reference_of, run
 from gspd.config import config_from_dict, load_config
 from gspd.control import shaping
+from gspd.control.decoupler import Decoupler
 from gspd.control.estimator import Estimator
+from gspd.control.euler import rates_from_gyro
 from gspd.control.inner import InnerLoop
 from gspd.control.limits import Limits
 from gspd.control.mpc import IDMPC
 from gspd.control.pipeline import CONFIGURATIONS, Pipeline
+from gspd.model import coupling
+from sim.plant import BASE_SEQ, GIMBAL_SEQ, euler_body_rates
 from sim.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
 
 pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed controllers
@@ -339,19 +344,41 @@ def test_limits_cut_is_the_slew_or_the_range_never_the_rounding(delta, direction
     assert lim.cut == [1, -1, 0]
 
 
-@given(st.floats(-1.3, 1.3), st.lists(st.floats(-0.5, 0.5), min_size=3, max_size=3))
-def test_decoupler_is_the_gimbal_jacobian_and_its_inverse(pitch, u):
-    """Servo angles J(θ)⁻¹·u move the platform by u (to first order: gspd.model.coupling's Jacobian),
-    and the inverse map gives u back exactly."""
-    from gspd.control.decoupler import Decoupler
-    from gspd.model import coupling
+def _platform_euler(servo, base_pitch: float) -> np.ndarray:
+    """The plant's kinematics (sim.plant): platform YXZ Euler angles (pitch, yaw, roll) of gimbal
+    joints `servo` (pitch, yaw, roll) on a base pitched by `base_pitch`."""
+    rot = Rotation.from_euler(BASE_SEQ, [0.0, base_pitch, 0.0]) * Rotation.from_euler(GIMBAL_SEQ, [servo[1], servo[2], servo[0]])
+    yaw, pitch, roll = rot.as_euler(BASE_SEQ)
+    return np.array([pitch, yaw, roll])
 
+
+@given(st.floats(-1.2, 1.2), st.floats(-0.15, 0.15), st.lists(st.floats(-0.5, 0.5), min_size=3, max_size=3))
+def test_decoupler_is_the_gimbal_jacobian_and_its_inverse(pitch, base_pitch, u):
+    """Servo angles J⁻¹·u move the platform's Euler angles by u, to first order, on a base pitched by
+    β (the plant's own kinematics, differentiated numerically), and the inverse map gives u back."""
     d = Decoupler(True)
     servo, back = [0.0] * 3, [0.0] * 3
-    d.to_servo(u, pitch, servo)
-    d.to_platform(servo, pitch, back)
-    assert np.allclose(back, u, atol=1e-12)
+    d.to_servo(u, pitch, servo, base_pitch)
+    d.to_platform(servo, pitch, back, base_pitch)
+    assert np.allclose(back, u, atol=1e-9)
+    h, s0 = 1e-6, np.array([pitch, 0.0, 0.0])
+    moved = (_platform_euler(s0 + h * np.array(servo), base_pitch) - _platform_euler(s0 - h * np.array(servo), base_pitch)) / (2 * h)
+    assert np.allclose(moved, u, atol=1e-5)
+    d.to_servo(u, pitch, servo)  # level base: gspd.model.coupling's Jacobian
     assert np.allclose(coupling(pitch) @ np.array(servo), u, atol=1e-6)
     off = Decoupler(False)
     off.to_servo(u, pitch, servo)
     assert servo == list(u)
+
+
+@given(st.lists(st.floats(-1.3, 1.3), min_size=3, max_size=3), st.lists(st.floats(-5.0, 5.0), min_size=3, max_size=3))
+def test_euler_rates_invert_the_gyros_body_rates(angles, euler_rates):
+    """The gyro measures body rates; the controllers need Euler-angle rates: rates_from_gyro inverts
+    the plant's own map (sim.plant.euler_body_rates) wherever |pitch| ≤ 80°. Level, they agree."""
+    pitch, yaw, roll = angles
+    body = euler_body_rates(BASE_SEQ, (yaw, pitch, roll), (euler_rates[1], euler_rates[0], euler_rates[2]))
+    out = [0.0] * 3
+    rates_from_gyro(angles, body, out)
+    assert np.allclose(out, euler_rates, rtol=1e-9, atol=1e-9)
+    rates_from_gyro([0.0, yaw, 0.0], euler_rates, out)
+    assert np.allclose(out, euler_rates)

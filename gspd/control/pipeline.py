@@ -23,6 +23,7 @@ from ..design.artifact import Artifact
 from .baselines import PID
 from .decoupler import Decoupler
 from .estimator import Estimator
+from .euler import rates_from_gyro
 from .inner import InnerLoop
 from .limits import Limits
 from .mpc import IDMPC
@@ -110,6 +111,7 @@ class Pipeline:
         self._edot_in = np.zeros(3)
         self._angles = np.zeros(3)
         self._rates = np.zeros(3)
+        self._euler_rates = np.zeros(3)  # the sample's gyro rates as Euler-angle rates (gspd.control.euler)
 
     def start(self, pulses_now: list[int], angles=None, rates=None) -> None:
         """Bumpless start from the pulses the servos hold now (the safe pose, or a previous mode),
@@ -118,10 +120,12 @@ class Pipeline:
         lim = self.limits
         lim.last[:] = list(pulses_now)
         self.servo[:] = [lim.realized(i) for i in range(3)]
-        self.decoupler.to_platform(self.servo, self.servo[0], self.u_real)
+        beta = 0.0 if angles is None else angles[0] - self.servo[0]  # the base pitch, until estimated
+        self.decoupler.to_platform(self.servo, self.servo[0], self.u_real, beta)
         self.u[:] = self.u_real
         if angles is not None:
-            self.estimator.reset(angles, rates, self.u_real)
+            rates_from_gyro(angles, rates, self._euler_rates)
+            self.estimator.reset(angles, self._euler_rates, self.u_real)
         else:
             self.estimator.ready = False
         if self.double:
@@ -140,8 +144,8 @@ class Pipeline:
         self.start(pulses_now, angles, rates)
 
     def tick(self, angles, rates, fresh: bool) -> list[int]:
-        """One control period. `angles` (pitch, yaw, roll) and `rates` (gyro x, y, z) are the newest
-        AHRS sample (rad, rad/s), `fresh` whether it arrived since the last tick."""
+        """One control period. `angles` (pitch, yaw, roll) and `rates` (gyro x, y, z: body rates) are
+        the newest AHRS sample (rad, rad/s); the controllers get them as Euler-angle rates, `fresh` whether it arrived since the last tick."""
         prof = self.profile
         t0 = time.perf_counter_ns() if prof else 0
         st = self.stats
@@ -150,10 +154,11 @@ class Pipeline:
             st.fresh += 1
         else:
             st.stale += 1
-        x = self.estimator.step(angles, rates, self.u_real, fresh)
+        rates_from_gyro(angles, rates, self._euler_rates)
+        x = self.estimator.step(angles, self._euler_rates, self.u_real, fresh)
         if self.estimator.used:
             self._angles[:] = angles
-            self._rates[:] = rates
+            self._rates[:] = self._euler_rates
         else:  # no usable sample: the estimate stands in (delay-compensated, noise-free)
             for i in range(3):
                 self._angles[i] = x[4 * i] + x[4 * i + 2]
@@ -183,13 +188,15 @@ class Pipeline:
             t2 = t1
             self.u[:] = self.pid.step(self.error, self._rates - rdot, self.sat)
         t3 = time.perf_counter_ns() if prof else 0
-        pitch = self.servo[0]  # one Jacobian both ways: u_real is u wherever the limits let it through
-        self.decoupler.to_servo(self.u, pitch, self._us)
+        # One Jacobian both ways (u_real is u wherever the limits let it through): at the pitch servo's
+        # angle and the estimated base pitch (gspd.control.decoupler).
+        pitch, beta = self.servo[0], (self.estimator.x[2] if self.estimator.ready else 0.0)
+        self.decoupler.to_servo(self.u, pitch, self._us, beta)
         self.limits.apply(self._us, self.pulses)
         for i in range(3):
             self.servo[i] = self.limits.realized(i)
             self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
-        self.decoupler.to_platform(self.servo, pitch, self.u_real)
+        self.decoupler.to_platform(self.servo, pitch, self.u_real, beta)
         self._k += 1
         self.t += self.dt
         if prof:
