@@ -84,7 +84,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.artifact import write_artifact
     from .design.lmi import SynthesisError
-    from .design import wholeloop
+    from .design import schedule, wholeloop
     from .design.rig import design_rig
 
     cfg = load_config(args.config)
@@ -132,6 +132,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     print(f"discrete closed loop at {cfg['loop']['rate_hz']:g} Hz: max |z| {vd.abscissa:.5f}, H-inf {vd.hinf:.5g}, H2 {vd.h2:.5g}")
     bad = [r for r in rd.robustness if not r["stable"]]
     print(f"robustness (bandwidth ±30 %, delay ±50 %): {len(rd.robustness) - len(bad)}/{len(rd.robustness)} stable")
+    print(schedule.describe(rd.schedule))
     if front is not None:
         from .design import pareto
 
@@ -517,6 +518,18 @@ def build_parser() -> argparse.ArgumentParser:
                     "fallback (guard.*), as `gspd run` does; the 'guard' column is how often it took over")
     rb.add_argument("--no-progress", action="store_true", help="no progress bar")
     rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
+    sw = bsub.add_parser("pitch", help="the pitch target swept through ±60° on rigs of the uncertainty set, with the gain "
+                         "schedule on pitch and without it (the fixed design), against the PID")
+    sw.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
+    sw.add_argument("--scenario", type=Path, default=None, help="base motion and noise (default: sim/scenarios/compare.toml); its reference is replaced by the sweep")
+    sw.add_argument("--amplitude", type=float, default=60.0, help="the staircase's widest pitch, degrees (10–75)")
+    sw.add_argument("--rigs", type=int, default=12, help="rigs drawn from the set (Latin hypercube) besides the nominal")
+    sw.add_argument("--seed", type=int, default=1, help="seed of the hypercube")
+    sw.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
+    sw.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
+    sw.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=lambda a: __import__("gspd.pitch_sweep", fromlist=["x"]).main(a))
     pp = bsub.add_parser("paper", help="seed 003's Table 1 and Fig. 9 on the paper's own gyro-platform model (its five "
                          "controllers designed by gspd's toolchain), claim by claim, with a sensitivity table")
     pp.add_argument("--model", type=Path, default=None, help="the case TOML: platform parameters, trajectory, disturbance, "

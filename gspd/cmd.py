@@ -44,9 +44,9 @@ def send(rig: str, connect: str, verb: str, body: bytes, timeout: float) -> dict
     """One query; the first reply decoded, or None when none came within `timeout`."""
     import zenoh
 
-    from .telemetry import client_auth, zenoh_config
+    from .telemetry import client_auth, client_tls, zenoh_config
 
-    conf = zenoh_config({"mode": "peer", "listen": "", "connect": connect, "multicast_scouting": False}, client_auth())
+    conf = zenoh_config({"mode": "peer", "listen": "", "connect": connect, "multicast_scouting": False}, client_auth(), client_tls())
     with zenoh.open(conf) as session:
         for r in session.get(f"gspd/{rig}/cmd/{verb}", payload=body, timeout=timeout):
             if r.ok is not None:
@@ -58,11 +58,18 @@ def send(rig: str, connect: str, verb: str, body: bytes, timeout: float) -> dict
 
 
 def main(rig: str, connect: str, verb: str, body: dict | bytes, timeout: float = 2.0, out=sys.stdout) -> int:
+    from .telemetry import one_line, endpoint_list, tls_hint
+
     data = body if isinstance(body, bytes) else json.dumps(body).encode()
-    reply = send(rig, connect, verb, data, timeout)
+    try:
+        reply = send(rig, connect, verb, data, timeout)
+    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a session it cannot open
+        print(f"gspd cmd: no zenoh session to {connect}: {one_line(exc)}{tls_hint(endpoint_list(connect))}", file=sys.stderr)
+        return EXIT_NO_REPLY
     if reply is None:
         print(f"gspd cmd: no reply from rig {rig!r} at {connect} within {timeout:g} s: is the daemon running with "
-              "commands.enabled, and is this user allowed to command (commands.users; GSPD_ZENOH_USER)?", file=sys.stderr)
+              "commands.enabled, and is this user allowed to command (commands.users; GSPD_ZENOH_USER)?"
+              + tls_hint(endpoint_list(connect)), file=sys.stderr)
         return EXIT_NO_REPLY
     print(f"{reply.get('result', '?')}: {verb}" + (f" ({reply['reason']})" if reply.get("reason") else ""), file=out)
     return EXIT.get(reply.get("result"), 70)

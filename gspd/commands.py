@@ -14,9 +14,10 @@ import json
 import math
 from dataclasses import dataclass, field
 
+from .config import AXES
+
 MAX_PAYLOAD = 4096  # bytes: a command is a few fields; anything longer is refused before parsing
 RESULTS = ("accepted", "denied", "failed", "unsupported")
-AXES = ("pitch", "yaw", "roll")
 CONFIGURATIONS = ("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
 
 _NUM = {"type": "number"}

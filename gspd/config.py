@@ -107,6 +107,8 @@ CONFIG = Table(
                 "disturbance_deg": Field(float, 5.0, 0.0, 90.0, doc="scale of the base disturbance input w∞"),
                 "noise_deg": Field(float, 0.08, 1e-6, 10.0, doc="AHRS angle noise scale (seed 003 Table 3: 0.08°)"),
                 "gyro_noise_dps": Field(float, 0.34, 1e-6, 100.0, doc="gyro noise scale (0.03 °/s/√Hz at 250 Hz ≈ 0.34 °/s)"),
+                "schedule_pitch_deg": Field(float, 60.0, 0.0, 80.0, doc="the gain schedule on pitch is verified frozen over ± this (`gspd.design.schedule`); with commands on, commands.pitch_limit_deg may not exceed it"),
+                "schedule_step_deg": Field(float, 15.0, 1.0, 80.0, doc="grid of that check: every this many degrees, and each midpoint"),
             }
         ),
         "controller": Table(
@@ -174,6 +176,9 @@ CONFIG = Table(
                 "multicast_scouting": Field(bool, False, doc="zenoh multicast scouting (off: no traffic beyond the endpoints)"),
                 "decimation": Field(int, 1, 1, 1000, doc="publish telemetry every k-th tick"),
                 "queue": Field(int, 1024, 16, 1_000_000, doc="telemetry queue length; the oldest records are dropped (counted)"),
+                "tls_ca_file": Field(str, "", doc="PEM certificate of the lab's CA (relative to the config file): with tls/ endpoints zenoh runs TLS with client certificates (mTLS), and only a peer holding a certificate this CA signed connects at all"),
+                "tls_cert_file": Field(str, "", doc="PEM certificate of this daemon, signed by that CA (its name must match the host in the tls/ endpoints peers connect to)"),
+                "tls_key_file": Field(str, "", doc="PEM private key of that certificate (keep it readable by the gspd user only)"),
             }
         ),
         "commands": Table(
@@ -268,8 +273,7 @@ class Config:
 
     def path_of(self, value: str) -> Path:
         """A path from the config, relative to the config file's directory."""
-        p = Path(value)
-        return p if p.is_absolute() or self.source.startswith("<") else Path(self.source).parent / p
+        return _beside(self.source, value)
 
     def design_fingerprint(self) -> str:
         """Hash of every parameter the design model and synthesis are built from."""
@@ -295,6 +299,7 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
             why = endpoint_problem(raw["telemetry"][key])
             if why:
                 raise ConfigError(source, f"telemetry.{key}", why)
+    _check_tls(raw, source)
     _check_commands(raw, source)
     nyquist = raw["loop"]["rate_hz"] / 2
     if raw["design"]["pole_radius_hz"] >= nyquist:
@@ -318,6 +323,49 @@ def credentials(path: Path) -> dict[str, str]:
     return out
 
 
+TLS_KEYS = ("tls_ca_file", "tls_cert_file", "tls_key_file")
+
+
+def _beside(source: str, name: str) -> Path:
+    """A file named in a config, relative to the config file's folder."""
+    path = Path(name)
+    return path if path.is_absolute() or source.startswith("<") else Path(source).parent / path
+
+
+def tls_files(raw: dict[str, Any], source: str) -> dict[str, str] | None:
+    """The daemon's TLS files {"ca", "cert", "key"} (resolved paths), None without TLS."""
+    tel = raw["telemetry"]
+    if not all(tel[k] for k in TLS_KEYS):
+        return None
+    return {k.split("_")[1]: str(_beside(source, tel[k]).resolve()) for k in TLS_KEYS}
+
+
+def _check_tls(raw: dict[str, Any], source: str) -> None:
+    """tls/ endpoints need the three files, and the files need a tls/ endpoint; each must be readable."""
+    tel = raw["telemetry"]
+    if tel["mode"] == "off":
+        return
+    from .telemetry import endpoint_list
+
+    tls = [e for key in ("listen", "connect") for e in endpoint_list(tel[key]) if e.startswith("tls/")]
+    given = [k for k in TLS_KEYS if tel[k]]
+    if tls and len(given) < len(TLS_KEYS):
+        missing = next(k for k in TLS_KEYS if not tel[k])
+        raise ConfigError(source, f"telemetry.{missing}", f"required: endpoint {tls[0]} is TLS (mutual: the daemon "
+                          "shows a certificate and checks each peer's against the CA)")
+    if given and not tls:
+        raise ConfigError(source, f"telemetry.{given[0]}", "is set but no telemetry.listen or telemetry.connect endpoint is "
+                          "tls/…: it would not be used (write the endpoints as tls/host:port, or remove the TLS keys)")
+    for k in given:
+        path = _beside(source, tel[k])
+        try:
+            head = path.read_bytes()[:4096]
+        except OSError as exc:
+            raise ConfigError(source, f"telemetry.{k}", f"cannot read {path}: {exc.strerror}") from None
+        if b"-----BEGIN " not in head:
+            raise ConfigError(source, f"telemetry.{k}", f"{path} is not a PEM file (no -----BEGIN line)")
+
+
 def _check_commands(raw: dict[str, Any], source: str) -> None:
     c, tel = raw["commands"], raw["telemetry"]
     if not c["enabled"]:
@@ -333,9 +381,7 @@ def _check_commands(raw: dict[str, Any], source: str) -> None:
             raise ConfigError(source, "commands.credentials_file", f"required: commands are enabled and {why} reaches "
                               "beyond this machine; give a zenoh user/password dictionary (or keep the endpoints on loopback)")
         return
-    path = Path(c["credentials_file"])
-    if not path.is_absolute() and not source.startswith("<"):
-        path = Path(source).parent / path
+    path = _beside(source, c["credentials_file"])
     try:
         creds = credentials(path)
     except OSError as exc:

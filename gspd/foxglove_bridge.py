@@ -34,7 +34,7 @@ class Bridge:
             raise RuntimeError(MISSING) from None
         import zenoh
 
-        from .telemetry import client_auth, zenoh_config
+        from .telemetry import client_auth, client_tls, zenoh_config
 
         self._fg, self._tf_channel = foxglove, FrameTransformsChannel
         self.server = foxglove.start_server(name=f"gspd {rig}", host=host, port=port)
@@ -46,7 +46,7 @@ class Bridge:
         self.counts = collections.Counter()
         self._queue: collections.deque = collections.deque(maxlen=100_000)
         self._wake = threading.Event()
-        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth())
+        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth(), client_tls())
         self.session = zenoh.open(conf)
         self._sub = self.session.declare_subscriber(f"gspd/{rig}/**", self._on)
 

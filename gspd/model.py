@@ -91,7 +91,7 @@ class InnerPlant:
 
 
 def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0,
-                rolloff: bool = True) -> InnerPlant:
+                rolloff: bool = True, jacobian: np.ndarray | None = None) -> InnerPlant:
     """Generalized plant of control.md §4 for the rig (continuous time).
 
     States: delayed servos, base disturbance d (first-order filtered w∞), error integral ξ.
@@ -102,13 +102,14 @@ def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_s
     W(s) = r_u flat, or with `rolloff` and design.rolloff_gain > 1 rising that many times above
     design.rolloff_hz (effort_rolloff: the H2 part pays for the command's noise and vibration; its
     states come last, and the pure H∞ problem, which does not see them, is built without).
-    One axis (k = 1) or all three (k = 3, coupled through J at the operating pitch).
+    One axis (k = 1) or all three (k = 3, coupled through J: the design's, `design_coupling`, or
+    the given `jacobian`, the plant's own at some pitch, to verify a controller there).
     """
     d = cfg["design"]
     k = len(axes)
     servos = rig_servos(cfg, axes, bandwidth_scale=bandwidth_scale, delay_scale=delay_scale)
     idx = [AXES.index(a) for a in axes]
-    J = design_coupling(cfg)[np.ix_(idx, idx)] if k == 3 else np.eye(k)
+    J = (design_coupling(cfg) if jacobian is None else jacobian)[np.ix_(idx, idx)] if k == 3 else np.eye(k)
     wd = 2 * math.pi * cfg["model"]["disturbance_hz"]
     ns = servos.nstates
     As, Bs, Cs = (np.asarray(M) for M in (servos.A, servos.B, servos.C))

@@ -61,22 +61,24 @@ def _dask_client(address: str):
                              f"{str(exc).splitlines()[0] if str(exc) else 'no answer'})") from None
 
 
-def _results(tasks: list, workers: int, scheduler: str | None):
-    """Each task's result as it completes: local worker processes, or the dask cluster at `scheduler`."""
+def _results(tasks: list, workers: int, scheduler: str | None, fn=None):
+    """Each task's result `fn(task)` (a campaign run) as it completes: local worker processes, or the
+    dask cluster at `scheduler`."""
+    fn = fn or _task
     if scheduler:
         from distributed import as_completed as completed
 
         client = _dask_client(scheduler)
         try:
             with client.as_current():
-                futures = client.map(_task, tasks, pure=False)
+                futures = client.map(fn, tasks, pure=False)
                 for fut in completed(futures):
                     yield fut.result()
         finally:
             client.close()
         return
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        for fut in as_completed([pool.submit(_task, t) for t in tasks]):
+        for fut in as_completed([pool.submit(fn, t) for t in tasks]):
             yield fut.result()
 
 

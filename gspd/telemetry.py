@@ -17,6 +17,7 @@ import os
 import socket
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 SCHEMA_VERSION = 1
@@ -42,18 +43,18 @@ def endpoint_problem(endpoints) -> str | None:
 
 
 def listen_conflicts(endpoints: list[str]) -> list[str]:
-    """The tcp/udp listen endpoints another process already holds (checked by binding, as zenoh
+    """The tcp/tls/udp listen endpoints another process already holds (checked by binding, as zenoh
     will: with SO_REUSEADDR, so a socket in TIME_WAIT is no conflict)."""
     taken = []
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         addr = addr.split("?", 1)[0].split("#", 1)[0]
         host, _, port = addr.rpartition(":")
-        if proto not in ("tcp", "udp") or not port.isdigit() or int(port) == 0:
+        if proto not in ("tcp", "tls", "udp") or not port.isdigit() or int(port) == 0:
             continue
         host = host.strip("[]")
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
+        kind = socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM  # TLS runs over TCP
         with socket.socket(family, kind) as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
@@ -78,11 +79,13 @@ def is_loopback(endpoint: str) -> bool:
         return False
 
 
-def zenoh_config(tel: dict, auth: dict | None = None):
+def zenoh_config(tel: dict, auth: dict | None = None, tls: dict | None = None):
     """The session's config. `auth` (the daemon's, with commands secured): {"user", "password",
     "dictionary_file", "deny_commands": [users], "rig"}: zenoh's usrpwd transport authentication, and
     an access-control rule that drops queries on gspd/<rig>/cmd/** from every user but the commanders.
-    A client's: {"user", "password"}."""
+    A client's: {"user", "password"}. `tls` {"ca", "cert", "key"} (PEM paths): TLS on the tls/
+    endpoints with client certificates both ways (mTLS: listening, the session asks each peer for a
+    certificate the CA signed; connecting, it shows its own)."""
     import zenoh
 
     conf = zenoh.Config()
@@ -90,6 +93,12 @@ def zenoh_config(tel: dict, auth: dict | None = None):
     conf.insert_json5("listen/endpoints", json.dumps(endpoint_list(tel["listen"])))
     conf.insert_json5("connect/endpoints", json.dumps(endpoint_list(tel["connect"])))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(tel["multicast_scouting"])))
+    if tls:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(tls["ca"]))
+        for side in ("listen", "connect"):
+            conf.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(tls["cert"]))
+            conf.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(tls["key"]))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
     if auth:
         usrpwd = {"user": auth["user"], "password": auth["password"]}
         if auth.get("dictionary_file"):
@@ -112,7 +121,24 @@ def client_auth() -> dict | None:
     return {"user": user, "password": os.environ.get("GSPD_ZENOH_PASSWORD", "")} if user else None
 
 
-def _one_line(exc: BaseException) -> str:
+TLS_ENV = {"ca": "GSPD_ZENOH_TLS_CA", "cert": "GSPD_ZENOH_TLS_CERT", "key": "GSPD_ZENOH_TLS_KEY"}
+
+
+def client_tls() -> dict | None:
+    """A tool's TLS files, for a daemon on tls/ endpoints: GSPD_ZENOH_TLS_CA, _CERT and _KEY (PEM
+    paths: the lab's CA, and the tool's own certificate and key, which the CA signed)."""
+    files = {k: os.environ.get(v, "") for k, v in TLS_ENV.items()}
+    return {k: str(Path(v).resolve()) for k, v in files.items()} if all(files.values()) else None
+
+
+def tls_hint(endpoints) -> str:
+    """What a tool's user needs for a tls/ endpoint, when the environment does not give it."""
+    if any(str(e).startswith("tls/") for e in endpoints) and client_tls() is None:
+        return f" (a tls/ endpoint needs {', '.join(TLS_ENV.values())}: the CA, and this tool's certificate and key)"
+    return ""
+
+
+def one_line(exc: BaseException) -> str:
     """zenoh's error text without the Rust source location."""
     return str(exc).split(" at /", 1)[0].strip().rstrip(".") or type(exc).__name__
 
@@ -127,10 +153,12 @@ class Telemetry:
 
     RETRY_S, RETRY_MAX_S = 1.0, 10.0
 
-    def __init__(self, rig: str, tel: dict, on_state=None, *, auth: dict | None = None, commands=None):
+    def __init__(self, rig: str, tel: dict, on_state=None, *, auth: dict | None = None, tls: dict | None = None,
+                 commands=None):
         self.prefix = f"gspd/{rig}"
         self.tel = tel
         self.auth = auth  # zenoh_config's: usrpwd and the commands' access control
+        self.tls = tls  # zenoh_config's: the daemon's certificate, key and the lab's CA (gspd.config.tls_files)
         self.commands = commands  # gspd.daemon.commands.CommandServer: its queryable rides on this session
         self.enabled = tel["mode"] != "off"
         self.queue: collections.deque = collections.deque(maxlen=tel["queue"])
@@ -158,9 +186,9 @@ class Telemetry:
         import zenoh
 
         try:
-            session = zenoh.open(zenoh_config(self.tel, self.auth))
+            session = zenoh.open(zenoh_config(self.tel, self.auth, self.tls))
         except Exception as exc:  # noqa: BLE001 - zenoh's ZError; the loop must not see it
-            self._set_state("down", _one_line(exc))
+            self._set_state("down", one_line(exc))
             return False
         self._session = session
         for kind in ("telemetry", "status", "event"):
@@ -239,7 +267,7 @@ class Subscriber:
     def __init__(self, rig: str, connect: str = "", keys: str = "**", listen: str = ""):
         import zenoh
 
-        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth())
+        conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth(), client_tls())
         self.session = zenoh.open(conf)
         self.samples: collections.deque = collections.deque(maxlen=1_000_000)
         self._sub = self.session.declare_subscriber(f"gspd/{rig}/{keys}", self._on)

@@ -37,12 +37,16 @@ CASES = [
     (["report", "{tmp}/none.mcap", "--out", "{tmp}/r"], 65, "no such file"),
     (["run", "--config", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
     (["config", "check", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
+    (["config", "check", "{tmp}/tls.toml"], 78, "telemetry.tls_ca_file"),
+    (["bench", "pitch", "--amplitude", "100"], 64, "--amplitude"),
+    (["bench", "pitch", "--rigs", "-1"], 64, "--rigs"),
 ]
 
 
 @pytest.mark.parametrize("args,code,words", CASES, ids=[" ".join(c[0][:2]) + f" {c[1]}" for c in CASES])
 def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words):
     (tmp_path / "bad-endpoint.toml").write_text('[telemetry]\nconnect = ["tcp/127.0.0.1:7447", "foo:bar"]\n')
+    (tmp_path / "tls.toml").write_text('[telemetry]\nlisten = "tls/localhost:7447"\n')  # TLS without its files
     t0 = time.monotonic()
     r = gspd(*[a.format(tmp=tmp_path, file=afile) for a in args])
     assert r.returncode == code, (r.returncode, r.stderr)

@@ -136,3 +136,30 @@ def test_commands_on_a_network_endpoint_need_authentication(tmp_path):
     cfg = config_from_dict({**base, "commands": {"enabled": True, "credentials_file": str(creds), "users": ["operator"]}})
     assert cfg["commands"]["users"] == ["operator"]
     assert config_from_dict({"commands": {"enabled": True}})["commands"]["enabled"]  # loopback: no auth needed
+
+
+def test_tls_needs_its_three_files_and_a_tls_endpoint(tmp_path):
+    """telemetry.tls_*: a tls/ endpoint without the files, the files without a tls/ endpoint, and a
+    file that is not PEM each name their key; with all three, the session config carries mTLS."""
+    from gspd.config import tls_files
+    from gspd.telemetry import zenoh_config
+
+    pem = "-----BEGIN CERTIFICATE-----\nMII=\n-----END CERTIFICATE-----\n"
+    for name in ("ca.pem", "me.pem", "me.key"):
+        (tmp_path / name).write_text(pem)
+    (tmp_path / "junk.pem").write_text("not a certificate")
+    files = {"tls_ca_file": str(tmp_path / "ca.pem"), "tls_cert_file": str(tmp_path / "me.pem"), "tls_key_file": str(tmp_path / "me.key")}
+    tls_ep = {"listen": "tls/localhost:7447"}
+    for tel, key in (({**tls_ep}, "telemetry.tls_ca_file"), ({**tls_ep, **files, "tls_key_file": ""}, "telemetry.tls_key_file"),
+                     ({**files}, "telemetry.tls_ca_file"), ({**tls_ep, **files, "tls_cert_file": str(tmp_path / "junk.pem")}, "telemetry.tls_cert_file"),
+                     ({**tls_ep, **files, "tls_ca_file": str(tmp_path / "none.pem")}, "telemetry.tls_ca_file")):
+        with pytest.raises(ConfigError) as e:
+            config_from_dict({"telemetry": tel})
+        assert e.value.key == key, (tel, e.value)
+    cfg = config_from_dict({"telemetry": {**tls_ep, **files}})
+    tls = tls_files(cfg.raw, cfg.source)
+    assert tls == {"ca": str(tmp_path / "ca.pem"), "cert": str(tmp_path / "me.pem"), "key": str(tmp_path / "me.key")}
+    conf = zenoh_config(cfg["telemetry"], None, tls)
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(conf.get_json("transport/link/tls/listen_certificate")) == tls["cert"]
+    assert tls_files(config_from_dict({}).raw, "<defaults>") is None

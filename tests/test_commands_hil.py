@@ -23,9 +23,9 @@ class CmdRig:
     """`gspd sim` and `gspd run` with commands on; the daemon listens where clients command it."""
 
     def __init__(self, tmp: Path, commands: str = "", scenario: str = PAN, configuration: str = "pid", extra: str = "",
-                 artifact: Path | None = None):
+                 artifact: Path | None = None, telemetry: str = "", proto: str = "tcp"):
         self.tmp, self.port = tmp, free_port()
-        self.ep = f"tcp/127.0.0.1:{self.port}"
+        self.ep = f"{proto}/localhost:{self.port}" if proto == "tls" else f"{proto}/127.0.0.1:{self.port}"
         (tmp / "sc.toml").write_text(scenario)
         self.sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir",
                                      str(tmp / "run"), "--duration", "90"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -35,7 +35,7 @@ class CmdRig:
         (tmp / "rig.toml").write_text(
             f'[rig]\nname = "cmd"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
             f'[controller]\nconfiguration = "{configuration}"\n' + (f'artifact = "{artifact}"\n' if artifact else "") +
-            f'[telemetry]\nlisten = "{self.ep}"\n[commands]\nenabled = true\n{commands}{extra}')
+            f'[telemetry]\nlisten = "{self.ep}"\n{telemetry}[commands]\nenabled = true\n{commands}{extra}')
         self.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         time.sleep(1.0)
@@ -198,5 +198,62 @@ def test_reset_out_of_degraded(tmp_path, detuned_artifact):  # noqa: F811 - the 
         assert pulses_ok(tel)
         kinds = [(e["from"], e["to"]) for e in r.sub.decoded("event") if e["kind"] == "transition"]
         assert ("DEGRADED", "RUNNING") in kinds
+    finally:
+        r.close()
+
+
+def _pki(d: Path, names: tuple[str, ...]) -> None:
+    """A lab CA and certificates it signs (CN = name, for localhost), and a stranger's CA and one
+    certificate it signs: openssl, as a lab would make them (docs/telemetry.md)."""
+    def run(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+    for ca in ("ca", "other-ca"):
+        run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", str(d / f"{ca}.key"),
+            "-out", str(d / f"{ca}.pem"), "-days", "2", "-subj", f"/CN={ca}")
+    (d / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for name, ca in [(n, "ca") for n in names] + [("stranger", "other-ca")]:
+        run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", str(d / f"{name}.key"),
+            "-out", str(d / f"{name}.csr"), "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", str(d / f"{name}.csr"), "-CA", str(d / f"{ca}.pem"), "-CAkey", str(d / f"{ca}.key"),
+            "-CAcreateserial", "-out", str(d / f"{name}.pem"), "-days", "2", "-extfile", str(d / "san.ext"))
+
+
+def test_commands_over_tls_need_a_client_certificate_the_lab_ca_signed(tmp_path, monkeypatch):
+    """telemetry.tls_*: mutual TLS on a tls/ endpoint. A tool with the lab CA's certificate commands;
+    one with a certificate another CA signed, or with none, gets no link, no reply, no effect."""
+    pytest.importorskip("zenoh")
+    if subprocess.run(["openssl", "version"], capture_output=True).returncode != 0:
+        pytest.skip("openssl is not installed")
+    _pki(tmp_path, ("daemon", "operator"))
+    tls = "".join(f'tls_{k}_file = "{tmp_path / f}"\n' for k, f in (("ca", "ca.pem"), ("cert", "daemon.pem"), ("key", "daemon.key")))
+
+    def client(cert: str | None, ca: str = "ca") -> None:
+        for var in ("GSPD_ZENOH_TLS_CA", "GSPD_ZENOH_TLS_CERT", "GSPD_ZENOH_TLS_KEY"):
+            monkeypatch.delenv(var, raising=False)
+        if cert:
+            monkeypatch.setenv("GSPD_ZENOH_TLS_CA", str(tmp_path / f"{ca}.pem"))
+            monkeypatch.setenv("GSPD_ZENOH_TLS_CERT", str(tmp_path / f"{cert}.pem"))
+            monkeypatch.setenv("GSPD_ZENOH_TLS_KEY", str(tmp_path / f"{cert}.key"))
+
+    client("operator")  # the fixture's telemetry subscriber is a tool like any other
+    r = CmdRig(tmp_path, telemetry=tls, proto="tls")
+    try:
+        r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING, read over TLS")
+        pitch_pulse = r.last()["pulse_us"][0]
+        for who, ca in (("stranger", "other-ca"), (None, "ca")):
+            client(who, ca)
+            try:
+                assert send(r, "attitude", {"pitch": -25}) is None, who
+            except Exception as exc:  # noqa: BLE001 - no certificate: zenoh cannot even build the link
+                assert who is None and "TLS" in str(exc), exc
+        p = subprocess.run([sys.executable, "-m", "gspd", "cmd", "--config", str(r.tmp / "rig.toml"), "point", "--pitch", "-25"],
+                           capture_output=True, text=True, timeout=30)
+        assert p.returncode == 69 and "GSPD_ZENOH_TLS_CA" in p.stderr and "Traceback" not in p.stderr, p.stderr
+        time.sleep(0.5)
+        assert abs(r.last()["pulse_us"][0] - pitch_pulse) <= 20
+        client("operator")
+        assert send(r, "attitude", {"pitch": -25})["result"] == "accepted"
+        r.wait(lambda t: abs(deg(t, "attitude", 0) + 25) < 1.0, 5, "the operator points the camera over TLS")
     finally:
         r.close()

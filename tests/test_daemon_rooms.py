@@ -248,3 +248,17 @@ def test_degraded_is_left_only_by_a_restart():
     events = sup.step(0.6, 0, True)  # recover_s later: back to DEGRADED, not RUNNING
     assert sup.mode == "DEGRADED" and events[0].fields["cleared"] == ["ahrs_stale"]
     assert fault_names(sup.faults) == ["degraded"]  # the flag stays while degraded
+
+
+def test_reset_leaves_safe_and_the_degraded_latch_once_no_fault_is_active():
+    """An operator's reset in SAFE: refused while a fault is active; once none is, RUNNING, the loop
+    guard's latch from before the fault cleared too (the reset is the action DEGRADED waits for)."""
+    sup = Supervisor(SAFE)
+    sup.step(0.0, 0, True)
+    sup.degrade("pitch oscillating")
+    sup.step(0.02, STALE, False)
+    assert sup.mode == "SAFE" and sup.reset() == [] and sup.mode == "SAFE"  # the AHRS still stale
+    sup.step(0.03, 0, True)
+    events = sup.reset()
+    assert sup.mode == "RUNNING" and sup.faults == 0 and not sup.degraded
+    assert events[0].kind == "recovered" and set(events[0].fields["cleared"]) == {"ahrs_stale", "degraded"}

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-AXES = ("pitch", "yaw", "roll")
 LOCK, FOLLOW, RATE = "lock", "follow", "rate"
 
 
@@ -101,6 +100,7 @@ class ReferenceGenerator:
         self._base = np.zeros(3)
         self._t = 0.0
         self._started = False
+        self._r, self._rd = np.zeros(3), np.zeros(3)  # __call__'s result, reused
 
     # ---- commands (control thread) ------------------------------------------------------------
     def clamp(self, i: int, angle: float) -> float:
@@ -124,6 +124,10 @@ class ReferenceGenerator:
         self.rate[i] = max(-self.lim.vmax, min(self.lim.vmax, rate))
         self._rate_until[i] = self._t + self.lim.rate_timeout_s
         self._replan(i)
+
+    def hold(self, i: int) -> None:
+        """Lock axis i where its reference is now (a follow switched off: the camera stays put)."""
+        self.set_axis(i, LOCK, self._prof[i].at(self._t)[0])
 
     def follow_params(self, i: int, deadband: float, speed: float) -> None:
         self.deadband[i], self.follow_speed[i] = deadband, speed
@@ -168,7 +172,8 @@ class ReferenceGenerator:
 
     # ---- the pipeline's Reference -------------------------------------------------------------
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        r, rd = np.empty(3), np.empty(3)
+        """(r, ṙ) at `t`, in two arrays the next call reuses (the hot path allocates nothing; copy to keep)."""
+        r, rd = self._r, self._rd
         for i in range(3):
             r[i], rd[i] = self._prof[i].at(t)
         return r, rd

@@ -19,6 +19,7 @@ import threading
 import time
 
 from ..commands import Command, RateLimiter, Reply, parse
+from ..config import AXES
 from ..control.reference import FOLLOW, LOCK
 
 PER_TICK = 4  # commands the control thread applies in one tick
@@ -138,16 +139,16 @@ def apply(d, cmd: Command) -> Reply:
     a = cmd.args
     if v == "attitude":
         for name, angle in a["angles"].items():
-            i = ("pitch", "yaw", "roll").index(name)
+            i = AXES.index(name)
             if a["lock"][name]:
                 ref.set_axis(i, LOCK, angle)
             else:
                 ref.set_axis(i, FOLLOW, angle, deadband=0.0, speed=math.inf)
-        clamped = [n for n, x in a["angles"].items() if abs(x) > ref.lim.travel[("pitch", "yaw", "roll").index(n)]]
+        clamped = [n for n, x in a["angles"].items() if abs(x) > ref.lim.travel[AXES.index(n)]]
         return Reply(v, "accepted", ("clamped to the travel limit: " + ", ".join(clamped) if clamped else "") + waits)
     if v == "rate":
         for name, rate in a["rates"].items():
-            ref.set_rate(("pitch", "yaw", "roll").index(name), rate)
+            ref.set_rate(AXES.index(name), rate)
         return Reply(v, "accepted", f"for {ref.lim.rate_timeout_s:g} s unless renewed" + waits)
     if v == "neutral":
         ref.set_axis(0, LOCK, 0.0)
@@ -159,11 +160,11 @@ def apply(d, cmd: Command) -> Reply:
             ref.set_axis(i, FOLLOW, d.safe_angles[i])
         return Reply(v, "accepted", "the safe pose relative to the vehicle" + waits)
     if v == "follow":
-        i = ("pitch", "yaw", "roll").index(a["axis"])
+        i = AXES.index(a["axis"])
         if a["enabled"]:
             ref.set_axis(i, FOLLOW, a["offset"], deadband=a["deadband"], speed=a["speed"])
             return Reply(v, "accepted", waits.lstrip("; "))
-        ref.set_axis(i, LOCK, ref(ref._t)[0][i])
+        ref.hold(i)
         return Reply(v, "accepted", "locked where it points" + waits)
     if v == "configuration":
         return d.switch_configuration(a["name"])

@@ -20,11 +20,9 @@ import signal
 import sys
 import time
 
-
 from .. import service
-from ..config import AXES, Config
 from ..commands import Reply
-from ..config import credentials
+from ..config import AXES, Config, credentials, tls_files
 from ..control.pipeline import CONFIGURATIONS, Pipeline
 from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
@@ -96,7 +94,7 @@ class Daemon:
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.commands = CommandServer(c) if c["enabled"] else None
         self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=zenoh_auth(cfg),
-                                   commands=self.commands)
+                                   tls=tls_files(cfg.raw, cfg.source), commands=self.commands)
         self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
         self.supervisor = Supervisor(cfg["safe"])
         self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])
@@ -376,9 +374,12 @@ class Daemon:
             return Reply("reset", "accepted", f"{self.configuration} has the gimbal again")
         if mode == "SAFE":
             if self.mode == "SAFE":
-                return Reply("reset", "failed", "faults still active: " + (",".join(fault_names(self.supervisor.active)) or "none"))
+                return Reply("reset", "failed", "faults still active: " + ",".join(fault_names(self.supervisor.active)))
+            was = self.pipeline
+            self.pipeline, self.limits = self.primary, self.primary.limits  # a DEGRADED before the fault is cleared too
             self._begin_running()
-            return Reply("reset", "accepted", "no fault active: RUNNING")
+            return Reply("reset", "accepted", "no fault active: RUNNING"
+                         + (f", {self.configuration} has the gimbal again" if was is not self.primary else ""))
         return Reply("reset", "accepted", f"nothing to reset ({mode})")
 
     def _to_safe_pose(self) -> None:

@@ -94,15 +94,18 @@ class Supervisor:
         return events
 
     def reset(self) -> list[Event]:
-        """The reset command: DEGRADED → RUNNING; SAFE → RUNNING when no fault is active this tick."""
+        """The reset command: DEGRADED → RUNNING; SAFE → RUNNING when no fault is active this tick,
+        the loop guard's latch (a DEGRADED before the fault) cleared with the rest: the operator's
+        reset is the action DEGRADED waits for."""
         events: list[Event] = []
         if self.mode == "DEGRADED":
             self.degraded = False
             self.faults &= ~FAULTS["degraded"]
             self._fire("reset", None, events)
-        elif self.mode == "SAFE" and not self.active and not self.degraded:
+        elif self.mode == "SAFE" and not self.active:
             events.append(Event("recovered", {"cleared": fault_names(self.faults)}))
             self.faults = 0
+            self.degraded = False
             self._good_since = None
             self._fire("reset", None, events)
         return events

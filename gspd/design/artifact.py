@@ -144,4 +144,10 @@ def artifact_for(cfg) -> Artifact | None:
     if art.meta.get("kind") != kind:
         raise ArtifactError(f"controller.configuration {configuration!r} needs a {kind!r} artifact, "
                             f"{cfg['controller']['artifact']} holds a {art.meta.get('kind')!r} one")
+    c = cfg["commands"]
+    verified = (art.meta.get("design") or {}).get("schedule") or {}
+    if c["enabled"] and c["pitch_limit_deg"] > verified.get("range_deg", 0.0):
+        raise ArtifactError(f"commands.pitch_limit_deg = {c['pitch_limit_deg']:g} lets a command point beyond the "
+                            f"±{verified.get('range_deg', 0.0):g}° its pitch schedule is verified over "
+                            "(design.schedule_pitch_deg): lower it, or design again over a wider range")
     return art

@@ -47,6 +47,7 @@ class RigDesign:
     continuous: Verification
     discrete: Verification
     robustness: list[dict] = field(default_factory=list)
+    schedule: dict | None = None  # the pitch schedule's frozen checks (gspd.design.schedule)
 
     def summary(self) -> dict:
         def ver(v: Verification) -> dict:
@@ -56,6 +57,7 @@ class RigDesign:
             "closed_loop_continuous": ver(self.continuous),
             "closed_loop_discrete": ver(self.discrete),
             "robustness": self.robustness,
+            "schedule": self.schedule,
         }
 
 
@@ -132,4 +134,10 @@ def design_rig(cfg: Config, progress: Callable[[str], None] = lambda s: None) ->
     for bw, dl in ROBUSTNESS_GRID:
         v = verify_rig(cfg, Kd, bandwidth_scale=bw, delay_scale=dl)
         robust.append({"bandwidth_scale": bw, "delay_scale": dl, "stable": v.stable, "max_abs_pole": v.abscissa})
-    return RigDesign(Kc, Kd, axes, vc, vd, robust)
+    from . import schedule
+
+    progress(f"checking the pitch schedule: frozen loops over ±{cfg['design']['schedule_pitch_deg']:g}°")
+    sched = schedule.check(cfg, Kd)
+    if not sched["stable"]:
+        raise SynthesisError(schedule.refusal(sched))
+    return RigDesign(Kc, Kd, axes, vc, vd, robust, sched)
