@@ -28,6 +28,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=1000.0, help="commands a second in the flood")
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
+    ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
+                    "lab deploys it (gspd.service allows it; needs CAP_SYS_NICE): 0 = normal scheduling")
     a = ap.parse_args()
     import zenoh
 
@@ -42,7 +44,7 @@ def main() -> None:
     (tmp / "sc.toml").write_text("[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n")
     (tmp / "rig.toml").write_text(f'[rig]\nname = "bench"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
                                   f'[controller]\nconfiguration = "{a.configuration}"\n{art}[telemetry]\nlisten = "{ep}"\n'
-                                  f'[commands]\nenabled = true\n')
+                                  f'[commands]\nenabled = true\n[realtime]\nsched_fifo_priority = {a.fifo}\n')
     sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir", str(tmp / "run"),
                             "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     while sim.stdout.readline().strip() != "ready":

@@ -17,6 +17,8 @@ from scipy.spatial.transform import Rotation
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.yei3space import Request
 
+from .plant import euler_yxz
+
 SampleFn = Callable[[], tuple[np.ndarray, np.ndarray]]  # (attitude matrix world<-body, body rate rad/s)
 
 
@@ -176,6 +178,9 @@ class VirtualYEI3Space:
 
     def _euler(self, m: np.ndarray) -> tuple[float, float, float]:
         seq = yei.EULER_ORDERS[self.settings["euler_order"]]
+        if seq == "YXZ":  # the default order (and gspd's): closed form, 50 µs less a packet
+            yaw, pitch, roll = euler_yxz(m)
+            return (pitch, yaw, roll)
         angles = Rotation.from_matrix(m, assume_valid=True).as_euler(seq)
         by_axis = dict(zip(seq, angles))
         return (float(by_axis["X"]), float(by_axis["Y"]), float(by_axis["Z"]))  # pitch, yaw, roll (§4.5.1)

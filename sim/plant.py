@@ -16,27 +16,65 @@ from scipy.spatial.transform import Rotation
 
 from .scenario import AXES, Scenario
 
-_UNIT = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]), "Z": np.array([0.0, 0.0, 1.0])}
 AXIS_LETTER = {"pitch": "X", "yaw": "Y", "roll": "Z"}
 BASE_SEQ = "YXZ"  # base angles (yaw, pitch, roll)
 GIMBAL_SEQ = "YZX"  # gimbal joints (yaw, roll, pitch)
 
 
-def _rot(axis: str, angle: float) -> np.ndarray:
+def euler_yxz(m) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) of R = Ry(yaw)·Rx(pitch)·Rz(roll): scipy's as_euler("YXZ") in closed form,
+    for the lockstep loop, where Rotation's per-call cost (≈ 50 µs) was 15 % of a run. From
+    R[1, 2] = −sin p, R[0, 2] / R[2, 2] = tan y, R[1, 0] / R[1, 1] = tan r; at |pitch| = 90° (gimbal
+    lock) yaw takes the whole rotation about the vertical, roll 0, as scipy's convention does."""
+    sp = -m[1][2]
+    if abs(sp) < 1.0 - 1e-12:
+        return math.atan2(m[0][2], m[2][2]), math.asin(sp), math.atan2(m[1][0], m[1][1])
+    pitch = math.copysign(math.pi / 2, sp)
+    return math.atan2(-m[2][0], m[0][0]), pitch, 0.0
+
+
+def _rt(axis: str, angle: float, v) -> tuple[float, float, float]:
+    """R_axis(angle)ᵀ·v, in floats (the lockstep loop's hot path: no array per call)."""
     c, s = math.cos(angle), math.sin(angle)
     if axis == "X":
-        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        return (v[0], c * v[1] + s * v[2], c * v[2] - s * v[1])
     if axis == "Y":
-        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return (c * v[0] - s * v[2], v[1], s * v[0] + c * v[2])
+    return (c * v[0] + s * v[1], c * v[1] - s * v[0], v[2])
+
+
+_E = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
+
+
+def _body_rates(seq: str, angles, rates) -> tuple[float, float, float]:
+    a, b, c = seq
+    t1 = _rt(c, angles[2], _rt(b, angles[1], _E[a]))
+    t2 = _rt(c, angles[2], _E[b])
+    e3 = _E[c]
+    ra, rb, rc = rates
+    return (t1[0] * ra + t2[0] * rb + e3[0] * rc, t1[1] * ra + t2[1] * rb + e3[1] * rc, t1[2] * ra + t2[2] * rb + e3[2] * rc)
 
 
 def euler_body_rates(seq: str, angles: tuple[float, float, float], rates: tuple[float, float, float]) -> np.ndarray:
-    """Body angular velocity of R = R_a(α)·R_b(β)·R_c(γ) (intrinsic `seq`) from the angle rates."""
-    a, b, c = seq
-    rc_t = _rot(c, angles[2]).T
-    rb_t = _rot(b, angles[1]).T
-    return rc_t @ rb_t @ _UNIT[a] * rates[0] + rc_t @ _UNIT[b] * rates[1] + _UNIT[c] * rates[2]
+    """Body angular velocity of R = R_a(α)·R_b(β)·R_c(γ) (intrinsic `seq`) from the angle rates:
+    R_cᵀ·R_bᵀ·e_a·α̇ + R_cᵀ·e_b·β̇ + e_c·γ̇."""
+    return np.array(_body_rates(seq, angles, rates))
+
+
+def _matrix_yxz(y: float, x: float, z: float) -> list[list[float]]:
+    """Ry(y)·Rx(x)·Rz(z) in closed form (the base's sequence)."""
+    cy, sy, cx, sx, cz, sz = math.cos(y), math.sin(y), math.cos(x), math.sin(x), math.cos(z), math.sin(z)
+    return [[cy * cz + sy * sx * sz, sy * sx * cz - cy * sz, sy * cx],
+            [cx * sz, cx * cz, -sx],
+            [cy * sx * sz - sy * cz, sy * sz + cy * sx * cz, cy * cx]]
+
+
+def _matrix_yzx(y: float, z: float, x: float) -> list[list[float]]:
+    """Ry(y)·Rz(z)·Rx(x) in closed form (the gimbal's sequence)."""
+    cy, sy, cz, sz, cx, sx = math.cos(y), math.sin(y), math.cos(z), math.sin(z), math.cos(x), math.sin(x)
+    return [[cy * cz, sy * sx - cy * sz * cx, cy * sz * sx + sy * cx],
+            [sz, cz * cx, -cz * sx],
+            [-sy * cz, sy * sz * cx + cy * sx, cy * cx - sy * sz * sx]]
 
 
 class BaseMotion:
@@ -178,11 +216,14 @@ class Plant:
         """
         (bp, by, br), (dbp, dby, dbr) = self.base_state()
         (gp, gy, gr), (dgp, dgy, dgr) = self.angle, self.rate
-        base = _rot("Y", by) @ _rot("X", bp) @ _rot("Z", br)
-        gimbal = _rot("Y", gy) @ _rot("Z", gr) @ _rot("X", gp)
-        w_base = euler_body_rates(BASE_SEQ, (by, bp, br), (dby, dbp, dbr))
-        w_gimbal = euler_body_rates(GIMBAL_SEQ, (gy, gr, gp), (dgy, dgr, dgp))
-        return base @ gimbal, gimbal.T @ w_base + w_gimbal
+        base = _matrix_yxz(by, bp, br)
+        gimbal = _matrix_yzx(gy, gr, gp)
+        w_base = _body_rates(BASE_SEQ, (by, bp, br), (dby, dbp, dbr))
+        w_gimbal = _body_rates(GIMBAL_SEQ, (gy, gr, gp), (dgy, dgr, dgp))
+        (b0, b1, b2), g = base, gimbal
+        m = [[r[0] * g[0][j] + r[1] * g[1][j] + r[2] * g[2][j] for j in range(3)] for r in (b0, b1, b2)]
+        w = [g[0][i] * w_base[0] + g[1][i] * w_base[1] + g[2][i] * w_base[2] + w_gimbal[i] for i in range(3)]
+        return np.array(m), np.array(w)
 
     def platform(self) -> tuple[Rotation, np.ndarray]:
         """True platform attitude (world from body) and body angular rate, rad/s."""
@@ -196,6 +237,6 @@ class Plant:
     def platform_state(self) -> tuple[np.ndarray, np.ndarray]:
         """True platform Euler angles (pitch, yaw, roll; YXZ decomposition) and body rate (about the
         platform's X, Y, Z: pitch, yaw, roll), rad and rad/s."""
-        rot, w = self.platform()
-        yaw, pitch, roll = rot.as_euler(BASE_SEQ)
+        m, w = self.platform_matrix()
+        yaw, pitch, roll = euler_yxz(m)
         return np.array([pitch, yaw, roll]), w

@@ -4,13 +4,14 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 from firmware_protocol import ssc32, yei3space as y
 from gspd.tomlschema import ConfigError
 from sim.lockstep import Lockstep
 from sim.link import LinkDown
-from sim.plant import BaseMotion, Plant, euler_body_rates
+from sim.plant import BaseMotion, Plant, euler_body_rates, euler_yxz
 from sim.scenario import load_scenario, scenario_from_dict
 
 
@@ -47,11 +48,30 @@ def start_stream(r: Lockstep, slots, interval_us=5000, flags=y.HEADER_GSPD):
 
 
 def test_gimbal_kinematics_match_scipy():
-    p = Plant(load_scenario(), np.random.default_rng(0))
-    p.angle = [0.3, -0.4, 0.2]  # pitch, yaw, roll
-    m, _ = p.platform_matrix()
-    ref = Rotation.from_euler("YZX", [-0.4, 0.2, 0.3])  # yaw -> roll -> pitch, intrinsic
-    assert np.allclose(m, ref.as_matrix())
+    """The closed forms of the hot path against scipy's Rotation: base (YXZ) times gimbal (yaw →
+    roll → pitch, intrinsic YZX), the body rate, and the YXZ Euler angles the AHRS reports."""
+    p = Plant(load_scenario().with_overrides(base={"sinusoid": [{"axis": a, "amplitude_deg": 20.0, "frequency_hz": 0.7, "phase_deg": 30.0 * i}
+                                                                 for i, a in enumerate(("pitch", "yaw", "roll"))]}),
+              np.random.default_rng(0))
+    p.t = 0.4
+    p.angle, p.rate = [0.3, -0.4, 0.2], [0.5, -1.0, 2.0]  # pitch, yaw, roll
+    m, w = p.platform_matrix()
+    (bp, by, br), (dbp, dby, dbr) = p.base_state()
+    base, gimbal = Rotation.from_euler("YXZ", [by, bp, br]), Rotation.from_euler("YZX", [-0.4, 0.2, 0.3])
+    assert np.allclose(m, (base * gimbal).as_matrix(), atol=1e-14)
+    wb = euler_body_rates("YXZ", (by, bp, br), (dby, dbp, dbr))
+    assert np.allclose(w, gimbal.inv().apply(wb) + euler_body_rates("YZX", (-0.4, 0.2, 0.3), (-1.0, 2.0, 0.5)), atol=1e-13)
+    yaw, pitch, roll = (base * gimbal).as_euler("YXZ")
+    assert np.allclose(p.platform_euler(), [pitch, yaw, roll], atol=1e-13)
+
+
+@given(st.floats(-3.1, 3.1), st.floats(-1.5707963, 1.5707963), st.floats(-3.1, 3.1))
+def test_euler_yxz_is_scipys_decomposition(yaw, pitch, roll):
+    m = Rotation.from_euler("YXZ", [yaw, pitch, roll]).as_matrix()
+    got = np.array(euler_yxz(m))
+    assert np.allclose(Rotation.from_euler("YXZ", got).as_matrix(), m, atol=1e-9)
+    if abs(pitch) < 1.5:  # away from gimbal lock the angles themselves agree
+        assert np.allclose(got, Rotation.from_matrix(m).as_euler("YXZ"), atol=1e-9)
 
 
 def test_body_rates_match_finite_difference():
