@@ -167,6 +167,15 @@ def test_estimator_rejects_what_is_not_physical_and_never_takes_nan_into_its_sta
     assert est.x[2] == pytest.approx(0.1, abs=0.01) and est.x[10] == pytest.approx(-0.1, abs=0.01)
 
 
+def test_estimator_gains_are_computed_once_per_parameter_set():
+    """A campaign builds a pipeline per run: the Riccati recursions run once per set of parameters."""
+    a, b = Estimator(CFG), Estimator(CFG)
+    assert a.filters[0] is b.filters[0] and a.filters[0] is a.filters[1]  # equal servos, one filter
+    slower = Estimator(config_from_dict({"servos": {"roll": {"natural_freq_hz": 7.0}}}))
+    assert slower.filters[2] is not a.filters[2] and slower.filters[0] is a.filters[0]
+    assert not np.allclose(slower.filters[2].F, a.filters[2].F)  # the servo model inside
+
+
 def test_hinf_estimator_is_built_from_the_same_code():
     est = Estimator(config_from_dict({"estimator": {"kind": "hinf", "kappa": 2.0}}))
     assert all(math.isfinite(g) for g in est.gamma)

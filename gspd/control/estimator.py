@@ -11,6 +11,7 @@ predicts only, and the rejection is counted.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -45,6 +46,15 @@ def axis_model(natural_freq_hz: float, damping: float) -> TargetModel:
                        np.array([[0.0], [wn * wn], [0.0], [0.0]]))
 
 
+@functools.lru_cache(maxsize=64)
+def _axis_filter(delay: float, rho: tuple[float, float], dt: float, natural_freq_hz: float, damping: float, kappa: float):
+    """One axis's gains (kappa = inf: the Kalman filter), computed once per set of parameters: the
+    Riccati recursions are most of a pipeline's start-up, and a campaign builds one per run. The
+    DelayFilter is read, never written."""
+    kw = {"gamma": math.inf} if math.isinf(kappa) else {"kappa": kappa}
+    return hinf_delay_filter(delay, rho, dt, axis_model(natural_freq_hz, damping), estimate="state", **kw)
+
+
 @dataclass
 class EstimatorStats:
     updates: int = 0
@@ -63,12 +73,9 @@ class Estimator:
         # Scale to the noise-to-disturbance ratio the filter is normalized by (seed000.md §5.1).
         q = e["disturbance_accel"]
         rho = [e["angle_noise"] / q, e["gyro_noise"] / q]
-        blocks = []
-        for a in AXES:
-            s = cfg["servos"][a]
-            model = axis_model(s["natural_freq_hz"], s["damping"])
-            kw = {"gamma": math.inf} if e["kind"] == "kalman" else {"kappa": e["kappa"]}
-            blocks.append(hinf_delay_filter(delay, rho, dt, model, estimate="state", **kw))
+        kappa = math.inf if e["kind"] == "kalman" else e["kappa"]
+        blocks = [_axis_filter(delay, tuple(rho), dt, cfg["servos"][a]["natural_freq_hz"], cfg["servos"][a]["damping"], kappa)
+                  for a in AXES]
         # The disturbance enters scaled by q: Riccati gains are scale-free, the known input is not.
         self.filters = blocks
         self.F = scipy.linalg.block_diag(*[f.F for f in blocks])
