@@ -1,7 +1,6 @@
 """The inner loop's gain schedule on pitch: the frozen checks on a pitch grid, the design's refusal,
 the daemon's range check, and a lockstep sweep of the pitch target through ±60°."""
 
-import json
 import subprocess
 import sys
 
@@ -14,13 +13,14 @@ from gspd.config import AXES, config_from_dict
 from gspd.control.pipeline import Pipeline
 from gspd.design import schedule
 from gspd.design.artifact import ArtifactError, artifact_for, write_artifact
+from gspd.pitch_sweep import fixed_of, high_pitch_rms, sweep_scenario, wide_pitch
 from gspd.robust import rig_scenario
 from sim.scenario import SCENARIO_DIR, load_scenario
 
 # The pitch servo's pulse range must reach ±60° and the base's sway on top (±54° at 900–2100 µs).
+CFG, _ = wide_pitch(config_from_dict({}), 60.0)
 WIDE = {"servos": {"pitch": {"pulse_min_us": 500.0, "pulse_max_us": 2500.0}}}
-CFG = config_from_dict(WIDE)
-FIXED = config_from_dict({**WIDE, "controller": {"decouple": False}})  # at operating pitch 0: the same K
+FIXED = fixed_of(CFG)  # at operating pitch 0 the fixed design's K is the same
 
 
 def test_the_grid_has_its_points_and_midpoints():
@@ -41,6 +41,13 @@ def artifacts(tmp_path_factory):
 
 def _K(art) -> control.StateSpace:
     return control.ss(art.A, art.B, art.C, art.D, art.dt)
+
+
+@pytest.mark.design
+def test_the_artifact_carries_the_check_gspd_design_prints(artifacts):
+    sched = artifacts["mixed"].meta["design"]["schedule"]
+    assert sched["stable"] and sched["range_deg"] == 60.0 and len(sched["points"]) == 17
+    assert "17/17 hold" in schedule.describe(sched)
 
 
 @pytest.mark.design
@@ -90,36 +97,6 @@ def test_design_refuses_a_fixed_design_over_a_pitch_range_it_does_not_hold(tmp_p
     assert "Traceback" not in p.stderr and not out.exists()
     last = p.stderr.strip().splitlines()[-1]
     assert "frozen loop is unstable at pitch" in last and "design.schedule_pitch_deg ≤" in last, last
-    cfg.write_text("[verify]\nsamples = 2\n")  # with the decoupler (the default)
-    p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    assert "pitch schedule" in p.stdout and "17/17 hold" in p.stdout
-    sched = json.loads(out.read_text())["design"]["schedule"]
-    assert sched["stable"] and sched["range_deg"] == 60.0 and len(sched["points"]) == 17
-
-
-def sweep_scenario():
-    """The compare scenario's base motion (pitch and roll sway, vibration, a roll bump) under a pitch
-    staircase 0 → +60 → −60 → +45 → −45 → 0°, each held 4 s, moved over 1 s."""
-    steps, at, prev = [], 1.0, 0.0
-    for target in (60.0, -60.0, 45.0, -45.0, 0.0):
-        d = target - prev
-        for part in ((d / 2, d / 2) if abs(d) > 90 else (d,)):  # one step may move at most 90°
-            steps.append({"axis": "pitch", "at": at, "amplitude_deg": part, "rise_s": 1.0})
-        prev, at = target, at + 4.0
-    sc = load_scenario(SCENARIO_DIR / "compare.toml")
-    return sc.with_overrides(reference={"step": steps, "sinusoid": []}, duration=at)
-
-
-def high_pitch_rms(r) -> tuple[float, np.ndarray]:
-    """Tracking RMS (deg) over the holds at |pitch| ≥ 45°, from 0.25 s after each move ends."""
-    pitch = r.reference[:, 0]
-    moving = np.abs(np.gradient(pitch, r.t)) > 1e-6
-    settled = np.convolve(moving, np.ones(int(round(0.25 / (r.t[1] - r.t[0])))), "full")[:len(pitch)] == 0
-    keep = settled & (np.abs(np.degrees(pitch)) >= 44.9)
-    e = np.degrees(r.attitude - r.reference)[keep]
-    return float(np.sqrt(np.mean(e ** 2))), np.sqrt(np.mean(e ** 2, axis=0))
 
 
 def corner(freq_scale: float, damping: float, delay_s: float) -> dict:
@@ -138,20 +115,20 @@ def test_a_pitch_sweep_to_60_deg_holds_with_the_schedule_where_the_fixed_design_
     1/cos θ: on this plant that helps it, on the set's slow, late corner it swings by tens of
     degrees, where the schedule holds, under 0.7× its RMS (docs/control.md § Gains scheduled on pitch)."""
     art = artifacts[name.split("/")[1]]
-    sc = sweep_scenario()
+    base = load_scenario(SCENARIO_DIR / "compare.toml")
+    sc = sweep_scenario(base)
     ref = reference_of(sc)
     sched = run(CFG, sc, Pipeline(CFG, name, art, reference=ref), sc["duration"])
     pid = run(CFG, sc, Pipeline(CFG, "pid", reference=ref), sc["duration"])
-    (s, s_axes), (p, _) = high_pitch_rms(sched), high_pitch_rms(pid)
+    (s, s_axes, _), (p, _, _) = high_pitch_rms(sched), high_pitch_rms(pid)
     assert pulses_in_limits(sched, CFG)
     assert s < 2.0 and s <= 1.25 * p, (s, p, s_axes)  # level, MPC/H∞ is 1.2× the PID, ID-MPC/H2-H∞ 1.0×
     assert np.degrees(np.abs(sched.attitude - sched.reference)[sched.t > 1.0]).max() < 10.0
-    sc = rig_scenario(CFG, sweep_scenario(), corner(0.55, 0.4, 0.021))  # 5 Hz servos, 21 ms more delay
+    sc = rig_scenario(CFG, sweep_scenario(base), corner(0.55, 0.4, 0.021))  # 5 Hz servos, 21 ms more delay
     ref = reference_of(sc)
     sched = run(CFG, sc, Pipeline(CFG, name, art, reference=ref), sc["duration"])
     fixed = run(FIXED, sc, Pipeline(FIXED, name, art, reference=ref), sc["duration"])
-    (s, _), (f, _) = high_pitch_rms(sched), high_pitch_rms(fixed)
+    (s, _, s_peak), (f, _, f_peak) = high_pitch_rms(sched), high_pitch_rms(fixed)
     assert pulses_in_limits(sched, CFG) and pulses_in_limits(fixed, FIXED)
-    assert np.degrees(np.abs(fixed.attitude - fixed.reference)[fixed.t > 1.0]).max() > 20.0
+    assert f_peak > 20.0 and s_peak < 10.0, (f_peak, s_peak)
     assert s < 2.5 and s <= 0.7 * f, (s, f)
-    assert np.degrees(np.abs(sched.attitude - sched.reference)[sched.t > 1.0]).max() < 10.0
