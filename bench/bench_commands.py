@@ -1,9 +1,9 @@
 """The command channel under a flood: the loop's start jitter with and without 1 kHz of commands.
 
 Runs `gspd sim` and `gspd run` (commands on, loopback) on the virtual rig, records every tick's
-jitter from the telemetry (decimation 1) for `--seconds` quietly, then for `--seconds` while one
-zenoh session fires `--rate` queries a second at gspd/<rig>/cmd/rate, and prints the p50/p99 of
-both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without.
+jitter from the telemetry (decimation 1) in `--blocks` pairs of windows, one quiet, one while a
+zenoh session fires `--rate` queries a second at gspd/<rig>/cmd/rate (`--seconds` of each kind in
+all), and prints the p50/p99 of both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without.
 Prints figures; not a pass/fail test.
 """
 
@@ -25,7 +25,8 @@ from test_hil import free_port  # noqa: E402 - one helper for tests and benches
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=10.0, help="seconds of each kind, quiet and flooded")
+    ap.add_argument("--blocks", type=int, default=10, help="quiet and flooded windows alternate this many times")
     ap.add_argument("--rate", type=float, default=1000.0, help="commands a second in the flood")
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
     ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
@@ -58,29 +59,39 @@ def main() -> None:
             time.sleep(0.2)
         time.sleep(1.0)
 
-        def window(flood: bool) -> tuple[np.ndarray, dict]:
-            n0 = len(sub.decoded("telemetry"))
-            t0, results, handlers = time.monotonic(), {}, []
-            if flood:
-                with zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": ep, "multicast_scouting": False})) as s:
-                    k = 0
-                    while time.monotonic() < t0 + a.seconds:  # 10 ms batches: the flood, not a spinning client, is measured
-                        time.sleep(max(0.0, t0 + k / a.rate - time.monotonic()))
-                        for _ in range(max(1, int(a.rate / 100))):
-                            handlers.append(s.get("gspd/bench/cmd/rate", payload=b'{"roll": 0.5}', timeout=3.0))
-                            k += 1
-                    for h in handlers:
-                        for x in h:
-                            if x.ok is not None:
-                                r = json.loads(x.ok.payload.to_bytes())["result"]
-                                results[r] = results.get(r, 0) + 1
-            else:
-                time.sleep(a.seconds)
-            tel = sub.decoded("telemetry")[n0:]
-            return np.array([m["tick"]["jitter_us"] for m in tel]), {"sent": len(handlers), **results}
+        client = zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": ep, "multicast_scouting": False}))
+        results: dict = {"sent": 0}
 
-        quiet, _ = window(False)
-        flood, answered = window(True)
+        def window(flood: bool, seconds: float) -> np.ndarray:
+            n0 = len(sub.decoded("telemetry"))
+            t0, handlers = time.monotonic(), []
+            if flood:
+                k = 0
+                while time.monotonic() < t0 + seconds:  # 10 ms batches: the flood, not a spinning client, is measured
+                    time.sleep(max(0.0, t0 + k / a.rate - time.monotonic()))
+                    for _ in range(max(1, int(a.rate / 100))):
+                        handlers.append(client.get("gspd/bench/cmd/rate", payload=b'{"roll": 0.5}', timeout=3.0))
+                        k += 1
+            else:
+                time.sleep(seconds)
+            tel = sub.decoded("telemetry")[n0:]
+            for h in handlers:  # after the window's ticks are taken: the wait for replies is not measured
+                for x in h:
+                    if x.ok is not None:
+                        r = json.loads(x.ok.payload.to_bytes())["result"]
+                        results[r] = results.get(r, 0) + 1
+            results["sent"] += len(handlers)
+            return np.array([m["tick"]["jitter_us"] for m in tel])
+
+        # Quiet and flooded windows alternate, so the VM's own drift over the run (its speed changes
+        # by 1.5x within minutes) falls on both alike; each side's p99 is over all its windows.
+        block = a.seconds / a.blocks
+        quiet_parts, flood_parts = [], []
+        for _ in range(a.blocks):
+            quiet_parts.append(window(False, block))
+            flood_parts.append(window(True, block))
+        client.close()
+        quiet, flood, answered = np.concatenate(quiet_parts), np.concatenate(flood_parts), results
         for name, j in (("quiet", quiet), (f"flood {a.rate:.0f}/s", flood)):
             print(f"{name:12s} ticks {len(j):5d}  jitter p50 {np.percentile(j, 50):6.0f} µs  p99 {np.percentile(j, 99):6.0f} µs  "
                   f"max {j.max():6.0f} µs")
