@@ -24,12 +24,13 @@ GIMBAL_SEQ = "YZX"  # gimbal joints (yaw, roll, pitch)
 def euler_yxz(m) -> tuple[float, float, float]:
     """(yaw, pitch, roll) of R = Ry(yaw)·Rx(pitch)·Rz(roll): scipy's as_euler("YXZ") in closed form,
     for the lockstep loop, where Rotation's per-call cost (≈ 50 µs) was 15 % of a run. From
-    R[1, 2] = −sin p, R[0, 2] / R[2, 2] = tan y, R[1, 0] / R[1, 1] = tan r; at |pitch| = 90° (gimbal
-    lock) yaw takes the whole rotation about the vertical, roll 0, as scipy's convention does."""
-    sp = -m[1][2]
-    if abs(sp) < 1.0 - 1e-12:
-        return math.atan2(m[0][2], m[2][2]), math.asin(sp), math.atan2(m[1][0], m[1][1])
-    pitch = math.copysign(math.pi / 2, sp)
+    R[1, 2] = −sin p, (R[0, 2], R[2, 2]) = cos p·(sin y, cos y), (R[1, 0], R[1, 1]) = cos p·(sin r,
+    cos r); pitch by atan2, accurate up to ±90°; at gimbal lock (cos p < 1e-8) yaw takes the whole
+    rotation about the vertical and roll is 0, scipy's convention (within 1e-7 of the rotation there)."""
+    sp, cp = -m[1][2], math.hypot(m[0][2], m[2][2])
+    pitch = math.atan2(sp, cp)
+    if cp > 1e-8:  # below, yaw and roll from entries of size cos p would carry rounding of 1e-16 / cos p
+        return math.atan2(m[0][2], m[2][2]), pitch, math.atan2(m[1][0], m[1][1])
     return math.atan2(-m[2][0], m[0][0]), pitch, 0.0
 
 

@@ -65,11 +65,12 @@ def test_gimbal_kinematics_match_scipy():
     assert np.allclose(p.platform_euler(), [pitch, yaw, roll], atol=1e-13)
 
 
-@given(st.floats(-3.1, 3.1), st.floats(-1.5707963, 1.5707963), st.floats(-3.1, 3.1))
+@given(st.floats(-3.1, 3.1), st.floats(-math.pi / 2, math.pi / 2), st.floats(-3.1, 3.1))
 def test_euler_yxz_is_scipys_decomposition(yaw, pitch, roll):
+    """The same rotation back everywhere, gimbal lock included; the same angles away from it."""
     m = Rotation.from_euler("YXZ", [yaw, pitch, roll]).as_matrix()
     got = np.array(euler_yxz(m))
-    assert np.allclose(Rotation.from_euler("YXZ", got).as_matrix(), m, atol=1e-9)
+    assert np.allclose(Rotation.from_euler("YXZ", got).as_matrix(), m, atol=1e-6)  # ill-conditioned at the lock
     if abs(pitch) < 1.5:  # away from gimbal lock the angles themselves agree
         assert np.allclose(got, Rotation.from_matrix(m).as_euler("YXZ"), atol=1e-9)
 
