@@ -405,3 +405,19 @@ def load_config(path: str | Path | None = None) -> Config:
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     return Config(_check(validate(data, CONFIG, source), source), source)
+
+
+def with_values(cfg: Config, values: dict[str, Any]) -> Config:
+    """`cfg` with the dotted-key → value pairs of `values` set ("design.inner_gain",
+    "servos.pitch.pulse_min_us"), validated again as a config file is; `cfg` is not changed."""
+    def copy(obj):
+        return {k: copy(v) for k, v in obj.items()} if isinstance(obj, dict) else obj
+
+    raw = copy(cfg.raw)
+    for name, v in values.items():
+        *path, key = name.split(".")
+        table = raw
+        for part in path:
+            table = table[part]
+        table[key] = v
+    return config_from_dict(raw, cfg.source)

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .config import AXES, Config, config_from_dict
+from .config import AXES, Config, with_values
 
 DOUBLE = ("idmpc/mixed", "mpc/hinf")
 HOLD_S, MOVE_S, SETTLE_S = 4.0, 1.0, 0.25
@@ -55,17 +55,12 @@ def wide_pitch(cfg: Config, amplitude_deg: float) -> tuple[Config, bool]:
     reach = min(s["center_us"] - s["pulse_min_us"], s["pulse_max_us"] - s["center_us"]) / s["us_per_rad"]
     if math.degrees(reach) >= amplitude_deg + 10.0:
         return cfg, False
-    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.raw.items()}
-    raw["servos"] = {a: dict(v) for a, v in raw["servos"].items()}
-    raw["servos"]["pitch"]["pulse_min_us"], raw["servos"]["pitch"]["pulse_max_us"] = WIDE_PULSES
-    return config_from_dict(raw, cfg.source), True
+    return with_values(cfg, {"servos.pitch.pulse_min_us": WIDE_PULSES[0], "servos.pitch.pulse_max_us": WIDE_PULSES[1]}), True
 
 
 def fixed_of(cfg: Config) -> Config:
     """The same config without the schedule: K at model.operating_pitch_deg, each servo on its axis."""
-    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.raw.items()}
-    raw["controller"]["decouple"] = False
-    return config_from_dict(raw, cfg.source)
+    return with_values(cfg, {"controller.decouple": False})
 
 
 def _task(args) -> tuple[int, str, dict, float]:

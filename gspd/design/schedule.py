@@ -32,7 +32,7 @@ from dataclasses import replace
 import control
 import numpy as np
 
-from ..config import Config, config_from_dict
+from ..config import Config, with_values
 from ..model import coupling, inner_plant
 from .verify import verify_closed_loop
 
@@ -68,11 +68,8 @@ def roll_gain(cfg: Config, pitch: float) -> float:
 
 
 def _scaled(cfg: Config, yaw: float, roll: float) -> Config:
-    raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
-    raw["servos"] = {a: dict(v) for a, v in raw["servos"].items()}
-    raw["servos"]["yaw"]["natural_freq_hz"] *= yaw
-    raw["servos"]["roll"]["natural_freq_hz"] *= roll
-    return config_from_dict(raw, cfg.source)
+    f = {a: cfg["servos"][a]["natural_freq_hz"] for a in ("yaw", "roll")}
+    return with_values(cfg, {"servos.yaw.natural_freq_hz": f["yaw"] * yaw, "servos.roll.natural_freq_hz": f["roll"] * roll})
 
 
 def mismatch_cases(cfg: Config) -> dict[str, Config]:

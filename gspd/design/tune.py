@@ -22,7 +22,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..config import Config, config_from_dict
+from .. import config
+from ..config import Config
 from . import wholeloop as wl
 
 # (section, key, lower, upper): what the search may move, and how far (log-space bounds).
@@ -94,12 +95,8 @@ def bumps_of(scenario) -> list[tuple[float, float]]:
 
 
 def with_values(cfg: Config, values: dict) -> Config:
-    """`cfg` with the \"section.key\" → value pairs of `values` set (validated as a config file is)."""
-    raw = {sec: dict(tab) if isinstance(tab, dict) else tab for sec, tab in cfg.raw.items()}
-    for name, v in values.items():
-        sec, key = name.split(".")
-        raw[sec][key] = float(v)
-    return config_from_dict(raw, cfg.source)
+    """`cfg` with the knobs of `values` ("section.key" → number) set, as floats."""
+    return config.with_values(cfg, {k: float(v) for k, v in values.items()})
 
 
 # minimize the worst vertex's error, the nominal plant's, or their mean (all: stable on the set)
