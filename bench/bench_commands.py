@@ -3,7 +3,9 @@
 Runs `gspd sim` and `gspd run` (commands on, loopback) on the virtual rig, records every tick's
 jitter from the telemetry (decimation 1) in `--blocks` pairs of windows, one quiet, one while a
 zenoh session fires `--rate` queries a second at gspd/<rig>/cmd/rate (`--seconds` of each kind in
-all), and prints the p50/p99 of both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without.
+all), and prints the p50/p99 of both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without,
+the control thread deployed as a lab deploys it (`--isolate --fifo 50`). `--key nothing` floods a key
+nobody serves: the same load on the machine, none on the daemon (what the harness alone costs).
 Prints figures; not a pass/fail test.
 """
 
@@ -28,11 +30,25 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of each kind, quiet and flooded")
     ap.add_argument("--blocks", type=int, default=10, help="quiet and flooded windows alternate this many times")
     ap.add_argument("--rate", type=float, default=1000.0, help="commands a second in the flood")
+    ap.add_argument("--key", default="cmd/rate", help="where under gspd/bench/ the flood goes: a key nobody serves (e.g. "
+                    "'nothing') loads the machine alike but leaves the daemon out, and so tells its cost from the harness's")
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
     ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
                     "lab deploys it (gspd.service allows it; needs CAP_SYS_NICE): 0 = normal scheduling")
+    ap.add_argument("--isolate", action="store_true", help="the control thread alone on the last CPU (realtime.cpu), this "
+                    "bench and the virtual rig on the others, as a lab isolates the loop's core (isolcpus)")
     a = ap.parse_args()
+    import os
+
     import zenoh
+
+    cpu = -1
+    if a.isolate:
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) < 2:
+            ap.error("--isolate needs two CPUs or more")
+        cpu = cpus[-1]
+        os.sched_setaffinity(0, set(cpus[:-1]))  # inherited by the virtual rig started below
 
     from gspd.telemetry import Subscriber, zenoh_config
 
@@ -45,13 +61,14 @@ def main() -> None:
     (tmp / "sc.toml").write_text("[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n")
     (tmp / "rig.toml").write_text(f'[rig]\nname = "bench"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
                                   f'[controller]\nconfiguration = "{a.configuration}"\n{art}[telemetry]\nlisten = "{ep}"\n'
-                                  f'[commands]\nenabled = true\n[realtime]\nsched_fifo_priority = {a.fifo}\n')
+                                  f'[commands]\nenabled = true\n[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {cpu}\n')
     sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir", str(tmp / "run"),
                             "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     while sim.stdout.readline().strip() != "ready":
         pass
     daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              preexec_fn=(lambda: os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))) if a.isolate else None)
     try:
         time.sleep(1.0)
         sub = Subscriber("bench", connect=ep, keys="telemetry")
@@ -70,7 +87,7 @@ def main() -> None:
                 while time.monotonic() < t0 + seconds:  # 10 ms batches: the flood, not a spinning client, is measured
                     time.sleep(max(0.0, t0 + k / a.rate - time.monotonic()))
                     for _ in range(max(1, int(a.rate / 100))):
-                        handlers.append(client.get("gspd/bench/cmd/rate", payload=b'{"roll": 0.5}', timeout=3.0))
+                        handlers.append(client.get(f"gspd/bench/{a.key}", payload=b'{"roll": 0.5}', timeout=3.0))
                         k += 1
             else:
                 time.sleep(seconds)
