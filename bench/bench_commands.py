@@ -35,16 +35,16 @@ def main() -> None:
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
     ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
                     "lab deploys it (gspd.service allows it; needs CAP_SYS_NICE): 0 = normal scheduling")
-    ap.add_argument("--isolate", action="store_true", help="the control thread alone on the last CPU (realtime.cpu), this "
-                    "bench and the virtual rig on the others, as a lab isolates the loop's core (isolcpus)")
+    ap.add_argument("--isolate", action="store_true", help="the daemon's control thread pinned to the last CPU (realtime.cpu), "
+                    "this bench and the virtual rig kept off it, as a lab keeps the loop's core for it (isolcpus; the "
+                    "daemon's other threads may still use that core here)")
     a = ap.parse_args()
     import os
 
     import zenoh
 
-    cpu = -1
+    cpu, cpus = -1, sorted(os.sched_getaffinity(0))
     if a.isolate:
-        cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) < 2:
             ap.error("--isolate needs two CPUs or more")
         cpu = cpus[-1]
@@ -68,7 +68,7 @@ def main() -> None:
         pass
     daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(tmp / "rig.toml")],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              preexec_fn=(lambda: os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))) if a.isolate else None)
+                              preexec_fn=(lambda: os.sched_setaffinity(0, set(cpus))) if a.isolate else None)
     try:
         time.sleep(1.0)
         sub = Subscriber("bench", connect=ep, keys="telemetry")
