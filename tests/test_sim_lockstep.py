@@ -70,7 +70,7 @@ def test_euler_yxz_is_scipys_decomposition(yaw, pitch, roll):
     """The same rotation back everywhere, gimbal lock included; the same angles away from it."""
     m = Rotation.from_euler("YXZ", [yaw, pitch, roll]).as_matrix()
     got = np.array(euler_yxz(m))
-    assert np.allclose(Rotation.from_euler("YXZ", got).as_matrix(), m, atol=1e-6)  # ill-conditioned at the lock
+    assert np.allclose(Rotation.from_euler("YXZ", got).as_matrix(), m, rtol=0.0, atol=1e-7)  # as euler_yxz promises, lock included
     if abs(pitch) < 1.5:  # away from gimbal lock the angles themselves agree
         assert np.allclose(got, Rotation.from_matrix(m).as_euler("YXZ"), atol=1e-9)
 
