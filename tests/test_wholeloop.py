@@ -44,8 +44,11 @@ class FloatLimits:
         return self._u[axis]
 
 
-def pipeline_error(cfg: Config, art, plant: wl.AxisPlant, axis: int, w: np.ndarray) -> np.ndarray:
-    """The real Pipeline (plain MPC, solved tight) on the model's own discrete plant, base angle `w` on `axis`."""
+def pipeline_error(cfg: Config, art, plant: wl.AxisPlant, axis: int, w: np.ndarray, na=None, nr=None) -> np.ndarray:
+    """The real Pipeline (plain MPC, solved tight) on the model's own discrete plant, base angle `w` on
+    `axis`, the measured angle and rate off the true ones by `na` and `nr` (default none): the true error."""
+    na = np.zeros(len(w)) if na is None else na
+    nr = np.zeros(len(w)) if nr is None else nr
     pipe = Pipeline(cfg, "mpc/hinf", art)
     pipe.mpc.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
     pipe.inner.fade_steps = 1
@@ -57,9 +60,9 @@ def pipeline_error(cfg: Config, art, plant: wl.AxisPlant, axis: int, w: np.ndarr
     angles, rates, e = np.zeros(3), np.zeros(3), []
     prev = 0.0
     for k in range(len(w)):
-        angles[axis] = plant.gain * x[0] + w[k]
-        rates[axis] = plant.gain * x[1] + (w[k] - prev) / pipe.dt
-        e.append(angles[axis])
+        angles[axis] = plant.gain * x[0] + w[k] + na[k]
+        rates[axis] = plant.gain * x[1] + (w[k] - prev) / pipe.dt + nr[k]
+        e.append(plant.gain * x[0] + w[k])
         pipe.tick(angles, rates, True)
         pipe.after_send()
         u = pipe.u_real[axis]
@@ -88,6 +91,22 @@ def test_the_model_is_the_pipeline_in_its_linear_regime(artifacts):
     c = wl.controllers(CFG, art, id_weights=False)[1]
     got, want = pipeline_error(CFG, art, plant, 1, w), model_error(c, plant, w)
     assert np.sqrt(np.mean((got - want) ** 2)) < 0.01 * np.sqrt(np.mean(want ** 2)), np.abs(got - want).max()
+
+
+def test_measurement_errors_enter_the_model_as_they_enter_the_pipeline(artifacts):
+    """AHRS noise on the angle and the rate: the loop sees it, the platform's error is what it does with it."""
+    art = artifacts["hinf"]
+    plant = wl.AxisPlant(8.0, 0.7, 0.017, 1.0)
+    rng = np.random.default_rng(3)
+    n = 600
+    w = 0.03 * np.sin(2 * math.pi * 0.9 * np.arange(n) / CFG["loop"]["rate_hz"])
+    na, nr = math.radians(0.1) * rng.standard_normal(n), math.radians(3.0) * rng.standard_normal(n)
+    c = wl.controllers(CFG, art, id_weights=False)[0]
+    got = pipeline_error(CFG, art, plant, 0, w, na, nr)
+    want = wl.response(c, plant, w, angle_error=na, rate_error=nr)[0]
+    quiet = wl.response(c, plant, w)[0]
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.01 * np.sqrt(np.mean(want ** 2)), np.abs(got - want).max()
+    assert np.sqrt(np.mean((want - quiet) ** 2)) > 0.05 * np.sqrt(np.mean(want ** 2))  # the noise did count
 
 
 def test_margins_are_where_the_loop_goes_unstable(artifacts):

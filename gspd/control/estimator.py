@@ -62,6 +62,18 @@ class EstimatorStats:
     predictions: int = 0  # ticks with no usable sample
 
 
+def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0) -> None:
+    """One axis's filter state (in place) started from a measurement: the servo at rest where it
+    was commanded, the rest of the angle read as base attitude, the delay line full of the sample
+    (the whole-loop model starts the same way: gspd.design.wholeloop.response)."""
+    xi[:] = 0.0
+    xi[0] = servo
+    xi[2] = angle - servo
+    xi[3] = rate
+    xi[4::2] = angle
+    xi[5::2] = rate
+
+
 class Estimator:
     """All three axes; `x` holds [θ_s, ω_s, d, ḋ] per axis after each `step` (rad, rad/s)."""
 
@@ -98,16 +110,9 @@ class Estimator:
     def reset(self, angles, rates, servo=(0.0, 0.0, 0.0)) -> None:
         """Start from a measurement: the servo at rest where it was commanded, the rest of the angle
         read as base attitude."""
-        self.xi[:] = 0.0
         n = self.filters[0].F.shape[0]
         for i in range(3):
-            base = i * n
-            self.xi[base] = servo[i]
-            self.xi[base + 2] = angles[i] - servo[i]
-            self.xi[base + 3] = rates[i]
-            for k in range(self.N):  # fill the delay line with the same sample
-                self.xi[base + 4 + 2 * k] = angles[i]
-                self.xi[base + 5 + 2 * k] = rates[i]
+            axis_start(self.xi[i * n:(i + 1) * n], angles[i], rates[i], servo[i])
         self.x[:] = self.L @ self.xi
         self.ready = True
 

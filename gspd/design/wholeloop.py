@@ -45,6 +45,15 @@ def nominal_plant(cfg: Config, axis: str) -> AxisPlant:
     return AxisPlant(s["natural_freq_hz"], s["damping"], d.frame_hold + d.serial + d.ahrs)
 
 
+EXOGENOUS = ("base", "angle_error", "rate_error")  # the loop's inputs each tick, rad and rad/s
+
+
+def _exogenous(n: int, j: int) -> np.ndarray:
+    r = np.zeros(n + len(EXOGENOUS))
+    r[n + j] = 1.0
+    return r
+
+
 @dataclass
 class Controller:
     """The linear parts of one axis's controller, taken from the objects the daemon runs."""
@@ -118,15 +127,16 @@ class _Layout:
 
 
 def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, _Layout]:
-    """Per phase of the outer period, [A_p | B_p] of s⁺ = A_p s + B_p w (w the base angle this tick),
-    and the error e = C s + D w (the platform's attitude error, reference zero)."""
+    """Per phase of the outer period, [A_p | B_p] of s⁺ = A_p s + B_p w, and the error e = C s + D w
+    (the platform's attitude error, reference zero). w this tick: [base angle, error of the measured
+    angle, error of the measured rate] (`EXOGENOUS`): the base moves the platform, the measurement
+    errors (AHRS noise, sampling) only what the loop sees."""
     Phi, G0, G1, m = _plant_discrete(p, c.dt)
     f = c.est
     nf, nK = f.F.shape[0], c.AK.shape[0]
     L = _Layout({"x": 2, "buf": m + 1, "dprev": 1, "xi": nf, "xK": nK, "xi_in": 1, "xi_out": 1, "plan": 5})
     n = L.n
-    W = n  # column of the exogenous input in the row vectors below
-    row = lambda: np.zeros(n + 1)  # noqa: E731
+    row = lambda: np.zeros(n + len(EXOGENOUS))  # noqa: E731
 
     def unit(name: str, k: int = 0) -> np.ndarray:
         r = row()
@@ -135,10 +145,9 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
 
     g = p.gain
     th, om = unit("x", 0), unit("x", 1)
-    w = row()
-    w[W] = 1.0
-    y = np.vstack([g * th + w, g * om + (w - unit("dprev")) / c.dt])  # [angle, rate] rows
-    xi = np.zeros((nf, n + 1))
+    w, na, ng = (_exogenous(n, j) for j in range(len(EXOGENOUS)))
+    y = np.vstack([g * th + w + na, g * om + (w - unit("dprev")) / c.dt + ng])  # [angle, rate] rows as measured
+    xi = np.zeros((nf, n + len(EXOGENOUS)))
     xi[:, L["xi"]] = np.eye(nf)
     u_prev = unit("buf", 0)
     innov = y - f.H @ xi
@@ -146,7 +155,7 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
     xi_next = f.F @ xi + np.outer(f.Fu[:, 0], u_prev) + f.K @ innov
     maps_A, maps_B = [], []
     for phase in range(c.every):
-        nxt = np.zeros((n, n + 1))
+        nxt = np.zeros((n, n + len(EXOGENOUS)))
         nxt[L["xi"]] = xi_next
         plan = [unit("plan", j) for j in range(5)]  # u0, θp0, θp1, dp0, dp1
         xi_out = unit("xi_out")
@@ -163,7 +172,7 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
         xi_in = unit("xi_in") + c.dt * e_in
         nxt[L["xi_in"]] = xi_in
         yK = np.vstack([e_in, edot_in, xi_in])
-        xK = np.zeros((nK, n + 1))
+        xK = np.zeros((nK, n + len(EXOGENOUS)))
         xK[:, L["xK"]] = np.eye(nK)
         v = c.CK @ xK + c.DK @ yK
         nxt[L["xK"]] = c.AK @ xK + c.BK @ yK
@@ -363,57 +372,89 @@ def pid_controller(cfg: Config) -> PIDController:
 
 
 def pid_tick_maps(c: PIDController, p: AxisPlant):
-    """The PID loop's one tick, as `tick_maps` gives the double loop's: ([A], [B], C, D)."""
+    """The PID loop's one tick, as `tick_maps` gives the double loop's: ([A], [B], C, D, layout)."""
     Phi, G0, G1, m = _plant_discrete(p, c.dt)
     L = _Layout({"x": 2, "buf": m + 1, "dprev": 1, "xi": 1, "edot": 1})
     n = L.n
     a = math.exp(-2 * math.pi * c.d_filter_hz * c.dt)
 
     def unit(name: str, k: int = 0) -> np.ndarray:
-        r = np.zeros(n + 1)
+        r = np.zeros(n + len(EXOGENOUS))
         r[L[name].start + k] = 1.0
         return r
 
-    th, om, w = unit("x", 0), unit("x", 1), np.zeros(n + 1)
-    w[n] = 1.0
-    e = p.gain * th + w
-    rate = p.gain * om + (w - unit("dprev")) / c.dt
+    th, om = unit("x", 0), unit("x", 1)
+    w, na, ng = (_exogenous(n, j) for j in range(len(EXOGENOUS)))
+    e = p.gain * th + w  # the true error; the PID acts on the measured one
+    e_m = e + na
+    rate = p.gain * om + (w - unit("dprev")) / c.dt + ng
     edot = a * unit("edot") + (1 - a) * rate
-    xi = unit("xi") + c.dt * e
-    u = -(c.kp * e + c.ki * xi + c.kd * edot)
+    xi = unit("xi") + c.dt * e_m
+    u = -(c.kp * e_m + c.ki * xi + c.kd * edot)
     buf = [unit("buf", j) for j in range(m + 1)]
     u_m = u if m == 0 else buf[m - 1]
-    nxt = np.zeros((n, n + 1))
+    nxt = np.zeros((n, n + len(EXOGENOUS)))
     nxt[L["x"]] = Phi @ np.vstack([th, om]) + np.outer(G0, u_m) + np.outer(G1, buf[m])
     nxt[L["buf"]] = np.vstack([u] + buf[:-1])
     nxt[L["dprev"]] = w
     nxt[L["xi"]] = xi
     nxt[L["edot"]] = edot
-    return [nxt[:, :n]], [nxt[:, n:]], e[None, :n], e[None, n:]
+    return [nxt[:, :n]], [nxt[:, n:]], e[None, :n], e[None, n:], L
 
 
 def _maps(c, p: AxisPlant):
-    return pid_tick_maps(c, p) if isinstance(c, PIDController) else tick_maps(c, p)[:4]
+    return pid_tick_maps(c, p) if isinstance(c, PIDController) else tick_maps(c, p)
 
 
 def pid_spectral_radius(c: PIDController, p: AxisPlant) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(pid_tick_maps(c, p)[0][0]))))
 
 
+def response(c, p: AxisPlant, w_of: np.ndarray, started: bool = False, angle_error=None,
+             rate_error=None) -> tuple[np.ndarray, np.ndarray]:
+    """The loop's (a double loop's `Controller` or a `PIDController`) attitude error and servo
+    command (rad, one value a tick, platform coordinates) for the base-angle sequence `w_of` and
+    the errors of the measured angle and rate (rad, rad/s a tick; none by default), from rest, or
+    (`started`) as the daemon starts a double loop: its estimator from the first sample, the
+    base's angle then read as base attitude (`gspd.control.estimator.axis_start`). Simulated one
+    outer period at a time (the tick maps lifted, as `lifted` does)."""
+    A, B, C, D, L = _maps(c, p)
+    P, n, q, b = len(A), A[0].shape[0], B[0].shape[1], L["buf"].start  # buf[0]: the command this tick sent
+    Phi, Gam = np.eye(n), np.zeros((n, P * q))
+    Pe, De, Pu, Du = np.zeros((P, n)), np.zeros((P, P * q)), np.zeros((P, n)), np.zeros((P, P * q))
+    for k in range(P):
+        Pe[k], De[k] = (C @ Phi)[0], (C @ Gam)[0]
+        De[k, k * q:(k + 1) * q] += D[0]
+        Gam = A[k] @ Gam
+        Gam[:, k * q:(k + 1) * q] += B[k]
+        Phi = A[k] @ Phi
+        Pu[k], Du[k] = Phi[b], Gam[b]
+    m = len(w_of)
+    X = np.zeros((-(-m // P) * P, q))
+    X[:m, 0] = w_of
+    for j, seq in ((1, angle_error), (2, rate_error)):
+        if seq is not None:
+            X[:m, j] = seq
+    W = X.reshape(-1, P * q)
+    E, U = np.zeros((len(W), P)), np.zeros((len(W), P))
+    s = np.zeros(n)
+    if started and isinstance(c, Controller) and m:
+        from ..control.estimator import axis_start
+
+        axis_start(s[L["xi"]], float(w_of[0]), 0.0)  # a view: fills s in place
+        s[L["dprev"]] = w_of[0]
+    for j, wj in enumerate(W):
+        E[j] = Pe @ s + De @ wj
+        U[j] = Pu @ s + Du @ wj
+        s = Phi @ s + Gam @ wj
+    return E.ravel()[:m], U.ravel()[:m]
+
+
 def response_error(c, p: AxisPlant, w_of: np.ndarray, skip: int = 0) -> float:
-    """RMS attitude error (rad) of the loop (a double loop's `Controller` or a `PIDController`) for
-    the base-angle sequence `w_of` (one value a tick, rad), simulated tick by tick from rest; the
+    """RMS attitude error (rad) of the loop for the base-angle sequence `w_of` (`response`); the
     first `skip` ticks do not count."""
-    A, B, C, D = _maps(c, p)
-    s = np.zeros(A[0].shape[0])
-    acc = 0.0
-    for k, w in enumerate(w_of):
-        if k >= skip:
-            e = float(C[0] @ s) + D[0, 0] * w
-            acc += e * e
-        ph = k % c.every
-        s = A[ph] @ s + B[ph][:, 0] * w
-    return math.sqrt(acc / max(1, len(w_of) - skip))
+    e = response(c, p, w_of)[0][skip:]
+    return math.sqrt(float(e @ e) / max(1, len(w_of) - skip))
 
 
 def sinusoid_error(c, p: AxisPlant, freq_hz: float, amplitude: float, secs: float = 5.0) -> float:
