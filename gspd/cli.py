@@ -133,6 +133,12 @@ def _cmd_design(args: argparse.Namespace) -> int:
     bad = [r for r in rd.robustness if not r["stable"]]
     print(f"robustness (bandwidth ±30 %, delay ±50 %): {len(rd.robustness) - len(bad)}/{len(rd.robustness)} stable")
     print(schedule.describe(rd.schedule))
+    from .design.artifact import load_artifact
+    from .design.guardbounds import guard_bounds
+
+    art = load_artifact(out)
+    for name in (f"mpc/{cfg['design']['kind']}", f"idmpc/{cfg['design']['kind']}"):
+        print(f"{name}: loop guard: {guard_bounds(cfg, art, name).describe()}")
     if front is not None:
         from .design import pareto
 

@@ -150,8 +150,13 @@ CONFIG = Table(
                 "fallback": Field(str, "pid", choices=("pid", "nlpid"), doc="the baseline that takes over, started bumplessly from the pulses the servos hold"),
                 "window_s": Field(float, 0.25, 0.02, 5.0, doc="window of the oscillation check"),
                 "arm_s": Field(float, 0.3, 0.0, 60.0, doc="after a (re)start the oscillation check waits this long (the first pull-in of the base's offset is a step, not a swing); the max_error_deg check is armed at once"),
-                "highpass_hz": Field(float, 3.0, 0.1, 50.0, doc="the error is high-passed above this before its RMS is taken (reference moves and base sway are slower)"),
-                "oscillation_deg": Field(float, 1.5, 0.01, 45.0, doc="trip when the high-passed error's RMS over window_s exceeds this on any axis (nominal ≤ 0.84° on the compare scenario)"),
+                "highpass_hz": Field(float, 3.0, 0.1, 50.0, doc="the error and the correction's rate are high-passed above this before their RMS is taken (reference moves and base sway are slower)"),
+                "lowpass_hz": Field(float, 12.0, 0.2, 100.0, doc="… and low-passed below this (above highpass_hz): a swing is near the loop's crossover, the outer plan's 50 Hz steps and the 1 µs rounding are not"),
+                "bounds": Field(str, "design", choices=("design", "config"), doc="where the window checks' bounds come from: design = per axis, the worst the whole double loop does on guard.motion at the config's plant and the stable vertices of [uncertainty], times guard.margin (gspd.design.guardbounds; computed at start); config = guard.oscillation_deg and guard.rate_dps on every axis"),
+                "margin": Field(float, 1.5, 1.0, 100.0, doc="design bounds: × the worst level inside the set (the linear model misses the rig's Euler coupling, dead band and gyro sampling)"),
+                "motion": Field(str, "", doc="design bounds: the scenario TOML (relative to the config file) whose base motion and trajectory the loop is measured on; '' = sim/scenarios/compare.toml"),
+                "oscillation_deg": Field(float, 1.5, 0.01, 45.0, doc="config bounds: trip when the band-passed error's RMS over window_s exceeds this on any axis"),
+                "rate_dps": Field(float, 150.0, 1.0, 1e5, doc="config bounds: trip when the band-passed rate of the command's correction (command − reference) has an RMS over window_s above this on any axis"),
                 "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
             }
         ),
@@ -308,6 +313,12 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     if d["rolloff_gain"] > 1 and d["rolloff_hz"] * d["rolloff_gain"] >= d["pole_radius_hz"]:
         raise ConfigError(source, "design.rolloff_gain", f"rolloff_hz × rolloff_gain = {d['rolloff_hz'] * d['rolloff_gain']:g} Hz "
                           f"must stay below design.pole_radius_hz = {d['pole_radius_hz']:g} Hz (the weight's pole is a closed-loop pole)")
+    g = raw["guard"]
+    if g["motion"] and not _beside(source, g["motion"]).is_file():
+        raise ConfigError(source, "guard.motion", f"{_beside(source, g['motion'])}: no such file (a scenario TOML; '' = the compare scenario)")
+    if not g["highpass_hz"] < g["lowpass_hz"] < nyquist:
+        raise ConfigError(source, "guard.lowpass_hz", f"must lie above guard.highpass_hz = {g['highpass_hz']:g} Hz and below the loop's "
+                          f"Nyquist frequency {nyquist:g} Hz, got {g['lowpass_hz']:g} Hz")
     return raw
 
 

@@ -151,7 +151,10 @@ def run_one(cfg: Config, scenario, name: str, artifact, duration: float, guarded
     pipe = Pipeline(cfg, name, artifact, reference=ref)
     guard = None
     if guarded and pipe.double:
-        guard = (LoopGuard(cfg["guard"], pipe.dt), Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
+        from .design.guardbounds import guard_bounds
+
+        guard = (LoopGuard(cfg["guard"], pipe.dt, guard_bounds(cfg, artifact, name)),
+                 Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
     r = run(cfg, scenario, pipe, duration, guard=guard)
     m = metrics(r)
     trip = r.stats.get("guard_trip")

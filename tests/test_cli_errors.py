@@ -40,6 +40,8 @@ CASES = [
     (["config", "check", "{tmp}/tls.toml"], 78, "telemetry.tls_ca_file"),
     (["bench", "pitch", "--amplitude", "100"], 64, "--amplitude"),
     (["bench", "pitch", "--rigs", "-1"], 64, "--rigs"),
+    (["config", "check", "{tmp}/motion.toml"], 78, "guard.motion"),
+    (["run", "--config", "{tmp}/band.toml"], 78, "guard.lowpass_hz"),
 ]
 
 
@@ -47,6 +49,8 @@ CASES = [
 def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words):
     (tmp_path / "bad-endpoint.toml").write_text('[telemetry]\nconnect = ["tcp/127.0.0.1:7447", "foo:bar"]\n')
     (tmp_path / "tls.toml").write_text('[telemetry]\nlisten = "tls/localhost:7447"\n')  # TLS without its files
+    (tmp_path / "motion.toml").write_text('[guard]\nmotion = "no-such-scenario.toml"\n')
+    (tmp_path / "band.toml").write_text('[guard]\nhighpass_hz = 5.0\nlowpass_hz = 4.0\n')
     t0 = time.monotonic()
     r = gspd(*[a.format(tmp=tmp_path, file=afile) for a in args])
     assert r.returncode == code, (r.returncode, r.stderr)
@@ -70,6 +74,19 @@ def test_config_check_refuses_what_run_refuses(tmp_path):
     for args in (["config", "check", cfg], ["run", "--config", cfg, "--duration", "1"]):
         r = gspd(*args)
         assert r.returncode == 78 and "needs a 'hinf' artifact" in r.stderr, (args, r.stderr)
+
+
+def test_run_refuses_a_double_loop_unstable_on_its_own_plant(tmp_path):
+    """The estimator and MPC knobs are not in the design's fingerprint: a loop retuned past stability
+    after its design is refused at start (the loop guard has no quiet level to take bounds from)."""
+    (tmp_path / "ok.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n')
+    r = gspd("design", "--config", tmp_path / "ok.toml", "--out", tmp_path / "c.json", timeout=300)
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "bad.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n'
+                                       '[estimator]\ndisturbance_accel = 5.0\n[mpc]\nq_error = 5e4\n')
+    r = gspd("run", "--config", tmp_path / "bad.toml", "--duration", "1")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 65 and len(lines) == 1 and "unstable on the config's own" in lines[0], r.stderr
 
 
 def test_a_recording_that_received_nothing_says_so_and_fails(tmp_path):

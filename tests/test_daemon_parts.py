@@ -50,3 +50,24 @@ def test_fault_names_read_gspd_bits_not_the_shared_mavlink_ones():
     assert fault_names(both) == ["ahrs_stale", "servo_lost"]
     assert fault_names(FAULTS["ahrs_stale"] & 0xFFFF) == []  # COMMS_ERROR alone names no gspd fault
     assert len({b & ~0xFFFF for b in FAULTS.values()}) == len(FAULTS)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 250), st.floats(0.5, 10.0), st.floats(1.0, 80.0), st.floats(0.02, 0.5), st.floats(0.0, 0.5),
+       st.integers(0, 2**31 - 1))
+def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above, window, arm, seed):
+    """What the daemon compares each tick (LoopGuard.update) is what the design takes its bounds from
+    (peak_levels over a whole run, gspd.design.guardbounds): the same band-pass, window and arming."""
+    from gspd.daemon.loopguard import GuardBounds, LoopGuard, peak_levels, rates
+
+    guard = {"highpass_hz": highpass, "lowpass_hz": min(highpass + above, 99.0), "window_s": window, "arm_s": arm,
+             "max_error_deg": 180.0}
+    rng = np.random.default_rng(seed)
+    err, corr = 0.05 * rng.standard_normal((n, 3)), np.cumsum(0.01 * rng.standard_normal((n, 3)), axis=0)
+    g = LoopGuard(guard, 0.005, GuardBounds((1e9,) * 3, (1e9,) * 3, "test"))
+    seen = np.zeros(6)
+    for k in range(n):
+        assert g.update(err[k], corr[k]) is None
+        seen = np.maximum(seen, g.levels())
+    want = peak_levels(np.column_stack([err, rates(corr, 0.005)]), guard, 0.005)
+    assert np.allclose(seen, want, rtol=1e-7, atol=1e-12), (seen, want)

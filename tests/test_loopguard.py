@@ -1,5 +1,6 @@
-"""The run-time loop guard in closed loop on the lockstep rig (simulated time): quiet on the nominal
-rig, and on rigs that swing it trips before the error reaches guard.max_error_deg."""
+"""The run-time loop guard: its statistic (per tick and over a run, the same), its bounds from the
+design, and in closed loop on the lockstep rig (simulated time) quiet inside the uncertainty set,
+tripping before the error reaches guard.max_error_deg on rigs beyond it."""
 
 import math
 
@@ -10,6 +11,7 @@ from gspd.closedloop import reference_of, run
 from gspd.config import AXES, config_from_dict, load_config
 from gspd.control.pipeline import Pipeline
 from gspd.daemon.loopguard import LoopGuard
+from gspd.design.guardbounds import guard_bounds
 from gspd.robust import rig_scenario
 from sim.scenario import SCENARIO_DIR, load_scenario
 
@@ -37,25 +39,72 @@ def guarded(artifacts, name, sample, duration=8.0, cfg=CFG):
     the true attitude error's peak over the whole run (hand-over included)."""
     sc = rig_scenario(cfg, BASE, sample)
     ref = reference_of(sc)
-    g = (LoopGuard(cfg["guard"], 1.0 / cfg["loop"]["rate_hz"]), Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
-    r = run(cfg, sc, Pipeline(cfg, name, artifacts[name.split("/")[1]], reference=ref), duration, guard=g)
+    art = artifacts[name.split("/")[1]]
+    g = (LoopGuard(cfg["guard"], 1.0 / cfg["loop"]["rate_hz"], guard_bounds(cfg, art, name)),
+         Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
+    r = run(cfg, sc, Pipeline(cfg, name, art, reference=ref), duration, guard=g)
     trip = r.stats["guard_trip"]
     return (None if trip is None else trip[0]), float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
 
 
 @pytest.mark.parametrize("name", ["mpc/hinf", "idmpc/mixed"])
-def test_quiet_on_the_nominal_rig_at_8_ms_and_pitched_45_deg(artifacts, name):
-    """Pitched 45°, roll's gain would be 1.41 without the decoupler (gspd.control.decoupler): it swung."""
-    for sample in (rig(), rig(latency_s=0.008), rig(pitch_deg=45.0)):
-        t, peak = guarded(artifacts, name, sample)
-        assert t is None, (sample["ahrs_latency_s"], t)
+def test_quiet_inside_the_set(artifacts, name):
+    """The nominal rig, 8 ms of latency and pitched ±45° (a 45° move in 1 s at the start: the
+    correction, not the command, is watched), past the 12 s bump. Not the set's slow, lightly damped,
+    late corner: there the mixed loop's roll rings up to 9° after the 15° pan at 6 s (the axes'
+    coupling, which the per-axis model leaves out) and the guard takes it at 8.5 s."""
+    for sample in (rig(), rig(latency_s=0.008), rig(pitch_deg=45.0), rig(pitch_deg=-45.0)):
+        t, peak = guarded(artifacts, name, sample, duration=13.0)
+        assert t is None, (sample, t)
+
+
+@pytest.mark.parametrize("sample", [rig(latency_s=0.060), rig(freq_scale=0.4)], ids=["60 ms latency", "servos at 0.4x"])
+def test_trips_the_tuned_loop_before_its_swing_reaches_the_bound(artifacts, sample):
+    """Far outside the set the tuned loop swings (unguarded past 10° within 2.1 s at 60 ms, 5.6 s on
+    servos at 0.4× and ζ 0.4): the guard hands over after the arming, and the PID holds."""
+    sample["servo_damping"] = dict.fromkeys(AXES, 0.4 if sample["servo_freq_scale"]["pitch"] < 1 else 0.8)
+    t, peak = guarded(artifacts, "idmpc/mixed", sample, duration=7.0)
+    assert t is not None and CFG["guard"]["arm_s"] < t, t
+    assert peak < CFG["guard"]["max_error_deg"], (t, peak)
 
 
 @pytest.mark.parametrize("sample", [rig(latency_s=0.020), rig(latency_s=0.025), rig(freq_scale=0.55)],
                          ids=["20 ms latency", "25 ms latency", "servos at 0.55x"])
 def test_trips_before_the_swing_reaches_the_bound(artifacts, sample):
     """A loop that swings on these rigs: the estimator as fast as before `gspd tune` (the tuned loop
-    holds on all three; the guard is for the loop nobody tuned for the rig it runs on)."""
+    holds on all three; the guard is for the loop nobody tuned for the rig it runs on). Its bounds
+    come from its own nominal plant (it is unstable on every vertex of the set), and its roll
+    correction chatters near 10 Hz on the lockstep rig from the start, which the linear model does
+    not: the guard takes it over early."""
     t, peak = guarded(artifacts, "idmpc/mixed", sample, cfg=DETUNED)
     assert t is not None and peak < CFG["guard"]["max_error_deg"], (t, peak)
     assert math.isfinite(peak)
+
+
+def test_design_bounds_scale_with_the_margin_and_config_bounds_are_the_config(artifacts):
+    art = artifacts["mixed"]
+    b1 = guard_bounds(CFG, art, "idmpc/mixed")
+    b2 = guard_bounds(config_from_dict({"guard": {"margin": 3.0}}), art, "idmpc/mixed")
+    assert np.allclose(np.array(b2.error), 2.0 * np.array(b1.error)) and np.allclose(np.array(b2.rate), 2.0 * np.array(b1.rate))
+    assert all(math.radians(0.5) < x < math.radians(10.0) for x in b1.error), b1.describe()
+    b3 = guard_bounds(config_from_dict({"guard": {"bounds": "config", "oscillation_deg": 2.0, "rate_dps": 90.0}}), art, "idmpc/mixed")
+    assert b3.error == (math.radians(2.0),) * 3 and b3.rate == (math.radians(90.0),) * 3
+
+
+def test_a_bad_motion_file_names_guard_motion(artifacts, tmp_path):
+    from gspd.tomlschema import ConfigError
+
+    with pytest.raises(ConfigError, match="guard.motion.*no such file"):  # when the config loads
+        config_from_dict({"guard": {"motion": str(tmp_path / "missing.toml")}})
+    (tmp_path / "bad.toml").write_text("duration = -1\n")
+    cfg = config_from_dict({"guard": {"motion": str(tmp_path / "bad.toml")}})
+    with pytest.raises(ConfigError, match="guard.motion"):
+        guard_bounds(cfg, artifacts["mixed"], "idmpc/mixed")
+
+
+def test_a_loop_unstable_on_its_own_plant_has_no_bounds(artifacts):
+    from gspd.design.errors import SynthesisError
+
+    cfg = config_from_dict({"estimator": {"disturbance_accel": 5.0}, "mpc": {"q_error": 5e4}})
+    with pytest.raises(SynthesisError, match="unstable on the config's own"):
+        guard_bounds(cfg, artifacts["mixed"], "idmpc/mixed")

@@ -101,6 +101,8 @@ class Pipeline:
         self.pulses = [0, 0, 0]
         self.sat = np.zeros(3)
         self.error = np.zeros(3)  # attitude − reference, rad
+        self.correction = np.zeros(3)  # u_real − reference, rad: the command without the pointing (a pan leaves it)
+        self._ref = np.zeros(3)
         self.t = 0.0
         self._k = 0
         self._planned = -1  # the tick whose outer solve ran ahead (after the previous tick's write)
@@ -165,6 +167,7 @@ class Pipeline:
                 self._rates[i] = x[4 * i + 1] + x[4 * i + 3]
         r, rdot = self.reference(self.t)
         np.subtract(self._angles, r, out=self.error)
+        self._ref[:] = r
         t1 = time.perf_counter_ns() if prof else 0
         if self.double:
             if self._k % self.every == 0:
@@ -197,6 +200,7 @@ class Pipeline:
             self.servo[i] = self.limits.realized(i)
             self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
         self.decoupler.to_platform(self.servo, pitch, self.u_real, beta)
+        np.subtract(self.u_real, self._ref, out=self.correction)
         self._k += 1
         self.t += self.dt
         if prof:

@@ -89,7 +89,12 @@ class Daemon:
         self.pipeline = self.primary = self.pipelines[self.configuration]  # `pipeline`: the one running
         self.limits = self.pipeline.limits
         g = cfg["guard"]
-        self.loopguard = LoopGuard(g, self.dt) if g["enabled"] and (self.primary.double or c["enabled"]) else None
+        self.loopguard = None
+        if g["enabled"] and (self.primary.double or c["enabled"]):
+            from ..design.guardbounds import guard_bounds  # the whole loop's linear model: numpy only
+
+            self.guard_bounds = {n: guard_bounds(cfg, self.artifact, n) for n, p in self.pipelines.items() if p.double}
+            self.loopguard = LoopGuard(g, self.dt, self.guard_bounds.get(self.configuration))
         self.fallback = Pipeline(cfg, g["fallback"], reference=self.reference) if self.loopguard else None  # not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.commands = CommandServer(c) if c["enabled"] else None
@@ -143,6 +148,9 @@ class Daemon:
             self.telemetry.open()
             self.event("starting", configuration=self.configuration,
                        artifact=self.artifact.fingerprint if self.artifact else None)
+            if self.loopguard is not None:
+                for name, b in self.guard_bounds.items():
+                    self.event("guard", configuration=name, **b.as_dict())
             for line in service.apply_realtime(self.cfg["realtime"]):
                 self.log(f"gspd: realtime: {line}")
             if self.injector:
@@ -306,7 +314,7 @@ class Daemon:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
             if self.pipeline is self.primary and self.primary.double and self.loopguard is not None:
-                why = self.loopguard.update(self.pipeline.error)
+                why = self.loopguard.update(self.pipeline.error, self.pipeline.correction)
                 if why is not None:
                     self._degrade(why)
         elif out == "safe_pose":
@@ -357,6 +365,8 @@ class Daemon:
         self.limits = new.limits
         self.configuration = name
         if self.loopguard is not None:
+            if name in self.guard_bounds:
+                self.loopguard.bounds = self.guard_bounds[name]
             self.loopguard.reset()
         return Reply("configuration", "accepted", f"{name} runs now (bumpless)")
 

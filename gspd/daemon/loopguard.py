@@ -1,58 +1,143 @@
 """The run-time guard of the closed loop: catch a double loop that starts to swing, before it swings far.
 
 A rig whose delay or servos are outside what the controller was designed for oscillates near the
-inner loop's crossover (5–6 Hz on the lockstep rig at 12 ms of AHRS latency). The guard high-passes
-the measured attitude error per axis (first order, `guard.highpass_hz`: reference moves and base
-sway are slower) and trips when its RMS over the last `guard.window_s` exceeds
-`guard.oscillation_deg`, or at once when any |error| exceeds `guard.max_error_deg`. The
-oscillation check counts from `guard.arm_s` after a (re)start: the loop's first pull-in of the
-base's offset (5° in 0.1 s on the compare scenario) high-passes to ≈ 1.5° RMS by itself. On the compare
-scenario the nominal double loops stay at ≤ 0.84° of that RMS (0.98° at 8 ms latency); rigs that go
-on to swing past 10° cross 1.5° 0.4–4 s before they do (docs/daemon.md). O(1) a tick, no allocation.
+inner loop's crossover (5–6 Hz on the lockstep rig at 12 ms of AHRS latency). Per axis the guard
+band-passes two signals (first order each way, `guard.highpass_hz` to `guard.lowpass_hz`: reference
+moves and base sway are slower, the outer plan's 50 Hz steps and the 1 µs rounding faster): the
+measured attitude error and the rate of the command's correction (what the pulses command minus
+the reference, platform coordinates: a pan, however fast, leaves it). It trips when either's RMS over the last `guard.window_s` exceeds that axis's bound,
+or at once when any |error| exceeds `guard.max_error_deg`. The bounds (`GuardBounds`) come from the
+design by default (gspd.design.guardbounds: the worst the loop does inside the uncertainty set, times
+`guard.margin`) or from the config (`guard.bounds = "config"`). The window checks count from
+`guard.arm_s` after a (re)start: the loop's first pull-in of the base's offset is a step, not a
+swing. `update` is O(1) a tick, no allocation; `peak_levels` is the same statistic over a whole
+recorded or simulated run, for the design.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+
+import numpy as np
 
 from ..config import AXES
 
 
+@dataclass(frozen=True)
+class GuardBounds:
+    """Per axis (pitch, yaw, roll): the RMS over a window of the band-passed error (rad) and of the
+    band-passed rate of the command's correction (rad/s) that trips the guard; `source` says where
+    they come from."""
+
+    error: tuple[float, float, float]
+    rate: tuple[float, float, float]
+    source: str
+
+    def describe(self) -> str:
+        e = "/".join(f"{math.degrees(x):.2f}" for x in self.error)
+        r = "/".join(f"{math.degrees(x):.0f}" for x in self.rate)
+        return f"band-passed error {e}° RMS, correction rate {r} °/s RMS (pitch/yaw/roll; {self.source})"
+
+    def as_dict(self) -> dict:
+        return {"error_deg": [math.degrees(x) for x in self.error], "rate_dps": [math.degrees(x) for x in self.rate],
+                "source": self.source}
+
+
+def config_bounds(guard: dict) -> GuardBounds:
+    """`guard.oscillation_deg` and `guard.rate_dps` on every axis."""
+    e, r = math.radians(guard["oscillation_deg"]), math.radians(guard["rate_dps"])
+    return GuardBounds((e, e, e), (r, r, r), "guard.oscillation_deg and guard.rate_dps")
+
+
+def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
+    """The high-pass's and the low-pass's coefficients, the window in ticks, the arming in ticks."""
+    return (1.0 / (1.0 + 2.0 * math.pi * guard["highpass_hz"] * dt), 1.0 - math.exp(-2.0 * math.pi * guard["lowpass_hz"] * dt),
+            max(2, int(round(guard["window_s"] / dt))), int(round(guard["arm_s"] / dt)))
+
+
+def peak_levels(x: np.ndarray, guard: dict, dt: float) -> np.ndarray:
+    """The highest windowed RMS of the band-passed `x` (ticks × channels) a guard started at its
+    first tick would see: what `LoopGuard.update` compares with the bounds, over a whole run."""
+    from scipy.signal import lfilter
+
+    alpha, beta, n, arm = _constants(guard, dt)
+    x = np.asarray(x, float)
+    x = x.reshape(len(x), -1)
+    hp = lfilter([alpha, -alpha], [1.0, -alpha], x - x[:1], axis=0)
+    bp = lfilter([beta], [1.0, beta - 1.0], hp, axis=0)
+    sq = bp * bp
+    sq[:arm] = 0.0
+    c = np.vstack([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
+    window = c[1:] - c[np.maximum(0, np.arange(1, len(c)) - n)]
+    return np.sqrt(np.maximum(window.max(axis=0), 0.0) / n)
+
+
+def rates(correction: np.ndarray, dt: float) -> np.ndarray:
+    """The correction's rate a tick (ticks × axes) as `LoopGuard.update` takes it: zero at the first tick."""
+    correction = np.asarray(correction, float)
+    return np.diff(correction, axis=0, prepend=correction[:1]) / dt
+
+
 class LoopGuard:
-    def __init__(self, guard: dict, dt: float):
-        self.n = max(2, int(round(guard["window_s"] / dt)))
-        self.alpha = 1.0 / (1.0 + 2.0 * math.pi * guard["highpass_hz"] * dt)
-        self.limit_sq = math.radians(guard["oscillation_deg"]) ** 2
+    def __init__(self, guard: dict, dt: float, bounds: GuardBounds | None = None):
+        self.dt = dt
+        self.alpha, self.beta, self.n, self.arm = _constants(guard, dt)
         self.max_error = math.radians(guard["max_error_deg"])
-        self.arm = int(round(guard["arm_s"] / dt))  # ticks after a (re)start before the oscillation check counts
-        self._hp = [0.0, 0.0, 0.0]
-        self._prev = [0.0, 0.0, 0.0]
-        self._ring = [[0.0] * self.n for _ in range(3)]
-        self._sum = [0.0, 0.0, 0.0]
+        self.bounds = bounds if bounds is not None else config_bounds(guard)
+        self._ring = [[0.0] * self.n for _ in range(6)]
+        self._hp, self._bp, self._prev, self._sum = [0.0] * 6, [0.0] * 6, [0.0] * 6, [0.0] * 6
+        self._cmd = [0.0, 0.0, 0.0]
         self._k = 0
+
+    @property
+    def bounds(self) -> GuardBounds:
+        return self._bounds
+
+    @bounds.setter
+    def bounds(self, b: GuardBounds) -> None:
+        """Another loop is watched (a configuration switch): its bounds, squared for the check."""
+        self._bounds = b
+        self._limit_sq = [x * x for x in b.error] + [x * x for x in b.rate]
 
     def reset(self) -> None:
         """A (re)started loop: the window starts empty."""
-        self._hp[:] = self._prev[:] = self._sum[:] = [0.0, 0.0, 0.0]
+        self._hp[:] = self._bp[:] = self._prev[:] = self._sum[:] = [0.0] * 6
         for r in self._ring:
             r[:] = [0.0] * self.n
         self._k = 0
 
-    def update(self, error) -> str | None:
-        """This tick's attitude error (rad, measured − reference); a reason when the loop must be taken over."""
+    def levels(self) -> list[float]:
+        """The windowed RMS now: error per axis (rad), then the correction's rate per axis (rad/s)."""
+        return [math.sqrt(max(s, 0.0) / self.n) for s in self._sum]
+
+    def update(self, error, correction) -> str | None:
+        """This tick's attitude error (rad, measured − reference) and correction (rad, what the pulses
+        command − reference, platform coordinates); a reason when the loop must be taken over."""
         j = self._k % self.n
-        for i in range(3):
-            e = float(error[i])
-            if abs(e) > self.max_error:
-                return f"{AXES[i]} error {math.degrees(e):+.1f}° beyond guard.max_error_deg"
-            hp = self.alpha * (self._hp[i] + e - self._prev[i]) if self._k else 0.0
-            self._hp[i], self._prev[i] = hp, e
-            sq = hp * hp if self._k >= self.arm else 0.0  # the start-up pull-in is a step, not a swing
+        first = self._k == 0
+        counts = self._k >= self.arm  # the start-up pull-in is a step, not a swing
+        for i in range(6):
+            if i < 3:
+                x = float(error[i])
+                if abs(x) > self.max_error:
+                    return f"{AXES[i]} error {math.degrees(x):+.1f}° beyond guard.max_error_deg"
+            else:
+                u = float(correction[i - 3])
+                x = 0.0 if first else (u - self._cmd[i - 3]) / self.dt
+                self._cmd[i - 3] = u
+            hp = 0.0 if first else self.alpha * (self._hp[i] + x - self._prev[i])
+            bp = self._bp[i] + self.beta * (hp - self._bp[i])
+            self._hp[i], self._bp[i], self._prev[i] = hp, bp, x
+            sq = bp * bp if counts else 0.0
             self._sum[i] += sq - self._ring[i][j]
             self._ring[i][j] = sq
         self._k += 1
-        for i in range(3):  # a window not yet full counts its missing ticks as quiet: it can only trip later
-            if self._sum[i] / self.n > self.limit_sq:
+        for i in range(6):  # a window not yet full counts its missing ticks as quiet: it can only trip later
+            if self._sum[i] / self.n > self._limit_sq[i]:
                 rms = math.degrees(math.sqrt(max(self._sum[i], 0.0) / self.n))
-                return f"{AXES[i]} oscillating: high-passed error {rms:.2f}° RMS over guard.window_s"
+                b = self._bounds.error[i] if i < 3 else self._bounds.rate[i - 3]
+                what = (f"band-passed error {rms:.2f}° RMS" if i < 3 else f"band-passed correction rate {rms:.0f} °/s RMS")
+                bound = f"{math.degrees(b):.2f}°" if i < 3 else f"{math.degrees(b):.0f} °/s"
+                return f"{AXES[i % 3]} oscillating: {what} over guard.window_s, bound {bound} ({self._bounds.source})"
         return None

@@ -1,0 +1,126 @@
+"""The loop guard's bounds from the design: per axis, the worst the loop does inside the uncertainty set.
+
+A guard set by hand either trips on rigs the loop handles (1.5° tripped it on 5 % of the set's rigs,
+on the slow, late corner that rings without swinging) or lets a real swing grow. Here the whole
+double loop (`gspd.design.wholeloop`: estimator, MPC law, inner K, servo, delays), started as the
+daemon starts it, runs the base motion and trajectory of `guard.motion` on the config's own plant
+and on every vertex of `[uncertainty]` where it is stable, with what the AHRS adds to what the loop
+sees: the scenario's angle and gyro noise at the set's largest `noise_scale`, and the sampling (the
+newest filter sample, `ahrs.filter_rate_hz`, read every tick is 0 to one filter period old: the
+platform's motion over that spread is a measurement error, on the gyro under vibration far more than
+the noise). The guard's own statistics (`gspd.daemon.loopguard.peak_levels`) of the attitude error
+and of the correction's rate, worst over those plants, times `guard.margin`, are the bounds. A loop
+that goes beyond them does worse than anywhere in the set it was verified on. The linear model
+leaves out the Euler coupling away from level, the dead band, and the slew and travel limits: the
+margin is for those.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from ..config import AXES, Config
+from ..daemon.loopguard import GuardBounds, config_bounds, peak_levels, rates
+from ..tomlschema import ConfigError
+from . import wholeloop as wl
+from .errors import SynthesisError
+
+
+def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
+    """`guard.motion`'s base attitude and reference (rad, ticks × axes, one tick of the loop apart,
+    over the scenario's duration, the base's noise from the scenario's seed), its AHRS table, and its
+    name for the bounds' source."""
+    from sim.plant import BaseMotion
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    name = cfg["guard"]["motion"]
+    path = cfg.path_of(name) if name else SCENARIO_DIR / "compare.toml"
+    try:
+        sc = load_scenario(path)
+    except ConfigError as exc:
+        raise ConfigError(cfg.source, "guard.motion", str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(cfg.source, "guard.motion", f"{path}: {exc.strerror}") from None
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    n = int(round(sc["duration"] / dt))
+    if n < 2:
+        raise ConfigError(cfg.source, "guard.motion", f"{path}: duration {sc['duration']} s is under two ticks")
+    base = BaseMotion(sc["base"], np.random.default_rng(sc.seed))
+    ref = BaseMotion({**sc["reference"], "noise": []}, np.random.default_rng(0))
+    b, r = np.zeros((n, 3)), np.zeros((n, 3))
+    for k in range(n):
+        base.step(dt)
+        b[k], r[k] = base.state(k * dt)[0], ref.state(k * dt)[0]
+    return b, r, sc["ahrs"], sc["name"]
+
+
+def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
+    """Per axis: the guard's error and command-rate levels (rad, rad/s), worst over the config's
+    plant and the set's stable vertices, on `guard.motion`; and how many vertices were unstable."""
+    base, ref, ahrs, name = motion(cfg)
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    cs = wl.controllers(cfg, artifact, id_weights=configuration.startswith("idmpc"))
+    noise = max(cfg["uncertainty"]["noise_scale"])
+    rng = np.random.default_rng(0)
+    n = len(base)
+    # seed 003 Table 3 figures as the virtual AHRS draws them (sim/devices.py): σ per filter sample
+    s_angle = noise * math.radians(ahrs["euler_noise_deg"])
+    s_gyro = noise * math.radians(ahrs["gyro_noise_dps_rthz"]) * math.sqrt(ahrs["filter_rate_hz"] / 2.0)
+    period = 1.0 / cfg["ahrs"]["filter_rate_hz"]
+    spread = (dt * np.arange(n)) % period - period / 2  # the sample's age about its mean (the model's delay has the mean)
+    out: dict = {"motion": name, "axes": {}}
+    for i, (axis, c) in enumerate(zip(AXES, cs)):
+        nominal = wl.nominal_plant(cfg, axis)
+        if not wl.stable(c, nominal):
+            raise SynthesisError(f"{configuration}: the whole double loop is unstable on the config's own {axis} plant: "
+                                 "the loop guard has no quiet level to take its bounds from (redesign, or guard.bounds = \"config\")")
+        verts = wl.vertex_plants(cfg, axis)
+        plants = [nominal] + [p for p in verts if wl.stable(c, p)]
+        err = rate = 0.0
+        for p in plants:
+            w = base[:, i] - ref[:, i]  # a reference: a base moved the other way
+            e, _ = wl.response(c, p, w, started=True)
+            platform = e + ref[:, i]
+            moving = np.gradient(platform, dt)
+            na = s_angle * rng.standard_normal(n) - spread * moving
+            ng = s_gyro * rng.standard_normal(n) - spread * np.gradient(moving, dt)
+            e, u = wl.response(c, p, w, started=True, angle_error=na, rate_error=ng)
+            lv = peak_levels(np.column_stack([e, rates(u - ref[:, i], dt)]), cfg["guard"], dt)
+            err, rate = max(err, float(lv[0])), max(rate, float(lv[1]))
+        out["axes"][axis] = {"error": err, "rate": rate, "vertices": len(verts), "unstable_vertices": len(verts) + 1 - len(plants)}
+    return out
+
+
+def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
+    g = cfg["guard"]
+    if g["bounds"] == "config":
+        return config_bounds(g)
+    q = quiet_levels(cfg, artifact, configuration)
+    m = g["margin"]
+    e = tuple(m * q["axes"][a]["error"] for a in AXES)
+    r = tuple(m * q["axes"][a]["rate"] for a in AXES)
+    skipped = sum(q["axes"][a]["unstable_vertices"] for a in AXES)
+    note = f"; {skipped} unstable vertices left out" if skipped else ""
+    return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} over the set{note}")
+
+
+_CACHE: dict[str, GuardBounds] = {}
+
+
+def guard_bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
+    """The bounds the guard watches `configuration` (a double loop) with; computed once per config,
+    artifact and configuration in a process (a campaign runs thousands of guarded rigs)."""
+    key = json.dumps([cfg.raw, cfg.source, artifact.fingerprint, artifact.meta.get("kind"),
+                      [float(x) for x in np.ravel(artifact.C)[:8]], configuration], sort_keys=True, default=str)
+    if key not in _CACHE:
+        _CACHE[key] = _bounds(cfg, artifact, configuration)
+    return _CACHE[key]
+
+
+def describe(b: GuardBounds) -> str:
+    """The line `gspd design` and the daemon's start print."""
+    return "loop guard bounds: " + b.describe()
+
