@@ -155,8 +155,8 @@ CONFIG = Table(
                 "bounds": Field(str, "design", choices=("design", "config"), doc="where the window checks' bounds come from: design = per axis, the worst the whole double loop does on guard.motion at the config's plant and the stable vertices of [uncertainty], times guard.margin (gspd.design.guardbounds; computed at start); config = guard.oscillation_deg and guard.rate_dps on every axis"),
                 "margin": Field(float, 1.5, 1.0, 100.0, doc="design bounds: × the worst level inside the set (the linear model misses the rig's Euler coupling, dead band and gyro sampling)"),
                 "motion": Field(str, "", doc="design bounds: the scenario TOML (relative to the config file) whose base motion and trajectory the loop is measured on; '' = sim/scenarios/compare.toml"),
-                "oscillation_deg": Field(float, 1.5, 0.01, 45.0, doc="config bounds: trip when the band-passed error's RMS over window_s exceeds this on any axis"),
-                "rate_dps": Field(float, 150.0, 1.0, 1e5, doc="config bounds: trip when the band-passed rate of the command's correction (command − reference) has an RMS over window_s above this on any axis"),
+                "oscillation_deg": Field(float, 4.0, 0.01, 45.0, doc="the band-passed error's RMS over window_s that trips the guard on any axis: with bounds = config on every axis, with bounds = design the most a design bound may be (a loop whose own level inside the set is more swings already)"),
+                "rate_dps": Field(float, 150.0, 1.0, 1e5, doc="the same for the band-passed rate of the command's correction (command − reference), °/s"),
                 "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
             }
         ),

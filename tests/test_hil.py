@@ -459,15 +459,16 @@ def detuned_artifact(tmp_path_factory):
 def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig, detuned_artifact):
     """An AHRS with 30 ms latency (the uncertainty set ends at 21 ms) and a double loop whose
     knobs are those before `gspd tune` (the tuned loop holds there): it oscillates; the guard
-    hands the gimbal to the PID (DEGRADED) within 1.5 s with the error still within
+    hands the gimbal to the PID (DEGRADED) within 1 s with the error still within
     guard.max_error_deg, the PID holds the platform again, and DEGRADED is not left by itself."""
     r = rig(scenario="[ahrs]\nlatency_s = 0.03\n[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
             configuration="idmpc/mixed", artifact=detuned_artifact, config=DETUNED)
     r.start()
     running = r.wait_mode("RUNNING", 20)
     degraded = r.wait_mode("DEGRADED", 5)
-    # how fast the swing grows past the guard's limits varies with the run's timing: 0.35-1.03 s measured
-    assert degraded["t"] - running["t"] <= 1.5, (running["t"], degraded["t"])
+    # with the design's bounds (capped at guard.rate_dps: this loop's own level is a swing) 0.35-0.49 s
+    # measured, on the correction's rate; with the hand-set 1.5° of before 0.35-1.03 s
+    assert degraded["t"] - running["t"] <= 1.0, (running["t"], degraded["t"])
     assert "oscillating" in degraded["reason"] or "error" in degraded["reason"]
     time.sleep(4.0)
     tel = [m for m in r.sub.decoded("telemetry") if m["t"] >= running["t"]]

@@ -81,12 +81,15 @@ def test_trips_before_the_swing_reaches_the_bound(artifacts, sample):
     assert math.isfinite(peak)
 
 
-def test_design_bounds_scale_with_the_margin_and_config_bounds_are_the_config(artifacts):
+def test_design_bounds_scale_with_the_margin_are_capped_and_config_bounds_are_the_config(artifacts):
     art = artifacts["mixed"]
     b1 = guard_bounds(CFG, art, "idmpc/mixed")
-    b2 = guard_bounds(config_from_dict({"guard": {"margin": 3.0}}), art, "idmpc/mixed")
+    assert "capped" not in b1.source, b1.describe()  # the tuned loop's own bounds are under the caps
+    b2 = guard_bounds(config_from_dict({"guard": {"margin": 3.0, "oscillation_deg": 45.0, "rate_dps": 1e5}}), art, "idmpc/mixed")
     assert np.allclose(np.array(b2.error), 2.0 * np.array(b1.error)) and np.allclose(np.array(b2.rate), 2.0 * np.array(b1.rate))
     assert all(math.radians(0.5) < x < math.radians(10.0) for x in b1.error), b1.describe()
+    b4 = guard_bounds(config_from_dict({"guard": {"oscillation_deg": 1.0}}), art, "idmpc/mixed")
+    assert b4.error == (math.radians(1.0),) * 3 and b4.rate == b1.rate and "3 of 6 capped" in b4.source
     b3 = guard_bounds(config_from_dict({"guard": {"bounds": "config", "oscillation_deg": 2.0, "rate_dps": 90.0}}), art, "idmpc/mixed")
     assert b3.error == (math.radians(2.0),) * 3 and b3.rate == (math.radians(90.0),) * 3
 

@@ -9,8 +9,10 @@ sees: the scenario's angle and gyro noise at the set's largest `noise_scale`, an
 newest filter sample, `ahrs.filter_rate_hz`, read every tick is 0 to one filter period old: the
 platform's motion over that spread is a measurement error, on the gyro under vibration far more than
 the noise). The guard's own statistics (`gspd.daemon.loopguard.peak_levels`) of the attitude error
-and of the correction's rate, worst over those plants, times `guard.margin`, are the bounds. A loop
-that goes beyond them does worse than anywhere in the set it was verified on. The linear model
+and of the correction's rate, worst over those plants, times `guard.margin`, are the bounds, capped at
+`guard.oscillation_deg` and `guard.rate_dps` (a loop whose own level inside the set is more than
+those swings already). A loop that goes beyond them does worse than anywhere in the set it was
+verified on. The linear model
 leaves out the Euler coupling away from level, the dead band, and the slew and travel limits: the
 margin is for those.
 """
@@ -99,11 +101,13 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
     if g["bounds"] == "config":
         return config_bounds(g)
     q = quiet_levels(cfg, artifact, configuration)
-    m = g["margin"]
-    e = tuple(m * q["axes"][a]["error"] for a in AXES)
-    r = tuple(m * q["axes"][a]["rate"] for a in AXES)
+    m, cap = g["margin"], config_bounds(g)
+    e = tuple(min(m * q["axes"][a]["error"], c) for a, c in zip(AXES, cap.error))
+    r = tuple(min(m * q["axes"][a]["rate"], c) for a, c in zip(AXES, cap.rate))
     skipped = sum(q["axes"][a]["unstable_vertices"] for a in AXES)
-    note = f"; {skipped} unstable vertices left out" if skipped else ""
+    capped = sum(x == c for x, c in zip(e + r, cap.error + cap.rate))
+    note = (f"; {skipped} unstable vertices left out" if skipped else "") + \
+        (f"; {capped} of 6 capped at guard.oscillation_deg / rate_dps" if capped else "")
     return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} over the set{note}")
 
 
