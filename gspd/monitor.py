@@ -25,6 +25,9 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
         s = status.get("solver")
         if s:
             lines.append(f"mpc: {s['solves']} solves, {s['fallbacks']} fallbacks, max {s['iterations_max']} iterations")
+        g = status.get("guard")
+        if g:
+            lines.append(f"loop guard: {g['level']:.2f} of its bound now, peak {g['peak']:.2f} (1 hands the gimbal to the fallback)")
     else:
         where = f"gspd/{rig}/status" + (f" at {connect}" if connect else "")
         lines.append(f"waiting for {where} … rigs alive: {', '.join(alive) if alive else 'none seen'}")

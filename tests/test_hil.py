@@ -128,6 +128,7 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     s = status[-1]
     assert s["links"] == {"ahrs": "up", "servo": "up"} and s["artifact"] and s["solver"]["solves"] > 0
     assert {"jitter_us", "compute_us", "overruns"} <= set(s["timing"])
+    assert 0.0 < s["guard"]["level"] <= s["guard"]["peak"] < 1.0 and s["guard"]["bounds"]["source"].startswith("design")
     assert pulses_ok(tel)
     r.daemon.send_signal(signal.SIGTERM)
     t0 = time.monotonic()

@@ -105,6 +105,13 @@ def test_render_without_data():
     assert "waiting" in render(None, None, [], "x")
 
 
+def test_render_shows_how_close_the_loop_guard_is():
+    status = {"mode": "RUNNING", "fault_names": [], "links": {"ahrs": "up", "servo": "up"}, "configuration": "idmpc/mixed",
+              "guard": {"level": 0.42, "peak": 0.61, "bounds": {}}}
+    assert "loop guard: 0.42 of its bound now, peak 0.61" in render(None, status, [], "x")
+    assert "loop guard" not in render(None, {**status, "guard": None}, [], "x")
+
+
 def test_bad_recordings_are_named(tmp_path, recording):
     foreign = tmp_path / "foreign.mcap"
     foreign.write_bytes(b"PK\x03\x04 this is a zip, not an mcap" * 10)

@@ -105,6 +105,16 @@ def test_a_bad_motion_file_names_guard_motion(artifacts, tmp_path):
         guard_bounds(cfg, artifacts["mixed"], "idmpc/mixed")
 
 
+def test_a_motion_that_leaves_an_axis_still_gives_no_bound_there(artifacts, tmp_path):
+    from gspd.design.errors import SynthesisError
+
+    (tmp_path / "still.toml").write_text('name = "still"\nduration = 2.0\n[ahrs]\neuler_noise_deg = 0.0\ngyro_noise_dps_rthz = 0.0\n'
+                                         '[[base.sinusoid]]\naxis = "pitch"\namplitude_deg = 2.0\nfrequency_hz = 1.0\n')
+    cfg = config_from_dict({"guard": {"motion": str(tmp_path / "still.toml")}})
+    with pytest.raises(SynthesisError, match="moves nothing on yaw, roll"):
+        guard_bounds(cfg, artifacts["mixed"], "idmpc/mixed")
+
+
 def test_a_loop_unstable_on_its_own_plant_has_no_bounds(artifacts):
     from gspd.design.errors import SynthesisError
 

@@ -429,6 +429,7 @@ class Daemon:
             "telemetry": {"state": self.telemetry.state, "detail": self.telemetry.detail},
             "timing": self.timing.summary(), "solver": solver,
             "stabilization": self.stabilization.ratios(),
+            "guard": self.loopguard.status() if self.loopguard is not None and self.primary.double else None,
             "counters": {
                 "ticks": p.stats.ticks, "frames": dec.frames if dec else 0,
                 "decoder_errors": dec.errors if dec else 0, "skipped_bytes": dec.skipped_bytes if dec else 0,

@@ -89,6 +89,7 @@ class LoopGuard:
         self._hp, self._bp, self._prev, self._sum = [0.0] * 6, [0.0] * 6, [0.0] * 6, [0.0] * 6
         self._cmd = [0.0, 0.0, 0.0]
         self._k = 0
+        self._peak = 0.0  # the highest (level / bound)² since the (re)start
 
     @property
     def bounds(self) -> GuardBounds:
@@ -106,10 +107,17 @@ class LoopGuard:
         for r in self._ring:
             r[:] = [0.0] * self.n
         self._k = 0
+        self._peak = 0.0
 
     def levels(self) -> list[float]:
         """The windowed RMS now: error per axis (rad), then the correction's rate per axis (rad/s)."""
         return [math.sqrt(max(s, 0.0) / self.n) for s in self._sum]
+
+    def status(self) -> dict:
+        """For the status: how close the loop is to a trip, now and at worst since it (re)started
+        (the highest level ÷ its bound over the six checks; 1 trips), and where the bounds come from."""
+        now = max(max(s, 0.0) / (self.n * lim) for s, lim in zip(self._sum, self._limit_sq))
+        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "bounds": self._bounds.as_dict()}
 
     def update(self, error, correction) -> str | None:
         """This tick's attitude error (rad, measured − reference) and correction (rad, what the pulses
@@ -134,7 +142,10 @@ class LoopGuard:
             self._ring[i][j] = sq
         self._k += 1
         for i in range(6):  # a window not yet full counts its missing ticks as quiet: it can only trip later
-            if self._sum[i] / self.n > self._limit_sq[i]:
+            r = self._sum[i] / (self.n * self._limit_sq[i])
+            if r > self._peak:
+                self._peak = r
+            if r > 1.0:
                 rms = math.degrees(math.sqrt(max(self._sum[i], 0.0) / self.n))
                 b = self._bounds.error[i] if i < 3 else self._bounds.rate[i - 3]
                 what = (f"band-passed error {rms:.2f}° RMS" if i < 3 else f"band-passed correction rate {rms:.0f} °/s RMS")

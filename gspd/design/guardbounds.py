@@ -101,6 +101,10 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
     if g["bounds"] == "config":
         return config_bounds(g)
     q = quiet_levels(cfg, artifact, configuration)
+    still = [a for a in AXES if not (q["axes"][a]["error"] > 0 and q["axes"][a]["rate"] > 0)]
+    if still:
+        raise SynthesisError(f"guard.motion ({q['motion']}) moves nothing on {', '.join(still)} and its AHRS has no noise: "
+                             "no level to take the loop guard's bounds from there (give it motion or noise, or guard.bounds = \"config\")")
     m, cap = g["margin"], config_bounds(g)
     e = tuple(min(m * q["axes"][a]["error"], c) for a, c in zip(AXES, cap.error))
     r = tuple(min(m * q["axes"][a]["rate"], c) for a, c in zip(AXES, cap.rate))
