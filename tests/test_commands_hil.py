@@ -107,6 +107,20 @@ def test_point_follow_and_neutral_through_commands(rig):
     assert pulses_ok(r.sub.decoded("telemetry"))
 
 
+def test_a_target_past_the_servo_reach_is_held_at_its_edge_and_the_reply_says_why(rig):
+    """commands.pitch_limit_deg is 60°; the pitch servo's 900–2100 µs turn it ±54°: a 58° target
+    stops at the edge (not in a saturated servo with a 4° error the loop winds up on)."""
+    r = rig
+    r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+    reply = send(r, "attitude", {"pitch": 58})
+    assert reply["result"] == "accepted" and "servo's reach of ±54.0°" in reply["reason"] and "servos.pitch" in reply["reason"], reply
+    t = r.wait(lambda t: abs(deg(t, "attitude", 0) - 54) < 1.5, 6, "pitch at the servo's edge")
+    assert 52.0 < deg(t, "target", 0) <= 54.5, deg(t, "target", 0)
+    reply = send(r, "attitude", {"pitch": 75})
+    assert reply["result"] == "accepted" and "commands.pitch_limit_deg" in reply["reason"], reply
+    assert pulses_ok(r.sub.decoded("telemetry"))
+
+
 def test_bad_commands_and_a_flood_are_denied_and_cost_the_loop_nothing(rig):
     r = rig
     r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")

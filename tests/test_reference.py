@@ -49,6 +49,26 @@ def run(g: ReferenceGenerator, base_of_t, t_end: float, dt: float = 0.005):
     return np.array(out)
 
 
+def test_a_goal_past_the_servo_reach_is_held_at_the_edge_as_the_base_moves():
+    """Pitch's travel is 60°, its servo turns ±54°: a 60° lock is held at base + 54°, following the base."""
+    g = gen(reach=(math.radians(54), math.radians(54), math.radians(54)))
+    base = lambda t: np.array([math.radians(3.0 * math.sin(2 * math.pi * 0.5 * t)), 0.0, 0.0])  # noqa: E731
+    g.update(0.0, base(0.0))
+    g.set_axis(0, LOCK, math.radians(60))
+    g.set_axis(2, LOCK, math.radians(20))  # inside both: untouched
+    assert not g.reachable(0, math.radians(60)) and g.reachable(2, math.radians(20))
+    r = run(g, base, 6.0)
+    t = np.arange(len(r)) * 0.005
+    late = t >= 3.0
+    want = np.degrees([base(x)[0] for x in t[late]]) + 54.0
+    assert np.max(np.abs(np.degrees(r[late, 0]) - want)) < 0.5  # the profile's rate and acceleration bounds lag a little
+    assert np.max(np.degrees(r[:, 0])) <= 57.0 + 1e-6 and math.degrees(r[-1, 2]) == pytest.approx(20, abs=1e-6)
+    g2 = gen()  # no reach given: the travel limit alone, as before
+    g2.update(0.0, np.zeros(3))
+    g2.set_axis(0, LOCK, math.radians(60))
+    assert math.degrees(run(g2, lambda t: np.zeros(3), 3.0)[-1, 0]) == pytest.approx(60, abs=1e-6)
+
+
 def test_lock_reaches_the_target_within_the_bounds_and_clamps_to_travel():
     g = gen()
     g.update(0.0, np.zeros(3))

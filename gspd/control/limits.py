@@ -16,6 +16,16 @@ class LimitStats:
     non_finite: int = 0
 
 
+def servo_reach(cfg: Config) -> tuple[float, float, float]:
+    """Per axis the largest servo angle either way the pulse range allows (rad): 900–2100 µs about
+    1500 µs at 1000 µs per 90° is ±54°."""
+    out = []
+    for a in AXES:
+        s = cfg["servos"][a]
+        out.append(min(s["pulse_max_us"] - s["center_us"], s["center_us"] - s["pulse_min_us"]) / s["us_per_rad"])
+    return tuple(out)
+
+
 class Limits:
     def __init__(self, cfg: Config):
         dt = 1.0 / cfg["loop"]["rate_hz"]

@@ -9,7 +9,9 @@ Per axis a mode and a target, with the semantics of the MAVLink gimbal protocol 
 - rate: move at a commanded rate until the travel limit, and hold where it is when the rate
   commands stop for `rate_timeout_s`.
 
-Targets are clamped to the travel limits. The reference moves to them on a time-optimal profile
+Targets are clamped to the travel limits (earth frame), and to within the servo's reach of the
+base (what the pulse range lets the servo turn: a goal past it is held at the edge as the base
+moves). The reference moves to them on a time-optimal profile
 with bounded rate and acceleration (an analytic trapezoid, re-planned when the target moves), so
 the MPC always sees a smooth, feasible horizon: `__call__(t)` and `horizon(ts)` evaluate that
 profile, at any time, with no allocation per call beyond the result. Sans-I/O: no clock, no zenoh;
@@ -80,6 +82,7 @@ class Limits:
     vmax: float  # rad/s
     amax: float  # rad/s²
     rate_timeout_s: float
+    reach: tuple[float, float, float] = (math.inf, math.inf, math.inf)  # |goal − base| per axis, rad: the servo's
 
 
 class ReferenceGenerator:
@@ -104,8 +107,17 @@ class ReferenceGenerator:
 
     # ---- commands (control thread) ------------------------------------------------------------
     def clamp(self, i: int, angle: float) -> float:
-        lim = self.lim.travel[i]
-        return min(max(angle, -lim), lim)
+        lim, reach, base = self.lim.travel[i], self.lim.reach[i], self._base[i]
+        return min(max(min(max(angle, -lim), lim), base - reach), base + reach)
+
+    @property
+    def base(self) -> np.ndarray:
+        """The vehicle's attitude as of the last `update` (rad)."""
+        return self._base
+
+    def reachable(self, i: int, angle: float) -> bool:
+        """Whether a goal of `angle` is inside the travel limit and the servo's reach from the base now."""
+        return abs(angle) <= self.lim.travel[i] and abs(angle - self._base[i]) <= self.lim.reach[i]
 
     def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf) -> None:
         """Lock axis i at an earth angle, or follow the vehicle at an offset (dead band, speed)."""
@@ -155,6 +167,12 @@ class ReferenceGenerator:
             elif self.mode[i] == RATE and self.rate[i] != 0.0 and t >= self._rate_until[i]:
                 self.rate[i] = 0.0  # the rate commands stopped: hold
                 self._replan(i)
+            elif self.lim.reach[i] < math.inf:  # a goal at the servo's edge moves with the base
+                want = self.target[i] if self.mode[i] == LOCK else (
+                    math.copysign(self.lim.travel[i], self.rate[i]) if self.rate[i] else self.goal[i])
+                goal = self.clamp(i, want)
+                if abs(goal - self.goal[i]) > 1e-9:
+                    self._replan(i, goal)
 
     def _replan(self, i: int, goal: float | None = None) -> None:
         p, v = self._prof[i].at(self._t)

@@ -129,6 +129,21 @@ class CommandServer:
         return out
 
 
+def _clamped(d, a: dict) -> str:
+    """What an attitude command cannot have: past commands.<axis>_limit_deg, or past the servo's reach
+    from where the base is now (the pulse range, servos.<axis>.pulse_min_us / pulse_max_us)."""
+    ref, out = d.reference, []
+    for name, x in a["angles"].items():
+        i = AXES.index(name)
+        goal = x if a["lock"][name] else ref.center[i] + x
+        if abs(goal) > ref.lim.travel[i]:
+            out.append(f"{name} to ±{math.degrees(ref.lim.travel[i]):.1f}° (commands.{name}_limit_deg)")
+        elif not ref.reachable(i, goal):
+            out.append(f"{name} to {math.degrees(ref.clamp(i, goal)):+.1f}°, the servo's reach of ±{math.degrees(ref.lim.reach[i]):.1f}° "
+                       f"from the base's {math.degrees(ref.base[i]):+.1f}° (servos.{name} pulse range)")
+    return "clamped: " + "; ".join(out) if out else ""
+
+
 def apply(d, cmd: Command) -> Reply:
     """Carry out one command on the daemon `d` (control thread). Pointing commands are taken in any
     mode but STOPPING (they act when control resumes); the reply says when they wait."""
@@ -144,8 +159,7 @@ def apply(d, cmd: Command) -> Reply:
                 ref.set_axis(i, LOCK, angle)
             else:
                 ref.set_axis(i, FOLLOW, angle, deadband=0.0, speed=math.inf)
-        clamped = [n for n, x in a["angles"].items() if abs(x) > ref.lim.travel[AXES.index(n)]]
-        return Reply(v, "accepted", ("clamped to the travel limit: " + ", ".join(clamped) if clamped else "") + waits)
+        return Reply(v, "accepted", _clamped(d, a) + waits)
     if v == "rate":
         for name, rate in a["rates"].items():
             ref.set_rate(AXES.index(name), rate)

@@ -23,6 +23,7 @@ import time
 from .. import service
 from ..commands import Reply
 from ..config import AXES, Config, credentials, tls_files
+from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline
 from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
@@ -79,7 +80,7 @@ class Daemon:
         c = cfg["commands"]
         self.reference = ReferenceGenerator(Limits(
             travel=tuple(math.radians(c[f"{a}_limit_deg"]) for a in AXES), vmax=math.radians(c["max_rate_dps"]),
-            amax=math.radians(c["max_accel_dps2"]), rate_timeout_s=c["rate_timeout_s"]))
+            amax=math.radians(c["max_accel_dps2"]), rate_timeout_s=c["rate_timeout_s"], reach=servo_reach(cfg)))
         # every configuration a command may switch to, built now (an OSQP setup mid-run would overrun a tick)
         kind = self.artifact.meta.get("kind") if self.artifact else None
         names = [n for n in CONFIGURATIONS if "/" not in n or (kind and n.endswith("/" + kind))]
