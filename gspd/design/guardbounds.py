@@ -7,13 +7,15 @@ daemon starts it, runs the base motion and trajectory of `guard.motion` on the c
 and on every vertex of `[uncertainty]` where it is stable, with what the AHRS adds to what the loop
 sees: the scenario's angle and gyro noise at the set's largest `noise_scale`, and the sampling (the
 newest filter sample, `ahrs.filter_rate_hz`, read every tick is 0 to one filter period old: the
-platform's motion over that spread is a measurement error, on the gyro under vibration far more than
-the noise). The guard's own statistics (`gspd.daemon.loopguard.peak_levels`) of the attitude error
-and of the correction's rate, worst over those plants, times `guard.margin`, are the bounds, capped at
+platform's motion over that spread, taken at the ticks, is a measurement error). The guard's own
+statistics (`gspd.daemon.loopguard.peak_levels`) of the attitude error and of the correction's
+rate, worst over those plants, times `guard.margin`, are the bounds, capped at
 `guard.oscillation_deg` and `guard.rate_dps` (a loop whose own level inside the set is more than
 those swings already). A loop that goes beyond them does worse than anywhere in the set it was
-verified on. The linear model
-leaves out the Euler coupling away from level, the dead band, and the slew and travel limits: the
+verified on. The linear model leaves out the axes' coupling, the dead band, the slew and travel
+limits, and the servo's motion within a tick that the 250 Hz samples catch at varying phase: on
+vibration alone it matches the lockstep rig for the tuned estimator (0.47° against 0.475° RMS) and
+under-rates one 50× faster by 28 % (0.56° against 0.78°, the sampling term above included). The
 margin is for those.
 """
 
