@@ -198,7 +198,7 @@ CONFIG = Table(
                 "max_rate_dps": Field(float, 90.0, 1.0, 2000.0, doc="the reference generator's rate bound"),
                 "max_accel_dps2": Field(float, 400.0, 1.0, 1e5, doc="the reference generator's acceleration bound"),
                 "rate_timeout_s": Field(float, 0.5, 0.02, 60.0, doc="a rate command holds this long; then the axis holds where it is"),
-                "pitch_limit_deg": Field(float, 60.0, 0.0, 90.0, doc="targets are clamped to ± this on pitch (earth frame), and to the servo's reach from the base (its pulse range)"),
+                "pitch_limit_deg": Field(float, 60.0, 0.0, 90.0, doc="targets are clamped to ± this on pitch (a lock's earth angle, a follow's offset from the vehicle); the goal also stays within the servo's reach of the base (its pulse range)"),
                 "yaw_limit_deg": Field(float, 90.0, 0.0, 180.0, doc="... on yaw"),
                 "roll_limit_deg": Field(float, 30.0, 0.0, 90.0, doc="... on roll"),
             },

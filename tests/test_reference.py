@@ -69,6 +69,19 @@ def test_a_goal_past_the_servo_reach_is_held_at_the_edge_as_the_base_moves():
     assert math.degrees(run(g2, lambda t: np.zeros(3), 3.0)[-1, 0]) == pytest.approx(60, abs=1e-6)
 
 
+def test_follow_keeps_following_a_vehicle_that_turns_past_the_travel_limit():
+    """Yaw's limit is 90°: for a follow it bounds the offset from the vehicle, not the earth angle,
+    so a vehicle that turns 120° is followed all the way (it stopped at 90° before)."""
+    g = gen(reach=(math.radians(54),) * 3)
+    g.update(0.0, np.zeros(3))
+    g.set_axis(1, FOLLOW, math.radians(10))
+    g.set_axis(0, FOLLOW, math.radians(80))  # past pitch's 60°: the offset is clamped
+    turn = lambda t: np.array([0.0, math.radians(120.0) * min(t / 4.0, 1.0), 0.0])  # noqa: E731
+    r = run(g, turn, 8.0)
+    assert math.degrees(r[-1, 1]) == pytest.approx(130.0, abs=1e-3)
+    assert math.degrees(r[-1, 0]) == pytest.approx(54.0, abs=1e-3)  # 60° offset, then the servo's reach
+
+
 def test_lock_reaches_the_target_within_the_bounds_and_clamps_to_travel():
     g = gen()
     g.update(0.0, np.zeros(3))

@@ -9,7 +9,8 @@ Per axis a mode and a target, with the semantics of the MAVLink gimbal protocol 
 - rate: move at a commanded rate until the travel limit, and hold where it is when the rate
   commands stop for `rate_timeout_s`.
 
-Targets are clamped to the travel limits (earth frame), and to within the servo's reach of the
+Targets are clamped to the travel limits (a lock's earth angle, a follow's offset from the
+vehicle: a vehicle that turns past the limit is still followed), and the goal to within the servo's reach of the
 base (what the pulse range lets the servo turn: a goal past it is held at the edge as the base
 moves). The reference moves to them on a time-optimal profile
 with bounded rate and acceleration (an analytic trapezoid, re-planned when the target moves), so
@@ -106,9 +107,17 @@ class ReferenceGenerator:
         self._r, self._rd = np.zeros(3), np.zeros(3)  # __call__'s result, reused
 
     # ---- commands (control thread) ------------------------------------------------------------
-    def clamp(self, i: int, angle: float) -> float:
+    def clamp(self, i: int, angle: float, earth: bool = True) -> float:
+        """A goal within the travel limit (`earth`: an earth-frame angle; a follow's goal has its
+        offset clamped instead) and within the servo's reach of the base."""
         lim, reach, base = self.lim.travel[i], self.lim.reach[i], self._base[i]
-        return min(max(min(max(angle, -lim), lim), base - reach), base + reach)
+        if earth:
+            angle = min(max(angle, -lim), lim)
+        return min(max(angle, base - reach), base + reach)
+
+    def follow_goal(self, i: int, offset: float) -> float:
+        lim = self.lim.travel[i]
+        return self.clamp(i, self.center[i] + min(max(offset, -lim), lim), earth=False)
 
     @property
     def base(self) -> np.ndarray:
@@ -116,8 +125,8 @@ class ReferenceGenerator:
         return self._base
 
     def reachable(self, i: int, angle: float) -> bool:
-        """Whether a goal of `angle` is inside the travel limit and the servo's reach from the base now."""
-        return abs(angle) <= self.lim.travel[i] and abs(angle - self._base[i]) <= self.lim.reach[i]
+        """Whether an earth-frame goal of `angle` is within the servo's reach from the base now."""
+        return abs(angle - self._base[i]) <= self.lim.reach[i]
 
     def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf) -> None:
         """Lock axis i at an earth angle, or follow the vehicle at an offset (dead band, speed)."""
@@ -161,7 +170,7 @@ class ReferenceGenerator:
                     step = err - math.copysign(db, err)
                     lim = self.follow_speed[i] * dt
                     self.center[i] += max(-lim, min(lim, step)) if math.isfinite(lim) else step
-                goal = self.clamp(i, self.center[i] + self.target[i])
+                goal = self.follow_goal(i, self.target[i])
                 if abs(goal - self.goal[i]) > 1e-9:
                     self._replan(i, goal)
             elif self.mode[i] == RATE and self.rate[i] != 0.0 and t >= self._rate_until[i]:
@@ -184,8 +193,8 @@ class ReferenceGenerator:
                 goal = math.copysign(self.lim.travel[i], self.rate[i])
                 self._vmax[i] = abs(self.rate[i])
         elif goal is None:
-            goal = self.target[i] if self.mode[i] == LOCK else self.center[i] + self.target[i]
-        self.goal[i] = goal = self.clamp(i, goal)
+            goal = self.target[i] if self.mode[i] == LOCK else self.follow_goal(i, self.target[i])
+        self.goal[i] = goal = self.clamp(i, goal, earth=self.mode[i] != FOLLOW)
         self._prof[i] = Profile.plan(self._t, p, v, goal, self._vmax[i], self.lim.amax)
 
     # ---- the pipeline's Reference -------------------------------------------------------------

@@ -135,11 +135,15 @@ def _clamped(d, a: dict) -> str:
     ref, out = d.reference, []
     for name, x in a["angles"].items():
         i = AXES.index(name)
-        goal = x if a["lock"][name] else ref.center[i] + x
-        if abs(goal) > ref.lim.travel[i]:
-            out.append(f"{name} to ±{math.degrees(ref.lim.travel[i]):.1f}° (commands.{name}_limit_deg)")
-        elif not ref.reachable(i, goal):
-            out.append(f"{name} to {math.degrees(ref.clamp(i, goal)):+.1f}°, the servo's reach of ±{math.degrees(ref.lim.reach[i]):.1f}° "
+        lock = a["lock"][name]
+        if abs(x) > ref.lim.travel[i]:
+            frame = "earth frame" if lock else "from the vehicle"
+            out.append(f"{name} to ±{math.degrees(ref.lim.travel[i]):.1f}° {frame} (commands.{name}_limit_deg)")
+            continue
+        goal = x if lock else ref.center[i] + x
+        if not ref.reachable(i, goal):
+            edge = math.degrees(ref.clamp(i, goal, earth=lock))
+            out.append(f"{name} to {edge:+.1f}°, the servo's reach of ±{math.degrees(ref.lim.reach[i]):.1f}° "
                        f"from the base's {math.degrees(ref.base[i]):+.1f}° (servos.{name} pulse range)")
     return "clamped: " + "; ".join(out) if out else ""
 
