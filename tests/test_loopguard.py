@@ -28,8 +28,8 @@ def artifacts(tmp_path_factory):
     return design_artifacts(CFG, tmp_path_factory.mktemp("guard"))
 
 
-def rig(latency_s=0.004, freq_scale=1.0, pitch_deg=0.0):
-    return {"servo_freq_scale": dict.fromkeys(AXES, freq_scale), "servo_damping": dict.fromkeys(AXES, 0.8),
+def rig(latency_s=0.004, freq_scale=1.0, pitch_deg=0.0, damping=0.8):
+    return {"servo_freq_scale": dict.fromkeys(AXES, freq_scale), "servo_damping": dict.fromkeys(AXES, damping),
             "slew_scale": dict.fromkeys(AXES, 1.0), "ahrs_latency_s": latency_s, "extra_delay_s": 0.0, "noise_scale": 1.0,
             "operating_pitch_deg": pitch_deg}
 
@@ -58,11 +58,10 @@ def test_quiet_inside_the_set(artifacts, name):
         assert t is None, (sample, t)
 
 
-@pytest.mark.parametrize("sample", [rig(latency_s=0.060), rig(freq_scale=0.4)], ids=["60 ms latency", "servos at 0.4x"])
+@pytest.mark.parametrize("sample", [rig(latency_s=0.060), rig(freq_scale=0.4, damping=0.4)], ids=["60 ms latency", "servos at 0.4x"])
 def test_trips_the_tuned_loop_before_its_swing_reaches_the_bound(artifacts, sample):
     """Far outside the set the tuned loop swings (unguarded past 10° within 2.1 s at 60 ms, 5.6 s on
     servos at 0.4× and ζ 0.4): the guard hands over after the arming, and the PID holds."""
-    sample["servo_damping"] = dict.fromkeys(AXES, 0.4 if sample["servo_freq_scale"]["pitch"] < 1 else 0.8)
     t, peak = guarded(artifacts, "idmpc/mixed", sample, duration=7.0)
     assert t is not None and CFG["guard"]["arm_s"] < t, t
     assert peak < CFG["guard"]["max_error_deg"], (t, peak)

@@ -62,7 +62,7 @@ def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
 
 
 def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
-    """Per axis: the guard's error and command-rate levels (rad, rad/s), worst over the config's
+    """Per axis: the guard's error and correction-rate levels (rad, rad/s), worst over the config's
     plant and the set's stable vertices, on `guard.motion`; and how many vertices were unstable."""
     base, ref, ahrs, name = motion(cfg)
     dt = 1.0 / cfg["loop"]["rate_hz"]
@@ -84,8 +84,8 @@ def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
         verts = wl.vertex_plants(cfg, axis)
         plants = [nominal] + [p for p in verts if wl.stable(c, p)]
         err = rate = 0.0
+        w = base[:, i] - ref[:, i]  # a reference: a base moved the other way
         for p in plants:
-            w = base[:, i] - ref[:, i]  # a reference: a base moved the other way
             e, _ = wl.response(c, p, w, started=True)
             platform = e + ref[:, i]
             moving = np.gradient(platform, dt)
@@ -123,14 +123,9 @@ _CACHE: dict[str, GuardBounds] = {}
 def guard_bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
     """The bounds the guard watches `configuration` (a double loop) with; computed once per config,
     artifact and configuration in a process (a campaign runs thousands of guarded rigs)."""
-    key = json.dumps([cfg.raw, cfg.source, artifact.fingerprint, artifact.meta.get("kind"),
-                      [float(x) for x in np.ravel(artifact.C)[:8]], configuration], sort_keys=True, default=str)
+    key = json.dumps([cfg.raw, cfg.source, artifact.fingerprint, artifact.meta.get("kind"), configuration],
+                     sort_keys=True, default=str)  # the fingerprint names the design (its config and gain)
     if key not in _CACHE:
         _CACHE[key] = _bounds(cfg, artifact, configuration)
     return _CACHE[key]
-
-
-def describe(b: GuardBounds) -> str:
-    """The line `gspd design` and the daemon's start print."""
-    return "loop guard bounds: " + b.describe()
 

@@ -188,20 +188,30 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
     return maps_A, maps_B, e[None, :n], e[None, n:], L
 
 
-def lifted(c: Controller, p: AxisPlant):
-    """The loop over one outer period: s(k+P) = Φ s(k) + Γ w̄, ē = Ψ s(k) + Δ w̄ (w̄, ē: P ticks each)."""
-    A, B, C, D = tick_maps(c, p)[:4]
-    P, n = len(A), A[0].shape[0]
-    Phi, Gam = np.eye(n), np.zeros((n, P))
-    Psi, Dl = np.zeros((P, n)), np.zeros((P, P))
+def _lift(A, B, C, D, command: int):
+    """The tick maps over one period: s(k+P) = Φ s(k) + Γ w̄, ē = Ψ s(k) + Δ w̄, ū = Ψu s(k) + Δu w̄
+    (w̄: P ticks of every exogenous input, tick-major; ē, ū: P ticks of the error and of the
+    command, the state's element `command` after each tick)."""
+    P, n, q = len(A), A[0].shape[0], B[0].shape[1]
+    Phi, Gam = np.eye(n), np.zeros((n, P * q))
+    Pe, De, Pu, Du = np.zeros((P, n)), np.zeros((P, P * q)), np.zeros((P, n)), np.zeros((P, P * q))
     for k in range(P):
-        Psi[k] = (C @ Phi)[0]
-        Dl[k] = (C @ Gam)[0]
-        Dl[k, k] += D[0, 0]
+        Pe[k], De[k] = (C @ Phi)[0], (C @ Gam)[0]
+        De[k, k * q:(k + 1) * q] += D[0]
         Gam = A[k] @ Gam
-        Gam[:, k] += B[k][:, 0]
+        Gam[:, k * q:(k + 1) * q] += B[k]
         Phi = A[k] @ Phi
-    return Phi, Gam, Psi, Dl
+        Pu[k], Du[k] = Phi[command], Gam[command]
+    return Phi, Gam, Pe, De, Pu, Du
+
+
+def lifted(c: Controller, p: AxisPlant):
+    """The loop over one outer period from the base attitude: s(k+P) = Φ s(k) + Γ w̄, ē = Ψ s(k) + Δ w̄
+    (w̄, ē: P ticks each)."""
+    A, B, C, D, L = tick_maps(c, p)
+    Phi, Gam, Psi, Dl, _, _ = _lift(A, B, C, D, L["buf"].start)
+    q = len(EXOGENOUS)
+    return Phi, Gam[:, 0::q], Psi, Dl[:, 0::q]
 
 
 def spectral_radius(c: Controller, p: AxisPlant) -> float:
@@ -419,16 +429,8 @@ def response(c, p: AxisPlant, w_of: np.ndarray, started: bool = False, angle_err
     base's angle then read as base attitude (`gspd.control.estimator.axis_start`). Simulated one
     outer period at a time (the tick maps lifted, as `lifted` does)."""
     A, B, C, D, L = _maps(c, p)
-    P, n, q, b = len(A), A[0].shape[0], B[0].shape[1], L["buf"].start  # buf[0]: the command this tick sent
-    Phi, Gam = np.eye(n), np.zeros((n, P * q))
-    Pe, De, Pu, Du = np.zeros((P, n)), np.zeros((P, P * q)), np.zeros((P, n)), np.zeros((P, P * q))
-    for k in range(P):
-        Pe[k], De[k] = (C @ Phi)[0], (C @ Gam)[0]
-        De[k, k * q:(k + 1) * q] += D[0]
-        Gam = A[k] @ Gam
-        Gam[:, k * q:(k + 1) * q] += B[k]
-        Phi = A[k] @ Phi
-        Pu[k], Du[k] = Phi[b], Gam[b]
+    P, n, q = len(A), A[0].shape[0], B[0].shape[1]
+    Phi, Gam, Pe, De, Pu, Du = _lift(A, B, C, D, L["buf"].start)  # buf[0]: the command this tick sent
     m = len(w_of)
     X = np.zeros((-(-m // P) * P, q))
     X[:m, 0] = w_of
