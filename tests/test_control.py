@@ -216,6 +216,45 @@ def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):
     assert not np.array_equal(inner.x, x_before) and np.array_equal(inner.xi, xi_before)
 
 
+def test_a_cut_axis_holds_its_own_inner_states_only(artifacts):
+    """With the decoupler K is block-diagonal: a pitch servo at its stop holds pitch's states and
+    integral, and yaw's and roll's loops run on as if nothing were cut (they froze with it before,
+    and at 54° of pitch erred 2× the PID's)."""
+    e = np.array([0.05, -0.02, 0.01])
+    free, cut = InnerLoop(artifacts["mixed"]), InnerLoop(artifacts["mixed"])
+    for _ in range(5):
+        free.step(e, np.zeros(3), np.zeros(3))
+        cut.step(e, np.zeros(3), np.zeros(3))
+    y = np.concatenate([e, np.zeros(3), cut.xi + cut.dt * e])
+    push = cut.C @ (cut.A @ cut.x + cut.B @ y - cut.x)
+    pitch = cut._feeds[0]
+    assert pitch.any() and not (pitch & cut._feeds[1]).any() and not (pitch & cut._feeds[2]).any()
+    x_before, xi_before = cut.x.copy(), cut.xi.copy()
+    free.step(e, np.zeros(3), np.zeros(3))
+    cut.step(e, np.zeros(3), np.array([np.sign(push[0]), 0.0, 0.0]))
+    assert np.array_equal(cut.x[pitch], x_before[pitch]) and cut.xi[0] == xi_before[0]
+    assert np.array_equal(cut.x[~pitch], free.x[~pitch]) and np.array_equal(cut.xi[1:], free.xi[1:])
+
+
+@pytest.mark.parametrize("name", ["idmpc/mixed", "mpc/hinf", "pid"])
+def test_a_target_past_the_servos_reach_does_not_wind_the_loop_up(artifacts, name):
+    """Pitch asked for 64° down, past the servo's 54° (900 µs) for 3 s, then 30° down: the loop leaves
+    the stop as soon as the target is back in reach and settles on it. The MPC's integral wound up
+    there before (the QP's first move on its bound, or the command cut), and held the loop 1–2° off
+    the new target for seconds."""
+    sc = scenario_from_dict({"reference": {"step": [{"axis": "pitch", "at": 0.5, "amplitude_deg": -64.0, "rise_s": 0.5},
+                                                    {"axis": "pitch", "at": 4.0, "amplitude_deg": 34.0, "rise_s": 0.5}]},
+                             "duration": 6.0})
+    art = artifacts[name.split("/")[1]] if "/" in name else None
+    r = run(CFG, sc, Pipeline(CFG, name, art, reference=reference_of(sc)), 6.0)
+    pitch = r.pulses[:, 0]
+    assert pitch[(r.t > 2.0) & (r.t < 4.0)].min() == CFG["servos"]["pitch"]["pulse_min_us"]  # at its stop
+    back = r.t[(r.t > 4.0) & (pitch > CFG["servos"]["pitch"]["pulse_min_us"] + 5)]
+    assert back.size and back[0] < 4.3, back[:1]  # off the stop within 0.3 s of the move back
+    err = np.degrees(np.abs(r.attitude[:, 0] - r.reference[:, 0]))
+    assert err[r.t > 5.0].max() < 0.6  # 1.7° (mixed) and 2.0° (H∞) with the integral wound up
+
+
 def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts):
     """mpc.solve_ahead: the QP of an outer tick is solved after the previous write from x̂(k+1|k); the
     tick's feedback phase moves it by the sensitivity times the innovation. Checked against a fresh

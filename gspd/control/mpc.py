@@ -32,6 +32,8 @@ from ..config import AXES, Config
 from ..delays import loop_delay
 from . import shaping
 
+EPS = 1e-3  # OSQP's absolute and relative tolerance: a first move within ~EPS of a bound sits on it
+
 NX = 3  # θ_s, ω_s, ξ per axis
 
 
@@ -207,7 +209,7 @@ class IDMPC:
         self.qv = np.zeros(3 * nz)
         self.solver = osqp.OSQP()
         self.solver.setup(P, self.qv, A, self.l, self.u, warm_starting=True, polishing=False, verbose=False,
-                          adaptive_rho_interval=25, max_iter=self.max_iter, eps_abs=1e-3, eps_rel=1e-3,
+                          adaptive_rho_interval=25, max_iter=self.max_iter, eps_abs=EPS, eps_rel=EPS,
                           check_termination=5)
 
     def _free(self, a: int, x0: np.ndarray) -> np.ndarray:
@@ -280,6 +282,8 @@ class IDMPC:
                 V = res.x[a * self.nz:a * self.nz + self.nb]
                 self.u_plan[a] = self.E @ V
                 self.theta_plan[a] = (frees[a] + self.HE[a] @ V)[0::NX]
+                # the first move onto its bounds exactly: OSQP meets them to ε (1e-3, relative too)
+                self.u_plan[a, 0] = min(max(self.u_plan[a, 0], u_prev[a] - self.du[a], self.umin[a]), u_prev[a] + self.du[a], self.umax[a])
         else:
             st.fallbacks += 1
             st.fail_streak += 1

@@ -26,7 +26,7 @@ from .estimator import Estimator
 from .euler import rates_from_gyro
 from .inner import InnerLoop
 from .limits import Limits
-from .mpc import IDMPC
+from .mpc import EPS, IDMPC
 
 CONFIGURATIONS = ("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
 STAGES = ("estimate", "outer", "inner", "limits", "total", "ahead")  # "ahead": after the write, off the command path
@@ -80,6 +80,7 @@ class Pipeline:
             self._x0 = np.zeros((3, 3))
             self._dist = np.zeros((3, 2))
             self._xi_outer = np.zeros(3)
+            self._xi_live = np.ones(3)  # 1 where the last plan integrated its error, 0 where the anti-windup held it
             self._steps = np.arange(N + 1)
             self._x_pred = np.zeros(12)
             self._z = np.zeros((3, 5))  # innovation of the plan's parameters [θ_s, ω_s, ξ, d, ḋ]
@@ -258,7 +259,8 @@ class Pipeline:
         for i in range(3):
             b = 4 * i
             dth, dd = x[b] - d[b], x[b + 2] - d[b + 2]
-            z[i, 0], z[i, 1], z[i, 2], z[i, 3], z[i, 4] = dth, x[b + 1] - d[b + 1], Ts * (dth + dd), dd, x[b + 3] - d[b + 3]
+            z[i, 0], z[i, 1], z[i, 3], z[i, 4] = dth, x[b + 1] - d[b + 1], dd, x[b + 3] - d[b + 3]
+            z[i, 2] = Ts * (dth + dd) * self._xi_live[i]  # the plan's integral step, as it was taken
         np.einsum("ajk,ak->aj", self._sens, z, out=self._corr)
         for i in range(3):
             lo = max(mpc.umin[i], self._u_prev_plan[i] - mpc.du[i])
@@ -275,7 +277,14 @@ class Pipeline:
         Ts = mpc.Ts
         for i in range(3):
             e = x[4 * i] + x[4 * i + 2] - r[i]
-            self._xi_outer[i] += Ts * e
+            # Anti-windup: not while the limits cut the command, or the last plan's first move sat at
+            # its travel bound, the way the integral would push it further (e > 0 pushes down: a
+            # target past the servo's reach, a servo at its travel or slew). The MPC's integral grew
+            # there without bound and held the loop 1–2° off its next target for seconds after.
+            tol = 2 * EPS  # the QP's solution meets its bounds to its tolerance
+            stop = (self._u0[i] <= mpc.umin[i] + tol and e > 0.0) or (self._u0[i] >= mpc.umax[i] - tol and e < 0.0)
+            self._xi_live[i] = 0.0 if stop or self.sat[i] * e < 0.0 else 1.0
+            self._xi_outer[i] += Ts * e * self._xi_live[i]
             self._x0[i, 0], self._x0[i, 1], self._x0[i, 2] = x[4 * i], x[4 * i + 1], self._xi_outer[i]
             self._dist[i, 0], self._dist[i, 1] = x[4 * i + 2], x[4 * i + 3]
         horizon = getattr(self.reference, "horizon", None)
