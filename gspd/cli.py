@@ -328,7 +328,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.lmi import SynthesisError
     from .design.rig import design_rig
-    from .design.tune import tune, with_values
+    from .design.tune import format_figure, tune, with_values
     from sim.scenario import SCENARIO_DIR, load_scenario
 
     if args.budget < 1:
@@ -357,17 +357,16 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         return EXIT_DESIGN
     try:
         res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3, objective_of=args.objective,
-                   progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, {args.objective} disturbance error "
-                                                  + ("unstable somewhere" if best >= 100 else f"{math.degrees(best):.3f}° RMS"),
+                   progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, {args.objective} "
+                                                  + format_figure(args.objective, best),
                                                   end="", file=sys.stderr, flush=True))
     except ValueError as exc:
         raise UsageError(f"--scenario {args.scenario or 'compare.toml'}: {exc}") from None
     print(file=sys.stderr)
     for name in res.start:
         print(f"{name:32s} {res.start[name]:>10.4g} -> {res.tuned[name]:.4g}")
-    fmt = lambda v: "unstable somewhere" if not math.isfinite(v) else f"{math.degrees(v):.3f}° RMS"  # noqa: E731
-    print(f"worst case over the set: {fmt(res.start_worst)} -> {fmt(res.tuned_worst)}; nominal plant {fmt(res.tuned_nominal)}; "
-          f"{res.evaluations} evaluations")
+    print(f"worst case over the set: {res.format(res.start_worst)} -> {res.format(res.tuned_worst)}; nominal plant "
+          f"{res.format(res.tuned_nominal)}; {res.evaluations} evaluations")
     if not math.isfinite(res.tuned_worst):
         print("gspd: tune failed: no candidate was stable on every vertex of the set; nothing written", file=sys.stderr)
         return EXIT_DESIGN
@@ -411,11 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_design)
     tu = sub.add_parser("tune", help="tune the double loop's knobs for stability over the uncertainty set (whole-loop model), or the PID's gains")
     tu.add_argument("--config", type=Path, default=None, help="gspd config TOML: the start point and the set (default: built-in defaults)")
-    tu.add_argument("--scenario", type=Path, default=None, help="training scenario: its base sinusoids and steps are the disturbance to reject "
+    tu.add_argument("--scenario", type=Path, default=None, help="training scenario: its base motion (and, for pid-ratio, AHRS noise) is the disturbance to reject "
                     "(default: sim/scenarios/compare.toml)")
-    tu.add_argument("--budget", type=int, default=150, help="whole-loop evaluations of the search (each ≈ 1 s here)")
-    tu.add_argument("--objective", choices=("worst", "nominal", "balanced"), default="balanced",
-                    help="minimize the worst vertex's error, the nominal plant's, or their mean; stable on the whole set in every case")
+    tu.add_argument("--budget", type=int, default=250, help="whole-loop evaluations of the search (each ≈ 1 s here)")
+    tu.add_argument("--objective", choices=("pid-ratio", "worst", "nominal", "balanced"), default="pid-ratio",
+                    help="pid-ratio: the training scenario's whole motion with the AHRS's noise, the double loop's error ÷ the "
+                    "tuned PID's on the nominal plant and every vertex (mean of the worst and the mean, over the axes); or, on "
+                    "its sway and bumps alone, the worst vertex's error, the nominal plant's, or their mean; stable on the whole "
+                    "set in every case")
     tu.add_argument("--margin-ms", type=float, default=3.0, help="the set's vertices are also checked with this much extra delay")
     tu.add_argument("--out", default=None, help="write the tuned knobs as a config fragment (TOML) here (default: print it)")
     tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead: lockstep runs of the training "

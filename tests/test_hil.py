@@ -443,7 +443,7 @@ def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
 
 
 # The double loop's knobs before `gspd tune`: unstable on much of the uncertainty set
-DETUNED = ("[estimator]\ndisturbance_accel = 0.1\n[mpc]\nq_error = 100.0\nq_integral = 10.0\nr_rate = 10.0\n"
+DETUNED = ("[estimator]\ndisturbance_accel = 0.1\ngyro_noise = 5.2e-4\n[mpc]\nq_error = 100.0\nq_integral = 10.0\nr_rate = 10.0\n"
            "[design]\ninner_gain = 1.0\n[verify]\nrequire_set_stable = false\nsamples = 0\n")
 
 

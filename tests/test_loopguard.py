@@ -18,7 +18,7 @@ from sim.scenario import SCENARIO_DIR, load_scenario
 pytestmark = pytest.mark.design
 CFG = load_config()
 BASE = load_scenario(SCENARIO_DIR / "compare.toml")
-DETUNED = config_from_dict({"estimator": {"disturbance_accel": 0.1}})  # not in the design fingerprint: same artifacts
+DETUNED = config_from_dict({"estimator": {"disturbance_accel": 0.1, "gyro_noise": 5.2e-4}})  # not in the design fingerprint: same artifacts
 
 
 @pytest.fixture(scope="module")

@@ -41,6 +41,29 @@ def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
     assert res.tuned_nominal <= res.tuned_worst < 0.5 * uncontrolled, (res.tuned_worst, uncontrolled)
 
 
+def test_the_pid_ratio_objective_scores_the_whole_motion_against_the_pid_and_keeps_the_set_stable():
+    """The default objective: the training scenario's sway, vibration and bumps with the AHRS's noise,
+    the double loop's error ÷ the tuned PID's on the nominal plant and every vertex, per axis. From
+    the knobs of before the last tuning (estimator 0.002, inner gain 0.362) a short search does no
+    worse, and what it finds is stable on every vertex."""
+    from gspd.design.tune import _Ratio
+
+    start = config_from_dict({"estimator": {"disturbance_accel": 0.002, "gyro_noise": 5.2e-4},
+                              "mpc": {"q_error": 547.0, "q_integral": 68.9, "r_rate": 2.24}, "design": {"inner_gain": 0.362}})
+    K = design_rig(config_from_dict({"design": {"inner_gain": 1.0}})).K
+    ratio = _Ratio(start, COMPARE)
+    assert [a[0] for a in ratio.axes] == [0, 1, 2] and all(len(a[3]) == 9 for a in ratio.axes)  # nominal + 8 vertices
+    assert all(0.0 < q < np.radians(5.0) for a in ratio.axes for q in a[4])  # the PID's error on each plant, rad RMS
+    res = tune(start, K, COMPARE, budget=14)
+    assert res.objective == "pid-ratio" and "gyro_noise" in res.fragment()
+    assert math.isfinite(res.start_worst) and res.tuned_worst <= res.start_worst * 1.05
+    assert 0.3 < res.tuned_nominal < 1.5, res.tuned_nominal  # a ratio, not radians
+    cfg = config_from_dict({sec: {k.split(".")[1]: v for k, v in res.tuned.items() if k.startswith(sec + ".")}
+                            for sec in ("estimator", "mpc", "design")})
+    chk = wl.check(cfg, design_rig(cfg).K, samples=0)
+    assert all(a["vertices_stable"] == a["vertices"] for a in chk["axes"].values()), chk["axes"]
+
+
 @pytest.mark.cli
 @pytest.mark.parametrize("args, needle", [(["--budget", "0"], "--budget"), (["--margin-ms", "-1"], "--margin-ms")])
 def test_tune_bad_arguments_are_one_line_errors(args, needle):

@@ -173,7 +173,7 @@ def test_design_refuses_a_loop_unstable_in_the_set_when_asked(tmp_path):
     import sys
 
     cfg = tmp_path / "strict.toml"
-    detuned = "[estimator]\ndisturbance_accel = 0.1\n[design]\ninner_gain = 1.0\n"  # the knobs before `gspd tune`
+    detuned = "[estimator]\ndisturbance_accel = 0.1\ngyro_noise = 5.2e-4\n[design]\ninner_gain = 1.0\n"  # the knobs before `gspd tune`
     cfg.write_text(detuned + "[verify]\nsamples = 4\n")
     out = tmp_path / "c.json"
     p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(cfg), "--out", str(out)],

@@ -5,24 +5,25 @@ on the slow, late corner that rings without swinging) or lets a real swing grow.
 double loop (`gspd.design.wholeloop`: estimator, MPC law, inner K, servo, delays), started as the
 daemon starts it, runs the base motion and trajectory of `guard.motion` on the config's own plant
 and on every vertex of `[uncertainty]` where it is stable, with what the AHRS adds to what the loop
-sees: the scenario's angle and gyro noise at the set's largest `noise_scale`, and the sampling (the
-newest filter sample, `ahrs.filter_rate_hz`, read every tick is 0 to one filter period old: the
-platform's motion over that spread, taken at the ticks, is a measurement error). The guard's own
-statistics (`gspd.daemon.loopguard.peak_levels`) of the attitude error and of the correction's
-rate, worst over those plants, times `guard.margin`, are the bounds, capped at
+sees (`wholeloop.Sensing`: the scenario's angle and gyro noise at the set's largest `noise_scale`,
+and the 250 Hz samples' age spread over the 5 ms ticks), level and with the camera pitched to the
+widest of `uncertainty.operating_pitch_deg` either way (`wholeloop.pitched`: there the base's roll
+reaches yaw by tan P and roll by 1/cos P; level-only bounds tripped MPC/H∞ at the compare
+scenario's bump on a nominal rig pitched 45° down). The guard's own statistics
+(`gspd.daemon.loopguard.peak_levels`) of the attitude error and of the correction's rate, worst
+over those plants and pitches, times `guard.margin`, are the bounds, capped at
 `guard.oscillation_deg` and `guard.rate_dps` (a loop whose own level inside the set is more than
 those swings already). A loop that goes beyond them does worse than anywhere in the set it was
-verified on. The linear model leaves out the axes' coupling, the dead band, the slew and travel
-limits, and the servo's motion within a tick that the 250 Hz samples catch at varying phase: on
-vibration alone it matches the lockstep rig for the tuned estimator (0.47° against 0.475° RMS) and
-under-rates one 50× faster by 28 % (0.56° against 0.78°, the sampling term above included). The
+verified on. The linear model leaves out the axes' coupling beyond that, the dead band, the slew
+and travel limits, and the servo's motion within a tick that the 250 Hz samples catch at varying
+phase: on vibration alone it matched the lockstep rig for the estimator of before the last tuning
+(0.47° against 0.475° RMS) and under-rated one 50× faster by 28 % (0.56° against 0.78°). The
 margin is for those.
 """
 
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 
@@ -34,10 +35,8 @@ from .errors import SynthesisError
 
 
 def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
-    """`guard.motion`'s base attitude and reference (rad, ticks × axes, one tick of the loop apart,
-    over the scenario's duration, the base's noise from the scenario's seed), its AHRS table, and its
-    name for the bounds' source."""
-    from sim.plant import BaseMotion
+    """`guard.motion`'s base attitude and reference (`wholeloop.scenario_motion`, one tick of the
+    loop apart), its AHRS table, and its name for the bounds' source."""
     from sim.scenario import SCENARIO_DIR, load_scenario
 
     name = cfg["guard"]["motion"]
@@ -49,32 +48,24 @@ def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
     except OSError as exc:
         raise ConfigError(cfg.source, "guard.motion", f"{path}: {exc.strerror}") from None
     dt = 1.0 / cfg["loop"]["rate_hz"]
-    n = int(round(sc["duration"] / dt))
-    if n < 2:
+    if int(round(sc["duration"] / dt)) < 2:
         raise ConfigError(cfg.source, "guard.motion", f"{path}: duration {sc['duration']} s is under two ticks")
-    base = BaseMotion(sc["base"], np.random.default_rng(sc.seed))
-    ref = BaseMotion({**sc["reference"], "noise": []}, np.random.default_rng(0))
-    b, r = np.zeros((n, 3)), np.zeros((n, 3))
-    for k in range(n):
-        base.step(dt)
-        b[k], r[k] = base.state(k * dt)[0], ref.state(k * dt)[0]
+    b, r = wl.scenario_motion(sc, dt)
     return b, r, sc["ahrs"], sc["name"]
 
 
 def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
     """Per axis: the guard's error and correction-rate levels (rad, rad/s), worst over the config's
-    plant and the set's stable vertices, on `guard.motion`; and how many vertices were unstable."""
+    plant and the set's stable vertices, on `guard.motion` level and pitched to the widest of
+    `uncertainty.operating_pitch_deg` either way; and how many vertices were unstable."""
     base, ref, ahrs, name = motion(cfg)
     dt = 1.0 / cfg["loop"]["rate_hz"]
     cs = wl.controllers(cfg, artifact, id_weights=configuration.startswith("idmpc"))
-    noise = max(cfg["uncertainty"]["noise_scale"])
+    sensing = wl.Sensing.of(cfg, ahrs, max(cfg["uncertainty"]["noise_scale"]))
     rng = np.random.default_rng(0)
-    n = len(base)
-    # seed 003 Table 3 figures as the virtual AHRS draws them (sim/devices.py): σ per filter sample
-    s_angle = noise * math.radians(ahrs["euler_noise_deg"])
-    s_gyro = noise * math.radians(ahrs["gyro_noise_dps_rthz"]) * math.sqrt(ahrs["filter_rate_hz"] / 2.0)
-    period = 1.0 / cfg["ahrs"]["filter_rate_hz"]
-    spread = (dt * np.arange(n)) % period - period / 2  # the sample's age about its mean (the model's delay has the mean)
+    widest = max(abs(x) for x in cfg["uncertainty"]["operating_pitch_deg"])
+    # level, and pitched to the set's widest either way, where the base's roll reaches yaw and roll
+    moved = [wl.pitched(base, ref, off) for off in sorted({0.0, widest, -widest})]
     out: dict = {"motion": name, "axes": {}}
     for i, (axis, c) in enumerate(zip(AXES, cs)):
         nominal = wl.nominal_plant(cfg, axis)
@@ -84,16 +75,12 @@ def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
         verts = wl.vertex_plants(cfg, axis)
         plants = [nominal] + [p for p in verts if wl.stable(c, p)]
         err = rate = 0.0
-        w = base[:, i] - ref[:, i]  # a reference: a base moved the other way
-        for p in plants:
-            e, _ = wl.response(c, p, w, started=True)
-            platform = e + ref[:, i]
-            moving = np.gradient(platform, dt)
-            na = s_angle * rng.standard_normal(n) - spread * moving
-            ng = s_gyro * rng.standard_normal(n) - spread * np.gradient(moving, dt)
-            e, u = wl.response(c, p, w, started=True, angle_error=na, rate_error=ng)
-            lv = peak_levels(np.column_stack([e, rates(u - ref[:, i], dt)]), cfg["guard"], dt)
-            err, rate = max(err, float(lv[0])), max(rate, float(lv[1]))
+        for b in moved:
+            w = b[:, i] - ref[:, i]  # a reference: a base moved the other way
+            for p in plants:
+                e, u = wl.sensed_response(c, p, w, ref[:, i], sensing, rng.standard_normal((2, len(w))))
+                lv = peak_levels(np.column_stack([e, rates(u - ref[:, i], dt)]), cfg["guard"], dt)
+                err, rate = max(err, float(lv[0])), max(rate, float(lv[1]))
         out["axes"][axis] = {"error": err, "rate": rate, "vertices": len(verts), "unstable_vertices": len(verts) + 1 - len(plants)}
     return out
 

@@ -25,6 +25,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from ..config import AXES, Config
+from ..control.decoupler import MAX_PITCH
+from ..control.inner import reachable_states
 from ..control.mpc import servo_discrete
 from ..delays import loop_delay
 
@@ -69,16 +71,6 @@ class Controller:
     DK: np.ndarray  # (1, 3)
 
 
-def _reachable(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """States reachable from B's columns through A's pattern: one axis's part of a block-diagonal K."""
-    seen = np.any(B != 0, axis=1)
-    while True:
-        new = seen | np.any(A[:, seen] != 0, axis=1)
-        if (new == seen).all():
-            return seen
-        seen = new
-
-
 def controllers(cfg: Config, artifact, id_weights: bool = True) -> list[Controller]:
     """Per axis, the estimator's filter, the MPC's law at zero error and the inner K's axis block."""
     from ..control.estimator import Estimator
@@ -95,7 +87,7 @@ def controllers(cfg: Config, artifact, id_weights: bool = True) -> list[Controll
     for i in range(3):
         cols = [i, 3 + i, 6 + i]
         B = artifact.B[:, cols]
-        keep = _reachable(artifact.A, B)
+        keep = reachable_states(artifact.A, B)
         A = artifact.A[np.ix_(keep, keep)]
         out.append(Controller(dt, cfg["loop"]["outer_every"], mpc.Ts, est.filters[i], law[i], A, B[keep],
                               artifact.C[i:i + 1, keep], artifact.D[i:i + 1, cols]))
@@ -450,6 +442,67 @@ def response(c, p: AxisPlant, w_of: np.ndarray, started: bool = False, angle_err
         U[j] = Pu @ s + Du @ wj
         s = Phi @ s + Gam @ wj
     return E.ravel()[:m], U.ravel()[:m]
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """What the AHRS adds to what the loop sees, per tick: white angle and gyro noise (σ per filter
+    sample, seed 003 Table 3 as the virtual AHRS draws them, sim/devices.py) and the sampling (the
+    newest filter sample, `ahrs.filter_rate_hz`, read every tick is 0 to one filter period old: the
+    platform's motion over that spread, taken at the ticks, is a measurement error)."""
+
+    angle: float  # rad
+    gyro: float  # rad/s
+    period: float  # s, one filter sample
+
+    @classmethod
+    def of(cls, cfg: Config, ahrs: dict, noise_scale: float = 1.0) -> "Sensing":
+        """The noise of a scenario's `[ahrs]` table (× `noise_scale`), sampled at the config's filter rate."""
+        return cls(noise_scale * math.radians(ahrs["euler_noise_deg"]),
+                   noise_scale * math.radians(ahrs["gyro_noise_dps_rthz"]) * math.sqrt(ahrs["filter_rate_hz"] / 2.0),
+                   1.0 / cfg["ahrs"]["filter_rate_hz"])
+
+
+def sensed_response(c, p: AxisPlant, w_of: np.ndarray, ref: np.ndarray, sensing: Sensing,
+                    draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`response` started as the daemon starts (a double loop), with the AHRS's noise (`draws`: two
+    standard normal sequences, angle and gyro) and its sampling spread on the platform's motion
+    (`ref` the reference under the base motion `w_of` = base − reference, rad a tick). Two passes:
+    the noise-free platform motion gives the sampling error."""
+    dt = c.dt
+    spread = (dt * np.arange(len(w_of))) % sensing.period - sensing.period / 2  # about its mean: the loop's delay has the mean
+    e, _ = response(c, p, w_of, started=True)
+    moving = np.gradient(e + ref, dt)
+    na = sensing.angle * draws[0] - spread * moving
+    ng = sensing.gyro * draws[1] - spread * np.gradient(moving, dt)
+    return response(c, p, w_of, started=True, angle_error=na, rate_error=ng)
+
+
+def pitched(base: np.ndarray, ref: np.ndarray, offset_deg: float) -> np.ndarray:
+    """The base's motion (ticks × axes, rad) in the platform's Euler angles with the camera held
+    `offset_deg` of pitch beyond `ref`'s: a base roll about the roll servo's axis reads tan P on yaw
+    and 1/cos P on roll at platform pitch P (`gspd.control.decoupler`'s J; the decoupled loops are the
+    level ones, their disturbance is not). Level (offset 0 and no reference pitch) it is `base`."""
+    P = np.clip(ref[:, 0] + math.radians(offset_deg), -MAX_PITCH, MAX_PITCH)
+    out = base.copy()
+    out[:, 1] = base[:, 1] + np.tan(P) * base[:, 2]
+    out[:, 2] = base[:, 2] / np.cos(P)
+    return out
+
+
+def scenario_motion(scenario, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """A scenario's base attitude and reference (rad, ticks × axes, `dt` apart, over its duration;
+    the base's noise from the scenario's seed)."""
+    from sim.plant import BaseMotion
+
+    n = int(round(scenario["duration"] / dt))
+    base = BaseMotion(scenario["base"], np.random.default_rng(scenario.seed))
+    ref = BaseMotion({**scenario["reference"], "noise": []}, np.random.default_rng(0))
+    b, r = np.zeros((n, 3)), np.zeros((n, 3))
+    for k in range(n):
+        base.step(dt)
+        b[k], r[k] = base.state(k * dt)[0], ref.state(k * dt)[0]
+    return b, r
 
 
 def response_error(c, p: AxisPlant, w_of: np.ndarray, skip: int = 0) -> float:
