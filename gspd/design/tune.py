@@ -10,7 +10,8 @@ double loop's error as a ratio to the PID's on the same plant: per axis the mean
 and the mean ratio, then the mean over the axes. The older objectives (`worst`, `nominal`,
 `balanced`) judge one axis's error on the scenario's sway and bumps alone, without vibration or
 noise: the knobs they found (estimator 0.002, inner gain 0.362) track 0.98× the PID at the median
-of 200 rigs, the `pid-ratio` ones 0.8× (docs/control.md § Over the uncertainty set). This is
+of 200 rigs, the `pid-ratio` ones 0.78× and ≤ 1.0× on all 200 (with the per-axis anti-windup;
+docs/control.md § Over the uncertainty set). This is
 multi-model tuning in the sense of MATLAB's `systune` with several plants: the nominal plant is
 one member of the set, not the design point. The search is Nelder–Mead in log space
 (scipy.optimize), each candidate judged by `gspd.design.wholeloop`; an unstable candidate scores
