@@ -118,7 +118,8 @@ def test_a_target_past_the_servo_reach_is_held_at_its_edge_and_the_reply_says_wh
     reply = send(r, "attitude", {"pitch": 58})
     assert reply["result"] == "accepted" and "servo's reach of ±54.0°" in reply["reason"] and "servos.pitch" in reply["reason"], reply
     t = r.wait(lambda t: abs(deg(t, "attitude", 0) - 54) < 1.5, 6, "pitch at the servo's edge")
-    assert 52.0 < deg(t, "target", 0) <= 54.5, deg(t, "target", 0)
+    # the edge is the servo's reach from the base, and moves with it (the estimator's base, in the telemetry)
+    assert abs(deg(t, "target", 0) - (54.0 + deg(t, "base", 0))) < 0.3 and 52.0 < deg(t, "target", 0) < 56.0, t
     reply = send(r, "attitude", {"pitch": 75})
     assert reply["result"] == "accepted" and "commands.pitch_limit_deg" in reply["reason"], reply
     assert pulses_ok(r.sub.decoded("telemetry"))
