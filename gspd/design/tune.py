@@ -99,10 +99,11 @@ def set_plants(cfg: Config, axis: str = "pitch", margin_s: float = 0.003) -> lis
     return verts + [replace(p, delay_s=p.delay_s + margin_s) for p in verts]
 
 
-def sway_of(scenario) -> list[tuple[float, float]]:
-    """The training scenario's base sinusoids as (frequency Hz, amplitude rad)."""
+def sway_of(scenario, required: bool = True) -> list[tuple[float, float]]:
+    """The training scenario's base sinusoids as (frequency Hz, amplitude rad); none is an error when
+    `required` (the sway objectives have nothing else to reject)."""
     out = [(s["frequency_hz"], math.radians(s["amplitude_deg"])) for s in scenario["base"]["sinusoid"]]
-    if not out:
+    if required and not out:
         raise ValueError("the training scenario has no [[base.sinusoid]]: nothing to reject")
     return out
 
@@ -156,7 +157,6 @@ class _Ratio:
         return float(np.mean([0.5 * (max(x) + float(np.mean(x))) for x in ratios]))
 
 
-
 def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, margin_s: float = 0.003,
          objective_of: str = "pid-ratio", progress: Callable[[int, float], None] = lambda k, best: None) -> TuneResult:
     """Tune KNOBS against the set's vertices: `pid-ratio` on every axis the training scenario moves,
@@ -164,8 +164,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     design.inner_gain = 1 (its gain is one of the knobs)."""
     if objective_of not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective_of!r}")
-    sway = sway_of(scenario) if objective_of != "pid-ratio" else [
-        (s["frequency_hz"], math.radians(s["amplitude_deg"])) for s in scenario["base"]["sinusoid"]]
+    sway = sway_of(scenario, required=objective_of != "pid-ratio")
     ratio = _Ratio(cfg, scenario) if objective_of == "pid-ratio" else None
     checked = [AXES[a[0]] for a in ratio.axes] if ratio else [axis]  # the axes whose stability is judged
     plants = {a: set_plants(cfg, a, margin_s) for a in checked}
