@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from ..config import AXES, Config
-from ..control.decoupler import MAX_PITCH
+from ..control.decoupler import Decoupler
 from ..control.inner import reachable_states
 from ..control.mpc import servo_discrete
 from ..delays import loop_delay
@@ -480,13 +480,14 @@ def sensed_response(c, p: AxisPlant, w_of: np.ndarray, ref: np.ndarray, sensing:
 
 def pitched(base: np.ndarray, ref: np.ndarray, offset_deg: float) -> np.ndarray:
     """The base's motion (ticks × axes, rad) in the platform's Euler angles with the camera held
-    `offset_deg` of pitch beyond `ref`'s: a base roll about the roll servo's axis reads tan P on yaw
-    and 1/cos P on roll at platform pitch P (`gspd.control.decoupler`'s J; the decoupled loops are the
-    level ones, their disturbance is not). Level (offset 0 and no reference pitch) it is `base`."""
-    P = np.clip(ref[:, 0] + math.radians(offset_deg), -MAX_PITCH, MAX_PITCH)
-    out = base.copy()
-    out[:, 1] = base[:, 1] + np.tan(P) * base[:, 2]
-    out[:, 2] = base[:, 2] / np.cos(P)
+    `offset_deg` of pitch beyond `ref`'s: a base roll is a roll servo move, and reads tan P on yaw
+    and 1/cos P on roll at platform pitch P (the decoupler's map, `Decoupler.to_platform`; the
+    decoupled loops are the level ones, their disturbance is not). Level it is `base`."""
+    dec = Decoupler(True)
+    P = ref[:, 0] + math.radians(offset_deg)
+    out = np.empty_like(base)
+    for k in range(len(base)):
+        dec.to_platform(base[k], float(P[k]), out[k])
     return out
 
 
