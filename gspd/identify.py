@@ -226,6 +226,18 @@ def deadband_from_stairs(rec: Record, us_per_rad: float) -> tuple[float, float]:
                         f"{DEADBAND_STAIRS} µs, or a servo that does not follow small commands")
 
 
+LATE_WARN_S = 0.010  # a frame's arrival this much later than usual: the host or the rig was stalled
+
+
+def late_share(rec: Record) -> tuple[float, float]:
+    """(share of frames, worst s): how many AHRS frames reached the host more than LATE_WARN_S later
+    than usual after their own sample instant. A loaded host (or a lagging virtual rig) reads in
+    bursts, and its commands go out late too: the fit's delay and servo numbers are then less sure."""
+    d = rec.t_meas - rec.t_sensor
+    late = d - np.percentile(d, 5)
+    return float(np.mean(late > LATE_WARN_S)), float(late.max())
+
+
 def check(rec: Record) -> None:
     """Refuse data that would give a confident number from nothing."""
     a = AXES[rec.axis]
@@ -657,6 +669,11 @@ def main(args) -> int:
         check(rec)
         f = fit(rec, cfg)
         fits.append(f)
+        share, worst = late_share(rec)
+        if share > 0.005:
+            print(f"warning: {f.axis}: {share:.1%} of the AHRS frames reached the host over {LATE_WARN_S * 1e3:.0f} ms late "
+                  f"(worst {worst * 1e3:.0f} ms): the host was stalled during the run (a loaded machine?); the numbers "
+                  "below are less sure than their intervals say: run again on a quiet host", flush=True)
         print(f"{f.axis:5s} ωn {f.natural_freq_hz:6.3f} ± {f.ci['natural_freq_hz']:.3f} Hz  ζ {f.damping:5.3f} ± "
               f"{f.ci['damping']:.3f}  slew {'' if f.slew_reached else '≥ '}{f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
               f"{f.total_delay_s * 1e3:5.2f} ms  dead band {f.deadband_us:.1f} µs  residual {f.residual_rms_deg:.3f}°")

@@ -119,13 +119,16 @@ class RigServer:
                 now = time.monotonic() - t0
                 if duration and now >= duration:
                     break
+                # The rig first runs to now, then takes what the host wrote meanwhile, at now: a byte
+                # the sim reads late (a stalled process) reaches the devices late, never before the
+                # host sent it.
+                self.rig.run_until(now)
                 self._sync_plugs()
                 for name, port in self.ports.items():
                     if port.is_open:
                         data = port.read()
                         if data and self.rig.connected(name):
                             self.rig.write(name, data)
-                self.rig.run_until(now)
                 for name, port in self.ports.items():
                     if port.is_open and self.rig.connected(name):
                         port.pending += self.rig.read(name)

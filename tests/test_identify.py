@@ -60,6 +60,18 @@ def test_the_excitation_never_leaves_the_pulse_limits(identified):
         assert pulses.min() >= s["pulse_min_us"] - 0.5 and pulses.max() <= s["pulse_max_us"] + 0.5
 
 
+def test_frames_read_in_bursts_are_reported_as_a_stalled_host(identified):
+    """The lockstep rig reads every millisecond: nothing late. The same record with 2 % of its frames
+    held back 30 ms (a host that stalled) says so."""
+    _, out = identified
+    rec, _ = out["roll"]
+    assert idn.late_share(rec)[0] == 0.0
+    t = rec.t_meas.copy()
+    t[1000:1000 + len(t) // 50] += 0.030
+    share, worst = idn.late_share(idn.Record(rec.axis, rec.t_cmd, rec.u, t, rec.y, rec.t_sensor))
+    assert share == pytest.approx(0.02, abs=0.002) and 0.030 <= worst < 0.040
+
+
 def test_a_wide_dead_band_is_found_on_the_staircase():
     cfg = load_config()
     sc = scenario_from_dict({"seed": 3, "servos": {"roll": {"natural_freq_hz": 8.5, "damping": 0.5, "slew_deg_s": 420.0,
