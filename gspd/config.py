@@ -116,6 +116,7 @@ CONFIG = Table(
                 "artifact": Field(str, "controller.json", doc="designed controller file (relative to the config file)"),
                 "configuration": Field(str, "idmpc/mixed", choices=("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"),
                                        doc="what runs: the double loop (an artifact of the matching kind) or a baseline"),
+                "dither": Field(bool, True, doc="while the loop runs, the pulses alternate ±(⌊servos.<axis>.deadband_us / 2⌋ + 1) µs about the command, one SSC-32 frame (servo.frame_ms) each way: the servo follows a command finer than its dead band instead of hunting around it (a still base: 0.17° → 0.03° RMS at 4 µs, for a 25 Hz hum of 12.5 mN·m RMS; docs/control.md § Dither); the safe pose is never dithered"),
                 "decouple": Field(bool, True, doc="command in platform coordinates and map to the servos through the gimbal's kinematic Jacobian at the pitch servo's angle (roll keeps its gain at any pitch; yaw no longer sees roll moves); false: each servo on its own axis"),
             }
         ),

@@ -12,7 +12,7 @@ from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 from gspd.closedloop import metrics, pulses_in_limits, reference_of, run
-from gspd.config import config_from_dict, load_config
+from gspd.config import config_from_dict, load_config, with_values
 from gspd.control import shaping
 from gspd.control.decoupler import Decoupler
 from gspd.control.estimator import Estimator
@@ -48,6 +48,38 @@ def test_limits_output_is_finite_in_range_and_slew_bounded(seq):
             assert lim.lo[i] <= out[i] <= lim.hi[i]
             assert abs(out[i] - prev[i]) <= lim.step[i] + 1  # +1: rounding to whole µs
         prev = list(out)
+
+
+@given(st.lists(st.tuples(angles, angles, angles), min_size=1, max_size=60),
+       st.lists(st.floats(0.0, 1e5), min_size=1, max_size=60))
+def test_dithered_pulses_stay_in_range_and_average_to_the_command(seq, times):
+    """The dither never leaves the pulse range, and it moves the pulse by exactly ±a off the
+    undithered command (`last`, what `realized()` reports) wherever the range leaves room."""
+    lim = Limits(CFG)
+    out = [0, 0, 0]
+    for a, t in zip(seq, times):
+        lim.apply(a, out, t)
+        for i in range(3):
+            assert isinstance(out[i], int) and lim.lo[i] <= out[i] <= lim.hi[i]
+            off = out[i] - lim.last[i]
+            room = lim.lo[i] + lim.dither[i] <= lim.last[i] <= lim.hi[i] - lim.dither[i]
+            assert abs(off) == lim.dither[i] if room else abs(off) <= lim.dither[i]
+
+
+def test_the_dither_alternates_each_ssc32_frame_and_clears_the_dead_band():
+    lim = Limits(CFG)
+    frame, db = CFG["servo"]["frame_ms"] * 1e-3, CFG["servos"]["pitch"]["deadband_us"]
+    seen = []
+    for k in range(4):
+        out = [0, 0, 0]
+        lim.apply([0.0, 0.0, 0.0], out, (k + 0.5) * frame)
+        seen.append(out[0])
+    assert seen[0] == seen[2] and seen[1] == seen[3] and abs(seen[0] - seen[1]) > db
+    assert sum(seen) == 4 * 1500
+    off = Limits(with_values(CFG, {"controller.dither": False}))
+    out = [0, 0, 0]
+    off.apply([0.0, 0.0, 0.0], out, 0.5 * frame)
+    assert out == [1500, 1500, 1500]
 
 
 def test_limits_count_what_they_cut():
@@ -253,6 +285,27 @@ def test_a_target_past_the_servos_reach_does_not_wind_the_loop_up(artifacts, nam
     assert back.size and back[0] < 4.3, back[:1]  # off the stop within 0.3 s of the move back
     err = np.degrees(np.abs(r.attitude[:, 0] - r.reference[:, 0]))
     assert err[r.t > 5.0].max() < 0.6  # 1.7° (mixed) and 2.0° (H∞) with the integral wound up
+
+
+@pytest.mark.parametrize("name", ["idmpc/mixed", "mpc/hinf", "pid"])
+def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name):
+    """A still base, the default rig's 4 µs dead band: undithered, the integral action hunts around
+    the position the servo will not take (a 3 Hz limit cycle, 0.15–0.2° RMS on the axis it catches);
+    dithered, every axis sits within 0.08° (the AHRS noise and the dither's own 25 Hz ripple,
+    0.05–0.07°)."""
+    sc = scenario_from_dict({"duration": 8.0})
+    art = artifacts[name.split("/")[1]] if "/" in name else None
+
+    def rms(cfg):
+        r = run(cfg, sc, Pipeline(cfg, name, art, reference=reference_of(sc)), 8.0)
+        e = np.degrees(r.attitude - r.reference)[r.t > 2.0]
+        return np.sqrt(np.mean(e ** 2, axis=0)), metrics(r)["control_moment_rms"]
+
+    (on, moment_on), (off, moment_off) = rms(CFG), rms(with_values(CFG, {"controller.dither": False}))
+    assert on.max() < 0.08, on
+    assert off.max() > 0.12 and off.max() > 1.5 * on.max(), off  # the limit cycle the dither removes
+    # what it costs: the servos carry the 25 Hz square wave (mN·m RMS; the hunt's 1-4)
+    assert moment_off < 5.0 < moment_on < 15.0, (moment_off, moment_on)
 
 
 def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts):

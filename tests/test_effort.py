@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 from gspd import effort
 from gspd.closedloop import metrics, reference_of, run
-from gspd.config import config_from_dict, load_config
+from gspd.config import config_from_dict, load_config, with_values
 from gspd.control.pipeline import Pipeline
 from sim.scenario import scenario_from_dict
 
@@ -61,8 +61,9 @@ def _scenario(base_noise: bool) -> dict:
 @pytest.mark.parametrize("name", ["pid"])
 def test_lockstep_moment_is_set_by_the_base_vibration_the_servos_carry(name):
     """On the rig the moment is physics before it is control: the same loop on a base that also
-    vibrates at 8 Hz (above what a 9 Hz servo can cancel) needs several times the moment."""
-    cfg = load_config()
+    vibrates at 8 Hz (above what a 9 Hz servo can cancel) needs several times the moment. Without
+    the dead-band dither, whose own 25 Hz moment (≈ 12.5 mN·m RMS) would stand over both."""
+    cfg = with_values(load_config(), {"controller.dither": False})
     out = {}
     for noisy in (False, True):
         sc = _scenario(noisy)

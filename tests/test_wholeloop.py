@@ -34,7 +34,7 @@ class FloatLimits:
         self.cut = [0, 0, 0]
         self._u = [0.0, 0.0, 0.0]
 
-    def apply(self, angles, out):
+    def apply(self, angles, out, t=None):
         for i in range(3):
             self._u[i] = float(angles[i])
             out[i] = int(round(self.inner.pulse_of(i, angles[i])))

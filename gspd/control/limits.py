@@ -37,7 +37,14 @@ class Limits:
         self.hi = [s["pulse_max_us"] for s in sv]
         # The servo cannot follow faster than its slew (seed 003 Table 2): bound the command's rate too.
         self.step = [math.radians(s["slew_deg_s"]) * s["us_per_rad"] * dt for s in sv]
-        self.last = list(self.center)  # the pulses last sent; the safe pose sets it before the first tick
+        # Dither (controller.dither): a servo ignores a pulse change within its dead band, so a loop
+        # with integral action hunts around the position it cannot reach (a 3 Hz limit cycle of ±4 µs
+        # at a 4 µs dead band). Alternating ±a each SSC-32 frame, 2a above the dead band, moves the
+        # servo every frame; its mechanics average the frame-rate square wave (25 Hz) to the command.
+        on = cfg["controller"]["dither"]
+        self.dither = [math.floor(s["deadband_us"] / 2) + 1 if on and s["deadband_us"] > 0 else 0 for s in sv]
+        self.frame_s = cfg["servo"]["frame_ms"] * 1e-3
+        self.last = list(self.center)  # the pulses last commanded (undithered); the safe pose sets it before the first tick
         self.cut = [0, 0, 0]  # per axis: +1 / −1 when the slew or the range cut the last command down / up, else 0
         self.stats = LimitStats()
 
@@ -47,11 +54,13 @@ class Limits:
     def angle_of(self, axis: int, pulse: float) -> float:
         return (pulse - self.center[axis]) / self.scale[axis]
 
-    def apply(self, angles, out: list[int]) -> list[int]:
+    def apply(self, angles, out: list[int], t: float | None = None) -> list[int]:
         """Servo angles (rad) → integer pulses (µs) into `out`; the realized angles are `realized()`,
         and `cut` says on which axes the slew or the range (not the rounding to 1 µs) cut the command:
-        what the controllers' anti-windup must see."""
+        what the controllers' anti-windup must see. With the loop's time `t` (s) the pulses carry the
+        dither, within the range too; `last` and `realized()` stay the undithered command."""
         st = self.stats
+        sign = 0 if t is None else (1 if math.floor(t / self.frame_s) % 2 else -1)
         for i in range(3):
             a = angles[i]
             last = self.last[i]
@@ -74,6 +83,8 @@ class Limits:
             p = int(round(pw))
             p = min(max(p, int(math.ceil(self.lo[i]))), int(math.floor(self.hi[i])))
             self.last[i] = p
+            if sign and self.dither[i]:
+                p = min(max(p + sign * self.dither[i], int(math.ceil(self.lo[i]))), int(math.floor(self.hi[i])))
             out[i] = p
         return out
 

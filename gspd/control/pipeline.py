@@ -196,7 +196,7 @@ class Pipeline:
         # angle and the estimated base pitch (gspd.control.decoupler).
         pitch, beta = self.servo[0], (self.estimator.x[2] if self.estimator.ready else 0.0)
         self.decoupler.to_servo(self.u, pitch, self._us, beta)
-        self.limits.apply(self._us, self.pulses)
+        self.limits.apply(self._us, self.pulses, self.t)
         for i in range(3):
             self.servo[i] = self.limits.realized(i)
             self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
