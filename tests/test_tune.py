@@ -65,6 +65,20 @@ def test_the_pid_ratio_objective_scores_the_whole_motion_against_the_pid_and_kee
 
 
 @pytest.mark.cli
+def test_tune_takes_the_pure_hinf_loop_whose_k_leaves_the_inner_integral_alone():
+    """design.kind = hinf: its K all but ignores the inner error integral, which then holds at
+    1 − 5e-8 per tick, a mode that never moves the servo. The search bounds the modes that do
+    (0.9986 at the defaults), so the H∞ loop is tunable; every mode is still below 1."""
+    cfg = config_from_dict({"design": {"kind": "hinf"}})
+    K = design_rig(config_from_dict({"design": {"kind": "hinf", "inner_gain": 1.0}})).K
+    c = wl.controllers(cfg, design_rig(cfg).K)[0]
+    p = wl.nominal_plant(cfg, "pitch")
+    assert 1.0 - 1e-6 < wl.spectral_radius(c, p) < 1.0
+    assert wl.radius_seen(c, p) < 0.999
+    res = tune(cfg, K, COMPARE, budget=1)
+    assert math.isfinite(res.start_worst) and res.start_worst < 2.0, res.start_worst  # a ratio to the PID
+
+
 @pytest.mark.parametrize("args, needle", [(["--budget", "0"], "--budget"), (["--margin-ms", "-1"], "--margin-ms")])
 def test_tune_bad_arguments_are_one_line_errors(args, needle):
     p = subprocess.run([sys.executable, "-m", "gspd", "tune", *args], capture_output=True, text=True, timeout=120)

@@ -50,7 +50,10 @@ BEFORE = {"estimator": {"disturbance_accel": 0.1, "gyro_noise": 5.2e-4},
 
 # log10 steps from the start point, looked at first, along the two knobs that trade robustness most
 START_GRID = [{"estimator.disturbance_accel": dq, "design.inner_gain": dg} for dq in (-1.0, -1.5, -2.0) for dg in (0.0, -0.3, -0.6)]
-STABLE_BELOW = 1.0 - 1e-5  # spectral radius per tick the search accepts (the inner integral mode sits at ≈ 0.99997)
+# the spectral radius per tick the search accepts, over the modes that move the servo
+# (`wholeloop.radius_seen`: the defaults' slowest is 0.9986; the inner integral the servo never
+# sees sits at 0.99997 in the mixed loop and at 1 − 5e-8 in the H∞ one)
+STABLE_BELOW = 1.0 - 1e-5
 
 
 def format_figure(objective: str, v: float) -> str:
@@ -203,7 +206,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     def objective(x: np.ndarray) -> float:
         count[0] += 1
         cs = controllers(x)
-        excess = max(wl.spectral_radius(cs[AXES.index(a)], p) for a in checked for p in plants[a]) - STABLE_BELOW
+        excess = max(wl.radius_seen(cs[AXES.index(a)], p) for a in checked for p in plants[a]) - STABLE_BELOW
         val = 100.0 + 100.0 * excess if excess > 0 else figures(cs)[0]
         best[0] = min(best[0], val)
         progress(count[0], best[0])

@@ -212,6 +212,20 @@ def spectral_radius(c: Controller, p: AxisPlant) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / c.every)
 
 
+def radius_seen(c: Controller, p: AxisPlant) -> float:
+    """Per tick, the spectral radius over the loop's modes that move the servo: a stable mode whose
+    eigenvector's servo and command states are below 1e-3 of it is left out, since no error shows
+    it. The pure H∞ design does not weigh the inner error integral ξ, so its K all but ignores it (a
+    DC gain of 1e-4 on ξ against the mixed design's 0.87): ξ and the K state that follows it hold
+    at 1 − 5e-8 per tick, and only this bound lets `gspd tune` tune that loop."""
+    A, B, C, D, L = tick_maps(c, p)
+    lam, V = np.linalg.eig(_lift(A, B, C, D, L["buf"].start)[0])
+    mag = np.abs(lam) ** (1.0 / c.every)
+    servo = np.r_[L["x"], L["buf"]]
+    unseen = (np.linalg.norm(V[servo], axis=0) < 1e-3 * np.linalg.norm(V, axis=0)) & (mag < 1.0)
+    return float(mag[~unseen].max()) if (~unseen).any() else 0.0
+
+
 def stable(c: Controller, p: AxisPlant, margin: float = 1e-9) -> bool:
     return spectral_radius(c, p) < 1.0 - margin
 
