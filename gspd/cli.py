@@ -325,7 +325,7 @@ class _Help(argparse.HelpFormatter):
 def _cmd_tune(args: argparse.Namespace) -> int:
     import warnings
 
-    from .config import load_config
+    from .config import design_key, load_config
     from .design.lmi import SynthesisError
     from .design.rig import design_rig
     from .design.tune import format_figure, tune, with_values
@@ -351,7 +351,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
               f"{res.nlpid_rms:.3f}°; {res.evaluations} runs")
         return _write_fragment(res.fragment(), out)
     try:
-        K = design_rig(with_values(cfg, {"design.inner_gain": 1.0})).K
+        K = design_rig(with_values(cfg, {design_key(cfg, "inner_gain"): 1.0})).K
     except SynthesisError as exc:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN

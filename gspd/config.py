@@ -97,6 +97,8 @@ CONFIG = Table(
                 "backoff": Field(float, 0.02, 0.001, 0.5, doc="relative back-off from each LMI optimum (conditioning)"),
                 "pole_radius_hz": Field(float, 25.0, 0.5, 500.0, doc="closed-loop poles inside |s| < 2π·this (realizable at the loop rate)"),
                 "inner_gain": Field(float, 0.4014, 0.01, 10.0, doc="the synthesized inner loop's output scaled by this in the artifact: how hard the inner loop pushes against the rest of the double loop, chosen by `gspd tune` over the uncertainty set (1 = the LMI controller as synthesized, the default before the tuning; its bounds in the design summary are the unscaled ones)"),
+                "hinf_w_effort": Field(float, 0.2, 0.0, 1e6, doc="w_effort of the pure H∞ design (kind = hinf): lighter than the mixed design's, whose H2 part also pays for effort (docs/control.md § Over the uncertainty set)"),
+                "hinf_inner_gain": Field(float, 0.25, 0.01, 10.0, doc="inner_gain of the pure H∞ design (kind = hinf), chosen with hinf_w_effort on the whole-loop model over the set and judged with `gspd bench robust` (`gspd tune` with kind = hinf tunes this key)"),
                 "w_error": Field(float, 1.0, 0.0, 1e6, doc="H∞ weight on attitude error (per rad)"),
                 "w_effort": Field(float, 0.5, 0.0, 1e6, doc="H∞ weight on servo command (per rad); 0.5 keeps the default rig stable under ±30 % bandwidth, ±50 % delay"),
                 "q_error": Field(float, 1.0, 0.0, 1e6, doc="H2 weight on attitude error"),
@@ -417,6 +419,16 @@ def load_config(path: str | Path | None = None) -> Config:
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     return Config(_check(validate(data, CONFIG, source), source), source)
+
+
+def design_key(cfg: Config, key: str) -> str:
+    """The dotted key of the inner design's `key` (w_effort, inner_gain) for the config's kind: the
+    pure H∞ design has its own (design.hinf_<key>), the mixed and H2 designs share design.<key>."""
+    return f"design.hinf_{key}" if cfg["design"]["kind"] == "hinf" else f"design.{key}"
+
+
+def design_value(cfg: Config, key: str) -> float:
+    return cfg["design"][design_key(cfg, key).split(".")[1]]
 
 
 def with_values(cfg: Config, values: dict[str, Any]) -> Config:

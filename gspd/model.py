@@ -13,7 +13,7 @@ import numpy as np
 import scipy.signal
 from scipy.spatial.transform import Rotation
 
-from .config import AXES, Config
+from .config import AXES, Config, design_value
 from .delays import LoopDelay, loop_delay  # noqa: F401  (re-exported for the design model)
 
 
@@ -141,7 +141,7 @@ def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_s
                    E_x, Edot_x, Xi])
     D = np.block([
         [zk, zk, zk, zk],
-        [zk, zk, zk, d["w_effort"] * Ik],
+        [zk, zk, zk, design_value(cfg, "w_effort") * Ik],
         [zk, zk, zk, zk],
         [zk, zk, zk, zk],
         [zk, zk, zk, d["r_effort"] * Ik],

@@ -304,8 +304,8 @@ def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name)
     (on, moment_on), (off, moment_off) = rms(CFG), rms(with_values(CFG, {"controller.dither": False}))
     assert on.max() < 0.08, on
     assert off.max() > 0.12 and off.max() > 1.5 * on.max(), off  # the limit cycle the dither removes
-    # what it costs: the servos carry the 25 Hz square wave (mN·m RMS; the hunt's 1-4)
-    assert moment_off < 5.0 < moment_on < 15.0, (moment_off, moment_on)
+    # what it costs: the servos carry the 25 Hz square wave (12.5-14.3 mN·m RMS; the hunt's 1-5.3)
+    assert moment_off < 6.0 < moment_on < 16.0, (moment_off, moment_on)
 
 
 def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts):
@@ -357,18 +357,29 @@ def test_every_configuration_closes_the_loop_within_limits(compare_runs, name):
     assert r.stats["estimator"].rejected == 0 and r.stats["fresh"] > 0.9 * r.stats["ticks"]
 
 
-def test_tuned_double_loops_track_close_to_the_tuned_pid_at_a_calm_command(compare_runs):
-    """Both tuned for stability over the uncertainty set (`gspd tune`, `gspd tune --pid`), the double
-    loops track within 35 % of the PID on the nominal compare scenario (not better: docs/control.md),
-    the mixed inner loop better than the pure H∞ one, and at a command rate under 2× the PID's
-    (before the tuning it was 4–10×)."""
+def test_tuned_double_loops_track_better_than_the_tuned_pid_at_a_calm_command(compare_runs):
+    """Both tuned for stability over the uncertainty set (`gspd tune`, `gspd tune --pid`; the pure H∞
+    design with its own effort weight and gain), every double loop tracks under 0.9× the PID on the
+    nominal compare scenario (0.74–0.79× over 3 seeds; the H∞ rows were 1.16× at the mixed design's
+    weights), at a command rate under 2× the PID's (before the tuning it was 4–10×)."""
     pid = compare_runs["pid"][1]
     for name in ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"):
         m = compare_runs[name][1]
-        assert m["tracking_rms"] < 1.35 * pid["tracking_rms"], name
+        assert m["tracking_rms"] < 0.9 * pid["tracking_rms"], (name, m["tracking_rms"], pid["tracking_rms"])
         assert m["effort_rate_rms"] < 2.0 * pid["effort_rate_rms"], name
-    for outer in ("mpc", "idmpc"):
-        assert compare_runs[f"{outer}/mixed"][1]["tracking_rms"] < compare_runs[f"{outer}/hinf"][1]["tracking_rms"]
+
+
+def test_the_pure_hinf_design_has_its_own_effort_weight_and_gain():
+    """design.hinf_w_effort enters the H∞ design's plant and design.hinf_inner_gain scales its K; the
+    mixed design keeps design.w_effort and design.inner_gain."""
+    from gspd.config import design_key
+    from gspd.model import inner_plant
+
+    hinf = config_from_dict({"design": {"kind": "hinf", "hinf_w_effort": 0.3, "w_effort": 0.9}})
+    mixed = with_values(hinf, {"design.kind": "mixed"})
+    u_row = lambda cfg: float(np.asarray(inner_plant(cfg, ("pitch",)).P.D)[1, -1])  # noqa: E731  z∞'s effort row
+    assert u_row(hinf) == pytest.approx(0.3) and u_row(mixed) == pytest.approx(0.9)
+    assert design_key(hinf, "inner_gain") == "design.hinf_inner_gain" and design_key(mixed, "inner_gain") == "design.inner_gain"
 
 
 def test_corrupt_frames_are_counted_and_never_reach_the_servos(artifacts):

@@ -70,7 +70,7 @@ def test_tune_takes_the_pure_hinf_loop_whose_k_leaves_the_inner_integral_alone()
     1 − 5e-8 per tick, a mode that never moves the servo. The search bounds the modes that do
     (0.9986 at the defaults), so the H∞ loop is tunable; every mode is still below 1."""
     cfg = config_from_dict({"design": {"kind": "hinf"}})
-    K = design_rig(config_from_dict({"design": {"kind": "hinf", "inner_gain": 1.0}})).K
+    K = design_rig(config_from_dict({"design": {"kind": "hinf", "hinf_inner_gain": 1.0}})).K
     c = wl.controllers(cfg, design_rig(cfg).K)[0]
     p = wl.nominal_plant(cfg, "pitch")
     assert 1.0 - 1e-6 < wl.spectral_radius(c, p) < 1.0

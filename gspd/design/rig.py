@@ -17,7 +17,7 @@ from typing import Callable
 import control
 import numpy as np
 
-from ..config import AXES, Config
+from ..config import AXES, Config, design_value
 from ..model import design_coupling, inner_plant
 from .lmi import Design, Disk, SynthesisError, hinf_lmi, mixed_h2hinf, h2_lmi
 from .verify import Verification, verify_closed_loop
@@ -118,7 +118,7 @@ def design_rig(cfg: Config, progress: Callable[[str], None] = lambda s: None) ->
         ad = cache[key]
         axes.append(AxisDesign(axis, ad.design, ad.gamma_opt))
     Kc = assemble(cfg, [a.design.K for a in axes])
-    g = cfg["design"]["inner_gain"]  # the whole-loop tuning's gain (gspd.design.tune); verified as it is deployed
+    g = design_value(cfg, "inner_gain")  # the whole-loop tuning's gain (gspd.design.tune); verified as it is deployed
     Kc = control.ss(Kc.A, Kc.B, g * np.asarray(Kc.C), g * np.asarray(Kc.D))
     vc = verify_rig(cfg, Kc)
     if not vc.stable:

@@ -164,7 +164,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
          objective_of: str = "pid-ratio", progress: Callable[[int, float], None] = lambda k, best: None) -> TuneResult:
     """Tune KNOBS against the set's vertices: `pid-ratio` on every axis the training scenario moves,
     the others on `axis` (the axes share servos by default). `K` is the synthesized inner loop at
-    design.inner_gain = 1 (its gain is one of the knobs)."""
+    design.inner_gain = 1 (design.hinf_inner_gain for the pure H∞ design: its gain is one of the knobs)."""
     if objective_of not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective_of!r}")
     sway = sway_of(scenario, required=objective_of != "pid-ratio")
@@ -172,7 +172,8 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     checked = [AXES[a[0]] for a in ratio.axes] if ratio else [axis]  # the axes whose stability is judged
     plants = {a: set_plants(cfg, a, margin_s) for a in checked}
     nominal = wl.nominal_plant(cfg, axis)
-    names = [f"{s}.{k}" for s, k, _, _ in KNOBS]
+    gain = config.design_key(cfg, "inner_gain")  # the pure H∞ design has its own
+    names = [gain if f"{s}.{k}" == "design.inner_gain" else f"{s}.{k}" for s, k, _, _ in KNOBS]
     lo = np.log10([b for _, _, b, _ in KNOBS])
     hi = np.log10([b for _, _, _, b in KNOBS])
     start = {n: float(cfg[n.split(".")[0]][n.split(".")[1]]) for n in names}
@@ -180,7 +181,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
 
     def controllers(x: np.ndarray) -> list:
         vals = dict(zip(names, 10 ** np.clip(x, lo, hi)))
-        g = vals["design.inner_gain"]
+        g = vals[gain]
         return [replace(c, CK=c.CK * g, DK=c.DK * g) for c in wl.controllers(with_values(cfg, vals), K, id_weights=cfg["mpc"]["id_weights"])]
 
     bumps = bumps_of(scenario)
@@ -220,6 +221,7 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     # the inner gain): the search starts from the best of them, stable if any is.
     xs, fs = [x0], [f0]
     for step in START_GRID[: max(0, budget // 3)]:
+        step = {gain if n == "design.inner_gain" else n: v for n, v in step.items()}
         x = np.clip(x0 + np.array([step.get(n, 0.0) for n in names]), lo, hi)
         xs.append(x)
         fs.append(objective(x))

@@ -338,13 +338,14 @@ def check(cfg: Config, K, samples: int = 50, seed: int = 0) -> dict:
         rep = analyse(c, nominal_plant(cfg, axis), axis)
         verts = vertex_plants(cfg, axis)
         vr = [spectral_radius(c, p) for p in verts]
+        seen = [radius_seen(c, p) for p in verts]  # the worst vertex is the slowest in what moves the servo
         sr = [spectral_radius(c, p) for p in sampled_plants(cfg, axis, samples, seed)] if samples else []
-        worst = int(np.argmax(vr))
+        worst = int(np.argmax(seen))
         out["axes"][axis] = {
-            "nominal": {"spectral_radius": rep.spectral_radius, "stable": rep.stable, "gain_margin": rep.gain_margin,
-                        "delay_margin_s": rep.delay_margin_s, "disturbance_hinf": rep.disturbance_hinf},
+            "nominal": {"spectral_radius": rep.spectral_radius, "radius_seen": radius_seen(c, rep.plant), "stable": rep.stable,
+                        "gain_margin": rep.gain_margin, "delay_margin_s": rep.delay_margin_s, "disturbance_hinf": rep.disturbance_hinf},
             "vertices": len(verts), "vertices_stable": int(sum(r < 1 - 1e-9 for r in vr)),
-            "worst_vertex": {**verts[worst].__dict__, "spectral_radius": vr[worst]},
+            "worst_vertex": {**verts[worst].__dict__, "spectral_radius": vr[worst], "radius_seen": seen[worst]},
             "sampled_stable": int(sum(r < 1 - 1e-9 for r in sr)),
         }
     out["nominal_stable"] = all(a["nominal"]["stable"] for a in out["axes"].values())
@@ -359,15 +360,21 @@ def describe(chk: dict) -> list[str]:
         n = a["nominal"]
         if n["stable"]:
             gd, gu = n["gain_margin"]
-            lines.append(f"{axis:5s} whole loop, nominal: spectral radius {n['spectral_radius']:.5f}, gain margin ÷{gd:.2f} / ×{gu:.2f}, "
-                         f"delay margin {1e3 * n['delay_margin_s']:.1f} ms, disturbance H-inf {n['disturbance_hinf']:.3g}")
+            lines.append(f"{axis:5s} whole loop, nominal: spectral radius {n['radius_seen']:.5f}{_unseen(n)}, gain margin ÷{gd:.2f} / "
+                         f"×{gu:.2f}, delay margin {1e3 * n['delay_margin_s']:.1f} ms, disturbance H-inf {n['disturbance_hinf']:.3g}")
         else:
             lines.append(f"{axis:5s} whole loop, nominal: UNSTABLE (spectral radius {n['spectral_radius']:.5f})")
         w = a["worst_vertex"]
         lines.append(f"{'':5s} uncertainty set: {a['vertices_stable']}/{a['vertices']} vertices and {a['sampled_stable']}/{chk['samples']} "
                      f"sampled rigs stable; worst vertex servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay "
-                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['spectral_radius']:.5f}")
+                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['radius_seen']:.5f}{_unseen(w)}")
     return lines
+
+
+def _unseen(r: dict) -> str:
+    """What the printed radius (the modes that move the servo, `radius_seen`) leaves out, if slower."""
+    gap = 1.0 - r["spectral_radius"]
+    return "" if r["spectral_radius"] <= r["radius_seen"] + 1e-12 else f" (an integral the servo never sees: 1 − {gap:.0e})"
 
 
 @dataclass
