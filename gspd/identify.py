@@ -227,6 +227,7 @@ def deadband_from_stairs(rec: Record, us_per_rad: float) -> tuple[float, float]:
 
 
 LATE_WARN_S = 0.010  # a frame's arrival this much later than usual: the host or the rig was stalled
+LATE_WARN_SHARE = 0.005  # more frames than this that late: `gspd identify` warns
 
 
 def late_share(rec: Record) -> tuple[float, float]:
@@ -670,7 +671,7 @@ def main(args) -> int:
         f = fit(rec, cfg)
         fits.append(f)
         share, worst = late_share(rec)
-        if share > 0.005:
+        if share > LATE_WARN_SHARE:
             print(f"warning: {f.axis}: {share:.1%} of the AHRS frames reached the host over {LATE_WARN_S * 1e3:.0f} ms late "
                   f"(worst {worst * 1e3:.0f} ms): the host was stalled during the run (a loaded machine?); the numbers "
                   "below are less sure than their intervals say: run again on a quiet host", flush=True)

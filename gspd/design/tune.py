@@ -173,7 +173,11 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     plants = {a: set_plants(cfg, a, margin_s) for a in checked}
     nominal = wl.nominal_plant(cfg, axis)
     gain = config.design_key(cfg, "inner_gain")  # the pure H∞ design has its own
-    names = [gain if f"{s}.{k}" == "design.inner_gain" else f"{s}.{k}" for s, k, _, _ in KNOBS]
+
+    def knob(name: str) -> str:
+        return gain if name == "design.inner_gain" else name
+
+    names = [knob(f"{s}.{k}") for s, k, _, _ in KNOBS]
     lo = np.log10([b for _, _, b, _ in KNOBS])
     hi = np.log10([b for _, _, _, b in KNOBS])
     start = {n: float(cfg[n.split(".")[0]][n.split(".")[1]]) for n in names}
@@ -221,8 +225,8 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     # the inner gain): the search starts from the best of them, stable if any is.
     xs, fs = [x0], [f0]
     for step in START_GRID[: max(0, budget // 3)]:
-        step = {gain if n == "design.inner_gain" else n: v for n, v in step.items()}
-        x = np.clip(x0 + np.array([step.get(n, 0.0) for n in names]), lo, hi)
+        moved = {knob(n): v for n, v in step.items()}
+        x = np.clip(x0 + np.array([moved.get(n, 0.0) for n in names]), lo, hi)
         xs.append(x)
         fs.append(objective(x))
     k = int(np.argmin(fs))

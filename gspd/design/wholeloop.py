@@ -212,18 +212,24 @@ def spectral_radius(c: Controller, p: AxisPlant) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / c.every)
 
 
-def radius_seen(c: Controller, p: AxisPlant) -> float:
-    """Per tick, the spectral radius over the loop's modes that move the servo: a stable mode whose
-    eigenvector's servo and command states are below 1e-3 of it is left out, since no error shows
-    it. The pure H∞ design does not weigh the inner error integral ξ, so its K all but ignores it (a
-    DC gain of 1e-4 on ξ against the mixed design's 0.87): ξ and the K state that follows it hold
-    at 1 − 5e-8 per tick, and only this bound lets `gspd tune` tune that loop."""
+def radii(c: Controller, p: AxisPlant) -> tuple[float, float]:
+    """Per tick, (the spectral radius, the radius over the modes that move the servo): a stable mode
+    whose eigenvector's servo and command states are below 1e-3 of it is left out of the second,
+    since no error shows it. The pure H∞ design does not weigh the inner error integral ξ, so its K
+    all but ignores it (a DC gain of 1e-4 on ξ against the mixed design's 0.87): ξ and the K state
+    that follows it hold at 1 − 5e-8 per tick, and only the second bound lets `gspd tune` tune that
+    loop. One eigendecomposition; `spectral_radius` alone needs only the eigenvalues."""
     A, B, C, D, L = tick_maps(c, p)
     lam, V = np.linalg.eig(_lift(A, B, C, D, L["buf"].start)[0])
     mag = np.abs(lam) ** (1.0 / c.every)
     servo = np.r_[L["x"], L["buf"]]
     unseen = (np.linalg.norm(V[servo], axis=0) < 1e-3 * np.linalg.norm(V, axis=0)) & (mag < 1.0)
-    return float(mag[~unseen].max()) if (~unseen).any() else 0.0
+    return float(mag.max()), (float(mag[~unseen].max()) if (~unseen).any() else 0.0)
+
+
+def radius_seen(c: Controller, p: AxisPlant) -> float:
+    """The spectral radius over the modes that move the servo (`radii`): what `gspd tune` bounds."""
+    return radii(c, p)[1]
 
 
 def stable(c: Controller, p: AxisPlant, margin: float = 1e-9) -> bool:
@@ -337,8 +343,7 @@ def check(cfg: Config, K, samples: int = 50, seed: int = 0) -> dict:
     for axis, c in zip(AXES, cs):
         rep = analyse(c, nominal_plant(cfg, axis), axis)
         verts = vertex_plants(cfg, axis)
-        vr = [spectral_radius(c, p) for p in verts]
-        seen = [radius_seen(c, p) for p in verts]  # the worst vertex is the slowest in what moves the servo
+        vr, seen = zip(*(radii(c, p) for p in verts))  # the worst vertex: the slowest in what moves the servo
         sr = [spectral_radius(c, p) for p in sampled_plants(cfg, axis, samples, seed)] if samples else []
         worst = int(np.argmax(seen))
         out["axes"][axis] = {
