@@ -4,12 +4,21 @@ The comparison in `gspd bench compare` and `gspd bench robust` is only as honest
 made against. Here (kp, ki, kd) minimize the PID's tracking RMS on the training scenario (its
 trajectory, base motion and noise) with the config's own servos and AHRS latency, on the lockstep rig
 (Nelder–Mead in log space, scipy.optimize), under the constraint the double loop's tuning has too:
-stable on every vertex of `[uncertainty]` and with 3 ms more delay (the PID's linear loop,
+stable on every vertex of `[uncertainty]` and with 3 ms more delay, per axis (the PID's linear loop,
 `gspd.design.wholeloop.pid_tick_maps`). Unconstrained, the nominal optimum (0.50° here, ki ≈ 52/s) is
 unstable on 5 of the 8 vertices: not a baseline a lab would run. A candidate unstable on the set
 scores 1000 + its excess spectral radius without a run; a run that is not stable
-(`gspd.robust.stable`) scores 100° + its RMS. The NLPID shares the gains (its shaping weights act on
-top of them).
+(`gspd.robust.stable`) scores 100° + its RMS.
+
+The NLPID shares the gains, and its shaping weights act on top of them: at a large error its
+proportional gain doubles and its derivative gain grows 1.66× (the defaults of [shaping]). So the
+gains must also hold the NLPID's loop frozen at those weights' corners on the nominal plant
+(`nlpid_corners`): a loop unstable there rings once a bump drives the error up. Without that check,
+gains tuned for an identified rig's narrow set (ki 66/s, kd 0.040 s) left the NLPID swinging to
+11.8° on rigs 2–5 % off the nominal one. Giving the NLPID gains of its own, held to those corners
+on the whole set, was tried and dropped: the search then lowers kp until the shaping's integral
+fade (t3 ≈ 0 beyond ≈ 6° of error) strands the error of a 40° pointing move, and the NLPID went
+beyond 10° on 23.5 % of 200 rigs (10.5 % on the PID's gains).
 """
 
 from __future__ import annotations
@@ -25,6 +34,24 @@ from .design import wholeloop as wl
 from .design.tune import STABLE_BELOW, set_plants, with_values
 
 GAINS = (("kp", 1e-3, 10.0), ("ki", 0.1, 200.0), ("kd", 1e-5, 1.0))
+ERROR_GRID = np.linspace(-math.pi, math.pi, 4001)  # where the shaping weights' extremes are looked for (rad)
+
+
+def nlpid_corners(shaping: dict) -> list[tuple[float, float]]:
+    """The (t1, t2) the NLPID's proportional and derivative weights take at a small error and at the
+    corners of what they reach over any error (`gspd.control.shaping.weights`, the integral weight
+    at its full 1)."""
+    from .control.shaping import weights
+
+    w = np.array([weights(float(e), float(g * e), shaping)[:2] for e in ERROR_GRID for g in (1.0, -1.0)])
+    small = weights(0.0, 0.0, shaping)[:2]
+    return [(float(small[0]), float(small[1]))] + [(float(t1), float(t2)) for t1 in (w[:, 0].min(), w[:, 0].max())
+                                                 for t2 in (w[:, 1].min(), w[:, 1].max())]
+
+
+def nlpid_radius(law: wl.PIDController, plant, shaping: dict) -> float:
+    """The worst spectral radius of the NLPID's loop frozen at `nlpid_corners` on `plant`."""
+    return max(wl.pid_spectral_radius(replace(law, kp=law.kp * t1, kd=law.kd * t2), plant) for t1, t2 in nlpid_corners(shaping))
 
 
 @dataclass
@@ -80,13 +107,16 @@ def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None 
     def gains(x: np.ndarray) -> dict:
         return dict(zip(names, 10 ** np.clip(x, lo, hi)))
 
-    plants = set_plants(cfg)
+    plants = [p for a in AXES for p in set_plants(cfg, a)]  # per axis: an identified rig's servos differ
+    nominals = [wl.nominal_plant(cfg, a) for a in AXES]
     law = wl.pid_controller(cfg)
 
     def objective(x: np.ndarray) -> float:
         count[0] += 1
         g = gains(x)
-        excess = max(wl.pid_spectral_radius(replace(law, **g), p) for p in plants) - STABLE_BELOW
+        pid = replace(law, **g)
+        excess = max(max(wl.pid_spectral_radius(pid, p) for p in plants),
+                     max(nlpid_radius(pid, p, cfg["shaping"]) for p in nominals)) - STABLE_BELOW
         val = 1000.0 + 1000.0 * excess if excess > 0 else tracking(_with_pid(cfg, g), scenario, "pid", duration, seed)
         best[0] = min(best[0], val)
         progress(count[0], best[0])

@@ -349,6 +349,9 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             print(f"pid.{name:28s} {res.start[name]:>10.4g} -> {res.tuned[name]:.4g}")
         print(f"PID tracking RMS on the nominal rig: {res.start_rms:.3f}° -> {res.tuned_rms:.3f}°; NLPID with these gains "
               f"{res.nlpid_rms:.3f}°; {res.evaluations} runs")
+        if res.tuned_rms >= 100.0:
+            print("gspd: tune failed: no gains were stable on every vertex of the set; nothing written", file=sys.stderr)
+            return EXIT_DESIGN
         return _write_fragment(res.fragment(), out)
     try:
         K = design_rig(with_values(cfg, {design_key(cfg, "inner_gain"): 1.0})).K
@@ -420,8 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "set in every case")
     tu.add_argument("--margin-ms", type=float, default=3.0, help="the set's vertices are also checked with this much extra delay")
     tu.add_argument("--out", default=None, help="write the tuned knobs as a config fragment (TOML) here (default: print it)")
-    tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead: lockstep runs of the training "
-                    "scenario on the config's nominal rig (each ≈ 3 s here; --budget 60 is plenty)")
+    tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead (the NLPID shares them): lockstep "
+                    "runs of the training scenario on the config's nominal rig (a run ≈ 1–3 s here; --budget 60 is plenty)")
     tu.set_defaults(func=_cmd_tune)
     mo = sub.add_parser("monitor", help="live view of a running daemon from zenoh")
     mo.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")

@@ -110,3 +110,26 @@ def test_the_pid_is_tuned_on_the_nominal_rig_and_stays_stable_on_the_set():
     assert all(wl.pid_spectral_radius(replace(law, **res.tuned), p) < STABLE_BELOW for p in plants)
     nominal_optimum = replace(law, kp=0.393, ki=52.35, kd=0.0346)
     assert sum(wl.pid_spectral_radius(nominal_optimum, p) >= 1.0 for p in wl.vertex_plants(start, "pitch")) >= 4
+    from gspd.baseline_tune import nlpid_radius
+
+    assert nlpid_radius(replace(law, **res.tuned), wl.nominal_plant(start, "pitch"), start["shaping"]) < STABLE_BELOW
+
+
+def test_pid_gains_that_would_leave_the_nlpid_ringing_are_refused():
+    """Gains `gspd tune --pid` once found for an identified rig (servos 7.2 Hz / ζ 0.65 and the
+    narrow set `gspd identify` writes): the PID's loop is stable, the NLPID's is not once its shaping
+    weights double kp and raise kd at a large error (it swung to 11.8° on rigs 2–5 % off nominal).
+    The defaults hold both."""
+    from dataclasses import replace
+
+    from gspd.baseline_tune import nlpid_corners, nlpid_radius
+
+    rig = config_from_dict({"servos": {a: {"natural_freq_hz": 7.2, "damping": 0.65} for a in ("pitch", "yaw", "roll")}})
+    corners = nlpid_corners(rig["shaping"])
+    assert max(t1 for t1, _ in corners) == pytest.approx(2.0, abs=1e-6) and max(t2 for _, t2 in corners) == pytest.approx(1.659, abs=1e-3)
+    aggressive = replace(wl.pid_controller(rig), kp=0.411, ki=66.35, kd=0.03971)
+    plant = wl.nominal_plant(rig, "pitch")
+    assert wl.pid_spectral_radius(aggressive, plant) < 0.97
+    assert nlpid_radius(aggressive, plant, rig["shaping"]) > 1.02
+    defaults = config_from_dict({})
+    assert nlpid_radius(wl.pid_controller(defaults), wl.nominal_plant(defaults, "pitch"), defaults["shaping"]) < 0.95
