@@ -5,7 +5,10 @@ Per seed, a virtual rig drawn from the config's [uncertainty] (servo frequency, 
 scales, AHRS latency) is identified axis by axis; the errors against the drawn values are printed
 (targets, issue 13: ωn within 5 %, ζ within 10 %, slew within 10 %, total delay within 2 ms). With
 --design, the controller designed from the identified values and the one designed from the true
-values run the compare scenario's trajectory on that rig (targets: within 10 % tracking). Prints
+values run the compare scenario's trajectory on that rig (targets: within 10 % tracking). With
+--retune, the lab's whole workflow too: the identified values with the narrowed [uncertainty] that
+`gspd identify` writes, the double loop's knobs re-tuned on it (`gspd tune`) and the PID's
+(`gspd tune --pid`), against the defaults, PID and double loops alike, on the same rig. Prints
 figures; not a pass/fail test.
 """
 
@@ -27,6 +30,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--design", action="store_true", help="also design from identified and true values and compare tracking")
+    ap.add_argument("--retune", action="store_true", help="also re-tune the double loop and the PID on the identified values "
+                    "and their narrowed set, and compare them with the defaults on the rig")
+    ap.add_argument("--budget", type=int, default=150, help="whole-loop evaluations of the double loop's re-tuning")
     a = ap.parse_args()
     from firmware_protocol import ssc32
     from gspd import identify as idn
@@ -61,7 +67,7 @@ def main() -> None:
                   f"ζ {f.damping:5.3f} ({true[x][1]:5.3f}, {100 * e['zeta']:+5.1f} %)  slew {'' if f.slew_reached else '≥'}{f.slew_deg_s:6.1f} "
                   f"({true[x][2]:6.1f}, {100 * e['slew']:+5.1f} %)  delay {f.total_delay_s * 1e3:5.2f} ms ({truth * 1e3:5.2f}, "
                   f"{e['delay_ms']:+.2f} ms)", flush=True)
-        if a.design:
+        if a.design or a.retune:
             from gspd.bench import design_artifacts
             from gspd.closedloop import metrics, reference_of, run
             from gspd.control.pipeline import Pipeline
@@ -91,8 +97,42 @@ def main() -> None:
                 out[name] = metrics(r)["tracking_rms"]
             print("  tracking RMS on this rig: " + ", ".join(f"designed from the {k} values {v:.3f}°" for k, v in out.items())
                   + (f"; identified ÷ true {out['identified'] / out['true']:.3f}" if {"identified", "true"} <= set(out) else ""))
+            if a.retune:
+                retune(cfg, frag, compare, rig, a.budget)
     print(f"worst over {a.seeds} seeds × 3 axes (slew: where reached): ωn {100 * worst['wn']:.1f} %, ζ {100 * worst['zeta']:.1f} %, slew "
           f"{100 * worst['slew']:.1f} %, total delay {worst['delay_ms']:.2f} ms ({time.perf_counter() - t0:.0f} s)")
+
+
+def retune(cfg, frag: dict, compare, rig, budget: int) -> None:
+    """The defaults against the identified values with their narrowed set and re-tuned knobs, PID and
+    double loops alike, on `rig`; prints the tracking RMS of each and the ratios to both PIDs."""
+    from gspd.baseline_tune import tune_pid
+    from gspd.bench import design_artifacts
+    from gspd.closedloop import metrics, reference_of, run
+    from gspd.config import config_from_dict, design_key
+    from gspd.control.pipeline import Pipeline
+    from gspd.design.rig import design_rig
+    from gspd.design.tune import tune, with_values
+
+    ident = config_from_dict({k: frag[k] for k in ("ahrs", "servos", "uncertainty")})
+    t0 = time.perf_counter()
+    knobs = tune(ident, design_rig(with_values(ident, {design_key(ident, "inner_gain"): 1.0})).K, compare, budget=budget).tuned
+    gains = {f"pid.{k}": v for k, v in tune_pid(ident, compare).tuned.items()}
+    retuned = with_values(ident, {**knobs, **gains})
+    print(f"  re-tuned on the identified set in {time.perf_counter() - t0:.0f} s: "
+          + ", ".join(f"{k} {v:.4g}" for k, v in {**knobs, **gains}.items()))
+    rms = {}
+    for label, c in (("defaults", cfg), ("re-tuned", retuned)):
+        with tempfile.TemporaryDirectory() as d:
+            arts = design_artifacts(c, Path(d))
+        for name in ("pid", "idmpc/mixed", "mpc/hinf"):
+            art = arts[name.split("/")[1]] if "/" in name else None
+            r = run(c, rig, Pipeline(c, name, art, reference=reference_of(rig)), 20.0)
+            rms[label, name] = metrics(r)["tracking_rms"]
+    for label in ("defaults", "re-tuned"):
+        print(f"  {label:8s}: " + ", ".join(
+            f"{n} {rms[label, n]:.3f}° (÷ default PID {rms[label, n] / rms['defaults', 'pid']:.2f}, ÷ re-tuned PID "
+            f"{rms[label, n] / rms['re-tuned', 'pid']:.2f})" for n in ("pid", "idmpc/mixed", "mpc/hinf")), flush=True)
 
 
 if __name__ == "__main__":

@@ -433,6 +433,15 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
     return "\n".join(lines)
 
 
+# What a lab does next, printed after every run: the knobs in a config were tuned for its servos and
+# set (a design from new servos with the old knobs tracked 0.91° and 1.08° on two rigs where the
+# defaults tracked 0.70° and 0.74°; re-tuned, 0.62° and 0.72°: docs/identify.md)
+NEXT_STEPS = ("next: re-tune for these values before designing, or the loop keeps knobs tuned for other servos:\n"
+              "  gspd tune --config {config} --out tuned.toml         # the double loop's knobs, on the narrowed set\n"
+              "  gspd tune --pid --config {config} --out pid.toml     # the PID baseline, for a fair comparison\n"
+              "  merge both into the config, then gspd design; judge with gspd bench robust --config")
+
+
 def apply(cfg_path, fragment_text: str):
     """The config at `cfg_path` with the fragment's values, written beside it as <name>.identified.toml
     (never over it); the new file is checked like any config."""
@@ -685,5 +694,9 @@ def main(args) -> int:
     if args.apply:
         if args.config is None:
             raise UsageError("--apply needs --config: the file the identified one is written beside")
-        print(f"wrote {apply(args.config, frag)} (checked; {args.config} is untouched)")
+        written = apply(args.config, frag)
+        print(f"wrote {written} (checked; {args.config} is untouched)")
+    else:
+        written = "<config with identified.toml merged>"
+    print(NEXT_STEPS.format(config=written))
     return 0

@@ -110,6 +110,8 @@ def test_cli_run_from_and_apply(tmp_path):
     new = load_config(tmp_path / "rig.identified.toml")
     assert new["servos"]["roll"]["slew_deg_s"] == pytest.approx(420, rel=0.1) and new["rig"]["name"] == "lab"
     assert (tmp_path / "rig.toml").read_text() == '[rig]\nname = "lab"\n'  # never written over
+    # the knobs were tuned for other servos: the run says to re-tune for the identified ones
+    assert f"gspd tune --config {tmp_path / 'rig.identified.toml'}" in r.stdout and "gspd tune --pid" in r.stdout
     assert (tmp_path / "a" / "roll.png").stat().st_size > 10_000
     again = subprocess.run(run + ["--from", str(tmp_path / "a"), "--out", str(tmp_path / "b")], capture_output=True, text=True,
                            timeout=300)
