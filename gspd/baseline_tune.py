@@ -49,9 +49,9 @@ def nlpid_corners(shaping: dict) -> list[tuple[float, float]]:
                                                  for t2 in (w[:, 1].min(), w[:, 1].max())]
 
 
-def nlpid_radius(law: wl.PIDController, plant, shaping: dict) -> float:
-    """The worst spectral radius of the NLPID's loop frozen at `nlpid_corners` on `plant`."""
-    return max(wl.pid_spectral_radius(replace(law, kp=law.kp * t1, kd=law.kd * t2), plant) for t1, t2 in nlpid_corners(shaping))
+def nlpid_radius(law: wl.PIDController, plant, corners: list[tuple[float, float]]) -> float:
+    """The worst spectral radius of the NLPID's loop frozen at `corners` (`nlpid_corners`) on `plant`."""
+    return max(wl.pid_spectral_radius(replace(law, kp=law.kp * t1, kd=law.kd * t2), plant) for t1, t2 in corners)
 
 
 @dataclass
@@ -109,6 +109,7 @@ def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None 
 
     plants = [p for a in AXES for p in set_plants(cfg, a)]  # per axis: an identified rig's servos differ
     nominals = [wl.nominal_plant(cfg, a) for a in AXES]
+    corners = nlpid_corners(cfg["shaping"])
     law = wl.pid_controller(cfg)
 
     def objective(x: np.ndarray) -> float:
@@ -116,7 +117,7 @@ def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None 
         g = gains(x)
         pid = replace(law, **g)
         excess = max(max(wl.pid_spectral_radius(pid, p) for p in plants),
-                     max(nlpid_radius(pid, p, cfg["shaping"]) for p in nominals)) - STABLE_BELOW
+                     max(nlpid_radius(pid, p, corners) for p in nominals)) - STABLE_BELOW
         val = 1000.0 + 1000.0 * excess if excess > 0 else tracking(_with_pid(cfg, g), scenario, "pid", duration, seed)
         best[0] = min(best[0], val)
         progress(count[0], best[0])

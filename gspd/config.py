@@ -261,9 +261,9 @@ CONFIG = Table(
         ),
         "pid": Table(
             {
-                "kp": Field(float, 0.3349, 0.0, 1e3, doc="classic PID proportional gain (rad/rad); the three gains from `gspd tune --pid` (best tracking on the compare scenario for the nominal rig, stable on every vertex of [uncertainty], and the NLPID on them at its shaping weights' corners on the nominal plant; were 0.3, 10, 0.005, then 0.359, 20.9, 0.011)"),
-                "ki": Field(float, 23.71, 0.0, 1e4, doc="integral gain, 1/s"),
-                "kd": Field(float, 0.01227, 0.0, 1e2, doc="derivative gain, s"),
+                "kp": Field(float, 0.359, 0.0, 1e3, doc="classic PID proportional gain (rad/rad); the three gains from `gspd tune --pid` (best tracking on the compare scenario for the nominal rig, stable on every vertex of [uncertainty], and the NLPID on them at its shaping weights' corners on the nominal plant; were 0.3, 10, 0.005). They are also the loop guard's fallback: the gains a re-tune finds today (0.3349, 23.71, 0.01227) track 9 % better but do not hold rigs far outside the set (docs/control.md)"),
+                "ki": Field(float, 20.9, 0.0, 1e4, doc="integral gain, 1/s"),
+                "kd": Field(float, 0.011, 0.0, 1e2, doc="derivative gain, s"),
                 "d_filter_hz": Field(float, 20.0, 0.1, 500.0, doc="derivative low-pass"),
             }
         ),

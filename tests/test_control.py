@@ -291,8 +291,8 @@ def test_a_target_past_the_servos_reach_does_not_wind_the_loop_up(artifacts, nam
 def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name):
     """A still base, the default rig's 4 µs dead band: undithered, the integral action hunts around
     the position the servo will not take (a 3 Hz limit cycle, 0.15–0.2° RMS on the axis it catches);
-    dithered, every axis sits within 0.09° (the AHRS noise and the dither's own 25 Hz ripple,
-    0.05–0.07°; the PID's integral, at its re-tuned 23.7/s, 0.082° on roll)."""
+    dithered, every axis sits within 0.08° (the AHRS noise and the dither's own 25 Hz ripple,
+    0.05–0.07°)."""
     sc = scenario_from_dict({"duration": 8.0})
     art = artifacts[name.split("/")[1]] if "/" in name else None
 
@@ -302,8 +302,8 @@ def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name)
         return np.sqrt(np.mean(e ** 2, axis=0)), metrics(r)["control_moment_rms"]
 
     (on, moment_on), (off, moment_off) = rms(CFG), rms(with_values(CFG, {"controller.dither": False}))
-    assert on.max() < 0.09, on
-    assert off.max() > 0.12 and off.max() > 1.5 * on.max(), (off, on)  # the limit cycle the dither removes
+    assert on.max() < 0.08, on
+    assert off.max() > 0.12 and off.max() > 1.5 * on.max(), off  # the limit cycle the dither removes
     # what it costs: the servos carry the 25 Hz square wave (12.5-14.3 mN·m RMS; the hunt's 1-5.3)
     assert moment_off < 6.0 < moment_on < 16.0, (moment_off, moment_on)
 
@@ -359,14 +359,13 @@ def test_every_configuration_closes_the_loop_within_limits(compare_runs, name):
 
 def test_tuned_double_loops_track_better_than_the_tuned_pid_at_a_calm_command(compare_runs):
     """Both tuned for stability over the uncertainty set (`gspd tune`, `gspd tune --pid`; the pure H∞
-    design with its own effort weight and gain), every double loop tracks under 0.95× the PID on the
-    nominal compare scenario (0.81–0.86× over 3 seeds of 20 s against the PID re-tuned to 0.828°,
-    0.74–0.79× against its gains before; the H∞ rows were 1.16× at the mixed design's weights), at a
-    command rate under 2× the PID's (before the tuning it was 4–10×)."""
+    design with its own effort weight and gain), every double loop tracks under 0.9× the PID on the
+    nominal compare scenario (0.74–0.79× over 3 seeds; the H∞ rows were 1.16× at the mixed design's
+    weights), at a command rate under 2× the PID's (before the tuning it was 4–10×)."""
     pid = compare_runs["pid"][1]
     for name in ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"):
         m = compare_runs[name][1]
-        assert m["tracking_rms"] < 0.95 * pid["tracking_rms"], (name, m["tracking_rms"], pid["tracking_rms"])
+        assert m["tracking_rms"] < 0.9 * pid["tracking_rms"], (name, m["tracking_rms"], pid["tracking_rms"])
         assert m["effort_rate_rms"] < 2.0 * pid["effort_rate_rms"], name
 
 

@@ -112,7 +112,9 @@ def test_the_pid_is_tuned_on_the_nominal_rig_and_stays_stable_on_the_set():
     assert sum(wl.pid_spectral_radius(nominal_optimum, p) >= 1.0 for p in wl.vertex_plants(start, "pitch")) >= 4
     from gspd.baseline_tune import nlpid_radius
 
-    assert nlpid_radius(replace(law, **res.tuned), wl.nominal_plant(start, "pitch"), start["shaping"]) < STABLE_BELOW
+    from gspd.baseline_tune import nlpid_corners
+
+    assert nlpid_radius(replace(law, **res.tuned), wl.nominal_plant(start, "pitch"), nlpid_corners(start["shaping"])) < STABLE_BELOW
 
 
 def test_pid_gains_that_would_leave_the_nlpid_ringing_are_refused():
@@ -130,6 +132,6 @@ def test_pid_gains_that_would_leave_the_nlpid_ringing_are_refused():
     aggressive = replace(wl.pid_controller(rig), kp=0.411, ki=66.35, kd=0.03971)
     plant = wl.nominal_plant(rig, "pitch")
     assert wl.pid_spectral_radius(aggressive, plant) < 0.97
-    assert nlpid_radius(aggressive, plant, rig["shaping"]) > 1.02
+    assert nlpid_radius(aggressive, plant, corners) > 1.02
     defaults = config_from_dict({})
-    assert nlpid_radius(wl.pid_controller(defaults), wl.nominal_plant(defaults, "pitch"), defaults["shaping"]) < 0.95
+    assert nlpid_radius(wl.pid_controller(defaults), wl.nominal_plant(defaults, "pitch"), nlpid_corners(defaults["shaping"])) < 0.95
