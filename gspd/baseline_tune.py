@@ -34,6 +34,7 @@ from .design import wholeloop as wl
 from .design.tune import STABLE_BELOW, set_plants, with_values
 
 GAINS = (("kp", 1e-3, 10.0), ("ki", 0.1, 200.0), ("kd", 1e-5, 1.0))
+UNSTABLE = 100.0  # a score at or above this (degrees) is a candidate unstable in its run or on the set
 ERROR_GRID = np.linspace(-math.pi, math.pi, 4001)  # where the shaping weights' extremes are looked for (rad)
 
 
@@ -91,7 +92,7 @@ def tracking(cfg: Config, scenario, configuration: str, duration: float | None, 
     r = run(cfg, sc, Pipeline(cfg, configuration, reference=ref), duration or sc["duration"], seed=seed)
     rms = metrics(r)["tracking_rms"]
     ok = stable(np.degrees(r.attitude - r.reference)[r.t >= 1.0]) and math.isfinite(rms)  # as the campaign judges
-    return rms if ok else 100.0 + (rms if math.isfinite(rms) else 100.0)
+    return rms if ok else UNSTABLE + (rms if math.isfinite(rms) else UNSTABLE)
 
 
 def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None = None, seed: int = 0,
@@ -118,7 +119,7 @@ def tune_pid(cfg: Config, scenario, *, budget: int = 60, duration: float | None 
         pid = replace(law, **g)
         excess = max(max(wl.pid_spectral_radius(pid, p) for p in plants),
                      max(nlpid_radius(pid, p, corners) for p in nominals)) - STABLE_BELOW
-        val = 1000.0 + 1000.0 * excess if excess > 0 else tracking(_with_pid(cfg, g), scenario, "pid", duration, seed)
+        val = 10 * UNSTABLE * (1.0 + excess) if excess > 0 else tracking(_with_pid(cfg, g), scenario, "pid", duration, seed)
         best[0] = min(best[0], val)
         progress(count[0], best[0])
         return val

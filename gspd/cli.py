@@ -340,7 +340,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     if args.pid:
-        from .baseline_tune import tune_pid
+        from .baseline_tune import UNSTABLE, tune_pid
 
         res = tune_pid(cfg, sc, budget=args.budget, progress=lambda k, best: print(
             f"\rgspd tune: {k}/{args.budget} runs, PID tracking RMS {best:.3f}°", end="", file=sys.stderr, flush=True))
@@ -349,7 +349,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             print(f"pid.{name:28s} {res.start[name]:>10.4g} -> {res.tuned[name]:.4g}")
         print(f"PID tracking RMS on the nominal rig: {res.start_rms:.3f}° -> {res.tuned_rms:.3f}°; NLPID with these gains "
               f"{res.nlpid_rms:.3f}°; {res.evaluations} runs")
-        if res.tuned_rms >= 100.0:
+        if res.tuned_rms >= UNSTABLE:
             print("gspd: tune failed: no gains were stable on every vertex of the set; nothing written", file=sys.stderr)
             return EXIT_DESIGN
         return _write_fragment(res.fragment(), out)

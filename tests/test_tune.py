@@ -110,9 +110,7 @@ def test_the_pid_is_tuned_on_the_nominal_rig_and_stays_stable_on_the_set():
     assert all(wl.pid_spectral_radius(replace(law, **res.tuned), p) < STABLE_BELOW for p in plants)
     nominal_optimum = replace(law, kp=0.393, ki=52.35, kd=0.0346)
     assert sum(wl.pid_spectral_radius(nominal_optimum, p) >= 1.0 for p in wl.vertex_plants(start, "pitch")) >= 4
-    from gspd.baseline_tune import nlpid_radius
-
-    from gspd.baseline_tune import nlpid_corners
+    from gspd.baseline_tune import nlpid_corners, nlpid_radius
 
     assert nlpid_radius(replace(law, **res.tuned), wl.nominal_plant(start, "pitch"), nlpid_corners(start["shaping"])) < STABLE_BELOW
 
@@ -135,3 +133,20 @@ def test_pid_gains_that_would_leave_the_nlpid_ringing_are_refused():
     assert nlpid_radius(aggressive, plant, corners) > 1.02
     defaults = config_from_dict({})
     assert nlpid_radius(wl.pid_controller(defaults), wl.nominal_plant(defaults, "pitch"), nlpid_corners(defaults["shaping"])) < 0.95
+
+
+@pytest.mark.cli
+def test_tune_pid_refuses_to_write_gains_the_nlpid_cannot_hold(tmp_path):
+    """`gspd tune --pid` from those gains on that rig's narrow set, with no budget to move: the start is
+    stable for the PID on the set but not for the NLPID, so it is scored unstable without a run, and
+    nothing is written (exit 65)."""
+    cfg = tmp_path / "narrow.toml"
+    cfg.write_text("".join(f"[servos.{a}]\nnatural_freq_hz = 7.2\ndamping = 0.65\n" for a in ("pitch", "yaw", "roll"))
+                   + "[pid]\nkp = 0.411\nki = 66.35\nkd = 0.03971\n[uncertainty]\nservo_freq_scale = [0.95, 1.05]\n"
+                   "servo_damping = [0.6, 0.7]\nslew_scale = [0.95, 1.05]\nahrs_latency_s = [0.003, 0.005]\n"
+                   "extra_delay_s = [0.0, 0.001]\nnoise_scale = [0.5, 1.5]\n")
+    out = tmp_path / "pid.toml"
+    p = subprocess.run([sys.executable, "-m", "gspd", "tune", "--pid", "--config", str(cfg), "--budget", "1", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 65 and "nothing written" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not out.exists()
