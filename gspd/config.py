@@ -19,6 +19,7 @@ from .tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 
 AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
 INJECT_KINDS = ("solver", "overrun")
+ANTIWINDUP = ("observer", "conditional")  # gspd.control.inner
 
 
 def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
@@ -119,6 +120,8 @@ CONFIG = Table(
                 "configuration": Field(str, "idmpc/mixed", choices=("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"),
                                        doc="what runs: the double loop (an artifact of the matching kind) or a baseline"),
                 "dither": Field(bool, True, doc="while the loop runs, the pulses alternate ±(⌊servos.<axis>.deadband_us / 2⌋ + 1) µs about the command, one SSC-32 frame (servo.frame_ms) each way: the servo follows a command finer than its dead band instead of hunting around it (a still base: 0.17° → 0.03° RMS at 4 µs, for a 25 Hz hum of 12.5 mN·m RMS; docs/control.md § Dither); the safe pose is never dithered"),
+                "antiwindup": Field(str, "observer", choices=ANTIWINDUP, doc="how the inner loop's states ride a command the limits cut (a travel stop, the slew): observer = observer-form anti-windup, the states corrected each tick by L·(realized − asked), L the steady Kalman gain of (A, C) of the designed K, so K's output tracks what the servo took and the loop leaves the stop at once (gspd.control.inner); conditional = the states that would push further past the cut are held (they hold the output wound and the loop on the stop: H∞ rows 1.16× the PID at −40° of operating pitch, docs/control.md § Anti-windup)"),
+                "antiwindup_r": Field(float, 0.01, 1e-6, 1e6, doc="observer anti-windup: the output weight of the Riccati equation L comes from (the state weight is 1); smaller = the states follow the realized command faster"),
                 "decouple": Field(bool, True, doc="command in platform coordinates and map to the servos through the gimbal's kinematic Jacobian at the pitch servo's angle (roll keeps its gain at any pitch; yaw no longer sees roll moves); false: each servo on its own axis"),
             }
         ),
@@ -151,6 +154,9 @@ CONFIG = Table(
             {
                 "enabled": Field(bool, True, doc="watch a double loop while it runs and hand the gimbal to the fallback baseline before it swings (mode DEGRADED; left only by a restart)"),
                 "fallback": Field(str, "pid", choices=("pid", "nlpid"), doc="the baseline that takes over, started bumplessly from the pulses the servos hold"),
+                "fallback_kp": Field(float, 0.359, 0.0, 1e3, doc="the fallback's proportional gain (rad/rad): its own, not [pid]'s. Gains that hold rigs far outside [uncertainty] after the hand-over (test_loopguard: 60 ms of AHRS latency, servos at 0.4× and ζ 0.4); [pid]'s, tuned for the best tracking on the set, sit on its stability edge and let those rigs swing to 21–34° (docs/control.md)"),
+                "fallback_ki": Field(float, 20.9, 0.0, 1e4, doc="the fallback's integral gain, 1/s"),
+                "fallback_kd": Field(float, 0.011, 0.0, 1e2, doc="the fallback's derivative gain, s (the derivative low-pass is pid.d_filter_hz)"),
                 "window_s": Field(float, 0.25, 0.02, 5.0, doc="window of the oscillation check"),
                 "arm_s": Field(float, 0.3, 0.0, 60.0, doc="after a (re)start the oscillation check waits this long (the first pull-in of the base's offset is a step, not a swing); the max_error_deg check is armed at once"),
                 "highpass_hz": Field(float, 3.0, 0.1, 50.0, doc="the error and the correction's rate are high-passed above this before their RMS is taken (reference moves and base sway are slower)"),
@@ -261,9 +267,9 @@ CONFIG = Table(
         ),
         "pid": Table(
             {
-                "kp": Field(float, 0.359, 0.0, 1e3, doc="classic PID proportional gain (rad/rad); the three gains from `gspd tune --pid` (best tracking on the compare scenario for the nominal rig, stable on every vertex of [uncertainty], and the NLPID on them at its shaping weights' corners on the nominal plant; were 0.3, 10, 0.005). They are also the loop guard's fallback: the gains a re-tune finds today (0.3349, 23.71, 0.01227) track 9 % better but do not hold rigs far outside the set (docs/control.md)"),
-                "ki": Field(float, 20.9, 0.0, 1e4, doc="integral gain, 1/s"),
-                "kd": Field(float, 0.011, 0.0, 1e2, doc="derivative gain, s"),
+                "kp": Field(float, 0.3349, 0.0, 1e3, doc="classic PID proportional gain (rad/rad), the PID and NLPID baselines' (not the loop guard's fallback: guard.fallback_*); the three gains from `gspd tune --pid` run to convergence from 0.359, 20.9, 0.011: best tracking on the compare scenario for the nominal rig, stable on every vertex of [uncertainty], and the NLPID on them at its shaping weights' corners on the nominal plant (were 0.3, 10, 0.005, then 0.359, 20.9, 0.011)"),
+                "ki": Field(float, 23.71, 0.0, 1e4, doc="integral gain, 1/s"),
+                "kd": Field(float, 0.01227, 0.0, 1e2, doc="derivative gain, s"),
                 "d_filter_hz": Field(float, 20.0, 0.1, 500.0, doc="derivative low-pass"),
             }
         ),

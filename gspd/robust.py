@@ -144,7 +144,7 @@ def run_one(cfg: Config, scenario, name: str, artifact, duration: float, guarded
     """One configuration on one sampled rig: the compare metrics and stability; `guarded`: with the
     daemon's loop guard and its fallback, as `gspd run` runs a double loop (`guard_trip_s`: when it tripped)."""
     from .closedloop import metrics, pulses_in_limits, reference_of, run
-    from .control.pipeline import Pipeline
+    from .control.pipeline import Pipeline, guard_fallback
     from .daemon.loopguard import LoopGuard
 
     ref = reference_of(scenario)
@@ -154,7 +154,7 @@ def run_one(cfg: Config, scenario, name: str, artifact, duration: float, guarded
         from .design.guardbounds import guard_bounds
 
         guard = (LoopGuard(cfg["guard"], pipe.dt, guard_bounds(cfg, artifact, name)),
-                 Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
+                 guard_fallback(cfg, ref))
     r = run(cfg, scenario, pipe, duration, guard=guard)
     m = metrics(r)
     trip = r.stats.get("guard_trip")

@@ -12,7 +12,7 @@ from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 from gspd.closedloop import metrics, pulses_in_limits, reference_of, run
-from gspd.config import config_from_dict, load_config, with_values
+from gspd.config import AXES, config_from_dict, load_config, with_values
 from gspd.control import shaping
 from gspd.control.decoupler import Decoupler
 from gspd.control.estimator import Estimator
@@ -226,10 +226,11 @@ def artifacts(tmp_path_factory):
 
 
 def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):
+    """controller.antiwindup = "conditional": the states that would deepen a cut are held."""
     e = np.array([0.05, -0.02, 0.01])
-    inner = InnerLoop(artifacts["mixed"])
+    inner = InnerLoop(artifacts["mixed"], antiwindup="conditional")
     v0 = inner.step(e, np.zeros(3), np.zeros(3)).copy()
-    full = InnerLoop(artifacts["mixed"])
+    full = InnerLoop(artifacts["mixed"], antiwindup="conditional")
     full.fade_steps = 1
     v_full = full.step(e, np.zeros(3), np.zeros(3))
     assert np.allclose(v0, v_full / inner.fade_steps)  # first tick of the fade-in
@@ -253,7 +254,7 @@ def test_a_cut_axis_holds_its_own_inner_states_only(artifacts):
     integral, and yaw's and roll's loops run on as if nothing were cut (they froze with it before,
     and at 54° of pitch erred 2× the PID's)."""
     e = np.array([0.05, -0.02, 0.01])
-    free, cut = InnerLoop(artifacts["mixed"]), InnerLoop(artifacts["mixed"])
+    free, cut = InnerLoop(artifacts["mixed"], antiwindup="conditional"), InnerLoop(artifacts["mixed"], antiwindup="conditional")
     for _ in range(5):
         free.step(e, np.zeros(3), np.zeros(3))
         cut.step(e, np.zeros(3), np.zeros(3))
@@ -266,6 +267,46 @@ def test_a_cut_axis_holds_its_own_inner_states_only(artifacts):
     cut.step(e, np.zeros(3), np.array([np.sign(push[0]), 0.0, 0.0]))
     assert np.array_equal(cut.x[pitch], x_before[pitch]) and cut.xi[0] == xi_before[0]
     assert np.array_equal(cut.x[~pitch], free.x[~pitch]) and np.array_equal(cut.xi[1:], free.xi[1:])
+
+
+@pytest.mark.parametrize("kind", ["mixed", "hinf"])
+def test_the_observer_antiwindup_is_stable_per_axis_and_needs_the_cut(artifacts, kind):
+    """A − L·C of the observer form is stable (a Kalman gain, whatever K the design made), block-diagonal
+    as K is with the decoupler; a cut tick without the cut is an error, not a silent no-op."""
+    inner = InnerLoop(artifacts[kind])
+    assert max(abs(np.linalg.eigvals(inner.A - inner.L @ inner.C))) < 1.0
+    for i in range(3):
+        assert not inner.L[~inner._feeds[i], i].any()  # axis i's cut corrects axis i's states only
+    with pytest.raises(ValueError, match="needs the cut"):
+        inner.step(np.zeros(3), np.zeros(3), np.array([-1.0, 0.0, 0.0]))
+
+
+def test_the_loop_comes_off_a_travel_stop_the_base_sway_keeps_hitting(artifacts):
+    """Pointed 40° down on slow servos (0.6×), the compare scenario's 10° move and the base's 4° pitch
+    sway press the pitch servo on its 54° stop every cycle. Conditional, the pure H∞ K's slow modes
+    held its output wound past the stop ≈ 0.2 s after the error had turned, and it overshot ≈ 5.6°
+    leaving it, worse than the PID (1.22° RMS against 1.17°); the observer form comes off at once
+    (0.86°, H∞; 0.90°, mixed)."""
+    from gspd.robust import rig_scenario
+
+    sample = {"servo_freq_scale": dict.fromkeys(AXES, 0.6), "servo_damping": dict.fromkeys(AXES, 0.8),
+              "slew_scale": dict.fromkeys(AXES, 1.0), "ahrs_latency_s": 0.004, "extra_delay_s": 0.0, "noise_scale": 1.0,
+              "operating_pitch_deg": -40.0}
+    sc = rig_scenario(CFG, load_scenario(SCENARIO_DIR / "compare.toml"), sample)
+
+    def track(name, antiwindup="observer"):
+        cfg = with_values(CFG, {"controller.antiwindup": antiwindup})
+        r = run(cfg, sc, Pipeline(cfg, name, artifacts.get(name.split("/")[-1]), reference=reference_of(sc)), 10.0)
+        assert pulses_in_limits(r, cfg) and r.pulses[:, 0].min() == cfg["servos"]["pitch"]["pulse_min_us"]  # on the stop
+        pitch = np.degrees(np.abs(r.attitude[:, 0] - r.reference[:, 0]))[r.t > 3.0]
+        return metrics(r)["tracking_rms"], pitch.max()
+
+    pid, _ = track("pid")
+    held, held_peak = track("mpc/hinf", "conditional")
+    assert held > pid and held_peak > 4.5, (held, held_peak, pid)  # what the test guards against
+    for name in ("mpc/hinf", "idmpc/mixed"):
+        rms, peak = track(name)
+        assert rms < 0.85 * pid and peak < 3.5, (name, rms, peak, pid)
 
 
 @pytest.mark.parametrize("name", ["idmpc/mixed", "mpc/hinf", "pid"])
@@ -291,8 +332,8 @@ def test_a_target_past_the_servos_reach_does_not_wind_the_loop_up(artifacts, nam
 def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name):
     """A still base, the default rig's 4 µs dead band: undithered, the integral action hunts around
     the position the servo will not take (a 3 Hz limit cycle, 0.15–0.2° RMS on the axis it catches);
-    dithered, every axis sits within 0.08° (the AHRS noise and the dither's own 25 Hz ripple,
-    0.05–0.07°)."""
+    dithered, every axis sits within 0.09° (the AHRS noise and the dither's own 25 Hz ripple,
+    0.05–0.07°; the PID's kd 0.0123 s carries more of the noise, 0.082° on roll)."""
     sc = scenario_from_dict({"duration": 8.0})
     art = artifacts[name.split("/")[1]] if "/" in name else None
 
@@ -302,7 +343,7 @@ def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name)
         return np.sqrt(np.mean(e ** 2, axis=0)), metrics(r)["control_moment_rms"]
 
     (on, moment_on), (off, moment_off) = rms(CFG), rms(with_values(CFG, {"controller.dither": False}))
-    assert on.max() < 0.08, on
+    assert on.max() < 0.09, on
     assert off.max() > 0.12 and off.max() > 1.5 * on.max(), off  # the limit cycle the dither removes
     # what it costs: the servos carry the 25 Hz square wave (12.5-14.3 mN·m RMS; the hunt's 1-5.3)
     assert moment_off < 6.0 < moment_on < 16.0, (moment_off, moment_on)
@@ -359,13 +400,14 @@ def test_every_configuration_closes_the_loop_within_limits(compare_runs, name):
 
 def test_tuned_double_loops_track_better_than_the_tuned_pid_at_a_calm_command(compare_runs):
     """Both tuned for stability over the uncertainty set (`gspd tune`, `gspd tune --pid`; the pure H∞
-    design with its own effort weight and gain), every double loop tracks under 0.9× the PID on the
-    nominal compare scenario (0.74–0.79× over 3 seeds; the H∞ rows were 1.16× at the mixed design's
-    weights), at a command rate under 2× the PID's (before the tuning it was 4–10×)."""
+    design with its own effort weight and gain), every double loop tracks under 0.95× the PID on the
+    nominal compare scenario (0.88–0.92× on this seed against the PID tuned to convergence; 0.74–0.79×
+    against its earlier gains; the H∞ rows were 1.16× at the mixed design's weights), at a command
+    rate under 2× the PID's (1.2–1.3×; before the tuning it was 4–10×)."""
     pid = compare_runs["pid"][1]
     for name in ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed"):
         m = compare_runs[name][1]
-        assert m["tracking_rms"] < 0.9 * pid["tracking_rms"], (name, m["tracking_rms"], pid["tracking_rms"])
+        assert m["tracking_rms"] < 0.95 * pid["tracking_rms"], (name, m["tracking_rms"], pid["tracking_rms"])
         assert m["effort_rate_rms"] < 2.0 * pid["effort_rate_rms"], name
 
 

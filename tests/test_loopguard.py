@@ -9,7 +9,7 @@ import pytest
 
 from gspd.closedloop import reference_of, run
 from gspd.config import AXES, config_from_dict, load_config
-from gspd.control.pipeline import Pipeline
+from gspd.control.pipeline import Pipeline, guard_fallback
 from gspd.daemon.loopguard import LoopGuard
 from gspd.design.guardbounds import guard_bounds
 from gspd.robust import rig_scenario
@@ -41,7 +41,7 @@ def guarded(artifacts, name, sample, duration=8.0, cfg=CFG):
     ref = reference_of(sc)
     art = artifacts[name.split("/")[1]]
     g = (LoopGuard(cfg["guard"], 1.0 / cfg["loop"]["rate_hz"], guard_bounds(cfg, art, name)),
-         Pipeline(cfg, cfg["guard"]["fallback"], reference=ref))
+         guard_fallback(cfg, ref))
     r = run(cfg, sc, Pipeline(cfg, name, art, reference=ref), duration, guard=g)
     trip = r.stats["guard_trip"]
     return (None if trip is None else trip[0]), float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
@@ -65,6 +65,22 @@ def test_trips_the_tuned_loop_before_its_swing_reaches_the_bound(artifacts, samp
     t, peak = guarded(artifacts, "idmpc/mixed", sample, duration=7.0)
     assert t is not None and CFG["guard"]["arm_s"] < t, t
     assert peak < CFG["guard"]["max_error_deg"], (t, peak)
+
+
+def test_the_fallback_runs_on_its_own_gains_not_the_pid_baselines():
+    """[pid] is the comparison's PID, tuned for the set; the guard's fallback has guard.fallback_*:
+    a [pid] that could hold nothing (kp 3) leaves the hand-over's PID as it was."""
+    cfg = config_from_dict({"pid": {"kp": 3.0, "ki": 200.0, "kd": 0.0}})
+    fb = guard_fallback(cfg)
+    g = cfg["guard"]
+    assert (fb.pid.kp, fb.pid.ki, fb.pid.kd) == (g["fallback_kp"], g["fallback_ki"], g["fallback_kd"])
+    assert Pipeline(cfg, "pid").pid.kp == 3.0
+
+
+def test_a_wild_pid_baseline_does_not_reach_the_hand_over(artifacts):
+    cfg = config_from_dict({"pid": {"kp": 3.0, "ki": 200.0, "kd": 0.0}})
+    t, peak = guarded(artifacts, "idmpc/mixed", rig(latency_s=0.060), duration=7.0, cfg=cfg)
+    assert t is not None and peak < CFG["guard"]["max_error_deg"], (t, peak)
 
 
 @pytest.mark.parametrize("sample", [rig(latency_s=0.020), rig(latency_s=0.025), rig(freq_scale=0.55)],

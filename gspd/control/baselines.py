@@ -16,9 +16,10 @@ from . import shaping
 
 
 class PID:
-    def __init__(self, cfg: Config, nonlinear: bool = False):
+    def __init__(self, cfg: Config, nonlinear: bool = False, gains: tuple[float, float, float] | None = None):
+        """`gains` (kp, ki, kd): other than [pid]'s (the loop guard's fallback has its own)."""
         p = cfg["pid"]
-        self.kp, self.ki, self.kd = p["kp"], p["ki"], p["kd"]
+        self.kp, self.ki, self.kd = gains if gains is not None else (p["kp"], p["ki"], p["kd"])
         self.dt = 1.0 / cfg["loop"]["rate_hz"]
         self.a = math.exp(-2 * math.pi * p["d_filter_hz"] * self.dt)
         self.nonlinear = nonlinear

@@ -55,9 +55,16 @@ class TickStats:
     stage_ns: dict = field(default_factory=lambda: {s: 0 for s in STAGES})  # last tick's stage times
 
 
+def guard_fallback(cfg: Config, reference: Reference = hold_zero) -> "Pipeline":
+    """The baseline the loop guard hands the gimbal to: guard.fallback on guard.fallback_* gains, which
+    hold rigs far outside the set; [pid]'s are the comparison's best on the set (docs/control.md)."""
+    g = cfg["guard"]
+    return Pipeline(cfg, g["fallback"], reference=reference, gains=(g["fallback_kp"], g["fallback_ki"], g["fallback_kd"]))
+
+
 class Pipeline:
     def __init__(self, cfg: Config, configuration: str, artifact: Artifact | None = None, reference: Reference = hold_zero,
-                 profile: bool = False):
+                 profile: bool = False, gains: tuple[float, float, float] | None = None):
         if configuration not in CONFIGURATIONS:
             raise ValueError(f"configuration {configuration!r}: one of {', '.join(CONFIGURATIONS)}")
         self.cfg = cfg
@@ -73,7 +80,8 @@ class Pipeline:
             if artifact is None:
                 raise ValueError(f"configuration {configuration!r} needs a designed controller artifact")
             self.mpc = IDMPC(cfg, self.limits, id_weights=configuration.startswith("idmpc"))
-            self.inner = InnerLoop(artifact)
+            c = cfg["controller"]
+            self.inner = InnerLoop(artifact, antiwindup=c["antiwindup"], antiwindup_r=c["antiwindup_r"])
             N = self.mpc.N
             self._rh = np.zeros((3, N + 1))
             self._rrh = np.zeros((3, N + 1))
@@ -91,12 +99,13 @@ class Pipeline:
             self._e_w, self._edot_w = np.zeros(3), np.zeros(3)  # the errors the T_i weights are taken at
             self._weights_for = -1  # the outer tick whose weights were refreshed ahead
         else:
-            self.pid = PID(cfg, nonlinear=configuration == "nlpid")
+            self.pid = PID(cfg, nonlinear=configuration == "nlpid", gains=gains)
         self.profile = profile
         self.stats = TickStats()
         self.decoupler = Decoupler(cfg["controller"]["decouple"])
         self.u = np.zeros(3)  # the controllers' command before limits, platform coordinates (gspd.control.decoupler)
         self.u_real = np.zeros(3)  # what the pulses command, in the same coordinates
+        self.cut = np.zeros(3)  # u − u_real: what the limits took off the command (the inner loop's anti-windup)
         self.servo = np.zeros(3)  # the servo angles the pulses command, rad
         self._us = np.zeros(3)  # the servo angles asked for
         self.pulses = [0, 0, 0]
@@ -126,6 +135,7 @@ class Pipeline:
         beta = 0.0 if angles is None else angles[0] - self.servo[0]  # the base pitch, until estimated
         self.decoupler.to_platform(self.servo, self.servo[0], self.u_real, beta)
         self.u[:] = self.u_real
+        self.cut[:] = 0.0
         if angles is not None:
             rates_from_gyro(angles, rates, self._euler_rates)
             self.estimator.reset(angles, self._euler_rates, self.u_real)
@@ -186,7 +196,7 @@ class Pipeline:
                 d = self._d_plan[i, 0] + self._d_plan[i, 1] * tau
                 self._e_in[i] = self._angles[i] - (th + d)
                 self._edot_in[i] = self._rates[i] - ((plan[1] - plan[0]) / Ts + self._d_plan[i, 1])
-            v = self.inner.step(self._e_in, self._edot_in, self.sat)
+            v = self.inner.step(self._e_in, self._edot_in, self.sat, self.cut)
             np.add(self._u0, v, out=self.u)
         else:
             t2 = t1
@@ -201,6 +211,7 @@ class Pipeline:
             self.servo[i] = self.limits.realized(i)
             self.sat[i] = self.limits.cut[i]  # slew or range; the 1 µs rounding is no saturation
         self.decoupler.to_platform(self.servo, pitch, self.u_real, beta)
+        np.subtract(self.u, self.u_real, out=self.cut)
         np.subtract(self.u_real, self._ref, out=self.correction)
         self._k += 1
         self.t += self.dt

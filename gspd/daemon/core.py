@@ -24,7 +24,7 @@ from .. import service
 from ..commands import Reply
 from ..config import AXES, Config, credentials, tls_files
 from ..control.limits import servo_reach
-from ..control.pipeline import CONFIGURATIONS, Pipeline
+from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
 from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
 from ..io.devices import AhrsLink, ServoLink
@@ -96,7 +96,7 @@ class Daemon:
 
             self.guard_bounds = {n: guard_bounds(cfg, self.artifact, n) for n, p in self.pipelines.items() if p.double}
             self.loopguard = LoopGuard(g, self.dt, self.guard_bounds.get(self.configuration))
-        self.fallback = Pipeline(cfg, g["fallback"], reference=self.reference) if self.loopguard else None  # not mid-run
+        self.fallback = guard_fallback(cfg, self.reference) if self.loopguard else None  # not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.commands = CommandServer(c) if c["enabled"] else None
         self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=zenoh_auth(cfg),

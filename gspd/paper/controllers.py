@@ -218,7 +218,7 @@ class DoubleLoop:
     def __init__(self, case: dict, plant: DiscretePlant, inner: InnerDesign, sig_r: np.ndarray, sig_rdot: np.ndarray,
                  *, id_terms: bool):
         self.art = assemble(inner)
-        self.inner = InnerLoop(self.art, fade_s=0.0)
+        self.inner = InnerLoop(self.art, fade_s=0.0, antiwindup="conditional")  # the paper's reproduction: as measured
         self.mpc = OuterMPC(case, plant, self.art, id_terms=id_terms)
         self.us = case["design"]["torque_scale_mNm"] * MNM
         N = self.mpc.N
