@@ -71,3 +71,37 @@ def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above,
         seen = np.maximum(seen, g.levels())
     want = peak_levels(np.column_stack([err, rates(corr, 0.005)]), guard, 0.005)
     assert np.allclose(seen, want, rtol=1e-7, atol=1e-12), (seen, want)
+
+
+def test_the_status_ratio_is_taken_against_the_base_the_samples_show():
+    """The status's platform/base ratio (lockstep, demo scenario, the PID: no design). Against the
+    estimator's smooth base d it read 101 % on pitch and yaw where the platform moved 63 % and 69 %
+    as much as the true base (the demo's 1.8 Hz bob and tremor are what d leaves out; the daemon
+    printed 115–169 % on pitch for the double loop, truly 80 %); against the sample less the
+    modelled servo angle it reads 56 / 63 / 25 % against the true 63 / 69 / 25 %."""
+    from gspd.closedloop import reference_of, run
+    from gspd.config import load_config
+    from gspd.control.pipeline import Pipeline
+    from gspd.daemon.reporter import Stabilization
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    cfg, sc = load_config(), load_scenario(SCENARIO_DIR / "demo.toml")
+    pipe = Pipeline(cfg, "pid", reference=reference_of(sc))
+    n = 1200  # the last 6 s of 8, at 200 Hz
+    observed, smooth = Stabilization(n), Stabilization(n)
+    tick = pipe.tick
+
+    def watched(angles, rates, fresh):
+        out = tick(angles, rates, fresh)
+        observed.add(pipe.base_observed(), np.asarray(angles))
+        smooth.add(pipe.base_estimate(), np.asarray(angles))
+        return out
+
+    pipe.tick = watched
+    r = run(cfg, sc, pipe, 8.0)
+    last = r.t > r.t[-1] - n / cfg["loop"]["rate_hz"]
+    truth = r.attitude[last].std(axis=0) / r.base[last].std(axis=0)
+    got, was = observed.ratios(), smooth.ratios()
+    for i, a in enumerate(("pitch", "yaw", "roll")):
+        assert abs(got[a] - truth[i]) < 0.1, (a, got[a], truth[i])
+    assert was["pitch"] - truth[0] > 0.25, (was["pitch"], truth[0])  # what the status showed before

@@ -73,10 +73,11 @@ class Reporter:
 
     @staticmethod
     def status_line(status: dict, angles: np.ndarray, pipeline, pulses: list[int]) -> str:
-        """Per axis: the base's motion (estimated), the platform's attitude, and their ratio over the
-        last second (what stabilization removes), so a newcomer sees the platform held while the base sways."""
+        """Per axis: the base's attitude (the newest sample less the modelled servo angle), the
+        platform's, and their RMS ratio over the last second (what stabilization removes), so a
+        newcomer sees the platform held while the base sways."""
         d = math.degrees
-        base = pipeline.base_estimate()
+        base = pipeline.base_observed()
         axes = " ".join(f"{a[0]}: base {d(base[i]):+6.2f} plat {d(angles[i]):+6.2f}" for i, a in enumerate(AXES))
         ratio = status.get("stabilization")
         rs = " ".join(f"{a[0]} {ratio[a]:.0%}" if ratio and ratio.get(a) is not None else f"{a[0]} -" for a in AXES)
