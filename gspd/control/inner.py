@@ -80,11 +80,13 @@ class InnerLoop:
         """Correction v (rad) for this tick. `saturated[i]` is +1/−1 when the previous command on axis i
         was cut by the limits in that direction, 0 when it went through; `cut` (observer anti-windup)
         is that command less what the limits let through, rad, on the axes of v."""
-        if self.observer and saturated.any():
+        any_cut = bool(saturated.any())
+        if self.observer and any_cut:
             if cut is None:
                 raise ValueError("observer anti-windup needs the cut (the command less what the limits let through)")
             # x(k) = A x(k−1) + B y(k−1) + L (realized − asked)(k−1): the term the last step could not know
-            np.multiply(cut, saturated != 0, out=self._cut)  # the 1 µs rounding of an uncut axis is no cut
+            for i in range(3):  # the 1 µs rounding of an uncut axis is no cut
+                self._cut[i] = cut[i] if saturated[i] else 0.0
             np.dot(self.L, self._cut, out=self._dx)
             self.x -= self._dx
         for i in range(3):
@@ -96,9 +98,9 @@ class InnerLoop:
         self.v += self.D @ y
         np.dot(self.A, self.x, out=self._xn)
         self._xn += self.B @ y
-        if saturated.any():
+        if any_cut:
             self.saturated_ticks += 1
-        if saturated.any() and not self.observer:
+        if any_cut and not self.observer:
             # conditional update: keep the old states of an output the new ones would push further past its cut
             push = self.C @ (self._xn - self.x)
             for i in range(3):
