@@ -527,6 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "instead of designing them (default: design for the config)")
     rb.add_argument("--guarded", action="store_true", help="run the double loops with the daemon's loop guard and its "
                     "fallback (guard.*), as `gspd run` does; the 'guard' column is how often it took over")
+    rb.add_argument("--corners", action="store_true", help="run the set's corners too (32 with the defaults: servo speed, damping, delay, "
+                    "noise and pitch at their ends, each for the scenario's whole duration), in a table of their own")
     rb.add_argument("--no-progress", action="store_true", help="no progress bar")
     rb.set_defaults(func=lambda a: __import__("gspd.robust", fromlist=["x"]).main(a))
     sw = bsub.add_parser("pitch", help="the pitch target swept through ±60° on rigs of the uncertainty set, with the gain "

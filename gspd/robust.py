@@ -11,7 +11,9 @@ error's RMS over the last quarter no more than 1.5× (+0.5°) that over the seco
 growing oscillation), and a maximum below 45°. A double loop passes a rig when it is stable, its
 tracking RMS is at most the PID's on that rig and its maximum at most 10°; the campaign reports,
 per configuration, how many rigs pass each criterion (the figures issue 10 sets: stable on 100 %,
-≤ 0.6× the PID on ≥ 95 %, ≤ 1.0× and ≤ 10° on every rig).
+≤ 0.6× the PID on ≥ 95 %, ≤ 1.0× and ≤ 10° on every rig). `--corners` runs the set's corners too
+(`corner_rigs`), for the scenario's whole duration, and judges them apart: a double loop holds them
+when it is stable, ≤ 1.0× the PID and within 10° on every one.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +109,49 @@ def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
     return rigs
 
 
+# The corners `--corners` runs: the ends of the parameters that move the loop most, every axis alike
+# (its own servo each way, and the delays together); each other parameter at its harder end. The
+# Latin hypercube rarely comes near a corner, and a knob can win the samples and swing a corner
+# (docs/control.md § "The H∞ rows' outer knobs": the slow, lightly damped, late corner).
+CORNER_AXES = ("servo_freq_scale", "servo_damping", "delay", "noise_scale", "operating_pitch_deg")
+CORNER_FIXED = {"slew_scale": "lo"}  # the slower slew
+
+
+def corner_rigs(cfg: Config) -> list[dict]:
+    """The set's corners along CORNER_AXES (2⁵ = 32 with the defaults; fewer where an interval is a
+    point), in the sample format of `sample_rigs`."""
+    import itertools
+
+    unc = cfg["uncertainty"]
+    end = lambda key, hi: unc[key][1] if hi else unc[key][0]  # noqa: E731
+    out, seen = [], set()
+    for ends in itertools.product((False, True), repeat=len(CORNER_AXES)):
+        c = dict(zip(CORNER_AXES, ends))
+        rig = {"servo_freq_scale": dict.fromkeys(AXES, end("servo_freq_scale", c["servo_freq_scale"])),
+               "servo_damping": dict.fromkeys(AXES, end("servo_damping", c["servo_damping"])),
+               "slew_scale": dict.fromkeys(AXES, end("slew_scale", CORNER_FIXED["slew_scale"] == "hi")),
+               "ahrs_latency_s": end("ahrs_latency_s", c["delay"]), "extra_delay_s": end("extra_delay_s", c["delay"]),
+               "noise_scale": end("noise_scale", c["noise_scale"]),
+               "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"])}
+        key = json.dumps(rig, sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            out.append(rig)
+    return out
+
+
+def describe_rig(rig: dict) -> str:
+    """One line for a rig: servos (× the config's bandwidth, damping, slew; per axis where they differ),
+    delays, noise and pitch."""
+    def each(key: str, fmt: str) -> str:
+        v = rig[key]
+        vals = {fmt.format(x) for x in v.values()}
+        return vals.pop() if len(vals) == 1 else "/".join(fmt.format(v[a]) for a in AXES)
+    return (f"servos {each('servo_freq_scale', '{:.2f}')}×, ζ {each('servo_damping', '{:.2f}')}, slew "
+            f"{each('slew_scale', '{:.2f}')}×; {1e3 * rig['ahrs_latency_s']:.0f} + {1e3 * rig['extra_delay_s']:.0f} ms; "
+            f"noise {rig['noise_scale']:.2g}×; pitch {rig['operating_pitch_deg']:+.0f}°")
+
+
 def rig_scenario(cfg: Config, base, rig: dict):
     """The campaign scenario with the plant of `rig` (the config's servos scaled; latency, noise, pitch)."""
     from sim.scenario import scenario_from_dict
@@ -171,6 +216,31 @@ def _task(args) -> tuple[int, str, dict, float]:
     return i, name, run_one(cfg, scenario, name, artifact, duration, guarded), time.perf_counter() - t0
 
 
+def summarize(results: list[dict]) -> dict:
+    """Per configuration over the rigs of `results` (per rig: configuration → metrics): the pass rates
+    of issue 10's criteria and the medians and worsts."""
+    out = {}
+    pid = np.array([r[BASELINE]["tracking_rms"] for r in results])
+    for name in results[0]:
+        rms = np.array([r[name]["tracking_rms"] for r in results])
+        mx = np.array([r[name]["tracking_max"] for r in results])
+        st = np.array([r[name]["stable"] for r in results])
+        ratio = rms / pid
+        row = {"stable_pct": 100 * st.mean(), "tracking_rms_median": float(np.median(rms)), "tracking_rms_worst": float(rms.max()),
+               "tracking_max_worst": float(mx.max()), "ratio_to_pid_median": float(np.median(ratio)),
+               "ratio_to_pid_worst": float(ratio.max()), "worst_rig": int(np.argmax(ratio)),
+               "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
+               "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
+               "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in results)),
+               "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in results])),
+               "control_moment_median": float(np.median([r[name]["control_moment_rms"] for r in results])),
+               "command_rate_median": float(np.median([r[name]["effort_rate_rms"] for r in results]))}
+        if name in DOUBLE_LOOPS:
+            row["holds"] = bool(row["stable_pct"] == 100 and row["le_1p0_pid_pct"] == 100 and row["max_le_10deg_pct"] == 100)
+        out[name] = row
+    return out
+
+
 @dataclass
 class Campaign:
     rigs: list[dict]
@@ -178,29 +248,18 @@ class Campaign:
     wall_s: float
     workers: int
     cpu_s: float
+    corners: list[dict] = field(default_factory=list)  # `--corners`: the set's corners (corner_rigs)
+    corner_results: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
-        out = {}
-        pid = np.array([r[BASELINE]["tracking_rms"] for r in self.results])
-        for name in self.results[0]:
-            rms = np.array([r[name]["tracking_rms"] for r in self.results])
-            mx = np.array([r[name]["tracking_max"] for r in self.results])
-            st = np.array([r[name]["stable"] for r in self.results])
-            ratio = rms / pid
-            row = {"stable_pct": 100 * st.mean(), "tracking_rms_median": float(np.median(rms)), "tracking_rms_worst": float(rms.max()),
-                   "tracking_max_worst": float(mx.max()), "ratio_to_pid_median": float(np.median(ratio)),
-                   "ratio_to_pid_worst": float(ratio.max()),
-                   "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
-                   "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
-                   "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in self.results)),
-                   "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in self.results])),
-                   "control_moment_median": float(np.median([r[name]["control_moment_rms"] for r in self.results])),
-                   "command_rate_median": float(np.median([r[name]["effort_rate_rms"] for r in self.results]))}
+        out = summarize(self.results)
+        for name, row in out.items():
             if name in DOUBLE_LOOPS:
-                row["meets_issue_10"] = bool(row["stable_pct"] == 100 and row["le_0p6_pid_pct"] >= 95 and row["le_1p0_pid_pct"] == 100
-                                             and row["max_le_10deg_pct"] == 100)
-            out[name] = row
+                row["meets_issue_10"] = bool(row["holds"] and row["le_0p6_pid_pct"] >= 95)
         return out
+
+    def corner_summary(self) -> dict:
+        return summarize(self.corner_results) if self.corner_results else {}
 
 
 def controllers_in(cfg: Config, directory: Path) -> dict:
@@ -223,22 +282,28 @@ def controllers_in(cfg: Config, directory: Path) -> dict:
 
 def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, duration: float, workdir: Path,
              progress: bool = True, log=print, controllers: dict | None = None, guarded: bool = False,
-             scheduler: str | None = None) -> Campaign:
+             scheduler: str | None = None, corners: bool = False) -> Campaign:
+    """`samples` rigs from the set, `duration` s each; with `corners`, the set's corners too
+    (`corner_rigs`), each for the scenario's whole duration, so a transient late in a short run is
+    not read as growth."""
     from .bench import design_artifacts
     from .control.pipeline import CONFIGURATIONS
 
     if workers < 1:
         raise RobustError(f"--workers must be at least 1, got {workers}")
     rigs = sample_rigs(cfg, samples, seed)
+    cnr = corner_rigs(cfg) if corners else []
     if scheduler:
         _dask_client(scheduler).close()  # before the design: an unreachable scheduler says so at once
     where = f"the dask cluster at {scheduler}" if scheduler else f"{workers} worker process(es)"
     log(f"{'the given controllers' if controllers else 'designing the inner loops for the nominal model'}; then {samples} "
-        f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each, on {where}")
+        f"rigs × {len(CONFIGURATIONS)} configurations, {duration:g} s each"
+        + (f", and the set's {len(cnr)} corners, {scenario['duration']:g} s each" if cnr else "") + f", on {where}")
     arts = controllers or design_artifacts(cfg, workdir)
-    tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None, duration, guarded)
-             for i, rig in enumerate(rigs) for name in CONFIGURATIONS]
-    results: list[dict] = [{} for _ in rigs]
+    tasks = [(i, name, cfg, rig_scenario(cfg, scenario, rig), arts[name.split("/")[1]] if "/" in name else None,
+              duration if i < len(rigs) else scenario["duration"], guarded)
+             for i, rig in enumerate(rigs + cnr) for name in CONFIGURATIONS]
+    results: list[dict] = [{} for _ in rigs + cnr]
     cpu = 0.0
     t0 = time.perf_counter()
     bar = None
@@ -252,7 +317,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
     try:
         for i, name, m, dt in _results(tasks, workers, scheduler):
             results[i][name] = m
-            cpu += dt
+            cpu += dt if i < len(rigs) else 0.0  # the sampled runs' rate (the corners' runs are longer)
             if bar is not None:
                 bar.update()
     finally:
@@ -265,7 +330,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
                 os.environ[k] = v
     order = list(CONFIGURATIONS)
     results = [{n: r[n] for n in order} for r in results]
-    return Campaign(rigs, results, time.perf_counter() - t0, workers, cpu)
+    return Campaign(rigs, results[:len(rigs)], time.perf_counter() - t0, workers, cpu, cnr, results[len(rigs):])
 
 
 def plot(c: Campaign, path: Path) -> Path:
@@ -305,7 +370,7 @@ def main(args) -> int:
         given = controllers_in(cfg, Path(args.controllers)) if args.controllers else None
         c = campaign(cfg, sc, samples=args.samples, workers=args.workers, seed=args.seed, duration=args.duration,
                      workdir=out_dir(args.workdir, "--workdir"), progress=not args.no_progress, controllers=given,
-                     guarded=args.guarded, scheduler=args.scheduler)
+                     guarded=args.guarded, scheduler=args.scheduler, corners=args.corners)
     except RobustError as exc:
         from .cli import UsageError
 
@@ -324,12 +389,26 @@ def main(args) -> int:
               f"{r['tracking_max_worst']:8.1f}° {r['ratio_to_pid_median']:8.2f} {r['control_moment_median']:6.1f} mN·m "
               f"{r['command_rate_median']:4.0f}°/s"
               + (f" {r['guard_tripped_pct']:5.0f}%" if args.guarded else "") + flag)
+    cs = c.corner_summary()
+    if cs:
+        print(f"the set's {len(c.corners)} corners, {sc['duration']:g} s each (a double loop holds them: stable, ≤ 1.0× the PID "
+              f"and within 10° on every one)")
+        print(f"{'configuration':13s} {'stable':>7s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'÷PID med':>8s} {'÷PID worst':>10s} "
+              f"{'max worst':>9s}  worst corner")
+        for name, r in cs.items():
+            flag = "" if "holds" not in r else ("  holds" if r["holds"] else "  fails")
+            print(f"{name:13s} {r['stable_pct']:6.1f}% {r['le_1p0_pid_pct']:8.1f}% {r['max_le_10deg_pct']:7.1f}% "
+                  f"{r['ratio_to_pid_median']:8.2f} {r['ratio_to_pid_worst']:10.2f} {r['tracking_max_worst']:8.1f}°  "
+                  f"{describe_rig(c.corners[r['worst_rig']])}{flag}")
     if json_out:
-        json_out.write_text(json.dumps({"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,
-                                        "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},
-                                        "wall_s": c.wall_s, "workers": c.workers, "summary": s,
-                                        "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.rigs, c.results)]},
-                                       indent=1, default=float))
+        doc = {"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,
+               "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},
+               "wall_s": c.wall_s, "workers": c.workers, "summary": s,
+               "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.rigs, c.results)]}
+        if cs:
+            doc["corners"] = {"duration_s": sc["duration"], "summary": cs,
+                              "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.corners, c.corner_results)]}
+        json_out.write_text(json.dumps(doc, indent=1, default=float))
     if plot_out:
         plot(c, plot_out)
     return 0

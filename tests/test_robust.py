@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from gspd.config import AXES, config_from_dict, load_config
-from gspd.robust import PARAMS, campaign, rig_scenario, sample_rigs, stable
+from gspd.robust import PARAMS, campaign, corner_rigs, describe_rig, rig_scenario, sample_rigs, stable
 from gspd.tomlschema import ConfigError
 from sim.scenario import SCENARIO_DIR, load_scenario
 
@@ -117,3 +117,51 @@ def test_an_unreachable_scheduler_is_one_line_naming_the_address():
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 69, p.stderr
     assert addr in p.stderr and "Traceback" not in p.stderr and p.stderr.strip().count("\n") == 0
+
+
+def test_the_corners_are_the_ends_of_the_set_and_each_once():
+    """corner_rigs: every combination of the ends of servo speed, damping, delay, noise and pitch (32
+    with the defaults), every axis alike, the slew at its slower end; a point interval has one end."""
+    corners = corner_rigs(CFG)
+    unc = CFG["uncertainty"]
+    assert len(corners) == 32 and len({describe_rig(r) for r in corners}) == 32
+    for r in corners:
+        for name, per_axis in PARAMS:
+            vals = set(r[name].values()) if per_axis else {r[name]}
+            assert len(vals) == 1 and vals.pop() in unc[name]
+        assert set(r["slew_scale"].values()) == {unc["slew_scale"][0]}
+        assert (r["ahrs_latency_s"] == unc["ahrs_latency_s"][1]) == (r["extra_delay_s"] == unc["extra_delay_s"][1])
+    assert sum(r["servo_freq_scale"]["pitch"] == unc["servo_freq_scale"][0] for r in corners) == 16
+    point = config_from_dict({"uncertainty": {"servo_damping": [0.8, 0.8], "noise_scale": [1.0, 1.0], "operating_pitch_deg": [0.0, 0.0]}})
+    assert len(corner_rigs(point)) == 4
+
+
+@pytest.mark.design
+def test_bench_robust_runs_the_corners_in_a_table_of_their_own(tmp_path):
+    """`--corners`: the set's corners (two, on a set that is a point but for the pitch) after the
+    samples, each for the scenario's whole duration, printed and written apart from the samples."""
+    import json
+    import subprocess
+    import sys
+
+    (tmp_path / "set.toml").write_text(
+        "[uncertainty]\nservo_freq_scale = [1.0, 1.0]\nservo_damping = [0.8, 0.8]\nslew_scale = [1.0, 1.0]\n"
+        "ahrs_latency_s = [0.004, 0.004]\nextra_delay_s = [0.0, 0.0]\nnoise_scale = [1.0, 1.0]\noperating_pitch_deg = [-10.0, 10.0]\n")
+    text = (SCENARIO_DIR / "compare.toml").read_text().replace("duration = 20.0", "duration = 3.0")
+    assert "duration = 3.0" in text
+    (tmp_path / "short.toml").write_text(text)
+    out = tmp_path / "r.json"
+    p = subprocess.run([sys.executable, "-m", "gspd", "bench", "robust", "--config", str(tmp_path / "set.toml"), "--scenario",
+                        str(tmp_path / "short.toml"), "--samples", "1", "--duration", "2", "--corners", "--workers", "2",
+                        "--no-progress", "--workdir", str(tmp_path), "--json", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "the set's 2 corners, 3 s each" in p.stdout, p.stdout
+    table = p.stdout.split("(a double loop holds them")[1]
+    assert all(name in table for name in ("pid", "idmpc/mixed", "mpc/hinf")), table
+    assert ("pitch -10°" in table or "pitch +10°" in table) and ("holds" in table or "fails" in table), table
+    doc = json.loads(out.read_text())
+    assert doc["samples"] == 1 and len(doc["rigs"]) == 1
+    assert doc["corners"]["duration_s"] == 3.0 and len(doc["corners"]["rigs"]) == 2
+    assert {r["rig"]["operating_pitch_deg"] for r in doc["corners"]["rigs"]} == {-10.0, 10.0}
+    assert "holds" in doc["corners"]["summary"]["idmpc/mixed"] and "meets_issue_10" not in doc["corners"]["summary"]["idmpc/mixed"]
