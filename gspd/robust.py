@@ -109,12 +109,11 @@ def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
     return rigs
 
 
-# The corners `--corners` runs: the ends of the parameters that move the loop most, every axis alike
-# (its own servo each way, and the delays together); each other parameter at its harder end. The
-# Latin hypercube rarely comes near a corner, and a knob can win the samples and swing a corner
+# The corners `--corners` runs: both ends of the parameters that move the loop most, every axis
+# alike, the AHRS latency and the extra delay together; the slew at its slower end. The Latin
+# hypercube rarely comes near a corner, and a knob can win the samples and swing a corner
 # (docs/control.md § "The H∞ rows' outer knobs": the slow, lightly damped, late corner).
 CORNER_AXES = ("servo_freq_scale", "servo_damping", "delay", "noise_scale", "operating_pitch_deg")
-CORNER_FIXED = {"slew_scale": "lo"}  # the slower slew
 
 
 def corner_rigs(cfg: Config) -> list[dict]:
@@ -129,7 +128,7 @@ def corner_rigs(cfg: Config) -> list[dict]:
         c = dict(zip(CORNER_AXES, ends))
         rig = {"servo_freq_scale": dict.fromkeys(AXES, end("servo_freq_scale", c["servo_freq_scale"])),
                "servo_damping": dict.fromkeys(AXES, end("servo_damping", c["servo_damping"])),
-               "slew_scale": dict.fromkeys(AXES, end("slew_scale", CORNER_FIXED["slew_scale"] == "hi")),
+               "slew_scale": dict.fromkeys(AXES, unc["slew_scale"][0]),
                "ahrs_latency_s": end("ahrs_latency_s", c["delay"]), "extra_delay_s": end("extra_delay_s", c["delay"]),
                "noise_scale": end("noise_scale", c["noise_scale"]),
                "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"])}
