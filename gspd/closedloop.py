@@ -136,7 +136,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
             angles[:], rates[:] = f.slots[0], f.slots[1]
         pulses = pipeline.tick(angles, rates, fresh)
         if guard is not None and trip is None:
-            why = guard[0].update(pipeline.error, pipeline.correction)
+            why = guard[0].update(pipeline.error, pipeline.correction, pipeline.ref_rate)
             if why is not None:
                 trip = (rig.t - t_start, why)
                 guard[1].take_over(pipeline, list(pulses), angles, rates)

@@ -67,6 +67,79 @@ def test_trips_the_tuned_loop_before_its_swing_reaches_the_bound(artifacts, samp
     assert peak < CFG["guard"]["max_error_deg"], (t, peak)
 
 
+class Moves:
+    """A pipeline Reference: the reference generator's time-optimal moves (commands.max_rate_dps and
+    max_accel_dps2) to `goals` = [(t, axis, degrees)], as a client's pointing commands make them."""
+
+    def __init__(self, cfg, goals):
+        from gspd.control.reference import Profile
+
+        c = cfg["commands"]
+        v, a = math.radians(c["max_rate_dps"]), math.radians(c["max_accel_dps2"])
+        self.plans, at = [[Profile()] for _ in AXES], [0.0] * 3
+        for t, i, goal in goals:
+            self.plans[i].append(Profile.plan(t, at[i], 0.0, math.radians(goal), v, a))
+            at[i] = math.radians(goal)
+        self._r, self._rd = np.zeros(3), np.zeros(3)
+
+    def _at(self, i, t):
+        return next(p for p in reversed(self.plans[i]) if p.t0 <= t or p is self.plans[i][0]).at(t)
+
+    def __call__(self, t):
+        for i in range(3):
+            self._r[i], self._rd[i] = self._at(i, t)
+        return self._r, self._rd
+
+    def horizon(self, ts):
+        out = np.array([[self._at(i, t) for t in ts] for i in range(3)])
+        return out[:, :, 0], out[:, :, 1]
+
+
+POINTING = [(1.0, 0, 45.0), (4.0, 0, -45.0), (7.0, 1, 45.0)]  # pitch up 45°, down to -45° (90° at 90 °/s), pan 45°
+
+
+def pointed(artifacts, name, sample, duration=10.0, cfg=CFG, bounds=None):
+    """`guarded` with the compare scenario's base motion and no trajectory of its own, pointed by
+    `POINTING` (with the design's bounds, or `bounds`)."""
+    sc = rig_scenario(cfg, BASE.with_overrides(reference={"step": [], "sinusoid": []}, duration=duration), sample)
+    ref = Moves(cfg, POINTING)
+    art = artifacts[name.split("/")[1]]
+    g = (LoopGuard(cfg["guard"], 1.0 / cfg["loop"]["rate_hz"], bounds or guard_bounds(cfg, art, name)), guard_fallback(cfg, ref))
+    r = run(cfg, sc, Pipeline(cfg, name, art, reference=ref), duration, guard=g)
+    trip = r.stats["guard_trip"]
+    return trip, float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
+
+
+FAST = config_from_dict({"commands": {"max_rate_dps": 150.0, "max_accel_dps2": 1000.0}})  # a lab's quicker pointing
+
+
+@pytest.mark.parametrize("name", ["mpc/hinf", "idmpc/mixed"])
+def test_pointing_a_rig_inside_the_set_is_not_a_swing(artifacts, name):
+    """The generator's fastest moves (the defaults, and 150 °/s at 1000 °/s²) on the nominal rig and
+    the set's slow servos (0.55×, ζ 1.0): judged on the move bounds while the reference moves,
+    neither loop trips. On the held bounds alone the pitch correction's rate trips every one of
+    them 0.1–0.2 s into the first fast 45° move (52–54 °/s against 50–51), and the fallback, handed
+    the gimbal mid-move, peaks at 8–10° where the double loop keeps it within 6°."""
+    from gspd.daemon.loopguard import GuardBounds
+
+    for cfg in (CFG, FAST):
+        for sample in (rig(), rig(freq_scale=0.55, damping=1.0)):
+            trip, peak = pointed(artifacts, name, sample, cfg=cfg)
+            assert trip is None and peak < 6.5, (sample, trip, peak)
+    b = guard_bounds(FAST, artifacts[name.split("/")[1]], name)
+    held = GuardBounds(b.error, b.rate, b.source)
+    trip, _ = pointed(artifacts, name, rig(), cfg=FAST, bounds=held)
+    assert trip is not None and 1.0 < trip[0] < 1.5 and trip[1].startswith("pitch oscillating: band-passed correction rate"), trip
+
+
+def test_a_move_does_not_hide_a_swing(artifacts):
+    """Far outside the set the tuned loop still swings while it is pointed: the guard takes it over
+    before the error reaches guard.max_error_deg."""
+    trip, peak = pointed(artifacts, "idmpc/mixed", rig(latency_s=0.060), duration=7.0)
+    assert trip is not None and CFG["guard"]["arm_s"] < trip[0], trip
+    assert peak < CFG["guard"]["max_error_deg"], (trip, peak)
+
+
 def test_the_fallback_runs_on_its_own_gains_not_the_pid_baselines():
     """[pid] is the comparison's PID, tuned for the set; the guard's fallback has guard.fallback_*:
     a [pid] that could hold nothing (kp 3) leaves the hand-over's PID as it was."""

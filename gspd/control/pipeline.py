@@ -112,6 +112,7 @@ class Pipeline:
         self.sat = np.zeros(3)
         self.error = np.zeros(3)  # attitude − reference, rad
         self.correction = np.zeros(3)  # u_real − reference, rad: the command without the pointing (a pan leaves it)
+        self.ref_rate = np.zeros(3)  # the reference's rate this tick, rad/s (the loop guard's move check)
         self._ref = np.zeros(3)
         self.t = 0.0
         self._k = 0
@@ -180,6 +181,7 @@ class Pipeline:
         r, rdot = self.reference(self.t)
         np.subtract(self._angles, r, out=self.error)
         self._ref[:] = r
+        self.ref_rate[:] = rdot
         t1 = time.perf_counter_ns() if prof else 0
         if self.double:
             if self._k % self.every == 0:

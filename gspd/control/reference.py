@@ -59,6 +59,11 @@ class Profile:
         t2 = max(0.0, (d - d1 - d3) / vp) if vp > 0 else 0.0
         return cls(t0, p0, v0, p1, s, a1, vp, t1, t2, t3, amax)
 
+    @property
+    def duration(self) -> float:
+        """From t0 to rest at p1, s."""
+        return self.t1 + self.t2 + self.t3
+
     def at(self, t: float) -> tuple[float, float]:
         tau = t - self.t0
         s, u0 = self.s, self.s * self.v0

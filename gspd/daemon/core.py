@@ -315,7 +315,7 @@ class Daemon:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
             if self.pipeline is self.primary and self.primary.double and self.loopguard is not None:
-                why = self.loopguard.update(self.pipeline.error, self.pipeline.correction)
+                why = self.loopguard.update(self.pipeline.error, self.pipeline.correction, self.pipeline.ref_rate)
                 if why is not None:
                     self._degrade(why)
         elif out == "safe_pose":

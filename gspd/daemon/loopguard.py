@@ -8,7 +8,11 @@ measured attitude error and the rate of the command's correction (what the pulse
 the reference, platform coordinates: a pan, however fast, leaves it). It trips when either's RMS over the last `guard.window_s` exceeds that axis's bound,
 or at once when any |error| exceeds `guard.max_error_deg`. The bounds (`GuardBounds`) come from the
 design by default (gspd.design.guardbounds: the worst the loop does inside the uncertainty set, times
-`guard.margin`) or from the config (`guard.bounds = "config"`). The window checks count from
+`guard.margin`) or from the config (`guard.bounds = "config"`). An axis whose reference moves faster
+than `guard.move_dps` (a pointing command, at up to the generator's rate and acceleration), and for
+that axis's `settle_s` after, is judged on its move bounds: a move excites the loop as the base
+motion does, and a guard that took a 45° pan on a slow servo for a swing would hand a rig inside
+the set to the fallback. The window checks count from
 `guard.arm_s` after a (re)start: the loop's first pull-in of the base's offset is a step, not a
 swing. `update` is O(1) a tick, no allocation; `peak_levels` is the same statistic over a whole
 recorded or simulated run, for the design.
@@ -24,30 +28,56 @@ import numpy as np
 from ..config import AXES
 
 
+Triple = tuple[float, float, float]
+
+
 @dataclass(frozen=True)
 class GuardBounds:
     """Per axis (pitch, yaw, roll): the RMS over a window of the band-passed error (rad) and of the
-    band-passed rate of the command's correction (rad/s) that trips the guard; `source` says where
-    they come from."""
+    band-passed rate of the command's correction (rad/s) that trips the guard while the reference
+    holds (`error`, `rate`) and while it moves (`move_error`, `move_rate`: by default the same), and
+    how long after a move the move bounds still hold (`settle_s`); `source` says where they come from."""
 
-    error: tuple[float, float, float]
-    rate: tuple[float, float, float]
+    error: Triple
+    rate: Triple
     source: str
+    move_error: Triple | None = None
+    move_rate: Triple | None = None
+    settle_s: Triple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for held, moving in (("error", "move_error"), ("rate", "move_rate")):
+            if getattr(self, moving) is None:
+                object.__setattr__(self, moving, getattr(self, held))
 
     def describe(self) -> str:
-        e = "/".join(f"{math.degrees(x):.2f}" for x in self.error)
-        r = "/".join(f"{math.degrees(x):.0f}" for x in self.rate)
-        return f"band-passed error {e}° RMS, correction rate {r} °/s RMS (pitch/yaw/roll; {self.source})"
+        deg = lambda xs, f: "/".join(f.format(math.degrees(x)) for x in xs)  # noqa: E731
+        out = f"band-passed error {deg(self.error, '{:.2f}')}° RMS, correction rate {deg(self.rate, '{:.0f}')} °/s RMS"
+        if (self.move_error, self.move_rate) != (self.error, self.rate):
+            out += (f"; moving {deg(self.move_error, '{:.2f}')}° and {deg(self.move_rate, '{:.0f}')} °/s, until "
+                    + "/".join(f"{x:.2f}" for x in self.settle_s) + " s after")
+        return f"{out} (pitch/yaw/roll; {self.source})"
 
     def as_dict(self) -> dict:
-        return {"error_deg": [math.degrees(x) for x in self.error], "rate_dps": [math.degrees(x) for x in self.rate],
-                "source": self.source}
+        deg = lambda xs: [math.degrees(x) for x in xs]  # noqa: E731
+        return {"error_deg": deg(self.error), "rate_dps": deg(self.rate), "move_error_deg": deg(self.move_error),
+                "move_rate_dps": deg(self.move_rate), "settle_s": list(self.settle_s), "source": self.source}
 
 
 def config_bounds(guard: dict) -> GuardBounds:
-    """`guard.oscillation_deg` and `guard.rate_dps` on every axis."""
+    """`guard.oscillation_deg` and `guard.rate_dps` on every axis, moving or not."""
     e, r = math.radians(guard["oscillation_deg"]), math.radians(guard["rate_dps"])
     return GuardBounds((e, e, e), (r, r, r), "guard.oscillation_deg and guard.rate_dps")
+
+
+def moving(ref_rate: np.ndarray, guard: dict, dt: float, settle_s) -> np.ndarray:
+    """Per tick and axis (ticks × axes): whether `LoopGuard.update` judges the axis on its move bounds
+    for the reference rates `ref_rate` (rad/s): |rate| above `guard.move_dps`, or within the axis's
+    `settle_s` after."""
+    fast = np.abs(np.asarray(ref_rate, float)) > math.radians(guard["move_dps"])
+    k = np.arange(len(fast))[:, None]
+    last = np.maximum.accumulate(np.where(fast, k, -(1 << 40)), axis=0)  # the last fast tick so far
+    return k - last <= np.array([int(round(s / dt)) for s in settle_s])
 
 
 def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
@@ -56,9 +86,9 @@ def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
             max(2, int(round(guard["window_s"] / dt))), int(round(guard["arm_s"] / dt)))
 
 
-def peak_levels(x: np.ndarray, guard: dict, dt: float) -> np.ndarray:
-    """The highest windowed RMS of the band-passed `x` (ticks × channels) a guard started at its
-    first tick would see: what `LoopGuard.update` compares with the bounds, over a whole run."""
+def window_levels(x: np.ndarray, guard: dict, dt: float) -> np.ndarray:
+    """Per tick (ticks × channels): the windowed RMS of the band-passed `x` a guard started at its
+    first tick sees, as `LoopGuard.update` computes it."""
     from scipy.signal import lfilter
 
     alpha, beta, n, arm = _constants(guard, dt)
@@ -70,7 +100,12 @@ def peak_levels(x: np.ndarray, guard: dict, dt: float) -> np.ndarray:
     sq[:arm] = 0.0
     c = np.vstack([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
     window = c[1:] - c[np.maximum(0, np.arange(1, len(c)) - n)]
-    return np.sqrt(np.maximum(window.max(axis=0), 0.0) / n)
+    return np.sqrt(np.maximum(window, 0.0) / n)
+
+
+def peak_levels(x: np.ndarray, guard: dict, dt: float) -> np.ndarray:
+    """The highest of `window_levels` over a whole run, per channel: what the bounds are taken from."""
+    return window_levels(x, guard, dt).max(axis=0)
 
 
 def rates(correction: np.ndarray, dt: float) -> np.ndarray:
@@ -84,8 +119,10 @@ class LoopGuard:
         self.dt = dt
         self.alpha, self.beta, self.n, self.arm = _constants(guard, dt)
         self.max_error = math.radians(guard["max_error_deg"])
+        self.move_rate = math.radians(guard["move_dps"])
         self.bounds = bounds if bounds is not None else config_bounds(guard)
         self._ring = [[0.0] * self.n for _ in range(6)]
+        self._since = [1 << 40] * 3  # per axis: ticks since the reference last moved faster than move_dps
         self._hp, self._bp, self._prev, self._sum = [0.0] * 6, [0.0] * 6, [0.0] * 6, [0.0] * 6
         self._cmd = [0.0, 0.0, 0.0]
         self._k = 0
@@ -99,7 +136,10 @@ class LoopGuard:
     def bounds(self, b: GuardBounds) -> None:
         """Another loop is watched (a configuration switch): its bounds, squared for the check."""
         self._bounds = b
-        self._limit_sq = [x * x for x in b.error] + [x * x for x in b.rate]
+        self._held_sq = [x * x for x in b.error] + [x * x for x in b.rate]
+        self._move_sq = [x * x for x in b.move_error] + [x * x for x in b.move_rate]
+        self._settle = [int(round(s / self.dt)) for s in b.settle_s]
+        self._limit_sq = list(self._held_sq)  # this tick's, per check
 
     def reset(self) -> None:
         """A (re)started loop: the window starts empty."""
@@ -108,6 +148,8 @@ class LoopGuard:
             r[:] = [0.0] * self.n
         self._k = 0
         self._peak = 0.0
+        self._since[:] = [1 << 40] * 3
+        self._limit_sq[:] = self._held_sq
 
     def levels(self) -> list[float]:
         """The windowed RMS now: error per axis (rad), then the correction's rate per axis (rad/s)."""
@@ -115,13 +157,24 @@ class LoopGuard:
 
     def status(self) -> dict:
         """For the status: how close the loop is to a trip, now and at worst since it (re)started
-        (the highest level ÷ its bound over the six checks; 1 trips), and where the bounds come from."""
+        (the highest level ÷ its bound over the six checks; 1 trips), which axes it judges as moving,
+        and the bounds."""
         now = max(max(s, 0.0) / (self.n * lim) for s, lim in zip(self._sum, self._limit_sq))
-        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "bounds": self._bounds.as_dict()}
+        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "moving": [self.moving(i) for i in range(3)],
+                "bounds": self._bounds.as_dict()}
 
-    def update(self, error, correction) -> str | None:
-        """This tick's attitude error (rad, measured − reference) and correction (rad, what the pulses
-        command − reference, platform coordinates); a reason when the loop must be taken over."""
+    def moving(self, i: int) -> bool:
+        """Whether axis `i` is judged on its move bounds now."""
+        return self._since[i] <= self._settle[i]
+
+    def update(self, error, correction, ref_rate=(0.0, 0.0, 0.0)) -> str | None:
+        """This tick's attitude error (rad, measured − reference), correction (rad, what the pulses
+        command − reference, platform coordinates) and reference rate (rad/s); a reason when the loop
+        must be taken over."""
+        for i in range(3):
+            self._since[i] = 0 if abs(float(ref_rate[i])) > self.move_rate else self._since[i] + 1
+            sq = self._move_sq if self._since[i] <= self._settle[i] else self._held_sq
+            self._limit_sq[i], self._limit_sq[i + 3] = sq[i], sq[i + 3]
         j = self._k % self.n
         first = self._k == 0
         counts = self._k >= self.arm  # the start-up pull-in is a step, not a swing
@@ -147,8 +200,9 @@ class LoopGuard:
                 self._peak = r
             if r > 1.0:
                 rms = math.degrees(math.sqrt(max(self._sum[i], 0.0) / self.n))
-                b = self._bounds.error[i] if i < 3 else self._bounds.rate[i - 3]
+                b = math.sqrt(self._limit_sq[i])
                 what = (f"band-passed error {rms:.2f}° RMS" if i < 3 else f"band-passed correction rate {rms:.0f} °/s RMS")
                 bound = f"{math.degrees(b):.2f}°" if i < 3 else f"{math.degrees(b):.0f} °/s"
-                return f"{AXES[i % 3]} oscillating: {what} over guard.window_s, bound {bound} ({self._bounds.source})"
+                when = ", moving" if self.moving(i % 3) else ""
+                return f"{AXES[i % 3]} oscillating: {what} over guard.window_s, bound {bound}{when} ({self._bounds.source})"
         return None

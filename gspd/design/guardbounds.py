@@ -19,16 +19,27 @@ and travel limits, and the servo's motion within a tick that the 250 Hz samples 
 phase: on vibration alone it matched the lockstep rig for the estimator of before the last tuning
 (0.47° against 0.475° RMS) and under-rated one 50× faster by 28 % (0.56° against 0.78°). The
 margin is for those.
+
+A pointing command moves the reference at up to `commands.max_rate_dps` and `max_accel_dps2`, and
+its accelerations excite the loop as the base does: a 45° move took the pitch correction's rate to
+1.5× its level on the compare scenario, and the guard tripped on a rig inside the set at every
+first 45° move. So the loop also runs the reference generator's moves alone (`MOVES`, noise-free:
+the loop is linear, and the level of a sum is at most the sum of the levels), and the bounds are
+per axis the scenario's level plus the moves': plus the fastest moves' while the axis's reference
+moves faster than `guard.move_dps` and for `settle_s` after (until their tail is down to the slow
+moves' level), plus the moves at `guard.move_dps` (which the guard does not see as moves) at all
+times.
 """
 
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 
 from ..config import AXES, Config
-from ..daemon.loopguard import GuardBounds, config_bounds, peak_levels, rates
+from ..daemon.loopguard import GuardBounds, config_bounds, peak_levels, rates, window_levels
 from ..tomlschema import ConfigError
 from . import wholeloop as wl
 from .errors import SynthesisError
@@ -54,10 +65,61 @@ def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
     return b, r, sc["ahrs"], sc["name"]
 
 
+MOVES = (0.25, 0.5, 1.0, 2.0, 4.0)  # distances × v²/a: triangles (their 2a turn mid-way) to trapezoids whose ends the window sees apart
+SLOW = (1.0, 4.0, 16.0, 64.0)  # the same at guard.move_dps, whose v²/a is small
+LEAD_S, TAIL_S = 0.5, 5.0  # rest before a move, and after it: the slow, lightly damped vertices ring for 2–3 s
+
+
+def moves(vmax: float, amax: float, multiples, dt: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The reference generator's moves from rest to rest (`gspd.control.reference.Profile`, rad and
+    rad/s a tick) over `multiples` × vmax²/amax, each `LEAD_S` after rest and `TAIL_S` past its end."""
+    from ..control.reference import Profile
+
+    out = []
+    for m in multiples:
+        prof = Profile.plan(LEAD_S, 0.0, 0.0, m * vmax * vmax / amax, vmax, amax)
+        t = dt * np.arange(int(round((LEAD_S + prof.duration + TAIL_S) / dt)))
+        pr = np.array([prof.at(x) if x >= LEAD_S else (0.0, 0.0) for x in t])
+        out.append((pr[:, 0], pr[:, 1]))
+    return out
+
+
+def move_levels(cfg: Config, c, plants) -> dict:
+    """One axis's loop `c` on `plants`, on the generator's moves alone: the worst level (error rad,
+    rate rad/s) of the moves at `guard.move_dps` (`slow`) and at the commands' limits (`fast`), and
+    how long after a fast move its level stays above the slow ones' (`settle_s`; `unsettled`: still
+    above them `TAIL_S` after a move, which then bounds `settle_s`)."""
+    g, cmd = cfg["guard"], cfg["commands"]
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    watch = {**g, "arm_s": 0.0}  # a move comes at any time after the arming
+    vmax, amax = math.radians(cmd["max_rate_dps"]), math.radians(cmd["max_accel_dps2"])
+    thr = math.radians(g["move_dps"])
+
+    def levels(profiles):
+        for r, rd in profiles:
+            for p in plants:
+                e, u = wl.response(c, p, -r, started=True)  # a reference: a base moved the other way
+                yield rd, window_levels(np.column_stack([e, rates(u - r, dt)]), watch, dt)
+
+    slow = np.zeros(2)
+    for _, lv in levels(moves(min(thr, vmax), amax, SLOW, dt)):
+        slow = np.maximum(slow, lv.max(axis=0))
+    fast, settle, unsettled = np.zeros(2), 0.0, False
+    for rd, lv in levels(moves(vmax, amax, MOVES, dt)):
+        fast = np.maximum(fast, lv.max(axis=0))
+        k_end = int(np.nonzero(np.abs(rd) > thr)[0].max(initial=-1))
+        if k_end >= 0:
+            above = np.any(lv[k_end:] > slow, axis=1)
+            settle = max(settle, dt * int(np.nonzero(above)[0].max(initial=0)))
+            unsettled |= bool(above[-1])
+    return {"slow": slow, "fast": fast, "settle_s": settle, "unsettled": unsettled}
+
+
 def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
     """Per axis: the guard's error and correction-rate levels (rad, rad/s), worst over the config's
     plant and the set's stable vertices, on `guard.motion` level and pitched to the widest of
-    `uncertainty.operating_pitch_deg` either way; and how many vertices were unstable."""
+    `uncertainty.operating_pitch_deg` either way; on the reference generator's moves (`move_levels`);
+    and how many vertices were unstable."""
     base, ref, ahrs, name = motion(cfg)
     dt = 1.0 / cfg["loop"]["rate_hz"]
     cs = wl.controllers(cfg, artifact, id_weights=configuration.startswith("idmpc"))
@@ -81,7 +143,8 @@ def quiet_levels(cfg: Config, artifact, configuration: str) -> dict:
                 e, u = wl.sensed_response(c, p, w, ref[:, i], sensing, rng.standard_normal((2, len(w))))
                 lv = peak_levels(np.column_stack([e, rates(u - ref[:, i], dt)]), cfg["guard"], dt)
                 err, rate = max(err, float(lv[0])), max(rate, float(lv[1]))
-        out["axes"][axis] = {"error": err, "rate": rate, "vertices": len(verts), "unstable_vertices": len(verts) + 1 - len(plants)}
+        out["axes"][axis] = {"error": err, "rate": rate, "moves": move_levels(cfg, c, plants), "vertices": len(verts),
+                             "unstable_vertices": len(verts) + 1 - len(plants)}
     return out
 
 
@@ -95,13 +158,23 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
         raise SynthesisError(f"guard.motion ({q['motion']}) moves nothing on {', '.join(still)} and its AHRS has no noise: "
                              "no level to take the loop guard's bounds from there (give it motion or noise, or guard.bounds = \"config\")")
     m, cap = g["margin"], config_bounds(g)
-    e = tuple(min(m * q["axes"][a]["error"], c) for a, c in zip(AXES, cap.error))
-    r = tuple(min(m * q["axes"][a]["rate"], c) for a, c in zip(AXES, cap.rate))
-    skipped = sum(q["axes"][a]["unstable_vertices"] for a in AXES)
+    ax = [q["axes"][a] for a in AXES]
+
+    def bound(j: int, moved: str) -> tuple:
+        caps = cap.error if j == 0 else cap.rate
+        return tuple(min(m * (x["error" if j == 0 else "rate"] + x["moves"][moved][j]), c) for x, c in zip(ax, caps))
+
+    e, r, me, mr = bound(0, "slow"), bound(1, "slow"), bound(0, "fast"), bound(1, "fast")
+    skipped = sum(x["unstable_vertices"] for x in ax)
     capped = sum(x == c for x, c in zip(e + r, cap.error + cap.rate))
+    unsettled = [a for a, x in zip(AXES, ax) if x["moves"]["unsettled"]]
     note = (f"; {skipped} unstable vertices left out" if skipped else "") + \
-        (f"; {capped} of 6 capped at guard.oscillation_deg / rate_dps" if capped else "")
-    return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} over the set{note}")
+        (f"; {capped} of 6 capped at guard.oscillation_deg / rate_dps" if capped else "") + \
+        (f"; the moves ring past {TAIL_S:g} s on {', '.join(unsettled)}" if unsettled else "")
+    cmd = cfg["commands"]
+    return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} and the moves over the set (held: up to "
+                       f"{g['move_dps']:g} °/s; moving: {cmd['max_rate_dps']:g} °/s, {cmd['max_accel_dps2']:g} °/s²){note}",
+                       me, mr, tuple(x["moves"]["settle_s"] for x in ax))
 
 
 _CACHE: dict[str, GuardBounds] = {}
