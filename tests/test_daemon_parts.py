@@ -58,7 +58,7 @@ def test_fault_names_read_gspd_bits_not_the_shared_mavlink_ones():
 def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above, window, arm, settle, move_dps, seed):
     """What the daemon compares each tick (LoopGuard.update) is what the design takes its bounds from
     (window_levels over a whole run, gspd.design.guardbounds): the same band-pass, window and arming;
-    and the axes it judges on their move bounds are the ones `moving` marks for the same reference."""
+    and the ticks it judges on the move bounds are the ones `moving` marks for the same reference."""
     from gspd.daemon.loopguard import GuardBounds, LoopGuard, moving, peak_levels, rates
 
     guard = {"highpass_hz": highpass, "lowpass_hz": min(highpass + above, 99.0), "window_s": window, "arm_s": arm,
@@ -68,17 +68,17 @@ def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above,
     ref_rate = np.radians(60.0) * rng.standard_normal((n, 3)) * (rng.random((n, 3)) < 0.05)
     settle_s = (settle, 0.5 * settle, 0.0)
     g = LoopGuard(guard, 0.005, GuardBounds((1e9,) * 3, (1e9,) * 3, "test", (2e9,) * 3, (2e9,) * 3, settle_s))
-    seen, flags = np.zeros(6), np.zeros((n, 3), bool)
+    seen, flags = np.zeros(6), np.zeros(n, bool)
     for k in range(n):
         assert g.update(err[k], corr[k], ref_rate[k]) is None
         seen = np.maximum(seen, g.levels())
-        flags[k] = [g.moving(i) for i in range(3)]
+        flags[k] = g.moving
     want = peak_levels(np.column_stack([err, rates(corr, 0.005)]), guard, 0.005)
     assert np.allclose(seen, want, rtol=1e-7, atol=1e-12), (seen, want)
     assert np.array_equal(flags, moving(ref_rate, guard, 0.005, settle_s))
 
 
-def test_the_loop_guard_judges_a_moving_axis_on_its_move_bounds_until_it_has_settled():
+def test_the_loop_guard_judges_a_moving_loop_on_its_move_bounds_until_it_has_settled():
     """A burst the held bound trips on passes while the reference moves and for settle_s after; the
     same burst later trips, and the reason says which bound it met."""
     from gspd.daemon.loopguard import GuardBounds, LoopGuard
@@ -98,11 +98,11 @@ def test_the_loop_guard_judges_a_moving_axis_on_its_move_bounds_until_it_has_set
     g = LoopGuard(guard, 0.005, b)
     for k in range(60):  # moving, then 0.5 s of settling, then held: the burst trips it there
         g.update((0.0,) * 3, (0.0,) * 3, (np.radians(10.0) if k < 20 else 0.0, 0.0, 0.0))
-    assert g.moving(0) and not g.moving(1)
+    assert g.moving
     for x in burst:
         if (why := g.update((x, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)) is not None:
             break
-    assert why is not None and not g.moving(0)
+    assert why is not None and not g.moving
 
 
 def test_the_status_ratio_is_taken_against_the_base_the_samples_show():

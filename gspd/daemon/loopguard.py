@@ -8,11 +8,12 @@ measured attitude error and the rate of the command's correction (what the pulse
 the reference, platform coordinates: a pan, however fast, leaves it). It trips when either's RMS over the last `guard.window_s` exceeds that axis's bound,
 or at once when any |error| exceeds `guard.max_error_deg`. The bounds (`GuardBounds`) come from the
 design by default (gspd.design.guardbounds: the worst the loop does inside the uncertainty set, times
-`guard.margin`) or from the config (`guard.bounds = "config"`). An axis whose reference moves faster
-than `guard.move_dps` (a pointing command, at up to the generator's rate and acceleration), and for
-that axis's `settle_s` after, is judged on its move bounds: a move excites the loop as the base
-motion does, and a guard that took a 45° pan on a slow servo for a swing would hand a rig inside
-the set to the fallback. The window checks count from
+`guard.margin`) or from the config (`guard.bounds = "config"`). While any axis's reference moves
+faster than `guard.move_dps` (a pointing command, at up to the generator's rate and acceleration),
+and for that axis's `settle_s` after, every axis is judged on its move bounds: a move excites the
+loop as the base motion does, on its own axis and, through the Euler coupling at pitch (which the
+per-axis design model leaves out), on the others; a guard that took a 45° move on a slow servo
+for a swing would hand a rig inside the set to the fallback. The window checks count from
 `guard.arm_s` after a (re)start: the loop's first pull-in of the base's offset is a step, not a
 swing. `update` is O(1) a tick, no allocation; `peak_levels` is the same statistic over a whole
 recorded or simulated run, for the design.
@@ -71,13 +72,13 @@ def config_bounds(guard: dict) -> GuardBounds:
 
 
 def moving(ref_rate: np.ndarray, guard: dict, dt: float, settle_s) -> np.ndarray:
-    """Per tick and axis (ticks × axes): whether `LoopGuard.update` judges the axis on its move bounds
-    for the reference rates `ref_rate` (rad/s): |rate| above `guard.move_dps`, or within the axis's
-    `settle_s` after."""
+    """Per tick: whether `LoopGuard.update` judges the loop on its move bounds for the reference rates
+    `ref_rate` (ticks × axes, rad/s): some axis's |rate| above `guard.move_dps`, or within that
+    axis's `settle_s` after."""
     fast = np.abs(np.asarray(ref_rate, float)) > math.radians(guard["move_dps"])
     k = np.arange(len(fast))[:, None]
     last = np.maximum.accumulate(np.where(fast, k, -(1 << 40)), axis=0)  # the last fast tick so far
-    return k - last <= np.array([int(round(s / dt)) for s in settle_s])
+    return np.any(k - last <= np.array([int(round(s / dt)) for s in settle_s]), axis=1)
 
 
 def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
@@ -139,7 +140,7 @@ class LoopGuard:
         self._held_sq = [x * x for x in b.error] + [x * x for x in b.rate]
         self._move_sq = [x * x for x in b.move_error] + [x * x for x in b.move_rate]
         self._settle = [int(round(s / self.dt)) for s in b.settle_s]
-        self._limit_sq = list(self._held_sq)  # this tick's, per check
+        self._limit_sq = self._held_sq  # this tick's, per check
 
     def reset(self) -> None:
         """A (re)started loop: the window starts empty."""
@@ -149,7 +150,7 @@ class LoopGuard:
         self._k = 0
         self._peak = 0.0
         self._since[:] = [1 << 40] * 3
-        self._limit_sq[:] = self._held_sq
+        self._limit_sq = self._held_sq
 
     def levels(self) -> list[float]:
         """The windowed RMS now: error per axis (rad), then the correction's rate per axis (rad/s)."""
@@ -157,24 +158,26 @@ class LoopGuard:
 
     def status(self) -> dict:
         """For the status: how close the loop is to a trip, now and at worst since it (re)started
-        (the highest level ÷ its bound over the six checks; 1 trips), which axes it judges as moving,
-        and the bounds."""
+        (the highest level ÷ its bound over the six checks; 1 trips), whether it judges the loop on
+        its move bounds, and the bounds."""
         now = max(max(s, 0.0) / (self.n * lim) for s, lim in zip(self._sum, self._limit_sq))
-        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "moving": [self.moving(i) for i in range(3)],
+        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "moving": self.moving,
                 "bounds": self._bounds.as_dict()}
 
-    def moving(self, i: int) -> bool:
-        """Whether axis `i` is judged on its move bounds now."""
-        return self._since[i] <= self._settle[i]
+    @property
+    def moving(self) -> bool:
+        """Whether the loop is judged on its move bounds now."""
+        return self._limit_sq is self._move_sq
 
     def update(self, error, correction, ref_rate=(0.0, 0.0, 0.0)) -> str | None:
         """This tick's attitude error (rad, measured − reference), correction (rad, what the pulses
         command − reference, platform coordinates) and reference rate (rad/s); a reason when the loop
         must be taken over."""
+        settling = False
         for i in range(3):
             self._since[i] = 0 if abs(float(ref_rate[i])) > self.move_rate else self._since[i] + 1
-            sq = self._move_sq if self._since[i] <= self._settle[i] else self._held_sq
-            self._limit_sq[i], self._limit_sq[i + 3] = sq[i], sq[i + 3]
+            settling = settling or self._since[i] <= self._settle[i]
+        self._limit_sq = self._move_sq if settling else self._held_sq
         j = self._k % self.n
         first = self._k == 0
         counts = self._k >= self.arm  # the start-up pull-in is a step, not a swing
@@ -203,6 +206,6 @@ class LoopGuard:
                 b = math.sqrt(self._limit_sq[i])
                 what = (f"band-passed error {rms:.2f}° RMS" if i < 3 else f"band-passed correction rate {rms:.0f} °/s RMS")
                 bound = f"{math.degrees(b):.2f}°" if i < 3 else f"{math.degrees(b):.0f} °/s"
-                when = ", moving" if self.moving(i % 3) else ""
+                when = ", moving" if self.moving else ""
                 return f"{AXES[i % 3]} oscillating: {what} over guard.window_s, bound {bound}{when} ({self._bounds.source})"
         return None
