@@ -167,7 +167,7 @@ CONFIG = Table(
                 "oscillation_deg": Field(float, 6.0, 0.01, 45.0, doc="the band-passed error's RMS over window_s that trips the guard on any axis: with bounds = config on every axis, with bounds = design the most a design bound may be (a loop whose own level inside the set is more swings already)"),
                 "rate_dps": Field(float, 150.0, 1.0, 1e5, doc="the same for the band-passed rate of the command's correction (command − reference), °/s"),
                 "max_error_deg": Field(float, 10.0, 0.1, 180.0, doc="trip at once when |attitude − reference| exceeds this on any axis"),
-                "move_dps": Field(float, 5.0, 0.1, 1000.0, doc="while some axis's reference moves faster than this (°/s; a pointing command), and for that axis's settle time after, the guard judges the loop on its move bounds (bounds = design: the loop's level on the reference generator's fastest moves, commands.max_rate_dps and max_accel_dps2, added to the held bounds, which cover moves up to this speed; gspd.design.guardbounds)"),
+                "move_dps": Field(float, 5.0, 0.1, 1000.0, doc="while an axis's reference moves faster than this (°/s; a pointing command), and for the design's settle time after, the guard judges that axis's correction rate on its move bound (bounds = design: the loop's level on the reference generator's fastest moves, commands.max_rate_dps and max_accel_dps2, added to the held bounds, which cover moves up to this speed; the error's bound does not move; gspd.design.guardbounds)"),
             }
         ),
         "load": LOAD,  # the real rig's, for `gspd report`'s moment figures (not part of the design model)

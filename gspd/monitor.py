@@ -27,8 +27,9 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
             lines.append(f"mpc: {s['solves']} solves, {s['fallbacks']} fallbacks, max {s['iterations_max']} iterations")
         g = status.get("guard")
         if g:
+            moving = [a for a, m in zip(AXES, g.get("moving", ())) if m]
             lines.append(f"loop guard: {g['level']:.2f} of its bound now, peak {g['peak']:.2f} (1 hands the gimbal to the fallback)"
-                         + ("; on the move bounds (the reference moves)" if g.get("moving") else ""))
+                         + (f"; {', '.join(moving)} on the move bound" if moving else ""))
     else:
         where = f"gspd/{rig}/status" + (f" at {connect}" if connect else "")
         lines.append(f"waiting for {where} … rigs alive: {', '.join(alive) if alive else 'none seen'}")

@@ -202,7 +202,7 @@ def run_one(cfg: Config, scenario, name: str, artifact, duration: float, guarded
     r = run(cfg, scenario, pipe, duration, guard=guard)
     m = metrics(r)
     trip = r.stats.get("guard_trip")
-    m["guard_trip_s"] = None if trip is None else float(trip[0])
+    m["guard_trip_s"], m["guard_reason"] = (None, None) if trip is None else (float(trip[0]), trip[1])
     err = np.degrees(r.attitude - r.reference)[r.t >= 1.0]
     m["stable"] = stable(err)
     m["pulses_in_limits"] = pulses_in_limits(r, cfg)
@@ -393,12 +393,13 @@ def main(args) -> int:
         print(f"the set's {len(c.corners)} corners, {sc['duration']:g} s each (a double loop holds them: stable, ≤ 1.0× the PID "
               f"and within 10° on every one)")
         print(f"{'configuration':13s} {'stable':>7s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'÷PID med':>8s} {'÷PID worst':>10s} "
-              f"{'max worst':>9s}  worst corner")
+              f"{'max worst':>9s}" + (f" {'guard':>6s}" if args.guarded else "") + "  worst corner")
         for name, r in cs.items():
             flag = "" if "holds" not in r else ("  holds" if r["holds"] else "  fails")
             print(f"{name:13s} {r['stable_pct']:6.1f}% {r['le_1p0_pid_pct']:8.1f}% {r['max_le_10deg_pct']:7.1f}% "
-                  f"{r['ratio_to_pid_median']:8.2f} {r['ratio_to_pid_worst']:10.2f} {r['tracking_max_worst']:8.1f}°  "
-                  f"{describe_rig(c.corners[r['worst_rig']])}{flag}")
+                  f"{r['ratio_to_pid_median']:8.2f} {r['ratio_to_pid_worst']:10.2f} {r['tracking_max_worst']:8.1f}°"
+                  + (f" {r['guard_tripped_pct']:5.0f}%" if args.guarded else "")
+                  + f"  {describe_rig(c.corners[r['worst_rig']])}{flag}")
     if json_out:
         doc = {"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,
                "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},

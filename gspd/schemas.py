@@ -34,7 +34,7 @@ STATUS = {
                    "links": {"type": "object"}, "timing": {"type": "object"}, "solver": {"type": ["object", "null"]},
                    "telemetry": {"type": "object", "description": "zenoh session state (up/connecting/down) and why"},
                    "stabilization": {"type": "object", "description": "per axis: platform RMS / base RMS over the last second (null: base still)"},
-                   "guard": {"type": ["object", "null"], "description": "the loop guard: level and peak (÷ bound; 1 trips), whether it judges the loop on its move bounds (moving), and its bounds; null: no double loop watched"},
+                   "guard": {"type": ["object", "null"], "description": "the loop guard: level and peak (÷ bound; 1 trips), per axis whether it judges the correction's rate on the move bound (moving), and its bounds; null: no double loop watched"},
                    "counters": {"type": "object"}},
     "required": ["v", "t", "mode", "faults"],
 }

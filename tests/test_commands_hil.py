@@ -207,23 +207,21 @@ def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, artifact): 
     """The set's slow servos (0.55× the config's 9 Hz, ζ 1.0) under a pitch sway, ID-MPC/H2-H∞ pointed
     through ±45° at 150 °/s and 1000 °/s²: on the held bounds alone the guard took the first move
     for a swing (test_loopguard); judged on its move bounds while it moves, the loop reaches every
-    target and stays RUNNING, and the status says the guard judged it as moving."""
+    target and stays RUNNING, and the status says which axes the guard judged as moving."""
     r = CmdRig(tmp_path, scenario=SLOW_SERVOS + "[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
                configuration="idmpc/mixed", artifact=artifact, commands="max_rate_dps = 150.0\nmax_accel_dps2 = 1000.0\n")
     try:
         r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
-        moving = []
         for pitch, yaw in ((45, 0), (-45, 0), (-45, 45), (0, 0)):
             assert send(r, "attitude", {"pitch": pitch, "yaw": yaw, "yaw_frame": "earth"})["result"] == "accepted"
-            time.sleep(0.3)
-            moving.append(r.sub.decoded("status")[-1]["guard"]["moving"])
             r.wait(lambda t: abs(deg(t, "attitude", 0) - pitch) < 1.5 and abs(deg(t, "attitude", 1) - yaw) < 1.5, 5,
                    f"pitch {pitch}°, yaw {yaw}°")
-        time.sleep(1.0)
+        time.sleep(3.5)  # past the moves' settle time (2.2 s with the defaults)
         tel = r.sub.decoded("telemetry")
         assert {t["mode"] for t in tel if t["t"] > tel[0]["t"] + 1.0} == {"RUNNING"}, [e for e in r.sub.decoded("event")
                                                                                        if e["kind"] == "transition"]
-        assert moving[0] and moving[2], moving
+        moving = [st["guard"]["moving"] for st in r.sub.decoded("status") if st.get("guard")]
+        assert any(m[0] for m in moving) and any(m[1] for m in moving) and not any(moving[-1]), moving
         assert pulses_ok(tel)
     finally:
         r.close()

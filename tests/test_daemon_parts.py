@@ -58,7 +58,7 @@ def test_fault_names_read_gspd_bits_not_the_shared_mavlink_ones():
 def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above, window, arm, settle, move_dps, seed):
     """What the daemon compares each tick (LoopGuard.update) is what the design takes its bounds from
     (window_levels over a whole run, gspd.design.guardbounds): the same band-pass, window and arming;
-    and the ticks it judges on the move bounds are the ones `moving` marks for the same reference."""
+    and the axes it judges on their move bounds are the ones `moving` marks for the same reference."""
     from gspd.daemon.loopguard import GuardBounds, LoopGuard, moving, peak_levels, rates
 
     guard = {"highpass_hz": highpass, "lowpass_hz": min(highpass + above, 99.0), "window_s": window, "arm_s": arm,
@@ -67,42 +67,44 @@ def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above,
     err, corr = 0.05 * rng.standard_normal((n, 3)), np.cumsum(0.01 * rng.standard_normal((n, 3)), axis=0)
     ref_rate = np.radians(60.0) * rng.standard_normal((n, 3)) * (rng.random((n, 3)) < 0.05)
     settle_s = (settle, 0.5 * settle, 0.0)
-    g = LoopGuard(guard, 0.005, GuardBounds((1e9,) * 3, (1e9,) * 3, "test", (2e9,) * 3, (2e9,) * 3, settle_s))
-    seen, flags = np.zeros(6), np.zeros(n, bool)
+    g = LoopGuard(guard, 0.005, GuardBounds((1e9,) * 3, (1e9,) * 3, "test", (2e9,) * 3, settle_s))
+    seen, flags = np.zeros(6), np.zeros((n, 3), bool)
     for k in range(n):
         assert g.update(err[k], corr[k], ref_rate[k]) is None
         seen = np.maximum(seen, g.levels())
-        flags[k] = g.moving
+        flags[k] = [g.moving(i) for i in range(3)]
     want = peak_levels(np.column_stack([err, rates(corr, 0.005)]), guard, 0.005)
     assert np.allclose(seen, want, rtol=1e-7, atol=1e-12), (seen, want)
     assert np.array_equal(flags, moving(ref_rate, guard, 0.005, settle_s))
 
 
 def test_the_loop_guard_judges_a_moving_loop_on_its_move_bounds_until_it_has_settled():
-    """A burst the held bound trips on passes while the reference moves and for settle_s after; the
-    same burst later trips, and the reason says which bound it met."""
+    """A burst in the correction the held rate bound trips on passes while the reference moves and
+    for settle_s after, and trips once it has settled; a burst in the error trips moving or not."""
     from gspd.daemon.loopguard import GuardBounds, LoopGuard
 
     guard = {"highpass_hz": 3.0, "lowpass_hz": 12.0, "window_s": 0.25, "arm_s": 0.0, "max_error_deg": 180.0, "move_dps": 5.0}
-    b = GuardBounds((0.02,) * 3, (1e9,) * 3, "test", (0.2,) * 3, (1e9,) * 3, (0.5, 0.5, 0.5))
-    burst = 0.05 * np.sin(2 * np.pi * 6.0 * 0.005 * np.arange(100))  # 0.5 s at 6 Hz, 35 mrad RMS
-    for move_until, trips in ((0.0, True), (0.3, False)):  # the pitch reference moves 10 °/s until then
-        g = LoopGuard(guard, 0.005, b)
-        why = None
+    b = GuardBounds((0.02,) * 3, (0.5,) * 3, "test", (5.0,) * 3, (0.5, 0.5, 0.5))
+    burst = 0.05 * np.sin(2 * np.pi * 6.0 * 0.005 * np.arange(100))  # 0.5 s at 6 Hz: 35 mrad RMS, its rate 1.3 rad/s RMS
+    still, moving = (0.0, 0.0, 0.0), (np.radians(10.0), 0.0, 0.0)  # the pitch reference at 10 °/s
+
+    def run(g, signal, rate_until):
         for k, x in enumerate(burst):
-            rate = np.radians(10.0) if k * 0.005 < move_until else 0.0
-            why = why or g.update((x, 0.0, 0.0), (0.0, 0.0, 0.0), (rate, 0.0, 0.0))
-        assert (why is not None) == trips, why
-        if trips:
-            assert why.startswith("pitch oscillating") and "moving" not in why, why
+            e, c = ((x, 0.0, 0.0), (0.0,) * 3) if signal == "error" else ((0.0,) * 3, (x, 0.0, 0.0))
+            if (why := g.update(e, c, moving if k * 0.005 < rate_until else still)) is not None:
+                return why
+        return None
+
+    assert "correction rate" in run(LoopGuard(guard, 0.005, b), "correction", 0.0)
+    assert run(LoopGuard(guard, 0.005, b), "correction", 0.3) is None  # moving until 0.3 s, settled 0.5 s later
+    why = run(LoopGuard(guard, 0.005, b), "error", 0.5)
+    assert why is not None and why.startswith("pitch oscillating: band-passed error") and "moving" not in why, why
     g = LoopGuard(guard, 0.005, b)
-    for k in range(60):  # moving, then 0.5 s of settling, then held: the burst trips it there
-        g.update((0.0,) * 3, (0.0,) * 3, (np.radians(10.0) if k < 20 else 0.0, 0.0, 0.0))
-    assert g.moving
-    for x in burst:
-        if (why := g.update((x, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3)) is not None:
-            break
-    assert why is not None and not g.moving
+    for k in range(60):  # moving 0.1 s, then settling 0.5 s: past it the burst trips on the held bound
+        g.update((0.0,) * 3, (0.0,) * 3, moving if k < 20 else still)
+    assert g.moving(0) and not g.moving(1)
+    why = run(g, "correction", 0.0)
+    assert why is not None and "correction rate" in why and not g.moving(0)
 
 
 def test_the_status_ratio_is_taken_against_the_base_the_samples_show():

@@ -110,9 +110,9 @@ def test_render_shows_how_close_the_loop_guard_is():
               "guard": {"level": 0.42, "peak": 0.61, "bounds": {}}}
     assert "loop guard: 0.42 of its bound now, peak 0.61" in render(None, status, [], "x")
     assert "loop guard" not in render(None, {**status, "guard": None}, [], "x")
-    assert "on the move bounds" not in render(None, status, [], "x")
-    moving = {**status, "guard": {**status["guard"], "moving": True}}
-    assert "on the move bounds" in render(None, moving, [], "x")
+    assert "on the move bound" not in render(None, status, [], "x")
+    moving = {**status, "guard": {**status["guard"], "moving": [True, False, True]}}
+    assert "pitch, roll on the move bound" in render(None, moving, [], "x")
 
 
 def test_bad_recordings_are_named(tmp_path, recording):

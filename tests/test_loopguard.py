@@ -98,16 +98,20 @@ class Moves:
 POINTING = [(1.0, 0, 45.0), (4.0, 0, -45.0), (7.0, 1, 45.0)]  # pitch up 45°, down to -45° (90° at 90 °/s), pan 45°
 
 
-def pointed(artifacts, name, sample, duration=10.0, cfg=CFG, bounds=None):
-    """`guarded` with the compare scenario's base motion and no trajectory of its own, pointed by
-    `POINTING` (with the design's bounds, or `bounds`)."""
+def pointed(artifacts, name, sample, duration=10.0, cfg=CFG, bounds=None, goals=POINTING, until_trip=False):
+    """`guarded` with the compare scenario's base motion and no trajectory of its own, pointed to
+    `goals` (with the design's bounds, or `bounds`); `until_trip`: also the error's peak up to the trip."""
     sc = rig_scenario(cfg, BASE.with_overrides(reference={"step": [], "sinusoid": []}, duration=duration), sample)
-    ref = Moves(cfg, POINTING)
+    ref = Moves(cfg, goals)
     art = artifacts[name.split("/")[1]]
     g = (LoopGuard(cfg["guard"], 1.0 / cfg["loop"]["rate_hz"], bounds or guard_bounds(cfg, art, name)), guard_fallback(cfg, ref))
     r = run(cfg, sc, Pipeline(cfg, name, art, reference=ref), duration, guard=g)
     trip = r.stats["guard_trip"]
-    return trip, float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
+    err = np.degrees(np.abs(r.attitude - r.reference))
+    peak = float(err[r.t >= 0.05].max())
+    if not until_trip:
+        return trip, peak
+    return trip, peak, float(err[(r.t >= 0.05) & (r.t <= (trip[0] if trip else np.inf))].max())
 
 
 FAST = config_from_dict({"commands": {"max_rate_dps": 150.0, "max_accel_dps2": 1000.0}})  # a lab's quicker pointing
@@ -132,12 +136,17 @@ def test_pointing_a_rig_inside_the_set_is_not_a_swing(artifacts, name):
     assert trip is not None and 1.0 < trip[0] < 1.5 and trip[1].startswith("pitch oscillating: band-passed correction rate"), trip
 
 
-def test_a_move_does_not_hide_a_swing(artifacts):
-    """Far outside the set the tuned loop still swings while it is pointed: the guard takes it over
-    before the error reaches guard.max_error_deg."""
-    trip, peak = pointed(artifacts, "idmpc/mixed", rig(latency_s=0.060), duration=7.0)
-    assert trip is not None and CFG["guard"]["arm_s"] < trip[0], trip
-    assert peak < CFG["guard"]["max_error_deg"], (trip, peak)
+@pytest.mark.parametrize("name", ["mpc/hinf", "idmpc/mixed"])
+def test_a_move_does_not_hide_a_swing(artifacts, name):
+    """Far outside the set (60 ms of latency) the tuned loop swings while it is pointed 45° up at
+    0.5 s: the error's bound does not move with the reference, and the guard takes the loop during
+    the move, the error still within guard.max_error_deg. (The fallback, handed a gimbal under way
+    on a rig that far out, peaks at 10–12° after; with the bounds of before this guard it peaked
+    at 9–23°.)"""
+    goals = [(0.5, 0, 45.0)]
+    trip, peak, before = pointed(artifacts, name, rig(latency_s=0.060), duration=4.0, goals=goals, until_trip=True)
+    assert trip is not None and 0.5 < trip[0] < 1.3 and "band-passed error" in trip[1], trip
+    assert before < CFG["guard"]["max_error_deg"], (trip, before)
 
 
 def test_the_fallback_runs_on_its_own_gains_not_the_pid_baselines():

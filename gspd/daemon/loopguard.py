@@ -8,12 +8,13 @@ measured attitude error and the rate of the command's correction (what the pulse
 the reference, platform coordinates: a pan, however fast, leaves it). It trips when either's RMS over the last `guard.window_s` exceeds that axis's bound,
 or at once when any |error| exceeds `guard.max_error_deg`. The bounds (`GuardBounds`) come from the
 design by default (gspd.design.guardbounds: the worst the loop does inside the uncertainty set, times
-`guard.margin`) or from the config (`guard.bounds = "config"`). While any axis's reference moves
+`guard.margin`) or from the config (`guard.bounds = "config"`). While an axis's reference moves
 faster than `guard.move_dps` (a pointing command, at up to the generator's rate and acceleration),
-and for that axis's `settle_s` after, every axis is judged on its move bounds: a move excites the
-loop as the base motion does, on its own axis and, through the Euler coupling at pitch (which the
-per-axis design model leaves out), on the others; a guard that took a 45° move on a slow servo
-for a swing would hand a rig inside the set to the fallback. The window checks count from
+and for that axis's `settle_s` after, its correction rate is judged on its move bound: a move
+drives the correction as the base motion does, and a guard that took a 45° move on a slow servo
+for a swing would hand a rig inside the set to the fallback. The error's bound does not move: with
+the MPC's preview of the reference a move leaves the error at its held level, and a swing shows in
+it whether the reference moves or not. The window checks count from
 `guard.arm_s` after a (re)start: the loop's first pull-in of the base's offset is a step, not a
 swing. `update` is O(1) a tick, no allocation; `peak_levels` is the same statistic over a whole
 recorded or simulated run, for the design.
@@ -35,34 +36,31 @@ Triple = tuple[float, float, float]
 @dataclass(frozen=True)
 class GuardBounds:
     """Per axis (pitch, yaw, roll): the RMS over a window of the band-passed error (rad) and of the
-    band-passed rate of the command's correction (rad/s) that trips the guard while the reference
-    holds (`error`, `rate`) and while it moves (`move_error`, `move_rate`: by default the same), and
-    how long after a move the move bounds still hold (`settle_s`); `source` says where they come from."""
+    band-passed rate of the command's correction (rad/s) that trips the guard, the rate's while the
+    reference moves (`move_rate`: by default `rate`) and how long after a move it still holds
+    (`settle_s`); `source` says where they come from."""
 
     error: Triple
     rate: Triple
     source: str
-    move_error: Triple | None = None
     move_rate: Triple | None = None
     settle_s: Triple = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        for held, moving in (("error", "move_error"), ("rate", "move_rate")):
-            if getattr(self, moving) is None:
-                object.__setattr__(self, moving, getattr(self, held))
+        if self.move_rate is None:
+            object.__setattr__(self, "move_rate", self.rate)
 
     def describe(self) -> str:
         deg = lambda xs, f: "/".join(f.format(math.degrees(x)) for x in xs)  # noqa: E731
         out = f"band-passed error {deg(self.error, '{:.2f}')}° RMS, correction rate {deg(self.rate, '{:.0f}')} °/s RMS"
-        if (self.move_error, self.move_rate) != (self.error, self.rate):
-            out += (f"; moving {deg(self.move_error, '{:.2f}')}° and {deg(self.move_rate, '{:.0f}')} °/s, until "
-                    + "/".join(f"{x:.2f}" for x in self.settle_s) + " s after")
+        if self.move_rate != self.rate:
+            out += f" ({deg(self.move_rate, '{:.0f}')} °/s moving, until " + "/".join(f"{x:.2f}" for x in self.settle_s) + " s after)"
         return f"{out} (pitch/yaw/roll; {self.source})"
 
     def as_dict(self) -> dict:
         deg = lambda xs: [math.degrees(x) for x in xs]  # noqa: E731
-        return {"error_deg": deg(self.error), "rate_dps": deg(self.rate), "move_error_deg": deg(self.move_error),
-                "move_rate_dps": deg(self.move_rate), "settle_s": list(self.settle_s), "source": self.source}
+        return {"error_deg": deg(self.error), "rate_dps": deg(self.rate), "move_rate_dps": deg(self.move_rate),
+                "settle_s": list(self.settle_s), "source": self.source}
 
 
 def config_bounds(guard: dict) -> GuardBounds:
@@ -72,13 +70,13 @@ def config_bounds(guard: dict) -> GuardBounds:
 
 
 def moving(ref_rate: np.ndarray, guard: dict, dt: float, settle_s) -> np.ndarray:
-    """Per tick: whether `LoopGuard.update` judges the loop on its move bounds for the reference rates
-    `ref_rate` (ticks × axes, rad/s): some axis's |rate| above `guard.move_dps`, or within that
-    axis's `settle_s` after."""
+    """Per tick and axis (ticks × axes): whether `LoopGuard.update` judges the axis's correction rate
+    on its move bound for the reference rates `ref_rate` (rad/s): |rate| above `guard.move_dps`, or
+    within the axis's `settle_s` after."""
     fast = np.abs(np.asarray(ref_rate, float)) > math.radians(guard["move_dps"])
     k = np.arange(len(fast))[:, None]
     last = np.maximum.accumulate(np.where(fast, k, -(1 << 40)), axis=0)  # the last fast tick so far
-    return np.any(k - last <= np.array([int(round(s / dt)) for s in settle_s]), axis=1)
+    return k - last <= np.array([int(round(s / dt)) for s in settle_s])
 
 
 def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
@@ -138,9 +136,9 @@ class LoopGuard:
         """Another loop is watched (a configuration switch): its bounds, squared for the check."""
         self._bounds = b
         self._held_sq = [x * x for x in b.error] + [x * x for x in b.rate]
-        self._move_sq = [x * x for x in b.move_error] + [x * x for x in b.move_rate]
+        self._move_sq = [x * x for x in b.error] + [x * x for x in b.move_rate]  # the error's bound does not move
         self._settle = [int(round(s / self.dt)) for s in b.settle_s]
-        self._limit_sq = self._held_sq  # this tick's, per check
+        self._limit_sq = list(self._held_sq)  # this tick's, per check
 
     def reset(self) -> None:
         """A (re)started loop: the window starts empty."""
@@ -150,7 +148,7 @@ class LoopGuard:
         self._k = 0
         self._peak = 0.0
         self._since[:] = [1 << 40] * 3
-        self._limit_sq = self._held_sq
+        self._limit_sq[:] = self._held_sq
 
     def levels(self) -> list[float]:
         """The windowed RMS now: error per axis (rad), then the correction's rate per axis (rad/s)."""
@@ -158,26 +156,23 @@ class LoopGuard:
 
     def status(self) -> dict:
         """For the status: how close the loop is to a trip, now and at worst since it (re)started
-        (the highest level ÷ its bound over the six checks; 1 trips), whether it judges the loop on
-        its move bounds, and the bounds."""
+        (the highest level ÷ its bound over the six checks; 1 trips), the axes whose correction
+        rate it judges on the move bound, and the bounds."""
         now = max(max(s, 0.0) / (self.n * lim) for s, lim in zip(self._sum, self._limit_sq))
-        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "moving": self.moving,
+        return {"level": math.sqrt(now), "peak": math.sqrt(self._peak), "moving": [self.moving(i) for i in range(3)],
                 "bounds": self._bounds.as_dict()}
 
-    @property
-    def moving(self) -> bool:
-        """Whether the loop is judged on its move bounds now."""
-        return self._limit_sq is self._move_sq
+    def moving(self, i: int) -> bool:
+        """Whether axis `i`'s correction rate is judged on its move bound now."""
+        return self._since[i] <= self._settle[i]
 
     def update(self, error, correction, ref_rate=(0.0, 0.0, 0.0)) -> str | None:
         """This tick's attitude error (rad, measured − reference), correction (rad, what the pulses
         command − reference, platform coordinates) and reference rate (rad/s); a reason when the loop
         must be taken over."""
-        settling = False
         for i in range(3):
             self._since[i] = 0 if abs(float(ref_rate[i])) > self.move_rate else self._since[i] + 1
-            settling = settling or self._since[i] <= self._settle[i]
-        self._limit_sq = self._move_sq if settling else self._held_sq
+            self._limit_sq[i + 3] = (self._move_sq if self._since[i] <= self._settle[i] else self._held_sq)[i + 3]
         j = self._k % self.n
         first = self._k == 0
         counts = self._k >= self.arm  # the start-up pull-in is a step, not a swing
@@ -206,6 +201,6 @@ class LoopGuard:
                 b = math.sqrt(self._limit_sq[i])
                 what = (f"band-passed error {rms:.2f}° RMS" if i < 3 else f"band-passed correction rate {rms:.0f} °/s RMS")
                 bound = f"{math.degrees(b):.2f}°" if i < 3 else f"{math.degrees(b):.0f} °/s"
-                when = ", moving" if self.moving else ""
+                when = ", moving" if i >= 3 and self.moving(i - 3) else ""
                 return f"{AXES[i % 3]} oscillating: {what} over guard.window_s, bound {bound}{when} ({self._bounds.source})"
         return None

@@ -21,14 +21,17 @@ phase: on vibration alone it matched the lockstep rig for the estimator of befor
 margin is for those.
 
 A pointing command moves the reference at up to `commands.max_rate_dps` and `max_accel_dps2`, and
-its accelerations excite the loop as the base does: a 45° move took the pitch correction's rate to
-1.5× its level on the compare scenario, and the guard tripped on a rig inside the set at every
-first 45° move. So the loop also runs the reference generator's moves alone (`MOVES`, noise-free:
-the loop is linear, and the level of a sum is at most the sum of the levels), and the bounds are
-per axis the scenario's level plus the moves': plus the fastest moves' while the axis's reference
-moves faster than `guard.move_dps` and for `settle_s` after (until their tail is down to the slow
-moves' level), plus the moves at `guard.move_dps` (which the guard does not see as moves) at all
-times.
+its accelerations drive the correction as the base does: a 45° move took the pitch correction's
+rate past its bound on the compare scenario alone, on rigs inside the set. So the loop also runs
+the reference generator's moves alone (`MOVES`, noise-free: the loop is linear, and the level of a
+sum is at most the sum of the levels), and the bounds are per axis the scenario's level plus the
+moves': the moves at `guard.move_dps` (which the guard does not see as moves) at all times, and on
+the correction's rate the fastest moves' while the axis's reference moves faster than `guard.move_dps`
+and for `settle_s` after (until their tail is down to the slow moves' level). The error's bound
+does not take the fast moves: the model sees a move as a base moved the other way, without the
+MPC's preview of the reference, and over-rates the error it leaves (2.4° band-passed alone, where
+the lockstep loop's stays under its held bound of 2.5° on pitch through the generator's fastest
+moves, on the nominal rig and the set's slow corners).
 """
 
 from __future__ import annotations
@@ -65,8 +68,11 @@ def motion(cfg: Config) -> tuple[np.ndarray, np.ndarray, dict, str]:
     return b, r, sc["ahrs"], sc["name"]
 
 
-MOVES = (0.25, 0.5, 1.0, 2.0, 4.0)  # distances × v²/a: triangles (their 2a turn mid-way) to trapezoids whose ends the window sees apart
-SLOW = (1.0, 4.0, 16.0, 64.0)  # the same at guard.move_dps, whose v²/a is small
+# Distances × v²/a: triangles (their 2a turn mid-way) to trapezoids whose ends the window sees apart.
+# With the defaults the levels peak at 1× (error) and 4× (rate); ¼× came 40 % under them, and the
+# slow moves' 1× and 4× 60 % under their 16×.
+MOVES = (0.5, 1.0, 2.0, 4.0)
+SLOW = (16.0, 64.0)  # the same at guard.move_dps, whose v²/a is small
 LEAD_S, TAIL_S = 0.5, 5.0  # rest before a move, and after it: the slow, lightly damped vertices ring for 2–3 s
 
 
@@ -87,8 +93,8 @@ def moves(vmax: float, amax: float, multiples, dt: float) -> list[tuple[np.ndarr
 def move_levels(cfg: Config, c, plants) -> dict:
     """One axis's loop `c` on `plants`, on the generator's moves alone: the worst level (error rad,
     rate rad/s) of the moves at `guard.move_dps` (`slow`) and at the commands' limits (`fast`), and
-    how long after a fast move its level stays above the slow ones' (`settle_s`; `unsettled`: still
-    above them `TAIL_S` after a move, which then bounds `settle_s`)."""
+    how long after a fast move its rate level stays above the slow ones' (`settle_s`; `unsettled`:
+    still above them `TAIL_S` after a move, which then bounds `settle_s`)."""
     g, cmd = cfg["guard"], cfg["commands"]
     dt = 1.0 / cfg["loop"]["rate_hz"]
     watch = {**g, "arm_s": 0.0}  # a move comes at any time after the arming
@@ -109,7 +115,7 @@ def move_levels(cfg: Config, c, plants) -> dict:
         fast = np.maximum(fast, lv.max(axis=0))
         k_end = int(np.nonzero(np.abs(rd) > thr)[0].max(initial=-1))
         if k_end >= 0:
-            above = np.any(lv[k_end:] > slow, axis=1)
+            above = lv[k_end:, 1] > slow[1]  # the correction's rate: the error's bound does not move
             settle = max(settle, dt * int(np.nonzero(above)[0].max(initial=0)))
             unsettled |= bool(above[-1])
     return {"slow": slow, "fast": fast, "settle_s": settle, "unsettled": unsettled}
@@ -164,7 +170,7 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
         caps = cap.error if j == 0 else cap.rate
         return tuple(min(m * (x["error" if j == 0 else "rate"] + x["moves"][moved][j]), c) for x, c in zip(ax, caps))
 
-    e, r, me, mr = bound(0, "slow"), bound(1, "slow"), bound(0, "fast"), bound(1, "fast")
+    e, r, mr = bound(0, "slow"), bound(1, "slow"), bound(1, "fast")
     skipped = sum(x["unstable_vertices"] for x in ax)
     capped = sum(x == c for x, c in zip(e + r, cap.error + cap.rate))
     unsettled = [a for a, x in zip(AXES, ax) if x["moves"]["unsettled"]]
@@ -174,7 +180,7 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
     cmd = cfg["commands"]
     return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} and the moves over the set (held: up to "
                        f"{g['move_dps']:g} °/s; moving: {cmd['max_rate_dps']:g} °/s, {cmd['max_accel_dps2']:g} °/s²){note}",
-                       me, mr, tuple(x["moves"]["settle_s"] for x in ax))
+                       mr, tuple(x["moves"]["settle_s"] for x in ax))
 
 
 _CACHE: dict[str, GuardBounds] = {}
