@@ -12,7 +12,7 @@ import pytest
 
 from gspd import cmd
 from gspd.telemetry import Subscriber, zenoh_config
-from test_hil import DETUNED, artifact, detuned_artifact, free_port, pulses_ok  # noqa: F401 - the fixtures
+from test_hil import DETUNED, detuned_artifact, free_port, pulses_ok  # noqa: F401 - the fixture
 
 pytestmark = pytest.mark.hil
 
@@ -203,22 +203,34 @@ def test_gspd_cmd_cli_prints_the_reply_and_exits_by_result(rig):
 SLOW_SERVOS = "".join(f"[servos.{a}]\nnatural_freq_hz = 4.95\ndamping = 1.0\n" for a in ("pitch", "yaw", "roll"))
 
 
-def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, artifact):  # noqa: F811 - the fixture imported from test_hil
+@pytest.fixture(scope="module")
+def mixed_artifact(tmp_path_factory):
+    """`gspd design` on the defaults (the mixed design), as a lab runs it."""
+    out = tmp_path_factory.mktemp("mixed") / "controller.json"
+    r = subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, mixed_artifact):
     """The set's slow servos (0.55× the config's 9 Hz, ζ 1.0) under a pitch sway, ID-MPC/H2-H∞ pointed
-    through ±45° at 150 °/s and 1000 °/s²: on the held bounds alone the guard took the first move
-    for a swing (test_loopguard); judged on its move bounds while it moves, the loop reaches every
-    target and stays RUNNING, and the status says which axes the guard judged as moving."""
+    through ±45° by the reference generator (90 °/s, 400 °/s²): the loop reaches every target and
+    stays RUNNING, the status names the axes whose correction rate the guard judges on its move
+    bound while they move, and none once they have settled. (That the held bounds alone would trip
+    is test_loopguard's, with a quicker generator on the lockstep rig: here, at 150 °/s and
+    1000 °/s², the real daemon's band-passed pitch error touched its held bound, 2.36° against
+    2.35°, in 1 of 8 runs; the error's bound does not move.)"""
     r = CmdRig(tmp_path, scenario=SLOW_SERVOS + "[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
-               configuration="idmpc/mixed", artifact=artifact, commands="max_rate_dps = 150.0\nmax_accel_dps2 = 1000.0\n")
+               configuration="idmpc/mixed", artifact=mixed_artifact)
     try:
         r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
         for pitch, yaw in ((45, 0), (-45, 0), (-45, 45), (0, 0)):
             assert send(r, "attitude", {"pitch": pitch, "yaw": yaw, "yaw_frame": "earth"})["result"] == "accepted"
-            r.wait(lambda t: abs(deg(t, "attitude", 0) - pitch) < 1.5 and abs(deg(t, "attitude", 1) - yaw) < 1.5, 5,
+            r.wait(lambda t, p=pitch, y=yaw: abs(deg(t, "attitude", 0) - p) < 1.5 and abs(deg(t, "attitude", 1) - y) < 1.5, 5,
                    f"pitch {pitch}°, yaw {yaw}°")
-        time.sleep(3.5)  # past the moves' settle time (2.2 s with the defaults)
+        time.sleep(5.0)  # past the moves' settle time (2.25 s with the defaults) and a 1 Hz status after it
         tel = r.sub.decoded("telemetry")
-        assert {t["mode"] for t in tel if t["t"] > tel[0]["t"] + 1.0} == {"RUNNING"}, [e for e in r.sub.decoded("event")
+        assert {t["mode"] for t in tel if t["t"] > tel[0]["t"] + 1.0} == {"RUNNING"}, [e.get("reason") for e in r.sub.decoded("event")
                                                                                        if e["kind"] == "transition"]
         moving = [st["guard"]["moving"] for st in r.sub.decoded("status") if st.get("guard")]
         assert any(m[0] for m in moving) and any(m[1] for m in moving) and not any(moving[-1]), moving

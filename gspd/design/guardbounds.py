@@ -174,8 +174,10 @@ def _bounds(cfg: Config, artifact, configuration: str) -> GuardBounds:
     skipped = sum(x["unstable_vertices"] for x in ax)
     capped = sum(x == c for x, c in zip(e + r, cap.error + cap.rate))
     unsettled = [a for a, x in zip(AXES, ax) if x["moves"]["unsettled"]]
+    at_cap = [a for a, x, c in zip(AXES, mr, cap.rate) if x == c]
     note = (f"; {skipped} unstable vertices left out" if skipped else "") + \
         (f"; {capped} of 6 capped at guard.oscillation_deg / rate_dps" if capped else "") + \
+        (f"; the moving rate at most guard.rate_dps on {', '.join(at_cap)}" if at_cap else "") + \
         (f"; the moves ring past {TAIL_S:g} s on {', '.join(unsettled)}" if unsettled else "")
     cmd = cfg["commands"]
     return GuardBounds(e, r, f"design: {m:g} × the worst on {q['motion']} and the moves over the set (held: up to "
