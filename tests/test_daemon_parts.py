@@ -1,5 +1,7 @@
 """The daemon's bookkeeping, without processes: timing statistics, event windows, fault names."""
 
+import math
+
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
@@ -58,8 +60,8 @@ def test_fault_names_read_gspd_bits_not_the_shared_mavlink_ones():
 def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above, window, arm, settle, move_dps, seed):
     """What the daemon compares each tick (LoopGuard.update) is what the design takes its bounds from
     (window_levels over a whole run, gspd.design.guardbounds): the same band-pass, window and arming;
-    and the axes it judges on their move bounds are the ones `moving` marks for the same reference."""
-    from gspd.daemon.loopguard import GuardBounds, LoopGuard, moving, peak_levels, rates
+    and an axis is on its move bound while its reference moves faster than move_dps and settle_s after."""
+    from gspd.daemon.loopguard import GuardBounds, LoopGuard, peak_levels, rates
 
     guard = {"highpass_hz": highpass, "lowpass_hz": min(highpass + above, 99.0), "window_s": window, "arm_s": arm,
              "max_error_deg": 180.0, "move_dps": move_dps}
@@ -75,7 +77,11 @@ def test_the_loop_guard_per_tick_is_its_statistic_over_a_run(n, highpass, above,
         flags[k] = [g.moving(i) for i in range(3)]
     want = peak_levels(np.column_stack([err, rates(corr, 0.005)]), guard, 0.005)
     assert np.allclose(seen, want, rtol=1e-7, atol=1e-12), (seen, want)
-    assert np.array_equal(flags, moving(ref_rate, guard, 0.005, settle_s))
+    fast = np.abs(ref_rate) > math.radians(move_dps)
+    for i, s in enumerate(settle_s):
+        last = [max([j for j in range(k + 1) if fast[j, i]], default=None) for k in range(n)]
+        want = [lk is not None and k - lk <= round(s / 0.005) for k, lk in enumerate(last)]
+        assert flags[:, i].tolist() == want, i
 
 
 def test_the_loop_guard_judges_a_moving_loop_on_its_move_bounds_until_it_has_settled():

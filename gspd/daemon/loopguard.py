@@ -69,16 +69,6 @@ def config_bounds(guard: dict) -> GuardBounds:
     return GuardBounds((e, e, e), (r, r, r), "guard.oscillation_deg and guard.rate_dps")
 
 
-def moving(ref_rate: np.ndarray, guard: dict, dt: float, settle_s) -> np.ndarray:
-    """Per tick and axis (ticks × axes): whether `LoopGuard.update` judges the axis's correction rate
-    on its move bound for the reference rates `ref_rate` (rad/s): |rate| above `guard.move_dps`, or
-    within the axis's `settle_s` after."""
-    fast = np.abs(np.asarray(ref_rate, float)) > math.radians(guard["move_dps"])
-    k = np.arange(len(fast))[:, None]
-    last = np.maximum.accumulate(np.where(fast, k, -(1 << 40)), axis=0)  # the last fast tick so far
-    return k - last <= np.array([int(round(s / dt)) for s in settle_s])
-
-
 def _constants(guard: dict, dt: float) -> tuple[float, float, int, int]:
     """The high-pass's and the low-pass's coefficients, the window in ticks, the arming in ticks."""
     return (1.0 / (1.0 + 2.0 * math.pi * guard["highpass_hz"] * dt), 1.0 - math.exp(-2.0 * math.pi * guard["lowpass_hz"] * dt),
@@ -136,7 +126,7 @@ class LoopGuard:
         """Another loop is watched (a configuration switch): its bounds, squared for the check."""
         self._bounds = b
         self._held_sq = [x * x for x in b.error] + [x * x for x in b.rate]
-        self._move_sq = [x * x for x in b.error] + [x * x for x in b.move_rate]  # the error's bound does not move
+        self._move_rate_sq = [x * x for x in b.move_rate]  # the error's bound does not move
         self._settle = [int(round(s / self.dt)) for s in b.settle_s]
         self._limit_sq = list(self._held_sq)  # this tick's, per check
 
@@ -172,7 +162,7 @@ class LoopGuard:
         must be taken over."""
         for i in range(3):
             self._since[i] = 0 if abs(float(ref_rate[i])) > self.move_rate else self._since[i] + 1
-            self._limit_sq[i + 3] = (self._move_sq if self._since[i] <= self._settle[i] else self._held_sq)[i + 3]
+            self._limit_sq[i + 3] = self._move_rate_sq[i] if self._since[i] <= self._settle[i] else self._held_sq[i + 3]
         j = self._k % self.n
         first = self._k == 0
         counts = self._k >= self.arm  # the start-up pull-in is a step, not a swing
