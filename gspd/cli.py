@@ -467,6 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     fo.add_argument("--axis", required=True, choices=("pitch", "yaw", "roll"), help="the axis")
     fo.add_argument("--deadband", type=float, default=0.0, help="dead band, deg")
     fo.add_argument("--speed", type=float, default=None, help="follow speed, deg/s (default: as fast as the generator allows)")
+    fo.add_argument("--lpf", type=float, default=None, help="follow low-pass corner, Hz (default: commands.follow_lpf_hz)")
     fo.add_argument("--offset", type=float, default=0.0, help="angle relative to the vehicle, deg")
     fo.add_argument("--off", action="store_true", help="stop following: lock the axis where it points")
     cf = cv.add_parser("configuration", help="switch the running controller, bumplessly")

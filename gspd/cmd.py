@@ -34,6 +34,8 @@ def payload_of(args) -> tuple[str, dict]:
         body = {"axis": args.axis, "deadband_deg": args.deadband, "offset_deg": args.offset, "enabled": not args.off}
         if args.speed is not None:
             body["speed_dps"] = args.speed
+        if args.lpf is not None:
+            body["lpf_hz"] = args.lpf
         return "follow", body
     if v == "configuration":
         return "configuration", {"name": args.name}

@@ -48,10 +48,12 @@ SCHEMAS = {
     "follow": {
         "title": "gspd.cmd.follow", "type": "object", "additionalProperties": False, "required": ["axis"],
         "description": "follow the vehicle on one axis (STorM32 / SimpleBGC): inside the dead band the camera keeps "
-                       "its angle, outside it turns at up to the follow speed; enabled false locks the axis where it is",
+                       "its angle, outside it turns through a low-pass filter (lpf_hz; default commands.follow_lpf_hz) at up to "
+                       "the follow speed; enabled false locks the axis where it is",
         "properties": {"axis": {"type": "string", "enum": list(AXES)},
                        "deadband_deg": {"type": "number", "minimum": 0, "maximum": 90, "default": 0},
                        "speed_dps": {"type": "number", "exclusiveMinimum": 0, "maximum": 1000},
+                       "lpf_hz": {"type": "number", "minimum": 0.05, "maximum": 20},
                        "offset_deg": {**_DEG, "default": 0}, "enabled": {"type": "boolean", "default": True}},
     },
     "configuration": {"title": "gspd.cmd.configuration", "type": "object", "additionalProperties": False,
@@ -175,7 +177,7 @@ def _args(verb: str, obj: dict) -> dict:
         return {"rates": {a: rad(obj[a]) for a in AXES if a in obj}}
     if verb == "follow":
         return {"axis": obj["axis"], "deadband": rad(obj.get("deadband_deg", 0.0)),
-                "speed": rad(obj["speed_dps"]) if "speed_dps" in obj else math.inf,
+                "speed": rad(obj["speed_dps"]) if "speed_dps" in obj else math.inf, "lpf_hz": obj.get("lpf_hz"),
                 "offset": rad(obj.get("offset_deg", 0.0)), "enabled": obj.get("enabled", True)}
     if verb == "configuration":
         return {"name": obj["name"]}

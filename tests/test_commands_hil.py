@@ -93,9 +93,10 @@ def test_point_follow_and_neutral_through_commands(rig):
     assert send(r, "follow", {"axis": "yaw", "deadband_deg": 5, "speed_dps": 30})["result"] == "accepted"
     while r.sim_time() < 16.5:  # the base pans 20° in yaw from 12 s to 14 s
         time.sleep(0.1)
-    # The follow centre tracks the estimator's base, which overshoots the pan's end by up to 1.4° and
-    # returns over 2 s (the tuned estimator is slow on the base's acceleration, docs/control.md); the
-    # dead band then keeps the centre where the overshoot put it: 15° to 16.4°.
+    # The follow centre tracks the estimator's base (through the follow filter), which overshoots the
+    # pan's end by up to 1.4° and returns over 2 s (the tuned estimator is slow on the base's
+    # acceleration, docs/control.md); the dead band then keeps the centre where the overshoot put
+    # it: 15° to 16.4°.
     t = r.wait(lambda t: -0.5 < deg(t, "reference", 1) - 15 < 2.0 and -1.5 < deg(t, "attitude", 1) - 15 < 2.5, 5,
                "yaw follows the 20° pan less the 5° dead band")
     assert t["axis_modes"][1] == "follow"

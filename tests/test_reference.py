@@ -125,3 +125,57 @@ def test_horizon_is_the_profile(case=None):
     for k, t in enumerate(ts):
         a, b = g(t)
         assert np.allclose(r[:, k], a) and np.allclose(rd[:, k], b)
+
+
+def test_follow_filters_the_vehicles_vibration_and_lags_a_turn_by_its_corner():
+    """The follow centre is a critically damped low-pass at lpf_hz: an 8 Hz, 0.5° yaw vibration
+    reaches the reference at |H| = 1/(1 + (8/2)²) ≈ 0.06 (before the filter the profile was
+    re-planned to the base every tick and passed what the acceleration bound let through), and a steady 20 °/s turn is followed 2·20/(2π·2) =
+    3.2° behind (less one tick)."""
+    vib = lambda t: np.array([0.0, math.radians(0.5) * math.sin(2 * math.pi * 8.0 * t), 0.0])  # noqa: E731
+    peak = {}
+    for hz in (2.0, 20.0):
+        g = gen()
+        g.set_axis(1, FOLLOW, 0.0, lpf_hz=hz)
+        peak[hz] = np.max(np.abs(np.degrees(run(g, vib, 4.0)[400:, 1])))
+    assert peak[2.0] < 0.04 and peak[20.0] > 0.15, peak  # at 20 Hz the 300 °/s² bound alone cuts it
+    g = gen()
+    g.set_axis(1, FOLLOW, 0.0, lpf_hz=2.0)
+    turn = lambda t: np.array([0.0, math.radians(20.0) * t, 0.0])  # noqa: E731
+    r = run(g, turn, 3.0)
+    t = np.arange(len(r)) * 0.005
+    lag = 20.0 * t[-1] - math.degrees(r[-1, 1])
+    assert lag == pytest.approx(2 * 20.0 / (2 * math.pi * 2.0), rel=0.05), lag
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 3.0), st.floats(-60, 60)), min_size=1, max_size=4),
+       st.floats(0, 10), st.one_of(st.just(math.inf), st.floats(5, 200)), st.floats(0.05, 20), st.floats(-30, 30))
+def test_follow_is_continuous_bounded_and_switches_without_a_jump(steps, deadband, speed, lpf_hz, offset):
+    """Whatever the vehicle does (steps up to 60°), a follow's reference stays continuous, its rate
+    within the follow speed and vmax once the offset's profile is at rest, and it goes on from
+    where it is when the axis is switched to follow (here from the default follow, to new
+    parameters) and back to lock."""
+    steps = sorted(steps)
+    base = lambda t: np.array([0.0, math.radians(sum(a for at, a in steps if t >= at)), 0.0])  # noqa: E731
+    g = gen()
+    dt, out = 0.005, []
+    g.update(0.0, base(0.0))
+    for k in range(int(9.0 / dt)):
+        t = k * dt
+        if k == 100:
+            g.set_axis(1, FOLLOW, math.radians(offset), deadband=math.radians(deadband),
+                       speed=math.radians(speed) if math.isfinite(speed) else speed, lpf_hz=lpf_hz)
+        if k == 1000:
+            g.hold(1)
+        g.update(t, base(t))
+        r, rd = g(t)
+        out.append((r[1], rd[1]))
+    r, rd = np.degrees(np.array(out)).T
+    vmax, amax = 60.0, 300.0
+    assert np.all(np.abs(np.diff(r)) <= 2 * vmax * dt + 1e-6)  # no jump: the offset's profile and the centre, each ≤ vmax
+    assert np.all(np.abs(np.diff(rd)) <= 2 * amax * dt + 1e-6)  # no step in rate
+    rest = slice(500, 1000)  # the 30° offset's profile and a lowered speed's braking are done 1 s after the switch
+    assert np.all(np.abs(rd[rest]) <= min(speed, vmax) + 1e-6)
+    held = r[1700]  # locked where it was (within yaw's 90° travel: a follow may be past it, a lock not)
+    assert np.all(np.abs(r[1700:] - held) < 1e-9) and abs(held - np.clip(r[999], -90, 90)) < 2 * vmax * dt

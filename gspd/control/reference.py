@@ -5,7 +5,9 @@ Per axis a mode and a target, with the semantics of the MAVLink gimbal protocol 
 
 - lock: hold an earth-frame angle (ROLL_LOCK, PITCH_LOCK, YAW_LOCK / YAW_IN_EARTH_FRAME);
 - follow: an angle relative to the vehicle, the base attitude as the estimator sees it
-  (YAW_IN_VEHICLE_FRAME), through a dead band and at a bounded follow speed (STorM32 / SimpleBGC);
+  (YAW_IN_VEHICLE_FRAME), through a dead band, a low-pass filter and at a bounded follow speed
+  (STorM32 / SimpleBGC's dead band, follow LPF and follow speed): the camera follows the vehicle's
+  turns and not its vibration;
 - rate: move at a commanded rate until the travel limit, and hold where it is when the rate
   commands stop for `rate_timeout_s`.
 
@@ -14,7 +16,9 @@ vehicle: a vehicle that turns past the limit is still followed), and the goal to
 base (what the pulse range lets the servo turn: a goal past it is held at the edge as the base
 moves). The reference moves to them on a time-optimal profile
 with bounded rate and acceleration (an analytic trapezoid, re-planned when the target moves), so
-the MPC always sees a smooth, feasible horizon: `__call__(t)` and `horizon(ts)` evaluate that
+the MPC always sees a smooth, feasible horizon. A follow's profile is of its offset, on top of the
+follow centre (the filtered vehicle angle, itself bounded in rate and acceleration), so a vehicle's
+small motions never re-plan it: `__call__(t)` and `horizon(ts)` evaluate that
 profile, at any time, with no allocation per call beyond the result. Sans-I/O: no clock, no zenoh;
 the daemon calls `update(t, base)` once a tick. Radians and seconds.
 """
@@ -89,6 +93,7 @@ class Limits:
     amax: float  # rad/s²
     rate_timeout_s: float
     reach: tuple[float, float, float] = (math.inf, math.inf, math.inf)  # |goal − base| per axis, rad: the servo's
+    follow_hz: float = 2.0  # the follow filter's corner (commands.follow_lpf_hz), Hz
 
 
 class ReferenceGenerator:
@@ -98,14 +103,17 @@ class ReferenceGenerator:
         self.lim = limits
         self.mode = [LOCK, FOLLOW, LOCK]  # level, yaw with the vehicle (MAVLink's default gimbal)
         self.target = np.zeros(3)  # the target as commanded: earth frame (lock), offset from the vehicle (follow)
-        self.goal = np.zeros(3)  # the earth-frame angle the profile goes to now
+        self.goal = np.zeros(3)  # the earth-frame angle the reference settles at
         self.deadband = np.zeros(3)
         self.follow_speed = np.full(3, math.inf)
+        self.follow_hz = np.full(3, limits.follow_hz)
         self.center = np.zeros(3)  # follow: the vehicle angle the camera follows (dead band applied)
         self.rate = np.zeros(3)
         self._rate_until = np.zeros(3)
         self._vmax = np.full(3, limits.vmax)
-        self._prof = [Profile() for _ in range(3)]
+        self._prof = [Profile() for _ in range(3)]  # earth frame; a follow's: its offset from the centre
+        self._c, self._cd = np.zeros(3), np.zeros(3)  # follow: the filtered centre and its rate (0 otherwise)
+        self._off = np.zeros(3)  # follow: the offset the profile goes to
         self._base = np.zeros(3)
         self._t = 0.0
         self._started = False
@@ -120,9 +128,12 @@ class ReferenceGenerator:
             angle = min(max(angle, -lim), lim)
         return min(max(angle, base - reach), base + reach)
 
-    def follow_goal(self, i: int, offset: float) -> float:
+    def follow_goal(self, i: int, offset: float, center: float | None = None) -> float:
+        """Where a follow at `offset` from the vehicle settles (earth frame): the offset within the
+        travel limit, the angle within the servo's reach of the base."""
         lim = self.lim.travel[i]
-        return self.clamp(i, self.center[i] + min(max(offset, -lim), lim), earth=False)
+        c = self.center[i] if center is None else center
+        return self.clamp(i, c + min(max(offset, -lim), lim), earth=False)
 
     @property
     def base(self) -> np.ndarray:
@@ -133,30 +144,36 @@ class ReferenceGenerator:
         """Whether an earth-frame goal of `angle` is within the servo's reach from the base now."""
         return abs(angle - self._base[i]) <= self.lim.reach[i]
 
-    def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf) -> None:
-        """Lock axis i at an earth angle, or follow the vehicle at an offset (dead band, speed)."""
-        self.mode[i] = mode
-        self.target[i] = angle
+    def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf,
+                 lpf_hz: float | None = None) -> None:
+        """Lock axis i at an earth angle, or follow the vehicle at an offset (dead band, follow speed,
+        follow filter corner; None: commands.follow_lpf_hz). The reference goes on from where it is."""
+        p, v = self._now(i)
         if mode == FOLLOW:
             self.deadband[i], self.follow_speed[i] = deadband, speed
-            if not self._started:
-                self.center[i] = self._base[i]
+            self.follow_hz[i] = self.lim.follow_hz if lpf_hz is None else lpf_hz
+            if self.mode[i] != FOLLOW:  # follow the vehicle from where it is now, the offset's profile from here
+                self.center[i] = self._c[i] = self._base[i]
+                self._cd[i] = 0.0
+        else:
+            self._c[i] = self._cd[i] = 0.0
+        self.mode[i] = mode
+        self.target[i] = angle
         self._vmax[i] = self.lim.vmax
-        self._replan(i)
+        self._plan(i, p, v)
 
     def set_rate(self, i: int, rate: float) -> None:
         """Move axis i at `rate` (rad/s, bounded by vmax) toward its travel limit; a rate of 0 holds."""
+        p, v = self._now(i)
+        self._c[i] = self._cd[i] = 0.0
         self.mode[i] = RATE
         self.rate[i] = max(-self.lim.vmax, min(self.lim.vmax, rate))
         self._rate_until[i] = self._t + self.lim.rate_timeout_s
-        self._replan(i)
+        self._plan(i, p, v)
 
     def hold(self, i: int) -> None:
         """Lock axis i where its reference is now (a follow switched off: the camera stays put)."""
-        self.set_axis(i, LOCK, self._prof[i].at(self._t)[0])
-
-    def follow_params(self, i: int, deadband: float, speed: float) -> None:
-        self.deadband[i], self.follow_speed[i] = deadband, speed
+        self.set_axis(i, LOCK, self._now(i)[0])
 
     # ---- per tick -----------------------------------------------------------------------------
     def update(self, t: float, base: np.ndarray) -> None:
@@ -166,18 +183,17 @@ class ReferenceGenerator:
         self._base[:] = base
         if not self._started:
             self.center[:] = base
+            for i in range(3):
+                if self.mode[i] == FOLLOW:
+                    self._c[i] = base[i]
             self._started = True
         for i in range(3):
             if self.mode[i] == FOLLOW:
-                err = base[i] - self.center[i]
-                db = self.deadband[i]
-                if abs(err) > db:
-                    step = err - math.copysign(db, err)
-                    lim = self.follow_speed[i] * dt
-                    self.center[i] += max(-lim, min(lim, step)) if math.isfinite(lim) else step
-                goal = self.follow_goal(i, self.target[i])
-                if abs(goal - self.goal[i]) > 1e-9:
-                    self._replan(i, goal)
+                self._follow(i, dt)
+                off = self.follow_goal(i, self.target[i], self._c[i]) - self._c[i]
+                self.goal[i] = self.follow_goal(i, self.target[i])
+                if abs(off - self._off[i]) > 1e-9:  # at the servo's edge: the offset moves with the base
+                    self._replan(i)
             elif self.mode[i] == RATE and self.rate[i] != 0.0 and t >= self._rate_until[i]:
                 self.rate[i] = 0.0  # the rate commands stopped: hold
                 self._replan(i)
@@ -188,8 +204,44 @@ class ReferenceGenerator:
                 if abs(goal - self.goal[i]) > 1e-9:
                     self._replan(i, goal)
 
-    def _replan(self, i: int, goal: float | None = None) -> None:
+    def _follow(self, i: int, dt: float) -> None:
+        """The follow centre: the vehicle angle through the dead band, then a critically damped
+        second-order low-pass at follow_hz, its rate within the follow speed and vmax and slow
+        enough to stop at the centre, its acceleration within amax (no overshoot, whatever the
+        parameters did mid-move). Its lag behind a vehicle turning at w is 2w / (2π follow_hz)."""
+        err = self._base[i] - self.center[i]
+        db = self.deadband[i]
+        if abs(err) > db:
+            self.center[i] += err - math.copysign(db, err)
+        w = 2.0 * math.pi * self.follow_hz[i]
+        amax, vmax = self.lim.amax, min(self.follow_speed[i], self.lim.vmax)
+        acc = w * w * (self.center[i] - self._c[i]) - 2.0 * w * self._cd[i]
+        cd = self._cd[i] + max(-amax, min(amax, acc)) * dt
+        e = self.center[i] - self._c[i]
+        ad = amax * dt  # the fastest rate from which braking at amax, one tick at a time, ends at the centre:
+        stop = math.sqrt(ad * ad + 2.0 * amax * abs(e)) - ad if cd * e > 0 else math.inf  # v·dt + v²/(2·amax) = |e|
+        top = min(vmax, stop)
+        if abs(cd) > top:  # past the follow speed, or too fast to stop (a lowered speed or corner): down, at amax
+            cd = math.copysign(max(top, abs(self._cd[i]) - amax * dt), cd)
+        self._cd[i] = cd
+        self._c[i] += cd * dt
+
+    def _now(self, i: int) -> tuple[float, float]:
+        """The reference of axis i now (earth frame): angle, rate."""
         p, v = self._prof[i].at(self._t)
+        return p + self._c[i], v + self._cd[i]
+
+    def _replan(self, i: int, goal: float | None = None) -> None:
+        self._plan(i, *self._now(i), goal)
+
+    def _plan(self, i: int, p: float, v: float, goal: float | None = None) -> None:
+        """Re-plan axis i's profile from the reference (p, v) now, earth frame (a follow's: to its offset)."""
+        if self.mode[i] == FOLLOW:
+            c = self._c[i]
+            self.goal[i] = self.follow_goal(i, self.target[i])
+            self._off[i] = off = self.follow_goal(i, self.target[i], c) - c
+            self._prof[i] = Profile.plan(self._t, p - c, v - self._cd[i], off, self._vmax[i], self.lim.amax)
+            return
         if self.mode[i] == RATE:
             if self.rate[i] == 0.0:
                 goal = p + v * abs(v) / (2 * self.lim.amax)  # brake and hold where that ends
@@ -198,8 +250,8 @@ class ReferenceGenerator:
                 goal = math.copysign(self.lim.travel[i], self.rate[i])
                 self._vmax[i] = abs(self.rate[i])
         elif goal is None:
-            goal = self.target[i] if self.mode[i] == LOCK else self.follow_goal(i, self.target[i])
-        self.goal[i] = goal = self.clamp(i, goal, earth=self.mode[i] != FOLLOW)
+            goal = self.target[i]
+        self.goal[i] = goal = self.clamp(i, goal)
         self._prof[i] = Profile.plan(self._t, p, v, goal, self._vmax[i], self.lim.amax)
 
     # ---- the pipeline's Reference -------------------------------------------------------------
@@ -207,16 +259,20 @@ class ReferenceGenerator:
         """(r, ṙ) at `t`, in two arrays the next call reuses (the hot path allocates nothing; copy to keep)."""
         r, rd = self._r, self._rd
         for i in range(3):
-            r[i], rd[i] = self._prof[i].at(t)
+            p, v = self._prof[i].at(t)
+            cd = self._cd[i]
+            r[i], rd[i] = p + self._c[i] + cd * (t - self._t), v + cd
         return r, rd
 
     def horizon(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The profile at the times `ts`, the target held (3 × len(ts))."""
+        """The reference at the times `ts` (3 × len(ts)): the profile, the target held, a follow's
+        centre going on at its rate."""
         r, rd = np.empty((3, len(ts))), np.empty((3, len(ts)))
         for i in range(3):
-            at = self._prof[i].at
+            at, c, cd = self._prof[i].at, self._c[i], self._cd[i]
             for k, t in enumerate(ts):
-                r[i, k], rd[i, k] = at(t)
+                p, v = at(t)
+                r[i, k], rd[i, k] = p + c + cd * (t - self._t), v + cd
         return r, rd
 
     def state(self) -> dict:

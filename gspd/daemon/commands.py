@@ -180,7 +180,7 @@ def apply(d, cmd: Command) -> Reply:
     if v == "follow":
         i = AXES.index(a["axis"])
         if a["enabled"]:
-            ref.set_axis(i, FOLLOW, a["offset"], deadband=a["deadband"], speed=a["speed"])
+            ref.set_axis(i, FOLLOW, a["offset"], deadband=a["deadband"], speed=a["speed"], lpf_hz=a["lpf_hz"])
             return Reply(v, "accepted", waits.lstrip("; "))
         ref.hold(i)
         return Reply(v, "accepted", "locked where it points" + waits)

@@ -80,7 +80,8 @@ class Daemon:
         c = cfg["commands"]
         self.reference = ReferenceGenerator(Limits(
             travel=tuple(math.radians(c[f"{a}_limit_deg"]) for a in AXES), vmax=math.radians(c["max_rate_dps"]),
-            amax=math.radians(c["max_accel_dps2"]), rate_timeout_s=c["rate_timeout_s"], reach=servo_reach(cfg)))
+            amax=math.radians(c["max_accel_dps2"]), rate_timeout_s=c["rate_timeout_s"], reach=servo_reach(cfg),
+            follow_hz=c["follow_lpf_hz"]))
         # every configuration a command may switch to, built now (an OSQP setup mid-run would overrun a tick)
         kind = self.artifact.meta.get("kind") if self.artifact else None
         names = [n for n in CONFIGURATIONS if "/" not in n or (kind and n.endswith("/" + kind))]
