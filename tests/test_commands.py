@@ -49,6 +49,7 @@ def test_attitude_commands_are_finite_and_in_range_or_denied(body):
     ("attitude", b'{"quaternion": [2, 0, 0, 0]}', "unit quaternion"),
     ("follow", b'{"deadband_deg": 5}', "missing field 'axis'"),
     ("follow", b'{"axis": "tilt"}', "one of pitch, yaw, roll"),
+    ("follow", b'{"axis": "yaw", "lpf_hz": 0}', "[0.05, 20]"),
     ("configuration", b'{"name": "lqr"}', "one of"),
     ("attitude", b"{" + b" " * (MAX_PAYLOAD + 1) + b"}", "more than 4096"),
     ("attitude", b"{" + b'"a":' * 5000 + b"}", "more than 4096"),
@@ -163,3 +164,8 @@ def test_tls_needs_its_three_files_and_a_tls_endpoint(tmp_path):
     assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
     assert json.loads(conf.get_json("transport/link/tls/listen_certificate")) == tls["cert"]
     assert tls_files(config_from_dict({}).raw, "<defaults>") is None
+
+
+def test_follow_carries_its_filter_corner_or_leaves_it_to_the_config():
+    assert parse("follow", b'{"axis": "yaw", "lpf_hz": 0.5}').args["lpf_hz"] == 0.5
+    assert parse("follow", b'{"axis": "yaw"}').args["lpf_hz"] is None  # commands.follow_lpf_hz
