@@ -110,10 +110,13 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
 
 
 def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, seed: int | None = None,
-        guard: tuple | None = None) -> Run:
+        guard: tuple | None = None, missed=(), coast: bool = True) -> Run:
     """Close `pipeline` around the lockstep rig for `duration` s; `seed` overrides the scenario's.
     `guard` = (LoopGuard, fallback Pipeline): the daemon's run-time guard, in simulated time; when it
-    trips, the fallback takes over (stats["guard_trip"] = (t, reason))."""
+    trips, the fallback takes over (stats["guard_trip"] = (t, reason)). `missed`: the ticks after
+    which the loop misses a deadline, as an overrunning daemon does (the rig goes a period on with
+    the pulses it has; the pipeline `coast`s through it, unless `coast` is False)."""
+    missed = set(missed)
     rig = Lockstep(scenario, seed=seed)
     dec = host_setup(rig, cfg)
     dt = pipeline.dt
@@ -143,6 +146,10 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
                 pipeline = guard[1]
         rig.write("servo", ssc32.encode_pulses(dict(zip(channels, pulses))))
         pipeline.after_send()
+        if k in missed:
+            rig.advance(dt)
+            if coast:
+                pipeline.coast(1)
         t[k] = rig.t - t_start
         out["attitude"][k], out["platform_rate"][k] = rig.plant.platform_state()
         out["joint_rate"][k] = rig.plant.rate

@@ -218,3 +218,23 @@ def test_a_loop_unstable_on_its_own_plant_has_no_bounds(artifacts):
     cfg = config_from_dict({"estimator": {"disturbance_accel": 5.0}, "mpc": {"q_error": 5e4}})
     with pytest.raises(SynthesisError, match="unstable on the config's own"):
         guard_bounds(cfg, artifacts["mixed"], "idmpc/mixed")
+
+
+def test_missed_deadlines_keep_the_model_in_step(artifacts):
+    """A loaded PC misses deadlines (tens a second on this VM's HIL runs): the rig goes a period on
+    with the pulses it has. Coasting through them (`Pipeline.coast`: the estimator predicts on the
+    held command, the clock moves on) keeps ID-MPC/H2-H∞ on the set's slow servos within 8.5° through
+    the HIL pointing sequence with 60 missed periods a second; without it the model's servo falls a
+    period behind the real one at each, the estimator reads that as base motion, and the loop
+    reaches 11°, past guard.max_error_deg (the HIL test's trip, once in ~20 runs)."""
+    sway = BASE.with_overrides(reference={"step": [], "sinusoid": []}, duration=14.0,
+                               base={"sinusoid": [{"axis": "pitch", "amplitude_deg": 4.0, "frequency_hz": 1.2}], "noise": [], "step": []})
+    goals = [(1.0, 0, 45.0), (4.0, 0, -45.0), (7.0, 1, 45.0), (10.0, 0, 0.0), (10.0, 1, 0.0)]
+    missed = set(np.nonzero(np.random.default_rng(1).random(2800) < 60 / 200)[0].tolist())
+    peak = {}
+    for coast in (True, False):
+        p = Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=Moves(CFG, goals))
+        r = run(CFG, rig_scenario(CFG, sway, rig(freq_scale=0.55, damping=1.0)), p, 14.0, missed=missed, coast=coast)
+        peak[coast] = float(np.degrees(np.abs(r.attitude - r.reference)[r.t > 0.05]).max())
+        assert p.stats.coasted == (len(missed) if coast else 0)
+    assert peak[True] < 8.5 and peak[False] > CFG["guard"]["max_error_deg"], peak

@@ -52,7 +52,11 @@ class TickStats:
     ticks: int = 0
     fresh: int = 0
     stale: int = 0
+    coasted: int = 0  # periods the daemon's loop missed, which the estimator and the clock went through (`coast`)
     stage_ns: dict = field(default_factory=lambda: {s: 0 for s in STAGES})  # last tick's stage times
+
+
+COAST_MAX = 200  # periods (1 s at 200 Hz): the work after a long stall stays bounded
 
 
 def guard_fallback(cfg: Config, reference: Reference = hold_zero) -> "Pipeline":
@@ -224,6 +228,20 @@ class Pipeline:
             sn["estimate"], sn["outer"], sn["inner"], sn["limits"], sn["total"] = t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0
             sn["ahead"] = 0
         return self.pulses
+
+    def coast(self, periods: int) -> None:
+        """`periods` control periods went by without a tick (the daemon's loop overran its deadline):
+        the servos held the last command. The estimator predicts through them on that command and
+        the clock (the reference, the plan's progress) moves on, so the model stays in step with the
+        rig; otherwise each missed period leaves the model's servo a period behind the real one,
+        and the estimator reads the difference as base motion (on slow servos, in a fast pointing
+        move with tens of overruns a second, 10° of it). The controllers' own states wait."""
+        if not self.estimator.ready:
+            return
+        for _ in range(min(periods, COAST_MAX)):
+            self.estimator.step(self._angles, self._euler_rates, self.u_real, False)
+            self.t += self.dt
+        self.stats.coasted += periods
 
     def base_estimate(self) -> np.ndarray:
         """The base's attitude per axis as the estimator sees it (rad): its disturbance states d."""

@@ -229,6 +229,8 @@ class Daemon:
             if was_running:  # only RUNNING ticks are the loop's timing
                 self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
             missed = sched.finished(end, fresh_arrival, self.controlling).missed
+            if missed and self.controlling:
+                self.pipeline.coast(missed)  # the model goes through the periods the rig did without a tick
             if missed and was_running and self.controlling:
                 self._overran(missed, end - start, jitter, start - woke, time.thread_time() - cpu_start)
             elif not missed:
