@@ -238,10 +238,11 @@ class Pipeline:
         move with tens of overruns a second, 10° of it). The controllers' own states wait."""
         if not self.estimator.ready:
             return
-        for _ in range(min(periods, COAST_MAX)):
+        n = min(periods, COAST_MAX)
+        for _ in range(n):
             self.estimator.step(self._angles, self._euler_rates, self.u_real, False)
             self.t += self.dt
-        self.stats.coasted += periods
+        self.stats.coasted += n
 
     def base_estimate(self) -> np.ndarray:
         """The base's attitude per axis as the estimator sees it (rad): its disturbance states d."""
