@@ -226,7 +226,7 @@ def test_missed_deadlines_keep_the_model_in_step(artifacts):
     held command, the clock moves on) keeps ID-MPC/H2-H∞ on the set's slow servos within 8.5° through
     the HIL pointing sequence with 60 missed periods a second; without it the model's servo falls a
     period behind the real one at each, the estimator reads that as base motion, and the loop
-    reaches 11°, past guard.max_error_deg (the HIL test's trip, once in ~20 runs)."""
+    reaches 11°, past guard.max_error_deg (the HIL test's trip: 2 of 22 runs before)."""
     sway = BASE.with_overrides(reference={"step": [], "sinusoid": []}, duration=14.0,
                                base={"sinusoid": [{"axis": "pitch", "amplitude_deg": 4.0, "frequency_hz": 1.2}], "noise": [], "step": []})
     goals = [(1.0, 0, 45.0), (4.0, 0, -45.0), (7.0, 1, 45.0), (10.0, 0, 0.0), (10.0, 1, 0.0)]
