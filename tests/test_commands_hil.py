@@ -73,6 +73,18 @@ def deg(t: dict, key: str, i: int) -> float:
     return math.degrees(t[key][i])
 
 
+def transitions(r: CmdRig) -> list[tuple[str, str]]:
+    return [(e["from"], e["to"]) for e in r.sub.decoded("event") if e["kind"] == "transition"]
+
+
+def wait_for(pred, timeout: float, what: str, r: CmdRig) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"{what}: not within {timeout} s; transitions {transitions(r)}"
+        assert r.daemon.poll() is None, r.daemon.stderr.read()
+        time.sleep(0.05)
+
+
 def send(r: CmdRig, verb: str, body) -> dict | None:
     return cmd.send("cmd", r.ep, verb, body if isinstance(body, bytes) else json.dumps(body).encode(), 2.0)
 
@@ -248,15 +260,15 @@ def test_reset_out_of_degraded(tmp_path, detuned_artifact):  # noqa: F811 - the 
     try:
         r.wait(lambda t: t["mode"] == "DEGRADED", 25, "the guard hands the swinging loop to the PID")
         assert send(r, "configuration", {"name": "mpc/mixed"})["result"] == "denied"  # reset first
+        before = len(transitions(r))
         rep = send(r, "reset", {})
         assert rep["result"] == "accepted" and "idmpc/mixed" in rep["reason"]
-        r.wait(lambda t: t["mode"] == "RUNNING", 2, "RUNNING again")
-        r.wait(lambda t: t["mode"] == "DEGRADED", 5, "the re-armed guard trips again")
+        # judged on the events, not on the newest frame: the re-armed guard may trip again within one poll
+        wait_for(lambda: ("DEGRADED", "RUNNING") in transitions(r)[before:], 5, "RUNNING again", r)
+        wait_for(lambda: ("RUNNING", "DEGRADED") in transitions(r)[before:], 10, "the re-armed guard trips again", r)
         assert send(r, "configuration", {"name": "mpc/hinf"})["result"] == "failed"  # a mixed artifact is loaded
         tel = r.sub.decoded("telemetry")
         assert pulses_ok(tel)
-        kinds = [(e["from"], e["to"]) for e in r.sub.decoded("event") if e["kind"] == "transition"]
-        assert ("DEGRADED", "RUNNING") in kinds
     finally:
         r.close()
 
