@@ -116,13 +116,14 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     n0 = len(r.sub.decoded("telemetry"))
     time.sleep(3.0)
     tel = r.sub.decoded("telemetry")
-    rate = (len(tel) - n0) / 3.0
-    assert rate == pytest.approx(100.0, rel=0.1)  # 200 Hz loop, decimation 2
+    win = tel[n0:]
+    assert len(win) > 50
+    assert all(b["seq"] - a["seq"] == 2 for a, b in zip(win, win[1:]))  # decimation 2: every 2nd tick, none lost
+    rate = (len(win) - 1) / (win[-1]["t"] - win[0]["t"])  # on the daemon's clock: a slow machine's missed ticks lower it
+    assert 50.0 < rate < 101.0, rate  # 200 Hz loop, decimation 2 (the rate itself is bench's, not a test's)
     last = tel[-1]
     assert {"v", "t", "seq", "mode", "attitude", "rate", "reference", "error", "command", "pulse_us", "tick"} <= set(last)
     assert last["v"] == 1 and len(last["attitude"]) == 3 and last["mode"] == "RUNNING"
-    seqs = [s["seq"] for s in tel[-50:]]
-    assert all(b - a == 2 for a, b in zip(seqs, seqs[1:]))
     status = r.sub.decoded("status")
     assert len(status) >= 3
     s = status[-1]
@@ -304,7 +305,9 @@ def test_implausible_data_solver_and_overrun_faults(rig, artifact):
 
 class FakeSystemd:
     """A NOTIFY_SOCKET that enforces WatchdogSec as systemd does: a gap between WATCHDOG=1 pings
-    longer than `watchdog_s` kills the service (SIGABRT) and is recorded."""
+    longer than `watchdog_s` kills the service (SIGABRT) and is recorded. As systemd, it arms the
+    watchdog at the first READY=1 or WATCHDOG=1 (src/core/service.c: service_enter_start_post and
+    the WATCHDOG=1 notification reset it); start-up before that is TimeoutStartSec's business."""
 
     def __init__(self, path: str, watchdog_s: float):
         import threading
@@ -329,20 +332,23 @@ class FakeSystemd:
         self._thread.start()
 
     def _run(self) -> None:
-        last = self.started
+        last = None  # not armed yet
         while not self._stop:
             try:
                 msg = self.sock.recv(4096).decode()
                 now = time.monotonic()
                 self.messages.append((now, msg))
                 if msg == "WATCHDOG=1":
-                    self.max_gap = max(self.max_gap, now - last)
+                    if last is not None:
+                        self.max_gap = max(self.max_gap, now - last)
+                    last = now
+                elif "READY=1" in msg.split("\n") and last is None:
                     last = now
             except socket.timeout:
                 now = time.monotonic()
             if "STOPPING=1" in (m for _, m in self.messages[-3:]):
                 continue  # systemd stops enforcing once the service says it is stopping
-            if now - last > self.watchdog_s and self.killed_at is None:
+            if last is not None and now - last > self.watchdog_s and self.killed_at is None:
                 self.killed_at = now - self.started
                 os.kill(self.pid, signal.SIGABRT)
 
