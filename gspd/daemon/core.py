@@ -359,7 +359,7 @@ class Daemon:
         if name not in self.pipelines:
             kind = self.artifact.meta.get("kind") if self.artifact else None
             return Reply("configuration", "failed", f"{name} needs a {name.split('/')[1]} artifact; the loaded one is "
-                         f"{kind or 'none'} (gspd design --kind, controller.artifact)")
+                         f"{kind or 'none'} (gspd design with design.kind, then controller.artifact)")
         if self.mode == "DEGRADED":
             return Reply("configuration", "denied", "DEGRADED: the loop guard holds the gimbal; send reset first")
         new = self.pipelines[name]
