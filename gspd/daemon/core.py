@@ -229,12 +229,12 @@ class Daemon:
             if was_running:  # only RUNNING ticks are the loop's timing
                 self.timing.add(jitter * 1e6, (end - start) * 1e6, latency)
             missed = sched.finished(end, fresh_arrival, self.controlling).missed
-            if missed and self.controlling:
-                self.pipeline.coast(missed)  # the model goes through the periods the rig did without a tick
-            if missed and was_running and self.controlling:
-                self._overran(missed, end - start, jitter, start - woke, time.thread_time() - cpu_start)
-            elif not missed:
+            if not missed:
                 self._overrun_streak = 0
+            elif self.controlling:
+                self.pipeline.coast(missed)  # the model goes through the periods the rig did without a tick
+                if was_running:
+                    self._overran(missed, end - start, jitter, start - woke, time.thread_time() - cpu_start)
             if wd and self.t >= next_wd:
                 service.notify("WATCHDOG=1")  # the loop's liveness, in every mode: a hung loop still dies
                 next_wd = self.t + wd
