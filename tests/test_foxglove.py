@@ -1,6 +1,7 @@
 """`gspd foxglove`: the zenoh keys on Foxglove's WebSocket protocol, seen by a client speaking it."""
 
 import json
+import math
 import socket
 import struct
 import threading
@@ -200,7 +201,15 @@ def test_the_bridge_serves_the_real_daemon_across_a_restart(tmp_path):
     pump.start()
     try:
         client = Client(bridge.port)
-        seen = []
+        seen, last_seq = [], math.inf
+
+        def new_daemon(since: int) -> list[dict]:
+            """What this run's daemon published since `since`: from its first frame (its seq starts
+            again below the last run's; the last run's final frames may still be on the way)."""
+            got = [json.loads(p) for s, _, p in client.messages[since:] if s == 1]
+            first = next((i for i, m in enumerate(got) if m["seq"] < last_seq), len(got))
+            return got[first:]
+
         for run in range(2):
             r.start()
             end = time.monotonic() + 25
@@ -210,9 +219,13 @@ def test_the_bridge_serves_the_real_daemon_across_a_restart(tmp_path):
             if run == 0:
                 client.subscribe(1, ch["id"])
             n0 = len(client.messages)
-            client.poll(2.0)
-            got = [json.loads(p) for s, _, p in client.messages[n0:] if s == 1]
+            end = time.monotonic() + 25  # a slow machine's start-up: SIGTERM before it would kill it unhandled
+            while time.monotonic() < end and not new_daemon(n0):
+                client.poll(0.2)
+            client.poll(1.0)
+            got = new_daemon(n0)
             assert got and all(m["mode"] in ("STARTING", "RUNNING", "SAFE") for m in got), run
+            last_seq = got[-1]["seq"]
             seen.append(ch["id"])
             r.daemon.send_signal(signal.SIGTERM)
             assert r.daemon.wait(10) == 0

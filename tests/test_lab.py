@@ -57,8 +57,11 @@ def test_mcap_channels_schemas_and_counts(recording):
             assert schema.encoding == "jsonschema" and json.loads(schema.data)["type"] == "object"
         counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
         tf = [m for _, ch, m in reader.iter_messages(topics=["gspd/hil/tf"])]
-    # 200 Hz, decimation 4: 50 a second over ~6 s (the stall's SAFE ticks are published too)
-    assert counts["gspd/hil/telemetry"] == pytest.approx(50 * 6, rel=0.15)
+        seqs = [json.loads(m.data)["seq"] for _, _, m in reader.iter_messages(topics=["gspd/hil/telemetry"])]
+    # decimation 4: every 4th tick, none lost between the daemon and the file (the stall's SAFE ticks
+    # are published too); 50 a second over ~6 s at 200 Hz, fewer where a slow machine misses ticks
+    assert len(seqs) == counts["gspd/hil/telemetry"] and all(b - a == 4 for a, b in zip(seqs, seqs[1:]))
+    assert 0.5 * 50 * 6 < counts["gspd/hil/telemetry"] < 1.15 * 50 * 6
     assert counts["gspd/hil/status"] == pytest.approx(6, abs=2)
     assert counts["gspd/hil/event"] >= 2  # the stall: SAFE and back
     assert counts["gspd/hil/tf"] == counts["gspd/hil/telemetry"]
