@@ -265,18 +265,20 @@ def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, p
     held = np.where(idx >= 0, rec.u[np.maximum(idx, 0)], 0.0)
     which = np.searchsorted(frames, t, side="right") - 1
     goal_per_step = np.where(which >= 0, held[np.maximum(which, 0)], 0.0)
-    th = np.empty(n)
+    th = [0.0] * n
     a = r = target = 0.0
+    # Python floats, not numpy scalars (the fit's parameters are): the fit calls this ~1000 times, and
+    # the same IEEE arithmetic on floats runs several times faster
+    wn, zeta, slew, dt, deadband_us, us_per_rad = map(float, (wn, zeta, slew, dt, deadband_us, us_per_rad))
     w2, c = wn * wn, 2.0 * zeta * wn
-    for k in range(n):
-        g = goal_per_step[k]
+    for k, g in enumerate(goal_per_step.tolist()):
         if abs(g - target) * us_per_rad > deadband_us:
             target = g
         r += (w2 * (target - a) - c * r) * dt
         r = slew if r > slew else (-slew if r < -slew else r)
         a += r * dt
         th[k] = a
-    return t, th
+    return t, np.array(th)
 
 
 def command_wait(t_cmd: np.ndarray, serial_s: float, frame_s: float, phase_s: float) -> float:
