@@ -456,17 +456,19 @@ def response(c, p: AxisPlant, w_of: np.ndarray, started: bool = False, angle_err
         if seq is not None:
             X[:m, j] = seq
     W = X.reshape(-1, P * q)
-    E, U = np.zeros((len(W), P)), np.zeros((len(W), P))
+    S = np.empty((len(W), n))  # the state at the start of each period
     s = np.zeros(n)
     if started and isinstance(c, Controller) and m:
         from ..control.estimator import axis_start
 
         axis_start(s[L["xi"]], float(w_of[0]), 0.0)  # a view: fills s in place
         s[L["dprev"]] = w_of[0]
-    for j, wj in enumerate(W):
-        E[j] = Pe @ s + De @ wj
-        U[j] = Pu @ s + Du @ wj
-        s = Phi @ s + Gam @ wj
+    GW = W @ Gam.T  # the inputs' share of every period at once: only Φ s is sequential
+    for j, gw in enumerate(GW):
+        S[j] = s
+        s = Phi @ s + gw
+    E = S @ Pe.T + W @ De.T
+    U = S @ Pu.T + W @ Du.T
     return E.ravel()[:m], U.ravel()[:m]
 
 
