@@ -106,6 +106,21 @@ def test_a_frame_gap_inside_a_sustained_jump_does_not_let_the_jump_in():
     assert g.update([frame(40000, (d(40), 0.0, 0.0))], stats, 0.040) and g.frame_ok  # a gap after a trusted frame: it may have moved
 
 
+def test_a_host_stall_at_a_jump_does_not_let_the_jump_in():
+    """The host misses three ticks as a 45° glitch starts: the frames it then reads together are the
+    sensor's own, 5 ms apart, and the jump is judged over 5 ms, not over the 20 ms since the last
+    trusted frame (which allowed 80°: on a loaded CI machine the glitch was taken for the attitude)."""
+    g = FrameGuard(0.005, max_jump_deg=20.0)
+    stats = yei.StreamStats()
+    d = math.radians
+    assert g.update([frame(0, (0.0, 0.0, 0.0))], stats, 0.0) and g.frame_ok
+    batch = [frame(5000, (d(1), 0.0, 0.0)), frame(10000, (d(46), 0.0, 0.0)), frame(15000, (d(46), 0.0, 0.0))]
+    assert g.update(batch, stats, 0.020) and not g.frame_ok and g.implausible_frames == 2
+    assert g.update([frame(20000, (d(1.5), 0.0, 0.0))], stats, 0.025) and g.frame_ok  # the data is back
+    # a real gap in the stream (frames lost on the wire) after a trusted frame still allows for motion
+    assert g.update([frame(40000, (d(40), 0.0, 0.0))], stats, 0.045) and g.frame_ok
+
+
 def test_frame_guard_wraps_yaw_at_180_degrees():
     g = FrameGuard(0.005, max_jump_deg=20.0)
     stats = yei.StreamStats()

@@ -6,6 +6,8 @@ last trusted frame — scaled up over a gap that follows a trusted frame (the pl
 meanwhile), never over a gap inside a run of rejected frames: a sustained jump stays implausible
 until the data comes back or the link is re-made, so a glitching AHRS never becomes the attitude the
 servos chase. (A 12 ms frame gap inside a 45° jump once granted 2.4 × 20° and let the jump in.)
+Every frame of a tick is judged in order: after a host stall they are the sensor's own, a stream
+period apart, and a jump among them is judged over that period, not over the stall.
 """
 
 from __future__ import annotations
@@ -84,21 +86,26 @@ class FrameGuard:
         if not frames:
             self.stale += 1
             return False
-        f = frames[-1]
-        ts = f.timestamp_us
-        gap = math.inf
-        if self._last_ts is not None:
-            gap = ((ts - self._last_ts) % yei.TIMESTAMP_MODULUS) * 1e-6
-            if gap > MAX_TIMESTAMP_GAP_S:
-                self.timestamp_jumps += 1
-                self._last_ts = ts
-                return False
-        self._last_ts = ts
-        self.angles[:] = f.slots[0]
-        self.rates[:] = f.slots[1]
         self.stale = 0
-        self.frame_ok = self._plausible(gap)
-        return True
+        # Every frame in order, not only the newest: after a host stall the frames in between are
+        # the sensor's own, one stream period apart, so a jump among them is judged over that
+        # period; judged over the stall, a 45° glitch 15 ms after the last trusted frame got in.
+        for f in frames:
+            ts = f.timestamp_us
+            gap = math.inf
+            if self._last_ts is not None:
+                gap = ((ts - self._last_ts) % yei.TIMESTAMP_MODULUS) * 1e-6
+                if gap > MAX_TIMESTAMP_GAP_S:
+                    self.timestamp_jumps += 1
+                    self._last_ts = ts
+                    fresh = False
+                    continue
+            self._last_ts = ts
+            self.angles[:] = f.slots[0]
+            self.rates[:] = f.slots[1]
+            self.frame_ok = self._plausible(gap)
+            fresh = True
+        return fresh
 
     def _plausible(self, gap: float) -> bool:
         if not in_range(self.angles, self.rates):
