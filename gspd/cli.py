@@ -99,8 +99,13 @@ def _cmd_design(args: argparse.Namespace) -> int:
             from .design import pareto
 
             front = pareto.sweep(cfg, axis="pitch", n=args.pareto_points)
+        from .config import AXES
+        from .control.estimator import sway_hz
+
+        sway = ", ".join(f"{a} {f:g} Hz" for a, f in zip(AXES, sway_hz(cfg)) if f > 0)
         print("gspd design: checking the whole double loop (estimator + MPC law + inner loop + servo + delays) "
-              f"on the nominal plant, the uncertainty set's vertices and {cfg['verify']['samples']} sampled rigs", file=sys.stderr, flush=True)
+              f"on the nominal plant, the uncertainty set's vertices and {cfg['verify']['samples']} sampled rigs"
+              + (f", with the base's sway modelled ({sway})" if sway else ""), file=sys.stderr, flush=True)
         whole = wholeloop.check(cfg, rd.K, samples=cfg["verify"]["samples"], seed=cfg["verify"]["seed"])
     except SynthesisError as exc:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
@@ -113,7 +118,9 @@ def _cmd_design(args: argparse.Namespace) -> int:
     if not whole["set_stable"]:
         if cfg["verify"]["require_set_stable"]:
             print("gspd: design failed: the whole double loop is unstable in the uncertainty set (see above) and "
-                  "verify.require_set_stable is true; nothing written (`gspd tune` finds knobs stable on the set)", file=sys.stderr)
+                  "verify.require_set_stable is true; nothing written (`gspd tune` finds knobs stable on the set"
+                  + (f"; with the sway modelled ({sway}), a lower estimator.sway_noise (now {cfg['estimator']['sway_noise']:g}) "
+                     "follows it more slowly and holds more of the set" if sway else "") + ")", file=sys.stderr)
             return EXIT_DESIGN
         print("gspd design: warning: the whole double loop is unstable on part of the uncertainty set (see above): on such a rig "
               "the daemon's loop guard hands the gimbal to the PID", file=sys.stderr)

@@ -234,6 +234,10 @@ CONFIG = Table(
                 "disturbance_accel": Field(float, 3.769e-4, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise; `gspd tune`, as mpc.q_error; was 0.1, then 0.002)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
                 "gyro_noise": Field(float, 1.981e-4, 1e-9, 1.0, doc="gyro noise density the estimator assumes, rad/s/√Hz: how far it trusts the gyro against the angle (`gspd tune`, as mpc.q_error; the datasheet's 0.03 °/s/√Hz, seed 003 Table 3, is 5.2e-4, the value before)"),
+                "sway_pitch_hz": Field(float, 0.0, 0.0, 3.0, doc="the base's sway frequency on pitch, when it has one (a vehicle's or a ship's dominant mode): the estimator and the MPC carry its internal model (docs/control.md § A known sway); 0 = none"),
+                "sway_yaw_hz": Field(float, 0.0, 0.0, 3.0, doc="the same on yaw; 0 = none"),
+                "sway_roll_hz": Field(float, 0.0, 0.0, 3.0, doc="the same on roll; 0 = none"),
+                "sway_noise": Field(float, 0.05, 1e-3, 100.0, doc="the sway resonator's driving noise ÷ disturbance_accel: how fast the estimate follows the sway's amplitude and phase (higher: faster, and less robust to the servo and the delay; 0.1 let ID-MPC/H∞ reach 12° on the set's slow, lightly damped, late corner, docs/control.md)"),
                 "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample more than this from the estimate, or a tick's move from the last trusted frame (scaled up over a gap), is implausible"),
             }
         ),

@@ -4,6 +4,7 @@ metrics of `gspd bench compare` (the same `closedloop.metrics`, on the measured 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None) -> 
                "duration_s": float(run.t[-1] - run.t[0]), "telemetry_messages": len(rec.telemetry),
                "status_messages": len(rec.status), "events": len(rec.events), "metrics_while_running": m,
                "transitions": [{"t": e["t"], "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")} for e in transitions],
-               "plots": {k: str(v.name) for k, v in files.items()}}
+               "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, daemon time {run.t[0]:.1f}–{run.t[-1]:.1f} s (the plots' "
              f"time axis), {len(rec.telemetry)} telemetry messages, "
@@ -104,10 +105,49 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None) -> 
               "is taken over the whole RUNNING time; the moment and power from the gyro rates, the commanded servo angles'",
               "rate and the config's [load] (gspd.effort).", "", "## Transitions (daemon time)", ""]
     lines += [f"- t = {e['t']:.2f} s: {e.get('from')} → {e.get('to')} ({e.get('reason')})" for e in transitions] or ["- none"]
+    lines += ["", "## Base sway", ""] + sway_lines(summary["sway"])
     lines += ["", "## Plots", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     log(f"wrote {out}/summary.md, summary.json and {len(files)} plots")
     return summary
+
+
+def base_sway(run: Run) -> dict:
+    """Per axis the base's dominant line (`gspd.sway`), from the attitude less the commanded servo
+    angle; {"none": reason} when the recording is too short to tell."""
+    from .config import AXES
+    from .sway import line
+
+    base = run.attitude - run.command
+    out = {}
+    for i, a in enumerate(AXES):
+        try:
+            s = line(run.t, base[:, i])
+        except ValueError as exc:
+            return {"none": str(exc)}
+        out[a] = {"frequency_hz": s.frequency_hz, "amplitude_deg": math.degrees(s.amplitude), "share": s.share,
+                  "resolution_hz": s.resolution_hz, "dominant": s.dominant}
+    return out
+
+
+def sway_lines(sway: dict) -> list[str]:
+    """The report's section: per axis the line found, and the config lines for the axes that sway."""
+    from .sway import SHARE
+
+    if "none" in sway:
+        return [f"Not measured: {sway['none']}."]
+    lines = ["The base's motion (the attitude less the commanded servo angle): per axis its strongest line in "
+             f"0.2–3 Hz and that line's share of the band's power (a sway from {SHARE:.0%}).", "",
+             "| axis | line (Hz) | amplitude (°) | share | sway |", "|---|---|---|---|---|"]
+    lines += [f"| {a} | {v['frequency_hz']:.3f} | {v['amplitude_deg']:.2f} | {v['share']:.0%} | {'yes' if v['dominant'] else 'no'} |"
+              for a, v in sway.items()]
+    found = {a: v for a, v in sway.items() if v["dominant"]}
+    if not found:
+        return lines + ["", "No axis has a dominant sway: leave `estimator.sway_*_hz` at 0."]
+    res = max(v["resolution_hz"] for v in found.values())
+    return lines + ["", f"For the estimator's internal model of it (docs/control.md § A known sway; frequencies good to "
+                    f"about {res / 10:.3f} Hz from this recording's length), in the config, then `gspd design` to verify it:", "",
+                    "```toml", "[estimator]"] + [f"sway_{a}_hz = {v['frequency_hz']:.3f}" for a, v in found.items()] + ["```"]
 
 
 def _metrics_running(run: Run, running: np.ndarray) -> dict:

@@ -19,7 +19,7 @@ from gspd.control.estimator import Estimator
 from gspd.control.euler import rates_from_gyro
 from gspd.control.inner import InnerLoop
 from gspd.control.limits import Limits
-from gspd.control.mpc import IDMPC
+from gspd.control.mpc import IDMPC, ND
 from gspd.control.pipeline import CONFIGURATIONS, Pipeline
 from gspd.model import coupling
 from sim.plant import BASE_SEQ, GIMBAL_SEQ, euler_body_rates
@@ -29,6 +29,13 @@ pytestmark = pytest.mark.design  # LMI syntheses or closed loops on designed con
 
 warnings.filterwarnings("ignore", message="Solution may be inaccurate")
 CFG = load_config()
+
+
+def no_sway(d_and_rate) -> np.ndarray:
+    """The MPC's disturbance per axis [d, ḋ, h, ḣ] from [d, ḋ]: no modelled sway."""
+    d = np.zeros((3, ND))
+    d[:, :2] = d_and_rate
+    return d
 
 
 # ------------------------------------------------------------------------------------ limits
@@ -119,7 +126,7 @@ def _mpc(**over):
 def test_mpc_matches_the_analytical_law_when_no_constraint_is_active():
     m = _mpc()
     x0 = np.zeros((3, 3))
-    dist = np.array([[0.03, 0.0], [0.0, 0.0], [-0.02, 0.05]])
+    dist = no_sway([[0.03, 0.0], [0.0, 0.0], [-0.02, 0.05]])
     for _ in range(30):
         m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), [0.0, 0.0, 0.0])
     for a in range(3):
@@ -130,7 +137,7 @@ def test_mpc_matches_the_analytical_law_when_no_constraint_is_active():
 def test_mpc_respects_travel_and_slew():
     m = _mpc()
     x0 = np.zeros((3, 3))
-    dist = np.array([[1.5, 0.0], [-1.5, 0.0], [0.0, 0.0]])  # more than the travel can cancel
+    dist = no_sway([[1.5, 0.0], [-1.5, 0.0], [0.0, 0.0]])  # more than the travel can cancel
     u_prev = [0.0, 0.0, 0.0]
     for _ in range(40):
         u = m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), u_prev)
@@ -146,7 +153,7 @@ def test_mpc_falls_back_to_the_projected_law_and_counts_it():
     x0 = np.zeros((3, 3))
     u_prev = [0.0, 0.0, 0.0]
     for k in range(20):
-        dist = np.array([[0.3 * math.sin(k), 0.0], [0.2, 0.0], [-0.4, 0.0]])
+        dist = no_sway([[0.3 * math.sin(k), 0.0], [0.2, 0.0], [-0.4, 0.0]])
         u = m.solve(x0, dist, np.zeros((3, m.N + 1)), np.zeros((3, m.N + 1)), u_prev)
         assert all(m.umin[a] <= u[a] <= m.umax[a] and abs(u[a] - u_prev[a]) <= m.du[a] + 1e-12 for a in range(3))
         u_prev = list(u)
@@ -157,7 +164,7 @@ def test_a_starved_solver_fails_into_the_fallback_and_streaks_are_counted():
     m = _mpc()
     x0 = np.zeros((3, 3))
     z = np.zeros((3, m.N + 1))
-    dist = np.array([[0.2, 0.0], [0.1, 0.0], [-0.1, 0.0]])
+    dist = no_sway([[0.2, 0.0], [0.1, 0.0], [-0.1, 0.0]])
     m.solve(x0, dist, z, z, [0, 0, 0])
     assert m.stats.fail_streak == 0
     m.starve(True)
@@ -174,10 +181,10 @@ def test_id_weights_refactor_only_when_they_move():
     x0 = np.zeros((3, 3))
     z = np.zeros((3, m.N + 1))
     for _ in range(20):
-        m.solve(x0, np.zeros((3, 2)), z, z, [0, 0, 0])
+        m.solve(x0, no_sway(np.zeros((3, 2))), z, z, [0, 0, 0])
     assert m.stats.weight_updates == 0  # at e = 0 the weights stay at their initial values
     for _ in range(20):
-        m.solve(x0, np.array([[0.3, 0], [0, 0], [0, 0]]), z, z, [0, 0, 0])
+        m.solve(x0, no_sway([[0.3, 0], [0, 0], [0, 0]]), z, z, [0, 0, 0])
     assert 1 <= m.stats.weight_updates <= 4  # re-evaluated every 5th solve only
 
 
@@ -349,12 +356,14 @@ def test_a_still_base_does_not_hunt_around_the_servos_dead_band(artifacts, name)
     assert moment_off < 6.0 < moment_on < 16.0, (moment_off, moment_on)
 
 
-def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts):
+@pytest.mark.parametrize("sway", [{}, {"sway_pitch_hz": 1.2, "sway_roll_hz": 0.8}], ids=["ramp", "sway"])
+def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifacts, sway):
     """mpc.solve_ahead: the QP of an outer tick is solved after the previous write from x̂(k+1|k); the
     tick's feedback phase moves it by the sensitivity times the innovation. Checked against a fresh
-    solve from the same state at every outer tick of a closed-loop run (no constraint active here)."""
+    solve from the same state at every outer tick of a closed-loop run (no constraint active here),
+    with the base predicted as a ramp and with a modelled sway on two axes."""
     sc = load_scenario(SCENARIO_DIR / "compare.toml")
-    cfg = config_from_dict({"mpc": {"solve_ahead": True}})
+    cfg = config_from_dict({"mpc": {"solve_ahead": True}, "estimator": sway})
     p = Pipeline(cfg, "mpc/hinf", artifacts["hinf"], reference=reference_of(sc))
     ahead, feedback, worst = p.after_send, p._feedback, []
     saved = {}
@@ -363,12 +372,12 @@ def test_a_plan_solved_ahead_and_corrected_equals_the_plan_solved_on_time(artifa
         saved["xi"] = p._xi_outer.copy()
         ahead()
 
-    def check(x):
-        feedback(x)
+    def check(x, sway):
+        feedback(x, sway)
         corrected = (p._u0.copy(), p.mpc.theta_plan[:, :2].copy(), p._d_plan.copy(), p._xi_outer.copy())
         p._xi_outer[:] = saved["xi"]
         p.mpc.solver.update_settings(eps_abs=1e-7, eps_rel=1e-7, max_iter=4000)
-        p._outer(x, p.reference(p.t)[0])  # what the tick would have solved itself
+        p._outer(x, sway, p.reference(p.t)[0])  # what the tick would have solved itself
         worst.append(max(np.abs(corrected[0] - p._u0).max(), np.abs(corrected[1] - p.mpc.theta_plan[:, :2]).max()))
         assert np.allclose(corrected[2], p._d_plan) and np.allclose(corrected[3], p._xi_outer)
         p._u0[:], p.mpc.theta_plan[:, :2], p._d_plan[:], p._xi_outer[:] = corrected
@@ -536,3 +545,74 @@ def test_euler_rates_invert_the_gyros_body_rates(angles, euler_rates):
     assert np.allclose(out, euler_rates, rtol=1e-9, atol=1e-9)
     rates_from_gyro([0.0, yaw, 0.0], euler_rates, out)
     assert np.allclose(out, euler_rates)
+
+
+# ------------------------------------------------------------------------------------ a known sway
+
+
+def test_disturbance_rows_predict_the_resonator_exactly():
+    """The MPC's prediction of [d, ḋ, h, ḣ]: a ramp for d, the resonator's own motion for h (its
+    matrix exponential), and with no sway h's columns are the ramp's on zero states."""
+    from scipy.linalg import expm
+
+    from gspd.control.mpc import disturbance_rows
+
+    t = np.linspace(0.0, 0.5, 26)
+    P, Q = disturbance_rows(t, 1.2)
+    w = 2 * math.pi * 1.2
+    s = np.array([0.03, -0.1, 0.05, 0.2])
+    for k, tk in enumerate(t):
+        h = expm(np.array([[0.0, 1.0], [-w * w, 0.0]]) * tk) @ s[2:]
+        assert P[k] @ s == pytest.approx(s[0] + s[1] * tk + h[0], abs=1e-12)
+        assert Q[k] @ s == pytest.approx(s[1] + h[1], abs=1e-12)
+    P0, Q0 = disturbance_rows(t, 0.0)
+    assert np.allclose(P0[:, 2:], P0[:, :2]) and np.allclose(Q0[:, 2:], Q0[:, :2])
+
+
+def test_the_estimator_locks_onto_a_known_sway_and_predicts_it():
+    """The servo held still, the base swaying at 0.8 Hz: with the sway modelled the estimator's sway
+    states carry it, and the MPC's prediction of the base over its horizon is far closer than the
+    ramp's."""
+    from gspd.control.mpc import disturbance_rows
+
+    dt, f, amp = 0.005, 0.8, math.radians(5.0)
+    lead = 0.3  # s ahead, inside the MPC's 0.5 s horizon
+    errs = {}
+    for hz in (0.0, f):
+        est = Estimator(config_from_dict({"estimator": {"sway_roll_hz": hz}}))
+        P, _ = disturbance_rows(np.array([lead]), hz)
+        miss = []
+        for k in range(12000):  # 60 s: the default sway_noise follows the sway's phase and amplitude in tens of seconds
+            t = k * dt
+            d = amp * math.sin(2 * math.pi * f * t)
+            x = est.step([0.0, 0.0, d], [0.0, 0.0, amp * 2 * math.pi * f * math.cos(2 * math.pi * f * t)], np.zeros(3), True)
+            h = est.sway[2]
+            s = np.array([x[10] - h[0], x[11] - h[1], h[0], h[1]])
+            if t >= 45.0:
+                miss.append(P[0] @ s - amp * math.sin(2 * math.pi * f * (t + lead - est.N * dt)))
+        errs[hz] = float(np.sqrt(np.mean(np.square(miss))))
+        if hz:
+            assert np.abs(est.sway[:2]).max() == 0.0  # no sway modelled on pitch and yaw
+    assert errs[f] < 0.1 * errs[0.0], errs
+
+
+def line_amplitude(t: np.ndarray, x: np.ndarray, hz: float) -> float:
+    """The amplitude of `x`'s component at `hz` (its Fourier coefficient over the whole record)."""
+    return float(2 * np.abs(np.mean(x * np.exp(-2j * math.pi * hz * t))))
+
+
+def test_a_known_sway_is_rejected_in_closed_loop(artifacts):
+    """The compare scenario's base sways at 1.2 Hz on pitch and 0.8 Hz on roll. On the lockstep rig,
+    its plant off the config (servos 7.2 Hz, ζ 0.65), the double loop with those frequencies in
+    `estimator.sway_*_hz` leaves far less of them in the error, and tracks better as a whole."""
+    sc = load_scenario(SCENARIO_DIR / "compare.toml")
+    cfg = config_from_dict({"estimator": {"sway_pitch_hz": 1.2, "sway_roll_hz": 0.8}})
+    out = {}
+    for name, c in (("ramp", CFG), ("sway", cfg)):
+        r = run(c, sc, Pipeline(c, "idmpc/mixed", artifacts["mixed"], reference=reference_of(sc)), 20.0)
+        keep = r.t >= 5.0
+        err, t = np.degrees(r.attitude - r.reference)[keep], r.t[keep]
+        out[name] = (line_amplitude(t, err[:, 0], 1.2), line_amplitude(t, err[:, 2], 0.8), float(np.sqrt(np.mean(err ** 2))))
+    (p0, r0, rms0), (p1, r1, rms1) = out["ramp"], out["sway"]
+    assert p1 < 0.55 * p0 and r1 < 0.55 * r0, out  # 0.44× and 0.45× (1.05° → 0.47°, 0.55° → 0.25°)
+    assert rms1 < 0.82 * rms0, out  # 0.77× (0.687° → 0.528°)

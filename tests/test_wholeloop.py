@@ -93,6 +93,29 @@ def test_the_model_is_the_pipeline_in_its_linear_regime(artifacts):
     assert np.sqrt(np.mean((got - want) ** 2)) < 0.01 * np.sqrt(np.mean(want ** 2)), np.abs(got - want).max()
 
 
+SWAY = config_from_dict({"estimator": {"sway_yaw_hz": 1.2}})  # the base's sway known on yaw
+
+
+def test_the_model_is_the_pipeline_with_a_modelled_sway(artifacts):
+    """The estimator's sway resonator and the MPC's prediction of it are in the model as they are in
+    the pipeline; and the model shows what it is for: a base swaying at the modelled frequency is
+    rejected by the internal model, far better than by the ramp the base is otherwise predicted as."""
+    art = artifacts["hinf"]
+    plant = wl.AxisPlant(7.0, 0.6, 0.019, 1.0)
+    t = np.arange(600) * (1.0 / CFG["loop"]["rate_hz"])
+    w = 0.05 * np.sin(2 * math.pi * 1.2 * t) + 0.02 * np.sin(2 * math.pi * 3.1 * t + 0.5)
+    c = wl.controllers(SWAY, art, id_weights=False)[1]
+    assert c.est.L.shape[0] == 6  # the resonator's two states
+    got, want = pipeline_error(SWAY, art, plant, 1, w), model_error(c, plant, w)
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.01 * np.sqrt(np.mean(want ** 2)), np.abs(got - want).max()
+    t = np.arange(16000) * (1.0 / CFG["loop"]["rate_hz"])  # 80 s of a 1.2 Hz sway
+    w = 0.07 * np.sin(2 * math.pi * 1.2 * t)
+    late = t >= 60.0
+    rms = lambda cfg: float(np.sqrt(np.mean(wl.response(wl.controllers(cfg, art, id_weights=False)[1], plant, w)[0][late] ** 2)))  # noqa: E731
+    with_sway, ramp = rms(SWAY), rms(CFG)
+    assert with_sway < 0.2 * ramp, (with_sway, ramp)  # 0.14× at 60–80 s, the resonator still converging (sway_noise 0.05)
+
+
 def test_measurement_errors_enter_the_model_as_they_enter_the_pipeline(artifacts):
     """AHRS noise on the angle and the rate: the loop sees it, the platform's error is what it does with it."""
     art = artifacts["hinf"]

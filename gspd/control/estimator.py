@@ -3,7 +3,11 @@ from delayed AHRS angles and gyro rates with the servo command as a known input.
 
 Model per axis: θ̈_s = ωn²(u − θ_s) − 2ζωn θ̇_s (the servo), d̈ = w (the base, a double integrator
 driven by acceleration noise of density `disturbance_accel`), measured y = [θ_s + d, θ̇_s + ḋ]
-delayed by N = round(delay/T) ticks. Gains come from `gspd.design.delay_filter` (the delay-augmented
+delayed by N = round(delay/T) ticks. Where the config names the base's sway frequency on an axis
+(`estimator.sway_<axis>_hz`: a vehicle's or a ship's dominant mode), the base is d + h with h a
+resonator at that frequency, ḧ = −ω0² h + w_h (w_h `sway_noise` times the base's density): the
+estimator then carries the sway's internal model, and the MPC predicts it over its horizon as the
+oscillation it is (`sway`, the [h, ḣ] part of d, ḋ), not as a ramp. Gains come from `gspd.design.delay_filter` (the delay-augmented
 Kalman filter, or the H∞ filter at κ·γ_min), computed at start-up from numpy/scipy only. A
 measurement that is non-finite or physically impossible is never fed to the filter: the filter then
 predicts only, and the rejection is counted.
@@ -39,20 +43,50 @@ def angle_gap(a: float, b: float) -> float:
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
-def axis_model(natural_freq_hz: float, damping: float) -> TargetModel:
+def axis_model(natural_freq_hz: float, damping: float, sway_hz: float = 0.0, sway_noise: float = 0.0) -> TargetModel:
+    """[θ_s, ω_s, d, ḋ], and with `sway_hz` > 0 the resonator [h, ḣ] after them (the base is d + h)."""
     wn = 2 * math.pi * natural_freq_hz
-    A = np.array([[0, 1, 0, 0], [-wn * wn, -2 * damping * wn, 0, 0], [0, 0, 0, 1], [0, 0, 0, 0]], dtype=float)
-    return TargetModel(A, np.array([[0.0], [0.0], [0.0], [1.0]]), np.array([[1.0, 0, 1, 0], [0, 1.0, 0, 1]]),
-                       np.array([[0.0], [wn * wn], [0.0], [0.0]]))
+    n = 6 if sway_hz > 0 else 4
+    A, B, C, Bu = np.zeros((n, n)), np.zeros((n, n // 2 - 1)), np.zeros((2, n)), np.zeros((n, 1))
+    A[0, 1], A[1, 0], A[1, 1], A[2, 3] = 1.0, -wn * wn, -2 * damping * wn, 1.0
+    B[3, 0] = 1.0
+    C[0, 0::2] = C[1, 1::2] = 1.0  # angle θ_s + d (+ h), rate ω_s + ḋ (+ ḣ)
+    Bu[1, 0] = wn * wn
+    if n == 6:
+        w0 = 2 * math.pi * sway_hz
+        A[4, 5], A[5, 4] = 1.0, -w0 * w0
+        B[5, 1] = sway_noise
+    return TargetModel(A, B, C, Bu)
 
 
 @functools.lru_cache(maxsize=64)
-def _axis_filter(delay: float, rho: tuple[float, float], dt: float, natural_freq_hz: float, damping: float, kappa: float):
+def _axis_filter(delay: float, rho: tuple[float, float], dt: float, natural_freq_hz: float, damping: float, kappa: float,
+                 sway_hz: float = 0.0, sway_noise: float = 0.0):
     """One axis's gains (kappa = inf: the Kalman filter), computed once per set of parameters: the
     Riccati recursions are most of a pipeline's start-up, and a campaign builds one per run. The
     DelayFilter is read, never written."""
     kw = {"gamma": math.inf} if math.isinf(kappa) else {"kappa": kappa}
-    return hinf_delay_filter(delay, rho, dt, axis_model(natural_freq_hz, damping), estimate="state", **kw)
+    return hinf_delay_filter(delay, rho, dt, axis_model(natural_freq_hz, damping, sway_hz, sway_noise), estimate="state", **kw)
+
+
+def sway_hz(cfg: Config) -> tuple[float, float, float]:
+    """The base's sway frequency per axis the estimator models (Hz; 0: none)."""
+    e = cfg["estimator"]
+    return tuple(e[f"sway_{a}_hz"] for a in AXES)
+
+
+def axis_filter(cfg: Config, i: int):
+    """Axis `i`'s DelayFilter from the config (the estimator's and the whole-loop model's one source)."""
+    e, a = cfg["estimator"], AXES[i]
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    delay = max(e["delay_s"] or loop_delay(cfg).transport, dt)  # at least one sample: the frame read this tick was sampled before it
+    # Scale to the noise-to-disturbance ratio the filter is normalized by (seed000.md §5.1).
+    q = e["disturbance_accel"]
+    rho = (e["angle_noise"] / q, e["gyro_noise"] / q)
+    kappa = math.inf if e["kind"] == "kalman" else e["kappa"]
+    f = sway_hz(cfg)[i]
+    return _axis_filter(delay, rho, dt, cfg["servos"][a]["natural_freq_hz"], cfg["servos"][a]["damping"], kappa,
+                        f, e["sway_noise"] if f > 0 else 0.0)
 
 
 @dataclass
@@ -62,16 +96,17 @@ class EstimatorStats:
     predictions: int = 0  # ticks with no usable sample
 
 
-def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0) -> None:
-    """One axis's filter state (in place) started from a measurement: the servo at rest where it
-    was commanded, the rest of the angle read as base attitude, the delay line full of the sample
-    (the whole-loop model starts the same way: gspd.design.wholeloop.response)."""
+def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0, n: int = 4) -> None:
+    """One axis's filter state (in place; `n` model states before the delay line) started from a
+    measurement: the servo at rest where it was commanded, the rest of the angle read as base
+    attitude (none of it as sway), the delay line full of the sample (the whole-loop model starts the
+    same way: gspd.design.wholeloop.response)."""
     xi[:] = 0.0
     xi[0] = servo
     xi[2] = angle - servo
     xi[3] = rate
-    xi[4::2] = angle
-    xi[5::2] = rate
+    xi[n::2] = angle
+    xi[n + 1::2] = rate
 
 
 class Estimator:
@@ -79,23 +114,33 @@ class Estimator:
 
     def __init__(self, cfg: Config):
         e = cfg["estimator"]
-        dt = 1.0 / cfg["loop"]["rate_hz"]
-        delay = e["delay_s"] or loop_delay(cfg).transport
-        delay = max(delay, dt)  # at least one sample: the frame read this tick was sampled before it
-        # Scale to the noise-to-disturbance ratio the filter is normalized by (seed000.md §5.1).
-        q = e["disturbance_accel"]
-        rho = [e["angle_noise"] / q, e["gyro_noise"] / q]
-        kappa = math.inf if e["kind"] == "kalman" else e["kappa"]
-        blocks = [_axis_filter(delay, tuple(rho), dt, cfg["servos"][a]["natural_freq_hz"], cfg["servos"][a]["damping"], kappa)
-                  for a in AXES]
+        blocks = [axis_filter(cfg, i) for i in range(3)]
         # The disturbance enters scaled by q: Riccati gains are scale-free, the known input is not.
         self.filters = blocks
         self.F = scipy.linalg.block_diag(*[f.F for f in blocks])
         self.Fu = scipy.linalg.block_diag(*[f.Fu for f in blocks])
         self.H = scipy.linalg.block_diag(*[f.H for f in blocks])
         self.K = scipy.linalg.block_diag(*[f.K for f in blocks])
-        self.L = scipy.linalg.block_diag(*[f.L for f in blocks])
-        self.M = scipy.linalg.block_diag(*[f.M for f in blocks])
+        # x = [θ_s, ω_s, d, ḋ] per axis with d the whole base (d + h where a sway is modelled); sway = [h, ḣ].
+        total, part = [], []
+        for f in blocks:
+            n = f.L.shape[0]
+            T, S = np.zeros((4, n)), np.zeros((2, n))
+            T[:, :4] = np.eye(4)
+            if n == 6:
+                T[2, 4] = T[3, 5] = 1.0
+                S[:, 4:] = np.eye(2)
+            total.append(T)
+            part.append(S)
+        T, S = scipy.linalg.block_diag(*total), scipy.linalg.block_diag(*part)
+        L = scipy.linalg.block_diag(*[f.L for f in blocks])
+        M = scipy.linalg.block_diag(*[f.M for f in blocks])
+        self.L, self.M = T @ L, T @ M
+        self.has_sway = any(f.L.shape[0] == 6 for f in blocks)
+        self.Ls, self.Ms = S @ L, S @ M
+        self.sway = np.zeros((3, 2))  # [h, ḣ] per axis after each `step` (zero on an axis without one)
+        self._sway = self.sway.reshape(6)
+        self._starts = np.cumsum([0] + [f.F.shape[0] for f in blocks])
         self.N = blocks[0].N
         self.gamma = [f.gamma for f in blocks]
         self.max_jump = math.radians(e["max_jump_deg"])
@@ -110,10 +155,10 @@ class Estimator:
     def reset(self, angles, rates, servo=(0.0, 0.0, 0.0)) -> None:
         """Start from a measurement: the servo at rest where it was commanded, the rest of the angle
         read as base attitude."""
-        n = self.filters[0].F.shape[0]
-        for i in range(3):
-            axis_start(self.xi[i * n:(i + 1) * n], angles[i], rates[i], servo[i])
+        for i, f in enumerate(self.filters):
+            axis_start(self.xi[self._starts[i]:self._starts[i + 1]], angles[i], rates[i], servo[i], f.L.shape[0])
         self.x[:] = self.L @ self.xi
+        self.sway[:] = 0.0
         self.ready = True
 
     def plausible(self, angles, rates) -> bool:
@@ -130,6 +175,10 @@ class Estimator:
         """x̂(k+1|k): the next tick's state from everything up to this tick's command (no new frame)."""
         return self.L @ self.xi
 
+    def predicted_sway(self) -> np.ndarray:
+        """[h, ḣ] per axis (3, 2) of `predicted`."""
+        return (self.Ls @ self.xi).reshape(3, 2)
+
     def step(self, angles, rates, u, fresh: bool) -> np.ndarray:
         """One tick: `angles`/`rates` the newest sample (used when `fresh` and plausible), `u` the
         servo commands sent this tick (rad). Returns x = [θ_s, ω_s, d, ḋ] × 3."""
@@ -145,10 +194,14 @@ class Estimator:
                 y[2 * i], y[2 * i + 1] = angles[i], rates[i]
             np.subtract(y, self.H @ self.xi, out=self._innov)
             self.x[:] = self.L @ self.xi + self.M @ self._innov
+            if self.has_sway:
+                self._sway[:] = self.Ls @ self.xi + self.Ms @ self._innov
             self.xi[:] = self.F @ self.xi + self.Fu @ u + self.K @ self._innov
             self.stats.updates += 1
         else:
             self.x[:] = self.L @ self.xi
+            if self.has_sway:
+                self._sway[:] = self.Ls @ self.xi
             self.xi[:] = self.F @ self.xi + self.Fu @ u
             self.stats.predictions += 1
         return self.x

@@ -2,7 +2,8 @@
 
 Per axis the prediction model is the servo (θ_s, ω_s) with ZOH at the outer period plus the error
 integral ξ; the tracking error is e_k = θ_s,k + d_k − r_k with the base disturbance d extrapolated
-from the estimator (d̂ + ḋ̂·t). The cost is Σ_k t1²q_e e_k² + t2²q_r ė_k² + t3²q_ξ ξ_k² + r_u u_k²
+from the estimator (d̂ + ḋ̂·t, and a modelled sway [h, ḣ] as the oscillation it is:
+`disturbance_rows`). The cost is Σ_k t1²q_e e_k² + t2²q_r ė_k² + t3²q_ξ ξ_k² + r_u u_k²
 + r_Δ (u_k − u_{k−1})², the T_i weights (ID-MPC; 1 for plain MPC) evaluated at the current error and
 held over the horizon. Constraints: servo travel (the pulse limits), command change per step (the
 servo slew), optional soft attitude limits with slacks; x(0) is an equality, never a bound.
@@ -55,6 +56,23 @@ def servo_discrete(natural_freq_hz: float, damping: float, Ts: float) -> tuple[n
     B = np.array([[0.0], [wn * wn]])
     M = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * Ts)
     return M[:2, :2], M[:2, 2:]
+
+
+ND = 4  # the disturbance per axis as the MPC takes it: [d, ḋ, h, ḣ] (d, ḋ without the sway h, ḣ)
+
+
+def disturbance_rows(t: np.ndarray, sway_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(len(t), ND) each: the base angle and its rate at times `t` from [d, ḋ, h, ḣ] now — d a ramp,
+    h an oscillation at `sway_hz` (for 0 there is no h: its columns are the ramp's, on zeros)."""
+    P, Q = np.zeros((len(t), ND)), np.zeros((len(t), ND))
+    P[:, 0], P[:, 1], Q[:, 1] = 1.0, t, 1.0
+    if sway_hz > 0:
+        w = 2 * math.pi * sway_hz
+        P[:, 2], P[:, 3] = np.cos(w * t), np.sin(w * t) / w
+        Q[:, 2], Q[:, 3] = -w * np.sin(w * t), np.cos(w * t)
+    else:
+        P[:, 2], P[:, 3], Q[:, 3] = 1.0, t, 1.0
+    return P, Q
 
 
 def blocking(N: int, free_moves: int) -> list[int]:
@@ -140,6 +158,11 @@ class IDMPC:
         self.nz = nb + self.ns
         self._offsets = np.zeros((3, N + 1, 2))  # (d_k − r_k, ḋ_k − ṙ_k)
         self._t_lead = np.arange(N + 1) * Ts + self.lead
+        from .estimator import sway_hz
+
+        rows = [disturbance_rows(self._t_lead, f) for f in sway_hz(cfg)]
+        self._dP = np.stack([r[0] for r in rows])  # (3, N+1, ND): d_k from [d, ḋ, h, ḣ]
+        self._dQ = np.stack([r[1] for r in rows])  # ḋ_k
         self._wv = [None, None, None]
         self._T = np.zeros((N + 1, NX))
         self._build()
@@ -243,13 +266,13 @@ class IDMPC:
 
     def solve(self, x0: np.ndarray, dist: np.ndarray, ref: np.ndarray, ref_rate: np.ndarray, u_prev,
               weights: bool = True) -> np.ndarray:
-        """x0 (3, NX) current [θ_s, ω_s, ξ]; dist (3, 2) [d̂, ḋ̂]; ref/ref_rate (3, N+1) over the horizon;
+        """x0 (3, NX) current [θ_s, ω_s, ξ]; dist (3, ND) [d̂, ḋ̂, ĥ, ḣ̂] (d without the sway h; `ND`); ref/ref_rate (3, N+1) over the horizon;
         u_prev (3) the last commands. Returns the first command per axis (rad). `weights=False`: the
         caller refreshed the T_i weights itself (in an earlier tick, to spread the work)."""
         st = self.stats
         offs = self._offsets
-        np.subtract(dist[:, 0:1] + dist[:, 1:2] * self._t_lead, ref, out=offs[:, :, 0])
-        np.subtract(dist[:, 1:2], ref_rate, out=offs[:, :, 1])
+        np.subtract(np.einsum("akj,aj->ak", self._dP, dist), ref, out=offs[:, :, 0])
+        np.subtract(np.einsum("akj,aj->ak", self._dQ, dist), ref_rate, out=offs[:, :, 1])
         if weights and self.weights_due():
             self.refresh_weights(x0[:, 0] + offs[:, 0, 0], x0[:, 1] + offs[:, 0, 1])
         st.solves += 1
@@ -298,32 +321,31 @@ class IDMPC:
         return self.u_plan[:, 0]
 
     def sensitivity(self) -> np.ndarray:
-        """(3, 2, 5): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ] of the unconstrained optimum at the T_i weights
+        """(3, 2, 7): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, h, ḣ] of the unconstrained optimum at the T_i weights
         in force. The feedback phase of a solve made ahead (Diehl's real-time iteration: prepare
         before the measurement, correct linearly after it) moves the plan by this times the
         innovation of the newest frame; exact while no constraint is active, the limits clip it."""
-        return self.law()[:, :, :5]
+        return self.law()[:, :, :NX + ND]
 
     def law(self) -> np.ndarray:
-        """(3, 2, 6): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, u_{−1}], the unconstrained optimum (the linear
-        law (35)) at the T_i weights in force and zero reference: what the whole-loop analysis
+        """(3, 2, 8): ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, h, ḣ, u_{−1}], the unconstrained optimum (the
+        linear law (35)) at the T_i weights in force and zero reference: what the whole-loop analysis
         (`gspd.design.wholeloop`) closes the loop with."""
-        N, Ts, out = self.N, self.Ts, np.zeros((3, 2, 6))
-        dtarget = np.zeros(((N + 1) * NX, 5))  # −∂target/∂z: target θ_k = −(d + ḋ·t_lead,k − r_k), ω_k = −(ḋ − ṙ_k)
-        dtarget[0::NX, 3] = 1.0
-        dtarget[0::NX, 4] = self._t_lead
-        dtarget[1::NX, 4] = 1.0
+        N, Ts, nz = self.N, self.Ts, NX + ND
+        out = np.zeros((3, 2, nz + 1))
         for a in range(3):
-            dfree = np.zeros(((N + 1) * NX, 5))  # ∂(prediction with U = 0)/∂z
+            dtarget = np.zeros(((N + 1) * NX, nz))  # −∂target/∂z: target θ_k = −(d_k − r_k), ω_k = −(ḋ_k − ṙ_k)
+            dtarget[0::NX, NX:] = self._dP[a]
+            dtarget[1::NX, NX:] = self._dQ[a]
+            dfree = np.zeros(((N + 1) * NX, nz))  # ∂(prediction with U = 0)/∂z
             dfree[:, :NX] = self.Sx[a]
-            dfree[:, 3] = self.Sc[a] @ np.full(N, Ts)  # the ξ offsets Ts·(d + ḋ·t_lead − r)
-            dfree[:, 4] = self.Sc[a] @ (Ts * self._t_lead[:N])
+            dfree[:, NX:] = self.Sc[a] @ (Ts * self._dP[a][:N])  # the ξ offsets Ts·(d_k − r_k)
             Hb = self._hessian(a)[: self.nb, : self.nb]  # also sets the weights vector in force
             dgrad = np.hstack([2.0 * self.HE[a].T @ (self._w(a)[:, None] * (dfree + dtarget)), -2.0 * self.r_d * self.e1[:, None]])
             dV = -np.linalg.solve(Hb, dgrad)  # the gradient's ∂/∂z and ∂/∂u_{−1}
             out[a, 0] = self.E[0] @ dV
-            out[a, 1, :5] = (dfree + self.HE[a] @ dV[:, :5])[NX]  # θ at step 1
-            out[a, 1, 5] = (self.HE[a] @ dV[:, 5])[NX]
+            out[a, 1, :nz] = (dfree + self.HE[a] @ dV[:, :nz])[NX]  # θ at step 1
+            out[a, 1, nz] = (self.HE[a] @ dV[:, nz])[NX]
         return out
 
     def starve(self, on: bool) -> None:

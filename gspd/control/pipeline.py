@@ -26,7 +26,7 @@ from .estimator import Estimator
 from .euler import rates_from_gyro
 from .inner import InnerLoop
 from .limits import Limits
-from .mpc import EPS, IDMPC
+from .mpc import EPS, IDMPC, ND, NX
 
 CONFIGURATIONS = ("nlpid", "pid", "mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
 STAGES = ("estimate", "outer", "inner", "limits", "total", "ahead")  # "ahead": after the write, off the command path
@@ -90,12 +90,13 @@ class Pipeline:
             self._rh = np.zeros((3, N + 1))
             self._rrh = np.zeros((3, N + 1))
             self._x0 = np.zeros((3, 3))
-            self._dist = np.zeros((3, 2))
+            self._dist = np.zeros((3, ND))  # [d, ḋ, h, ḣ]: the base without its modelled sway, and the sway
             self._xi_outer = np.zeros(3)
             self._xi_live = np.ones(3)  # 1 where the last plan integrated its error, 0 where the anti-windup held it
             self._steps = np.arange(N + 1)
             self._x_pred = np.zeros(12)
-            self._z = np.zeros((3, 5))  # innovation of the plan's parameters [θ_s, ω_s, ξ, d, ḋ]
+            self._sway_pred = np.zeros((3, 2))
+            self._z = np.zeros((3, NX + ND))  # innovation of the plan's parameters [θ_s, ω_s, ξ, d, ḋ, h, ḣ]
             self._corr = np.zeros((3, 2))
             self._sens = None
             self._sens_at = -1  # mpc.stats.weight_updates the sensitivity was computed at
@@ -190,9 +191,9 @@ class Pipeline:
         if self.double:
             if self._k % self.every == 0:
                 if self._planned == self._k:
-                    self._feedback(x)
+                    self._feedback(x, self.estimator.sway)
                 else:
-                    self._outer(x, r)
+                    self._outer(x, self.estimator.sway, r)
             t2 = time.perf_counter_ns() if prof else 0
             tau = self.t - self._plan_t
             Ts = self.mpc.Ts
@@ -284,8 +285,9 @@ class Pipeline:
             self._sens_at = mpc.stats.weight_updates
         if phase == 0:
             self._x_pred[:] = self.estimator.predicted()
+            self._sway_pred[:] = self.estimator.predicted_sway()
             r, _ = self.reference(self.t)
-            self._outer(self._x_pred, r, weights=self._weights_for != self._k)
+            self._outer(self._x_pred, self._sway_pred, r, weights=self._weights_for != self._k)
             self._planned = self._k
             if self._sens_at != mpc.stats.weight_updates:  # weights moved in this very solve
                 self._sens = mpc.sensitivity()
@@ -293,15 +295,16 @@ class Pipeline:
         if self.profile:
             self.stats.stage_ns["ahead"] = time.perf_counter_ns() - t0
 
-    def _feedback(self, x: np.ndarray) -> None:
+    def _feedback(self, x: np.ndarray, sway: np.ndarray) -> None:
         """The feedback phase of a plan solved ahead: move its first command, its first predicted
         angle and its disturbance by the sensitivity times this frame's innovation."""
-        mpc, z, d = self.mpc, self._z, self._x_pred
+        mpc, z, d, hp = self.mpc, self._z, self._x_pred, self._sway_pred
         Ts = mpc.Ts
         for i in range(3):
             b = 4 * i
-            dth, dd = x[b] - d[b], x[b + 2] - d[b + 2]
-            z[i, 0], z[i, 1], z[i, 3], z[i, 4] = dth, x[b + 1] - d[b + 1], dd, x[b + 3] - d[b + 3]
+            dth, dd, ddot = x[b] - d[b], x[b + 2] - d[b + 2], x[b + 3] - d[b + 3]
+            dh, dhdot = sway[i, 0] - hp[i, 0], sway[i, 1] - hp[i, 1]
+            z[i, 0], z[i, 1], z[i, 3], z[i, 4], z[i, 5], z[i, 6] = dth, x[b + 1] - d[b + 1], dd - dh, ddot - dhdot, dh, dhdot
             z[i, 2] = Ts * (dth + dd) * self._xi_live[i]  # the plan's integral step, as it was taken
         np.einsum("ajk,ak->aj", self._sens, z, out=self._corr)
         for i in range(3):
@@ -310,11 +313,11 @@ class Pipeline:
             self._u0[i] = min(max(self._u0[i] + self._corr[i, 0], lo), hi)
             mpc.theta_plan[i, 0] += z[i, 0]
             mpc.theta_plan[i, 1] += self._corr[i, 1]
-            self._d_plan[i, 0] += z[i, 3]
-            self._d_plan[i, 1] += z[i, 4]
+            self._d_plan[i, 0] += z[i, 3] + z[i, 5]
+            self._d_plan[i, 1] += z[i, 4] + z[i, 6]
             self._xi_outer[i] += z[i, 2]
 
-    def _outer(self, x: np.ndarray, r: np.ndarray, weights: bool = True) -> None:
+    def _outer(self, x: np.ndarray, sway: np.ndarray, r: np.ndarray, weights: bool = True) -> None:
         mpc = self.mpc
         Ts = mpc.Ts
         for i in range(3):
@@ -328,7 +331,8 @@ class Pipeline:
             self._xi_live[i] = 0.0 if stop or self.sat[i] * e < 0.0 else 1.0
             self._xi_outer[i] += Ts * e * self._xi_live[i]
             self._x0[i, 0], self._x0[i, 1], self._x0[i, 2] = x[4 * i], x[4 * i + 1], self._xi_outer[i]
-            self._dist[i, 0], self._dist[i, 1] = x[4 * i + 2], x[4 * i + 3]
+            h, hdot = sway[i]
+            self._dist[i, 0], self._dist[i, 1], self._dist[i, 2], self._dist[i, 3] = x[4 * i + 2] - h, x[4 * i + 3] - hdot, h, hdot
         horizon = getattr(self.reference, "horizon", None)
         if horizon is not None:
             self._rh[:], self._rrh[:] = horizon(self.t + self._steps * Ts)
@@ -338,4 +342,5 @@ class Pipeline:
         self._u0[:] = mpc.solve(self._x0, self._dist, self._rh, self._rrh, self.u_real, weights=weights)
         self._u_prev_plan[:] = self.u_real
         self._plan_t = self.t
-        self._d_plan[:] = self._dist
+        self._d_plan[:, 0] = self._dist[:, 0] + self._dist[:, 2]  # the whole base, for the inner loop's plan
+        self._d_plan[:, 1] = self._dist[:, 1] + self._dist[:, 3]

@@ -3,7 +3,7 @@
 The target model (default: the thesis's double integrator, its eq. 2.26 with ε = 0) is observed
 through a delay of h s: y_k = θ_{k−N} + v_k, N = round(h/T). The state is augmented with the
 delayed samples, ξ_k = [x_k, θ_{k−1}, …, θ_{k−N}], and the a-posteriori H∞ filter comes from the
-Krein-space Riccati recursion (seed000.md §5.2 A), iterated to steady state offline. γ_min is found
+Krein-space Riccati recursion (seed000.md §5.2 A), iterated to steady state offline (the Kalman case, γ = ∞, solved as scipy's DARE). γ_min is found
 by bisection on the recursion's existence condition; the filter is built at γ = κ·γ_min (κ > 1 moves
 it toward Kalman and away from passing AHRS noise through with gain γ/ρ).
 
@@ -102,6 +102,22 @@ def _augment(model: TargetModel, h: float, rho: np.ndarray, dt: float, estimate:
     return N, F, Fu, G, H, L, R
 
 
+def _kalman(F, G, H, R):
+    """The γ = ∞ case of `_riccati` (the a-priori Kalman Riccati equation) solved directly: the
+    iteration converges in thousands of steps on a model with a lightly damped mode (a base sway
+    resonator, `gspd.control.estimator`), scipy's DARE in milliseconds, to the same P (3e-7 relative
+    on the double-integrator model). The outputs are whitened first (R = I: the same P), which keeps
+    the DARE's Schur reordering well conditioned when the noise is far below the disturbance
+    (`estimator.disturbance_accel` 5: 5e-8 from the iteration, and unsolvable unwhitened); where it
+    still is not, the recursion. None when neither finds a stabilizing solution."""
+    W = np.linalg.inv(np.linalg.cholesky(R))
+    try:
+        P = scipy.linalg.solve_discrete_are(F.T, (W @ H).T, G @ G.T, np.eye(R.shape[0]))
+    except (np.linalg.LinAlgError, ValueError):
+        return _riccati(F, G, H, np.zeros((0, F.shape[0])), R, math.inf)
+    return 0.5 * (P + P.T) if np.all(np.isfinite(P)) else None
+
+
 def _riccati(F, G, H, L, R, gamma: float, tol: float = 1e-9, max_iter: int = 20000):
     """Steady-state P of the a-posteriori H∞ recursion; None when γ² I − L P_f Lᵀ > 0 fails at a step."""
     m = F.shape[0]
@@ -148,7 +164,7 @@ def hinf_delay_filter(h: float, rho, dt: float, model: TargetModel | None = None
             lo, hi = (lo, mid) if _riccati(F, G, H, L, R, mid) is not None else (mid, hi)
         gamma_min = hi
         gamma = kappa * gamma_min
-    P = _riccati(F, G, H, L, R, gamma)
+    P = _kalman(F, G, H, R) if math.isinf(gamma) else _riccati(F, G, H, L, R, gamma)
     if P is None:
         raise ValueError(f"γ = {gamma:.6g} is below γ_min: no H∞ filter exists")
     S = R + H @ P @ H.T

@@ -64,7 +64,7 @@ class Controller:
     every: int
     Ts: float
     est: object  # DelayFilter of the axis
-    law: np.ndarray  # (2, 6) ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, u_{−1}]
+    law: np.ndarray  # (2, 8) ∂[u_0, θ_1]/∂[θ_s, ω_s, ξ, d, ḋ, h, ḣ, u_{−1}] (h: a modelled sway)
     AK: np.ndarray
     BK: np.ndarray  # (n, 3) from [e, ė, ξ] of the axis
     CK: np.ndarray  # (1, n)
@@ -143,7 +143,9 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
     xi[:, L["xi"]] = np.eye(nf)
     u_prev = unit("buf", 0)
     innov = y - f.H @ xi
-    xhat = f.L @ xi + f.M @ innov  # θ_s, ω_s, d, ḋ
+    xhat = f.L @ xi + f.M @ innov  # θ_s, ω_s, d, ḋ, and h, ḣ where the estimator models a sway
+    h = xhat[4:6] if len(xhat) == 6 else np.zeros((2, n + len(EXOGENOUS)))
+    d_all, ddot_all = xhat[2] + h[0], xhat[3] + h[1]  # the whole base, as the pipeline's x has it
     xi_next = f.F @ xi + np.outer(f.Fu[:, 0], u_prev) + f.K @ innov
     maps_A, maps_B = [], []
     for phase in range(c.every):
@@ -152,9 +154,9 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
         plan = [unit("plan", j) for j in range(5)]  # u0, θp0, θp1, dp0, dp1
         xi_out = unit("xi_out")
         if phase == 0:
-            xi_out = xi_out + c.Ts * (xhat[0] + xhat[2])
-            z = np.vstack([xhat[0], xhat[1], xi_out, xhat[2], xhat[3], u_prev])
-            plan = [c.law[0] @ z, xhat[0], c.law[1] @ z, xhat[2], xhat[3]]
+            xi_out = xi_out + c.Ts * (xhat[0] + d_all)
+            z = np.vstack([xhat[0], xhat[1], xi_out, xhat[2], xhat[3], h[0], h[1], u_prev])
+            plan = [c.law[0] @ z, xhat[0], c.law[1] @ z, d_all, ddot_all]
         nxt[L["xi_out"]] = xi_out
         nxt[L["plan"]] = np.vstack(plan)
         u0, th0, th1, d0, d1 = plan
@@ -461,7 +463,7 @@ def response(c, p: AxisPlant, w_of: np.ndarray, started: bool = False, angle_err
     if started and isinstance(c, Controller) and m:
         from ..control.estimator import axis_start
 
-        axis_start(s[L["xi"]], float(w_of[0]), 0.0)  # a view: fills s in place
+        axis_start(s[L["xi"]], float(w_of[0]), 0.0, n=c.est.L.shape[0])  # a view: fills s in place
         s[L["dprev"]] = w_of[0]
     GW = W @ Gam.T  # the inputs' share of every period at once: only Φ s is sequential
     for j, gw in enumerate(GW):
