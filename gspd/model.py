@@ -92,7 +92,7 @@ class InnerPlant:
 
 def inner_plant(cfg: Config, axes=AXES, *, bandwidth_scale: float = 1.0, delay_scale: float = 1.0,
                 rolloff: bool = True, jacobian: np.ndarray | None = None) -> InnerPlant:
-    """Generalized plant of control.md §4 for the rig (continuous time).
+    """Generalized plant of the inner-loop design (docs/design.md) for the rig (continuous time).
 
     States: delayed servos, base disturbance d (first-order filtered w∞), error integral ξ.
     e = J·θ + d (attitude error against the outer loop's trajectory; J the axis coupling),
@@ -214,7 +214,7 @@ def effort_rolloff(k: int, weight: float, corner_hz: float, gain: float) -> cont
     """W(s) = weight·(1 + s/ω₁)/(1 + s/ω₂) on k channels, ω₂ = gain·ω₁: the effort weight is `weight`
     below the corner and `gain` times that far above it, so an H2 design pays for the command's
     high-frequency content (sensor noise, vibration) and leaves it out (seed 003's claim for its H2
-    part, control.md §8)."""
+    part)."""
     w2 = 2 * math.pi * corner_hz * gain
     I = np.eye(k)
     return control.ss(-w2 * I, w2 * I, weight * (1 - gain) * I, weight * gain * I)

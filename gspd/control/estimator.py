@@ -80,7 +80,7 @@ def axis_filter(cfg: Config, i: int):
     e, a = cfg["estimator"], AXES[i]
     dt = 1.0 / cfg["loop"]["rate_hz"]
     delay = max(e["delay_s"] or loop_delay(cfg).transport, dt)  # at least one sample: the frame read this tick was sampled before it
-    # Scale to the noise-to-disturbance ratio the filter is normalized by (seed000.md §5.1).
+    # Scale to the noise-to-disturbance ratio the filter is normalized by (gspd.design.delay_filter).
     q = e["disturbance_accel"]
     rho = (e["angle_noise"] / q, e["gyro_noise"] / q)
     kappa = math.inf if e["kind"] == "kalman" else e["kappa"]

@@ -1,13 +1,14 @@
-"""Delay-augmented discrete H∞ filter (control.md §5, seed 000), with the Kalman filter as its γ → ∞ limit.
+"""Delay-augmented discrete H∞ filter (seed 000: E. Ateş's MSc thesis), with the Kalman filter as its γ → ∞ limit.
 
 The target model (default: the thesis's double integrator, its eq. 2.26 with ε = 0) is observed
 through a delay of h s: y_k = θ_{k−N} + v_k, N = round(h/T). The state is augmented with the
 delayed samples, ξ_k = [x_k, θ_{k−1}, …, θ_{k−N}], and the a-posteriori H∞ filter comes from the
-Krein-space Riccati recursion (seed000.md §5.2 A), iterated to steady state offline (the Kalman case, γ = ∞, solved as scipy's DARE). γ_min is found
+Krein-space Riccati recursion (E. Ateş, "H∞ filter based target tracking under time delayed
+measurements", MSc thesis), iterated to steady state offline (the Kalman case, γ = ∞, solved as scipy's DARE). γ_min is found
 by bisection on the recursion's existence condition; the filter is built at γ = κ·γ_min (κ > 1 moves
 it toward Kalman and away from passing AHRS noise through with gain γ/ρ).
 
-Normalization (scale-free, seed000.md §1.4): unit disturbance w (acceleration density) and
+Normalization (scale-free, as in the thesis): unit disturbance w (acceleration density) and
 measurement noise ρ·v, so ρ is the noise-to-disturbance ratio in s².
 """
 
@@ -175,7 +176,7 @@ def hinf_delay_filter(h: float, rho, dt: float, model: TargetModel | None = None
 
 
 def thesis_gamma_opt(h: float, rho: float) -> tuple[float, float]:
-    """Closed form of seed000.md §2 (the thesis's scalar equation), as an oracle: (x*, γ_opt = ρ/x*)."""
+    """The thesis's closed form for its scalar equation, as an oracle: (x*, γ_opt = ρ/x*)."""
     hr = h / math.sqrt(rho)
 
     def f(x: float, sign: int) -> float:
