@@ -328,6 +328,11 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     if d["rolloff_gain"] > 1 and d["rolloff_hz"] * d["rolloff_gain"] >= d["pole_radius_hz"]:
         raise ConfigError(source, "design.rolloff_gain", f"rolloff_hz × rolloff_gain = {d['rolloff_hz'] * d['rolloff_gain']:g} Hz "
                           f"must stay below design.pole_radius_hz = {d['pole_radius_hz']:g} Hz (the weight's pole is a closed-loop pole)")
+    e = raw["estimator"]
+    swaying = [a for a in AXES if e[f"sway_{a}_hz"] > 0]
+    if swaying and e["kind"] != "kalman":
+        raise ConfigError(source, f"estimator.sway_{swaying[0]}_hz", "a modelled sway needs estimator.kind = \"kalman\": the H∞ "
+                          "filter's γ bisection iterates its Riccati recursion, 35 s a start-up on the sway's model")
     g = raw["guard"]
     if g["motion"] and not _beside(source, g["motion"]).is_file():
         raise ConfigError(source, "guard.motion", f"{_beside(source, g['motion'])}: no such file (a scenario TOML; '' = the compare scenario)")

@@ -118,11 +118,14 @@ def base_sway(run: Run) -> dict:
     from .config import AXES
     from .sway import line
 
-    base = run.attitude - run.command
+    base, t = run.attitude - run.command, run.t
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if len(back):  # the daemon restarted within the recording (its clock starts again): its last run
+        base, t = base[back[-1] + 1:], t[back[-1] + 1:]
     out = {}
     for i, a in enumerate(AXES):
         try:
-            s = line(run.t, base[:, i])
+            s = line(t, base[:, i])
         except ValueError as exc:
             return {"none": str(exc)}
         out[a] = {"frequency_hz": s.frequency_hz, "amplitude_deg": math.degrees(s.amplitude), "share": s.share,

@@ -112,3 +112,27 @@ def test_design_verifies_the_sway_model_over_the_set(tmp_path):
     bad = design("[estimator]\nsway_pitch_hz = 3.0\nsway_noise = 1.0\n")
     assert bad.returncode == 65
     assert "unstable in the uncertainty set" in bad.stderr and "estimator.sway_noise (now 1)" in bad.stderr
+
+
+def test_a_sway_with_the_hinf_estimator_is_a_config_error():
+    from gspd.config import config_from_dict
+    from gspd.tomlschema import ConfigError
+
+    with pytest.raises(ConfigError, match=r"estimator.sway_roll_hz.*needs estimator.kind = \"kalman\""):
+        config_from_dict({"estimator": {"kind": "hinf", "sway_roll_hz": 0.8}})
+    assert config_from_dict({"estimator": {"kind": "hinf"}})["estimator"]["kind"] == "hinf"
+
+
+def test_a_daemon_restart_within_the_recording_keeps_its_last_run():
+    """The telemetry's t starts again when the daemon restarts: the sway is read from the last run."""
+    from types import SimpleNamespace
+
+    from gspd.report import base_sway
+
+    t1, t2 = np.arange(0.0, 8.0, DT), np.arange(0.0, 20.0, DT)
+    att = np.zeros((len(t1) + len(t2), 3))
+    att[len(t1):, 2] = math.radians(4.0) * np.sin(2 * math.pi * 0.7 * t2)
+    att[:len(t1), 2] = math.radians(4.0) * np.sin(2 * math.pi * 1.9 * t1)  # the run before: another motion
+    run = SimpleNamespace(t=np.concatenate([t1 + 100.0, t2]), attitude=att, command=np.zeros_like(att))
+    sway = base_sway(run)
+    assert sway["roll"]["dominant"] and sway["roll"]["frequency_hz"] == pytest.approx(0.7, abs=0.005)
