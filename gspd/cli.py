@@ -125,7 +125,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
         print("gspd design: warning: the whole double loop is unstable on part of the uncertainty set (see above): on such a rig "
               "the daemon's loop guard hands the gimbal to the PID", file=sys.stderr)
     summary = rd.summary()
-    summary["whole_loop"] = whole
+    summary["whole_loop"] = {**whole, "keys": cfg.loop_keys()}  # what it verified (gspd.design.artifact.loop_changes)
     summary["design_time_s"] = time.perf_counter() - t0
     write_artifact(out, rd.K, fingerprint=cfg.design_fingerprint(), rig=cfg["rig"]["name"], kind=cfg["design"]["kind"], summary=summary)
     for a in rd.axes:

@@ -283,6 +283,9 @@ CONFIG = Table(
 )
 
 
+LOOP_SECTIONS = ("estimator", "mpc", "shaping", "uncertainty")
+
+
 @dataclass(frozen=True)
 class Config:
     raw: dict[str, Any]
@@ -301,6 +304,12 @@ class Config:
         blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk != "port"} for k in keys}  # paths do not shape K
         blob["decouple"] = self.raw["controller"]["decouple"]  # the coupling the design sees (gspd.model.design_coupling)
         return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+
+    def loop_keys(self) -> dict[str, Any]:
+        """The tables `gspd design`'s whole-loop check reads beyond the fingerprint's: the estimator,
+        the MPC and its ID weights, and the uncertainty set it verifies over. The artifact records
+        them, so a loop retuned after its design is not run as if verified."""
+        return {k: dict(self.raw[k]) for k in LOOP_SECTIONS}
 
 
 def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:

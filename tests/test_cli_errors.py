@@ -76,17 +76,22 @@ def test_config_check_refuses_what_run_refuses(tmp_path):
         assert r.returncode == 78 and "needs a 'hinf' artifact" in r.stderr, (args, r.stderr)
 
 
-def test_run_refuses_a_double_loop_unstable_on_its_own_plant(tmp_path):
-    """The estimator and MPC knobs are not in the design's fingerprint: a loop retuned past stability
-    after its design is refused at start (the loop guard has no quiet level to take bounds from)."""
+def test_run_refuses_a_double_loop_retuned_after_its_design(tmp_path):
+    """The estimator and MPC knobs are not in the design's fingerprint, but its whole-loop check read
+    them: a loop retuned after its design is refused at start, naming the keys, and `gspd design`
+    refuses the retuned loop, unstable on its own plant."""
     (tmp_path / "ok.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n')
     r = gspd("design", "--config", tmp_path / "ok.toml", "--out", tmp_path / "c.json", timeout=300)
     assert r.returncode == 0, r.stderr
     (tmp_path / "bad.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n'
                                        '[estimator]\ndisturbance_accel = 5.0\n[mpc]\nq_error = 5e4\n')
-    r = gspd("run", "--config", tmp_path / "bad.toml", "--duration", "1")
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert r.returncode == 65 and len(lines) == 1 and "unstable on the config's own" in lines[0], r.stderr
+    for args in (["run", "--config", tmp_path / "bad.toml", "--duration", "1"], ["config", "check", tmp_path / "bad.toml"]):
+        r = gspd(*args)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 78 and len(lines) == 1 and "run `gspd design` again" in lines[0], r.stderr
+        assert "estimator.disturbance_accel" in lines[0] and "mpc.q_error" in lines[0], lines[0]
+    r = gspd("design", "--config", tmp_path / "bad.toml", "--out", tmp_path / "c.json", timeout=300)
+    assert r.returncode == 65 and "unstable on the config's own plant" in r.stderr.strip().splitlines()[-1], r.stderr
 
 
 def test_a_recording_that_received_nothing_says_so_and_fails(tmp_path):

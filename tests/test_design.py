@@ -238,6 +238,30 @@ def test_artifact_round_trip_and_fingerprint(rig_design, tmp_path):
     check_fingerprint(art, config_from_dict({"ahrs": {"port": "/dev/ttyACM3"}}))
     doc = json.loads(path.read_text())
     assert {"A", "B", "C", "D"} <= set(doc["K"]) and doc["software"]["clarabel"] and doc["created"]
+
+
+def test_an_artifact_runs_only_with_the_loop_keys_its_whole_loop_check_verified(rig_design, tmp_path):
+    """The estimator, MPC and uncertainty keys do not shape K, so they are not in the fingerprint,
+    but the whole-loop check verified them: `gspd run` refuses a loop retuned after its design,
+    naming what changed, and one no `gspd design` verified."""
+    from gspd.design.artifact import artifact_for
+
+    here = {"controller": {"artifact": str(tmp_path / "c.json")}}
+    cfg = config_from_dict(here)
+    summary = rig_design.summary()
+    write_artifact(tmp_path / "c.json", rig_design.K, fingerprint=cfg.design_fingerprint(), rig="kntu", kind="mixed", summary=summary)
+    with pytest.raises(ArtifactError, match="holds no whole-loop check"):
+        artifact_for(cfg)
+    summary["whole_loop"] = {"nominal_stable": True, "keys": cfg.loop_keys()}
+    write_artifact(tmp_path / "c.json", rig_design.K, fingerprint=cfg.design_fingerprint(), rig="kntu", kind="mixed", summary=summary)
+    assert artifact_for(cfg) is not None
+    assert artifact_for(config_from_dict({**here, "ahrs": {"port": "/dev/ttyACM3"}, "guard": {"margin": 2.0}})) is not None
+    for change, named in (({"estimator": {"sway_pitch_hz": 1.2}}, "estimator.sway_pitch_hz 0.0 → 1.2"),
+                          ({"mpc": {"q_error": 5e4}}, "mpc.q_error"),
+                          ({"uncertainty": {"ahrs_latency_s": [0.0, 0.02]}}, "uncertainty.ahrs_latency_s [0.0, 0.016] → [0.0, 0.02]")):
+        with pytest.raises(ArtifactError, match="run `gspd design` again") as exc:
+            artifact_for(config_from_dict({**here, **change}))
+        assert named in str(exc.value), exc.value
     (tmp_path / "bad.json").write_text('{"format": "something"}')
     with pytest.raises(ArtifactError, match="not a gspd controller"):
         load_artifact(tmp_path / "bad.json")

@@ -77,6 +77,7 @@ def test_the_daemon_refuses_commands_that_point_beyond_the_verified_range(artifa
         summary["schedule"] = {**summary["schedule"], "range_deg": verified}
         cfg = config_from_dict({**WIDE, "controller": {"artifact": str(tmp_path / "c.json"), "configuration": "idmpc/mixed"},
                                 "commands": {"enabled": True, "pitch_limit_deg": limit}})
+        summary["whole_loop"] = {"keys": cfg.loop_keys()}  # as `gspd design` records it
         write_artifact(tmp_path / "c.json", _K(art), fingerprint=cfg.design_fingerprint(), rig=cfg["rig"]["name"],
                        kind="mixed", summary=summary)
         if ok:

@@ -93,6 +93,17 @@ def test_the_virtual_bench_works_as_installed(tmp_path):
         _, err = daemon.communicate(timeout=60)
         assert daemon.returncode == 0, err
         assert "to=RUNNING" in err and "to=SAFE" not in err, err
+        # a restart keeps the artifact; one after the config changed designs it again (the daemon refuses a stale one)
+        art, conf = root / "var/lib/gspd/controller.json", root / "etc/gspd/gspd-virtual.toml"
+        designed = art.stat().st_mtime_ns
+        design_pre = [pre for pre in _exec_lines(daemon_unit, "ExecStartPre") if " design " in pre]
+        assert len(design_pre) == 1
+        assert subprocess.run(design_pre[0], shell=True, env=env, capture_output=True, timeout=300).returncode == 0
+        assert art.stat().st_mtime_ns == designed
+        later = time.time() + 5.0
+        os.utime(conf, (later, later))
+        r = subprocess.run(design_pre[0], shell=True, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "wrote" in r.stdout and art.stat().st_mtime_ns != designed, r.stderr
     finally:
         for p in (daemon, sim):
             if p is not None and p.poll() is None:

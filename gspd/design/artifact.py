@@ -131,10 +131,34 @@ def check_fingerprint(artifact: Artifact, cfg) -> None:
         raise ArtifactError(f"artifact sample time {artifact.dt} s does not match loop.rate_hz = {rate}")
 
 
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def loop_changes(art: Artifact, cfg) -> list[str]:
+    """The keys (`Config.loop_keys`: estimator, MPC, uncertainty set) that differ from those the
+    artifact's whole-loop check was made with, as "key old → new". An artifact without that check
+    (one `gspd bench` writes for its own runs, or an older gspd's) is refused: nothing verified it."""
+    rec = (art.meta.get("design") or {}).get("whole_loop") or {}
+    if "keys" not in rec:
+        raise ArtifactError(f"{cfg['controller']['artifact']}: holds no whole-loop check of its double loop "
+                            "(written by a bench or an older gspd): run `gspd design` again")
+    was = _flat(rec["keys"])
+    now = _flat(json.loads(json.dumps(_clean(cfg.loop_keys()))))
+    return [f"{k} {was.get(k, '(none)')} → {now.get(k, '(none)')}" for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
+
+
 def artifact_for(cfg) -> Artifact | None:
     """The controller artifact the config's `controller.configuration` runs, checked as `gspd run`
     and `gspd config check` both need it: present, readable, of this config's fingerprint and of the
-    configuration's kind. None for a baseline (PID/NLPID), which needs none. Raises ArtifactError."""
+    configuration's kind, its whole loop verified with the config's estimator, MPC and uncertainty
+    keys (`loop_changes`). None for a baseline (PID/NLPID), which needs none. Raises ArtifactError."""
     configuration = cfg["controller"]["configuration"]
     if "/" not in configuration:
         return None
@@ -144,6 +168,11 @@ def artifact_for(cfg) -> Artifact | None:
     if art.meta.get("kind") != kind:
         raise ArtifactError(f"controller.configuration {configuration!r} needs a {kind!r} artifact, "
                             f"{cfg['controller']['artifact']} holds a {art.meta.get('kind')!r} one")
+    changed = loop_changes(art, cfg)
+    if changed:
+        more = f" and {len(changed) - 4} more" if len(changed) > 4 else ""
+        raise ArtifactError(f"{cfg['controller']['artifact']}: `gspd design` verified the whole double loop with other "
+                            f"keys than the config's ({', '.join(changed[:4])}{more}): run `gspd design` again")
     c = cfg["commands"]
     verified = (art.meta.get("design") or {}).get("schedule") or {}
     if c["enabled"] and c["pitch_limit_deg"] > verified.get("range_deg", 0.0):
