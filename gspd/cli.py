@@ -117,9 +117,12 @@ def _cmd_design(args: argparse.Namespace) -> int:
         return EXIT_DESIGN
     if not whole["set_stable"]:
         if cfg["verify"]["require_set_stable"]:
+            e = cfg["estimator"]
             print("gspd: design failed: the whole double loop is unstable in the uncertainty set (see above) and "
                   "verify.require_set_stable is true; nothing written (`gspd tune` finds knobs stable on the set"
-                  + (f"; with the sway modelled ({sway}), a lower estimator.sway_noise (now {cfg['estimator']['sway_noise']:g}) "
+                  + (f"; the H∞ estimator (estimator.kind = \"hinf\") is not what they were tuned with: a larger estimator.kappa "
+                     f"(now {e['kappa']:g}) moves it toward their Kalman filter" if e["kind"] == "hinf" else "")
+                  + (f"; with the sway modelled ({sway}), a lower estimator.sway_noise (now {e['sway_noise']:g}) "
                      "follows it more slowly and holds more of the set" if sway else "") + ")", file=sys.stderr)
             return EXIT_DESIGN
         print("gspd design: warning: the whole double loop is unstable on part of the uncertainty set (see above): on such a rig "

@@ -229,7 +229,7 @@ CONFIG = Table(
         "estimator": Table(
             {
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (seed 000, gspd.design.delay_filter)"),
-                "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through)"),
+                "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through; the defaults' knobs, tuned with the Kalman filter, leave the H∞ filter unstable on two of the uncertainty set's vertices at 1.5 and hold the set at 3: `gspd design` checks it)"),
                 "delay_s": Field(float, 0.0, 0.0, 0.5, doc="the delay the estimator predicts over; 0 = the loop's transport delay (SSC-32 frame hold + serial string + ahrs.latency_s, gspd.delays)"),
                 "disturbance_accel": Field(float, 3.769e-4, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise; `gspd tune`, as mpc.q_error; was 0.1, then 0.002)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
@@ -337,11 +337,6 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     if d["rolloff_gain"] > 1 and d["rolloff_hz"] * d["rolloff_gain"] >= d["pole_radius_hz"]:
         raise ConfigError(source, "design.rolloff_gain", f"rolloff_hz × rolloff_gain = {d['rolloff_hz'] * d['rolloff_gain']:g} Hz "
                           f"must stay below design.pole_radius_hz = {d['pole_radius_hz']:g} Hz (the weight's pole is a closed-loop pole)")
-    e = raw["estimator"]
-    swaying = [a for a in AXES if e[f"sway_{a}_hz"] > 0]
-    if swaying and e["kind"] != "kalman":
-        raise ConfigError(source, f"estimator.sway_{swaying[0]}_hz", "a modelled sway needs estimator.kind = \"kalman\": the H∞ "
-                          "filter's γ bisection iterates its Riccati recursion, 35 s a start-up on the sway's model")
     g = raw["guard"]
     if g["motion"] and not _beside(source, g["motion"]).is_file():
         raise ConfigError(source, "guard.motion", f"{_beside(source, g['motion'])}: no such file (a scenario TOML; '' = the compare scenario)")

@@ -67,3 +67,18 @@ def test_custom_model_and_bad_input():
     assert f.gamma_min < thesis_gamma_opt(0.5, 0.25)[1] * 1.01  # damping only makes the target easier
     with pytest.raises(ValueError):
         hinf_delay_filter(0.001, 0.25, 0.01)
+
+
+def test_gamma_min_of_a_lightly_damped_model_is_the_recursions_own():
+    """A base-sway resonator (gspd.control.estimator) makes the Krein-space recursion converge in
+    tens of thousands of steps; the filter's DARE solution is its fixed point: the recursion, run
+    long, converges just above the bisected γ_min to the same P and fails just below it."""
+    from gspd.control.estimator import axis_model
+    from gspd.design.delay_filter import _augment, _riccati
+
+    model, rho = axis_model(9.0, 0.8, 1.2, 0.05), np.array([0.33, 0.53])
+    f = hinf_delay_filter(0.0129, rho, 0.005, model, kappa=1.05, estimate="state")
+    _, F, _, G, Hm, L, R = _augment(model, 0.0129, rho, 0.005, "state")
+    P = _riccati(F, G, Hm, L, R, f.gamma, max_iter=400_000)
+    assert P is not None and np.abs(P - f.P).max() <= 1e-4 * np.abs(P).max()
+    assert _riccati(F, G, Hm, L, R, 0.97 * f.gamma_min, max_iter=400_000) is None

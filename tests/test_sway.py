@@ -112,15 +112,13 @@ def test_design_verifies_the_sway_model_over_the_set(tmp_path):
     bad = design("[estimator]\nsway_pitch_hz = 3.0\nsway_noise = 1.0\n")
     assert bad.returncode == 65
     assert "unstable in the uncertainty set" in bad.stderr and "estimator.sway_noise (now 1)" in bad.stderr
-
-
-def test_a_sway_with_the_hinf_estimator_is_a_config_error():
-    from gspd.config import config_from_dict
-    from gspd.tomlschema import ConfigError
-
-    with pytest.raises(ConfigError, match=r"estimator.sway_roll_hz.*needs estimator.kind = \"kalman\""):
-        config_from_dict({"estimator": {"kind": "hinf", "sway_roll_hz": 0.8}})
-    assert config_from_dict({"estimator": {"kind": "hinf"}})["estimator"]["kind"] == "hinf"
+    # The H∞ estimator (its γ bisection on the sway's model: DARE, seconds, not the 35 s of the recursion):
+    # at the default κ 1.5 it is not stable on the set (as without the sway), at 3 it is.
+    hinf = "[estimator]\nkind = 'hinf'\nsway_pitch_hz = 1.2\nsway_roll_hz = 0.8\n"
+    bad = design(hinf)
+    assert bad.returncode == 65 and "a larger estimator.kappa (now 1.5)" in bad.stderr, bad.stderr
+    ok = design(hinf + "kappa = 3.0\n")
+    assert ok.returncode == 0 and ok.stdout.count("8/8 vertices and 50/50 sampled rigs stable") == 3, ok.stdout
 
 
 def test_a_daemon_restart_within_the_recording_keeps_its_last_run():

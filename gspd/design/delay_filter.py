@@ -4,8 +4,8 @@ The target model (default: the thesis's double integrator, its eq. 2.26 with ε 
 through a delay of h s: y_k = θ_{k−N} + v_k, N = round(h/T). The state is augmented with the
 delayed samples, ξ_k = [x_k, θ_{k−1}, …, θ_{k−N}], and the a-posteriori H∞ filter comes from the
 Krein-space Riccati recursion (E. Ateş, "H∞ filter based target tracking under time delayed
-measurements", MSc thesis), iterated to steady state offline (the Kalman case, γ = ∞, solved as scipy's DARE). γ_min is found
-by bisection on the recursion's existence condition; the filter is built at γ = κ·γ_min (κ > 1 moves
+measurements", MSc thesis), its steady state solved offline as scipy's DARE (`_steady`). γ_min is
+found by bisection on the filter's existence condition; the filter is built at γ = κ·γ_min (κ > 1 moves
 it toward Kalman and away from passing AHRS noise through with gain γ/ρ).
 
 Normalization (scale-free, as in the thesis): unit disturbance w (acceleration density) and
@@ -103,20 +103,39 @@ def _augment(model: TargetModel, h: float, rho: np.ndarray, dt: float, estimate:
     return N, F, Fu, G, H, L, R
 
 
-def _kalman(F, G, H, R):
-    """The γ = ∞ case of `_riccati` (the a-priori Kalman Riccati equation) solved directly: the
-    iteration converges in thousands of steps on a model with a lightly damped mode (a base sway
-    resonator, `gspd.control.estimator`), scipy's DARE in milliseconds, to the same P (3e-7 relative
-    on the double-integrator model). The outputs are whitened first (R = I: the same P), which keeps
-    the DARE's Schur reordering well conditioned when the noise is far below the disturbance
-    (`estimator.disturbance_accel` 5: 5e-8 from the iteration, and unsolvable unwhitened); where it
-    still is not, the recursion. None when neither finds a stabilizing solution."""
+def _steady(F, G, H, L, R, gamma: float, recursion: bool = True):
+    """The steady state of `_riccati` solved directly, as scipy's DARE: the recursion's fixed point
+    is the DARE's with B = [H; L] and the indefinite weight diag(R, −γ² I) (the Krein-space form;
+    γ = ∞ drops L: the Kalman filter). The iteration needs thousands of steps on a model with a
+    lightly damped mode (a base sway resonator, `gspd.control.estimator`): at its 20 000 it stopped
+    short near γ_min and put γ_min at 1.03 where it is 0.537 (300 000 steps agree with the DARE to
+    3e-5), and took 37 s; the DARE takes milliseconds (3e-7 relative to the recursion on the
+    double-integrator model, the same γ_min to 1e-6). Rows are scaled first (R^(−1/2) on the
+    outputs, 1/γ on L: the same P), which keeps the DARE's Schur reordering well conditioned when
+    the noise is far below the disturbance (`estimator.disturbance_accel` 5: unsolvable unscaled);
+    where it still is not, the recursion (`recursion`; the bisection does without: below γ_min the
+    DARE has no stabilizing solution and raises, and the recursion takes a second to say so). The
+    H∞ filter exists at γ when that solution is positive semi-definite and γ² I − L P_f Lᵀ > 0
+    (Hassibi, Sayed & Kailath, *Indefinite-Quadratic Estimation and Control*, the infinite-horizon
+    filter). None when there is none."""
     W = np.linalg.inv(np.linalg.cholesky(R))
+    hinf = math.isfinite(gamma)
+    B = np.vstack([W @ H, L / gamma]) if hinf else W @ H
+    S = scipy.linalg.block_diag(np.eye(R.shape[0]), -np.eye(L.shape[0])) if hinf else np.eye(R.shape[0])
     try:
-        P = scipy.linalg.solve_discrete_are(F.T, (W @ H).T, G @ G.T, np.eye(R.shape[0]))
+        P = scipy.linalg.solve_discrete_are(F.T, B.T, G @ G.T, S)
     except (np.linalg.LinAlgError, ValueError):
-        return _riccati(F, G, H, np.zeros((0, F.shape[0])), R, math.inf)
-    return 0.5 * (P + P.T) if np.all(np.isfinite(P)) else None
+        return _riccati(F, G, H, L if hinf else np.zeros((0, F.shape[0])), R, gamma) if recursion else None
+    if not np.all(np.isfinite(P)):
+        return None
+    P = 0.5 * (P + P.T)
+    if np.linalg.eigvalsh(P).min() < -1e-9 * max(1.0, np.abs(P).max()):
+        return None
+    if hinf:
+        Pf = P - P @ H.T @ np.linalg.solve(R + H @ P @ H.T, H @ P)
+        if not np.all(np.linalg.eigvalsh(gamma * gamma * np.eye(L.shape[0]) - L @ Pf @ L.T) > 0):
+            return None
+    return P
 
 
 def _riccati(F, G, H, L, R, gamma: float, tol: float = 1e-9, max_iter: int = 20000):
@@ -156,16 +175,16 @@ def hinf_delay_filter(h: float, rho, dt: float, model: TargetModel | None = None
     gamma_min = None
     if gamma is None:
         lo, hi = 0.0, max(float(rho.max()), 1e-12)
-        while _riccati(F, G, H, L, R, hi) is None:
+        while _steady(F, G, H, L, R, hi, recursion=False) is None:
             lo, hi = hi, hi * 2.0
             if hi > 1e12:
                 raise ValueError("no finite γ admits a filter: the delay-augmented model is not detectable")
         while hi - lo > rtol * hi:
             mid = 0.5 * (lo + hi)
-            lo, hi = (lo, mid) if _riccati(F, G, H, L, R, mid) is not None else (mid, hi)
+            lo, hi = (lo, mid) if _steady(F, G, H, L, R, mid, recursion=False) is not None else (mid, hi)
         gamma_min = hi
         gamma = kappa * gamma_min
-    P = _kalman(F, G, H, R) if math.isinf(gamma) else _riccati(F, G, H, L, R, gamma)
+    P = _steady(F, G, H, L, R, gamma)
     if P is None:
         raise ValueError(f"γ = {gamma:.6g} is below γ_min: no H∞ filter exists")
     S = R + H @ P @ H.T
