@@ -11,6 +11,18 @@ from .config import AXES
 from .telemetry import Subscriber
 
 
+def sway_line(sw: dict) -> str:
+    """The status's base sway (gspd.daemon.swaywatch) as one line."""
+    from .sway import MIN_S
+
+    if sw["window_s"] < MIN_S:
+        return f"base sway: measuring ({sw['window_s']:.0f} of {MIN_S:g} s of base)"
+    found = [f"{a} {v['frequency_hz']:.3f} Hz {v['amplitude_deg']:.2f}°"
+             + (f" (modelled {v['modelled_hz']:g} Hz)" if v["modelled_hz"] else " (not modelled)")
+             for a in AXES if (v := sw.get(a)) and v["dominant"]]
+    return "base sway: " + (" · ".join(found) if found else "none") + f" (last {sw['window_s']:.0f} s)"
+
+
 def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, connect: str = "", alive: list[str] | None = None) -> str:
     shown = "every rig" if rig == "*" else f"rig {rig}"
     lines = [f"gspd monitor — {shown}"]
@@ -30,6 +42,9 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
             moving = [a for a, m in zip(AXES, g.get("moving", ())) if m]
             lines.append(f"loop guard: {g['level']:.2f} of its bound now, peak {g['peak']:.2f} (1 hands the gimbal to the fallback)"
                          + (f"; {', '.join(moving)} on the move bound" if moving else ""))
+        sw = status.get("sway")
+        if sw:
+            lines.append(sway_line(sw))
     else:
         where = f"gspd/{rig}/status" + (f" at {connect}" if connect else "")
         lines.append(f"waiting for {where} … rigs alive: {', '.join(alive) if alive else 'none seen'}")
@@ -43,7 +58,7 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
                          f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}"
                          + (f" {tel['axis_modes'][i]:>7s} {d(tel['target'][i]):7.2f}" if pointing else ""))
     for e in events[-3:]:
-        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "reason", "device", "state") if k in e))
+        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "reason", "device", "state", "axis", "advice") if k in e))
     return "\n".join(lines)
 
 

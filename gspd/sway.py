@@ -5,8 +5,11 @@ The base is read as the platform's measured attitude less the commanded servo an
 status's stabilization ratio is taken against; the servo's lag behind its command shifts the phase,
 not the frequency). A Hann-windowed, zero-padded periodogram of it over `BAND`, its peak refined by
 a parabola through the log power of the three bins around it. An axis has a sway when that peak's
-line (the window's main lobe, ±2 bins) holds at least `SHARE` of the band's power; broadband motion
-(vibration, a walker's steps of varying pace) has none, and then no frequency is suggested.
+line (the window's main lobe, ±2 bins) holds at least `SHARE` of the band's power and swings at
+least `MIN_AMPLITUDE_DEG`; broadband motion (vibration, a walker's steps of varying pace) has none,
+and then no frequency is suggested. (The amplitude floor: a base swaying on pitch and roll moves the
+Euler yaw at their sum and difference frequencies, 0.18° at 2.0 Hz on 4° and 5° at 1.2 and 0.8 Hz,
+half the band's power, not worth a model.)
 """
 
 from __future__ import annotations
@@ -15,9 +18,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 
 BAND = (0.2, 3.0)  # Hz: below, the base's ramp model predicts it well over the MPC's horizon; above, the config's bound
 SHARE = 0.5  # of the band's power in the line, for a sway
+MIN_AMPLITUDE_DEG = 0.5  # a line this small is not worth its model: the loops' error is larger
 MIN_S = 10.0  # a recording shorter than this has too few periods of the band's slow end to tell
 PAD = 16  # zero padding: the periodogram on a 16× finer grid than its resolution
 
@@ -33,7 +38,7 @@ class Sway:
 
     @property
     def dominant(self) -> bool:
-        return self.share >= SHARE
+        return self.share >= SHARE and self.amplitude >= math.radians(MIN_AMPLITUDE_DEG)
 
 
 def uniform(t: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -55,8 +60,9 @@ def line(t: np.ndarray, x: np.ndarray) -> Sway:
     k = np.arange(n)
     y = y - np.polyval(np.polyfit(k, y, 1), k)  # a drift or a slow turn is no sway
     win = np.hanning(n)
-    spec = np.fft.rfft(y * win, PAD * n)
-    freq = np.fft.rfftfreq(PAD * n, dt)
+    m = scipy.fft.next_fast_len(PAD * n, real=True)  # 16 × a prime length took 1.2 ms, a fast one 0.05 ms
+    spec = np.fft.rfft(y * win, m)
+    freq = np.fft.rfftfreq(m, dt)
     power = np.abs(spec) ** 2
     band = (freq >= BAND[0]) & (freq <= min(BAND[1], 0.5 / dt))
     total = float(power[band].sum())

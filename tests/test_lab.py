@@ -140,3 +140,15 @@ def test_bad_recordings_are_named(tmp_path, recording):
     assert r.returncode == 65 and "no gspd telemetry" in r.stderr and "gspd/x/status" in r.stderr
     r = gspd("report", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "d"))
     assert r.returncode == 65 and "no such file" in r.stderr
+
+
+def test_render_shows_the_base_sway_and_its_events():
+    status = {"mode": "RUNNING", "fault_names": [], "links": {"ahrs": "up", "servo": "up"}, "configuration": "pid",
+              "sway": {"window_s": 4.0, "pitch": None, "yaw": None, "roll": None}}
+    assert "base sway: measuring (4 of 10 s of base)" in render(None, status, [], "x")
+    line = {"frequency_hz": 1.2, "amplitude_deg": 4.1, "share": 0.99, "dominant": True, "modelled_hz": 0.0}
+    status["sway"] = {"window_s": 30.0, "pitch": line, "yaw": {**line, "dominant": False},
+                      "roll": {**line, "frequency_hz": 0.8, "modelled_hz": 0.95}}
+    out = render(None, status, [{"t": 11.0, "kind": "sway", "axis": "pitch", "advice": "estimator.sway_pitch_hz = 1.200 would model it"}], "x")
+    assert "base sway: pitch 1.200 Hz 4.10° (not modelled) · roll 0.800 Hz 4.10° (modelled 0.95 Hz) (last 30 s)" in out, out
+    assert "yaw 1.200" not in out and "sway: axis=pitch, advice=estimator.sway_pitch_hz = 1.200 would model it" in out, out

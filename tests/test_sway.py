@@ -1,6 +1,7 @@
 """The base's sway found in a recording (gspd.sway, and `gspd report`'s section on it)."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -134,3 +135,88 @@ def test_a_daemon_restart_within_the_recording_keeps_its_last_run():
     run = SimpleNamespace(t=np.concatenate([t1 + 100.0, t2]), attitude=att, command=np.zeros_like(att))
     sway = base_sway(run)
     assert sway["roll"]["dominant"] and sway["roll"]["frequency_hz"] == pytest.approx(0.7, abs=0.005)
+
+
+def _watch(modelled=(0.0, 0.0, 0.0), seconds=20.0, sway_hz=1.8, amplitude_deg=4.0, t0=0.0, w=None, seed=0):
+    """A SwayWatch fed as the daemon feeds it: 200 Hz, a pitch sway, a broadband yaw, a still roll;
+    the status's one-axis-a-second updates. Returns the watch and the events."""
+    from gspd.daemon.swaywatch import SwayWatch
+
+    rng = np.random.default_rng(seed)
+    w = w or SwayWatch(200.0, modelled)
+    events, base = [], np.zeros(3)
+    for k in range(int(seconds * 200)):
+        t = t0 + k / 200
+        base[0] = math.radians(amplitude_deg) * math.sin(2 * math.pi * sway_hz * t) + 2e-3 * rng.standard_normal()
+        base[1] = 0.02 * rng.standard_normal()
+        base[2] = 1e-4 * rng.standard_normal()
+        w.add(t, base)
+        if k % 200 == 199:
+            events += w.update()
+    return w, events
+
+
+def test_the_daemon_watches_the_sway_and_says_what_the_config_should_model():
+    """The daemon's live counterpart of the report: after 10 s of base, per axis the line and its
+    share; a dominant one is announced once, with the config line to write, or the mismatch of
+    the one the config models; it is announced again when it moves, and said over when it fades."""
+    w, ev = _watch(seconds=9.9)
+    assert ev == [] and w.status()["pitch"] is None
+    w, ev = _watch(seconds=20.0)
+    assert [e["axis"] for e in ev] == ["pitch"], ev
+    assert ev[0]["frequency_hz"] == pytest.approx(1.8, abs=0.01) and ev[0]["amplitude_deg"] == pytest.approx(4.0, rel=0.1)
+    assert "estimator.sway_pitch_hz = 1.80" in ev[0]["advice"] and "gspd design" in ev[0]["advice"]
+    st = w.status()
+    assert st["pitch"]["dominant"] and not st["yaw"]["dominant"] and st["window_s"] == pytest.approx(20.0, abs=0.2)
+    _, ev = _watch(modelled=(1.2, 0.0, 0.0))
+    assert "is 50 % off" in ev[0]["advice"] and "1.800 would model it" in ev[0]["advice"], ev
+    _, ev = _watch(modelled=(1.8, 0.0, 0.0))
+    assert ev[0]["advice"].startswith("modelled"), ev
+    # the base keeps swaying: no new event; it changes pace by 10 %: announced again; it stops: over
+    w, _ = _watch(seconds=20.0)
+    w, ev = _watch(seconds=20.0, t0=20.0, w=w)
+    assert ev == []
+    w, ev = _watch(seconds=40.0, t0=40.0, w=w, sway_hz=1.98)
+    assert [round(e["frequency_hz"], 1) for e in ev] == [2.0], ev
+    w, ev = _watch(seconds=40.0, t0=80.0, w=w, amplitude_deg=0.0)
+    assert len(ev) == 1 and ev[0]["frequency_hz"] is None and "over" in ev[0]["advice"], ev
+    # a gap (the AHRS lost, SAFE) starts the window again
+    w, _ = _watch(seconds=20.0, t0=200.0, w=w)
+    assert w.span() == pytest.approx(20.0, abs=0.2)
+
+
+@pytest.mark.hil
+def test_the_running_daemon_announces_the_base_sway(tmp_path):
+    """The real daemon over ptys, the PID holding the platform on a base that sways on pitch at
+    1.2 Hz and on roll at 0.8 Hz; the config models roll at 0.95 Hz. Within 10 s of base plus the
+    3 s the watch takes to reach each axis, the events name the pitch line and the config line
+    to write for it, and the roll model 16 % off; the status carries the lines."""
+    import signal
+
+    from test_hil import Rig
+
+    base = ("[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n"
+            "[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 5.0\nfrequency_hz = 0.8\n")
+    r = Rig(tmp_path, scenario=base, config="[estimator]\nsway_roll_hz = 0.95\n")
+    try:
+        r.start()
+        running = r.wait_mode("RUNNING", 20)
+        end = time.monotonic() + 25.0
+        while time.monotonic() < end:
+            sway = {e["axis"]: e for e in r.sub.decoded("event") if e["kind"] == "sway"}
+            if {"pitch", "roll"} <= set(sway):
+                break
+            assert r.daemon.poll() is None, r.daemon.stderr.read()
+            time.sleep(0.2)
+        assert set(sway) == {"pitch", "roll"}, sway
+        p, q = sway["pitch"], sway["roll"]
+        assert p["frequency_hz"] == pytest.approx(1.2, abs=0.02) and p["amplitude_deg"] == pytest.approx(4.0, rel=0.2), p
+        assert "estimator.sway_pitch_hz = 1.2" in p["advice"] and p["modelled_hz"] == 0.0, p
+        assert q["frequency_hz"] == pytest.approx(0.8, abs=0.02) and "estimator.sway_roll_hz = 0.95 is 16 % off" in q["advice"], q
+        assert 10.0 <= min(p["t"], q["t"]) - running["t"] <= 20.0, (running["t"], p["t"], q["t"])
+        st = r.sub.decoded("status")[-1]["sway"]
+        assert st["pitch"]["dominant"] and st["roll"]["dominant"] and st["roll"]["modelled_hz"] == 0.95, st
+        r.daemon.send_signal(signal.SIGTERM)
+        assert r.daemon.wait(5) == 0
+    finally:
+        r.close()

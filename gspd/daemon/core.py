@@ -23,6 +23,7 @@ import time
 from .. import service
 from ..commands import Reply
 from ..config import AXES, Config, credentials, tls_files
+from ..control.estimator import sway_hz
 from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
 from ..control.reference import Limits, ReferenceGenerator
@@ -38,6 +39,7 @@ from .commands import CommandServer, apply as apply_command
 from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
 from .supervisor import CONTROLLING, Supervisor
+from .swaywatch import SwayWatch
 from .timing import Timing
 
 EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE: a resource the daemon needs is taken
@@ -107,6 +109,7 @@ class Daemon:
         self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])
         self.injector = Injector(cfg["inject"])
         self.stabilization = Stabilization(int(round(cfg["loop"]["rate_hz"])))
+        self.sway = SwayWatch(cfg["loop"]["rate_hz"], sway_hz(cfg))
         self.timing = Timing()
         self.counters: collections.Counter = collections.Counter()
         self.t = 0.0
@@ -330,6 +333,8 @@ class Daemon:
                 service.notify("READY=1")  # after the first good tick
                 self.ready_sent = True
         self.stabilization.add(self.pipeline.base_observed(), g.angles)
+        if fresh and self.controlling:
+            self.sway.add(self.t, self.pipeline.base_observed())
         self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,
                              self._pulses, self._tick_compute_us, self._tick_jitter_us)
 
@@ -416,6 +421,8 @@ class Daemon:
 
     # ---- status -----------------------------------------------------------------------------------
     def _status(self) -> None:
+        for e in self.sway.update():
+            self.event("sway", **e)
         p = self.pipeline
         solver = None
         if p.double:
@@ -433,6 +440,7 @@ class Daemon:
             "telemetry": {"state": self.telemetry.state, "detail": self.telemetry.detail},
             "timing": self.timing.summary(), "solver": solver,
             "stabilization": self.stabilization.ratios(),
+            "sway": self.sway.status(),
             "guard": self.loopguard.status() if self.loopguard is not None and self.primary.double else None,
             "counters": {
                 "ticks": p.stats.ticks, "frames": dec.frames if dec else 0,
