@@ -183,6 +183,10 @@ def test_the_daemon_watches_the_sway_and_says_what_the_config_should_model():
     # a gap (the AHRS lost, SAFE) starts the window again
     w, _ = _watch(seconds=20.0, t0=200.0, w=w)
     assert w.span() == pytest.approx(20.0, abs=0.2)
+    # a non-finite sample is left out, not analysed
+    w.add(220.0, np.array([math.nan, 0.0, math.inf]))
+    w, ev = _watch(seconds=5.0, t0=220.005, w=w)
+    assert np.all(np.isfinite(w.x)) and w.lines[0].frequency_hz == pytest.approx(1.8, abs=0.01)
 
 
 @pytest.mark.hil

@@ -54,7 +54,10 @@ class SwayWatch:
         self._next_axis = 0
 
     def add(self, t: float, base: np.ndarray) -> None:
-        """One fresh sample of the base (rad) at loop time `t` (s). Allocation-free."""
+        """One fresh sample of the base (rad) at loop time `t` (s). Allocation-free; a non-finite
+        sample is left out (the frame guard should never pass one; the periodogram must not see it)."""
+        if not (math.isfinite(base[0]) and math.isfinite(base[1]) and math.isfinite(base[2])):
+            return
         if t - self._last_t > GAP_S:
             self.k = self._m = 0
             self._sum[:] = 0.0
