@@ -110,7 +110,8 @@ def _steady(F, G, H, L, R, gamma: float, recursion: bool = True):
     lightly damped mode (a base sway resonator, `gspd.control.estimator`): at its 20 000 it stopped
     short near γ_min and put γ_min at 1.03 where it is 0.537 (300 000 steps agree with the DARE to
     3e-5), and took 37 s; the DARE takes milliseconds (3e-7 relative to the recursion on the
-    double-integrator model, the same γ_min to 1e-6). Rows are scaled first (R^(−1/2) on the
+    double-integrator model, γ_min the same to six digits at the config's noise; where the
+    recursion differs near γ_min it is the recursion stopping short). Rows are scaled first (R^(−1/2) on the
     outputs, 1/γ on L: the same P), which keeps the DARE's Schur reordering well conditioned when
     the noise is far below the disturbance (`estimator.disturbance_accel` 5: unsolvable unscaled);
     where it still is not, the recursion (`recursion`; the bisection does without: below γ_min the
