@@ -6,7 +6,9 @@ status's stabilization ratio is taken against; the servo's lag behind its comman
 not the frequency). A Hann-windowed, zero-padded periodogram of it over `BAND`, its peak refined by
 a parabola through the log power of the three bins around it. An axis has a sway when that peak's
 line (the window's main lobe, ±2 bins) holds at least `SHARE` of the band's power and swings at
-least `MIN_AMPLITUDE_DEG`; broadband motion (vibration, a walker's steps of varying pace) has none,
+least `MIN_AMPLITUDE_DEG`, and that peak is one of the whole spectrum (a turn of the vehicle, a
+step in yaw, spreads its power as 1/f: its strongest bin in the band is the band's edge, with more
+below it; on the demo walker's 15° turn, 30 s read as a 0.204 Hz "line" with 59 % of the band); broadband motion (vibration, a walker's steps of varying pace) has none,
 and then no frequency is suggested. (The amplitude floor: a base swaying on pitch and roll moves the
 Euler yaw at their sum and difference frequencies, 0.18° at 2.0 Hz on 4° and 5° at 1.2 and 0.8 Hz,
 half the band's power, not worth a model.)
@@ -35,10 +37,11 @@ class Sway:
     amplitude: float
     share: float
     resolution_hz: float  # 1 / duration: two lines closer than this are one
+    peak: bool = True  # a maximum of the whole spectrum, not the band's edge on a slower motion's skirt
 
     @property
     def dominant(self) -> bool:
-        return self.share >= SHARE and self.amplitude >= math.radians(MIN_AMPLITUDE_DEG)
+        return self.peak and self.share >= SHARE and self.amplitude >= math.radians(MIN_AMPLITUDE_DEG)
 
 
 def uniform(t: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -70,9 +73,10 @@ def line(t: np.ndarray, x: np.ndarray) -> Sway:
         return Sway(0.0, 0.0, 0.0, 1.0 / duration)
     idx = np.flatnonzero(band)
     j = int(idx[np.argmax(power[band])])
+    peak = bool(power[j] >= power[j - 1] and (j + 1 == len(power) or power[j] >= power[j + 1]))
     a, b, c = np.log(power[j - 1:j + 2] + 1e-300)
     shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) < 0 else 0.0
     f = float(freq[j] + shift * (freq[1] - freq[0]))
     lobe = band & (np.abs(freq - f) <= 2.0 / (n * dt))
     amp = 2.0 * math.sqrt(float(power[j])) / float(win.sum())
-    return Sway(f, amp, float(power[lobe].sum()) / total, 1.0 / duration)
+    return Sway(f, amp, float(power[lobe].sum()) / total, 1.0 / duration, peak)

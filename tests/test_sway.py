@@ -40,6 +40,22 @@ def test_broadband_motion_has_no_sway():
     assert not line(t, walk).dominant
 
 
+def test_a_turn_is_no_sway_and_a_slow_line_still_is():
+    """A turn of the vehicle (15° in 2 s, 10 s into 30 s, with a tremor): the band's strongest bin
+    is its 0.2 Hz edge on the turn's 1/f skirt, with 65 % of the band's power and 1° "amplitude",
+    and no line (the demo walker's turn, seen by the daemon, read so before the rule); a true
+    sway just above the edge is one."""
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 30.0, DT)
+    turn = math.radians(15.0) * np.clip((t - 10.0) / 2.0, 0.0, 1.0) + vibration(rng, len(t), math.radians(0.2))
+    s = line(t, turn)
+    assert s.share >= 0.5 and s.amplitude >= math.radians(0.5), s  # what share and amplitude alone would call a sway
+    assert not s.peak and not s.dominant and s.frequency_hz < 0.21, s
+    slow = math.radians(3.0) * np.sin(2 * math.pi * 0.25 * t) + vibration(rng, len(t), math.radians(0.5))
+    s = line(t, slow)
+    assert s.peak and s.dominant and s.frequency_hz == pytest.approx(0.25, abs=0.005), s
+
+
 def test_missed_ticks_do_not_move_the_line():
     t = np.arange(0.0, 20.0, DT)
     keep = np.random.default_rng(2).random(len(t)) > 0.2  # a fifth of the telemetry lost
