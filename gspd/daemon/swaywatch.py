@@ -51,6 +51,7 @@ class SwayWatch:
         self.modelled = tuple(float(f) for f in modelled_hz)
         self.lines: list[Sway | None] = [None, None, None]
         self.announced = [0.0, 0.0, 0.0]  # the frequency last announced per axis (0: none)
+        self.absent_told = [False, False, False]  # a modelled sway not seen in a whole window, said once
         self._next_axis = 0
 
     def add(self, t: float, base: np.ndarray) -> None:
@@ -82,7 +83,8 @@ class SwayWatch:
 
     def update(self) -> list[dict]:
         """Analyse the next axis (once the window holds `MIN_S`); the events for what changed on it:
-        a sway found, moved by more than `MOVED`, or gone."""
+        a sway found, moved by more than `MOVED`, or gone; or, once, a modelled sway not seen in a
+        whole window."""
         if self.span() < MIN_S:
             self.lines = [None, None, None]
             return []
@@ -95,12 +97,18 @@ class SwayWatch:
         axis, was = AXES[i], self.announced[i]
         if s.dominant and (was == 0 or abs(s.frequency_hz - was) > MOVED * was):
             self.announced[i] = s.frequency_hz
+            self.absent_told[i] = False
             return [{"axis": axis, "frequency_hz": round(s.frequency_hz, 4), "amplitude_deg": round(math.degrees(s.amplitude), 3),
                      "share": round(s.share, 3), "modelled_hz": self.modelled[i], "advice": advice(axis, s, self.modelled[i])}]
         if was and s.share < GONE:
             self.announced[i] = 0.0
             return [{"axis": axis, "frequency_hz": None, "share": round(s.share, 3), "modelled_hz": self.modelled[i],
                      "advice": f"the sway at {was:.3f} Hz is over"}]
+        if not was and not s.dominant and self.modelled[i] > 0 and not self.absent_told[i] and self.k >= self.n:
+            self.absent_told[i] = True
+            return [{"axis": axis, "frequency_hz": None, "share": round(s.share, 3), "modelled_hz": self.modelled[i],
+                     "advice": f"estimator.sway_{axis}_hz = {self.modelled[i]:g} is set, but the base has shown no sway on "
+                               f"{axis} in the last {WINDOW_S:g} s"}]
         return []
 
     def status(self) -> dict:
