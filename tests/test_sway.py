@@ -246,3 +246,47 @@ def test_the_running_daemon_announces_the_base_sway(tmp_path):
         assert r.daemon.wait(5) == 0
     finally:
         r.close()
+
+
+@pytest.mark.slow
+@pytest.mark.hil
+def test_the_sway_workflow_from_the_daemons_advice_to_a_modelled_loop(tmp_path):
+    """What a lab does, end to end over ptys on the demo walker (`make run`'s scenario): run the
+    designed double loop, take the `sway` events' frequencies into the config, `gspd design`
+    again, and run: the watch says both lines are modelled and the loop tracks better (0.857° →
+    0.568° RMS measured by hand, docs/lab.md). About 100 s: `make soak`."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from test_hil import Rig
+
+    demo = (Path(__file__).parent.parent / "sim/scenarios/demo.toml").read_text()
+
+    def run(sub: str, extra: str) -> tuple[dict, float]:
+        d = tmp_path / sub
+        d.mkdir()
+        r = Rig(d, scenario=demo, config=extra, configuration="idmpc/mixed", artifact=d / "c.json")
+        try:
+            p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(d / "rig.toml"), "--out", str(d / "c.json")],
+                               capture_output=True, text=True, timeout=300)
+            assert p.returncode == 0, p.stderr
+            r.start(duration=32.0)
+            running = r.wait_mode("RUNNING", 20)
+            assert r.daemon.wait(60) == 0, r.daemon.stderr.read()
+            sway = {e["axis"]: e for e in r.sub.decoded("event") if e["kind"] == "sway" and e["frequency_hz"]}
+            err = np.array([m["error"] for m in r.sub.decoded("telemetry") if m["t"] >= running["t"] + 8.0])
+            return sway, math.degrees(float(np.sqrt(np.mean(err ** 2))))
+        finally:
+            if r.daemon is not None and r.daemon.poll() is None:
+                r.daemon.send_signal(signal.SIGTERM)
+            r.close()
+
+    first, rms0 = run("first", "")
+    assert set(first) == {"pitch", "roll"}, first
+    assert first["pitch"]["frequency_hz"] == pytest.approx(1.8, abs=0.02) and first["roll"]["frequency_hz"] == pytest.approx(0.9, abs=0.02)
+    lines = "".join(f"sway_{a}_hz = {e['frequency_hz']}\n" for a, e in first.items())
+    second, rms1 = run("second", "[estimator]\n" + lines)
+    assert set(second) == {"pitch", "roll"} and all(e["advice"].startswith("modelled") for e in second.values()), second
+    assert rms1 < 0.85 * rms0, (rms0, rms1)
