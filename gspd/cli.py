@@ -190,7 +190,19 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     print(f"{args.file}: config OK (rig {cfg['rig']['name']}, {cfg['loop']['rate_hz']:g} Hz, {cfg['controller']['configuration']})")
     if art is not None:
         print(f"{cfg['controller']['artifact']}: artifact OK (fingerprint {art.fingerprint}, kind {art.meta.get('kind')})")
+        print(f"{cfg['controller']['artifact']}: {verified_line(art.meta['design']['whole_loop'])}")
     return 0
+
+
+def verified_line(whole: dict) -> str:
+    """What the artifact's whole-loop check found, as `gspd config check` says it."""
+    axes = whole.get("axes", {})
+    per = ", ".join(f"{a} {v['vertices_stable']}/{v['vertices']} vertices and {v['sampled_stable']}/{whole.get('samples', 0)} sampled rigs"
+                    for a, v in axes.items())
+    if whole.get("set_stable"):
+        return f"whole double loop verified stable on its plant and the uncertainty set ({per})"
+    return (f"whole double loop stable on its plant but NOT on the whole uncertainty set ({per}; designed with "
+            "verify.require_set_stable = false): on such a rig the loop guard hands the gimbal to the PID")
 
 
 def _rig_and_connect(args: argparse.Namespace) -> tuple[str, str]:

@@ -83,6 +83,9 @@ def test_run_refuses_a_double_loop_retuned_after_its_design(tmp_path):
     (tmp_path / "ok.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n')
     r = gspd("design", "--config", tmp_path / "ok.toml", "--out", tmp_path / "c.json", timeout=300)
     assert r.returncode == 0, r.stderr
+    r = gspd("config", "check", tmp_path / "ok.toml")
+    assert r.returncode == 0 and "c.json: whole double loop verified stable on its plant and the uncertainty set (pitch 8/8 " \
+        "vertices and 50/50 sampled rigs, yaw 8/8" in r.stdout, r.stdout
     (tmp_path / "bad.toml").write_text('[controller]\nartifact = "c.json"\n[telemetry]\nmode = "off"\n'
                                        '[estimator]\ndisturbance_accel = 5.0\n[mpc]\nq_error = 5e4\n')
     for args in (["run", "--config", tmp_path / "bad.toml", "--duration", "1"], ["config", "check", tmp_path / "bad.toml"]):

@@ -463,6 +463,15 @@ def detuned_artifact(tmp_path_factory):
     return d / "c.json"
 
 
+def test_config_check_says_the_detuned_loop_is_not_verified_on_the_set(detuned_artifact, tmp_path):
+    """Designed with verify.require_set_stable = false: `gspd config check` accepts it and says
+    where it is not verified, and what guards such a rig."""
+    (tmp_path / "d.toml").write_text(DETUNED + f'[controller]\nartifact = "{detuned_artifact}"\n')
+    r = subprocess.run([sys.executable, "-m", "gspd", "config", "check", str(tmp_path / "d.toml")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "NOT on the whole uncertainty set" in r.stdout and "loop guard hands the gimbal to the PID" in r.stdout, r.stdout
+
+
 def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig, detuned_artifact):
     """An AHRS with 30 ms latency (the uncertainty set ends at 21 ms) and a double loop whose
     knobs are those before `gspd tune` (the tuned loop holds there): it oscillates; the guard
