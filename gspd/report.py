@@ -140,7 +140,8 @@ def sway_lines(sway: dict) -> list[str]:
     if "none" in sway:
         return [f"Not measured: {sway['none']}."]
     lines = ["The base's motion (the attitude less the commanded servo angle): per axis its strongest line in "
-             f"0.2–3 Hz and that line's share of the band's power (a sway from {SHARE:.0%} and {MIN_AMPLITUDE_DEG:g}°).", "",
+             f"0.2–3 Hz and that line's share of the band's power (a sway: a peak of the whole spectrum, from {SHARE:.0%} "
+             f"and {MIN_AMPLITUDE_DEG:g}°).", "",
              "| axis | line (Hz) | amplitude (°) | share | sway |", "|---|---|---|---|---|"]
     lines += [f"| {a} | {v['frequency_hz']:.3f} | {v['amplitude_deg']:.2f} | {v['share']:.0%} | {'yes' if v['dominant'] else 'no'} |"
               for a, v in sway.items()]

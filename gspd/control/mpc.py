@@ -32,6 +32,7 @@ import scipy.sparse as sp
 from ..config import AXES, Config
 from ..delays import loop_delay
 from . import shaping
+from .estimator import sway_hz
 
 EPS = 1e-3  # OSQP's absolute and relative tolerance: a first move within ~EPS of a bound sits on it
 
@@ -158,8 +159,6 @@ class IDMPC:
         self.nz = nb + self.ns
         self._offsets = np.zeros((3, N + 1, 2))  # (d_k − r_k, ḋ_k − ṙ_k)
         self._t_lead = np.arange(N + 1) * Ts + self.lead
-        from .estimator import sway_hz
-
         rows = [disturbance_rows(self._t_lead, f) for f in sway_hz(cfg)]
         self._dP = np.stack([r[0] for r in rows])  # (3, N+1, ND): d_k from [d, ḋ, h, ḣ]
         self._dQ = np.stack([r[1] for r in rows])  # ḋ_k
@@ -271,8 +270,10 @@ class IDMPC:
         caller refreshed the T_i weights itself (in an earlier tick, to spread the work)."""
         st = self.stats
         offs = self._offsets
-        np.subtract(np.einsum("akj,aj->ak", self._dP, dist), ref, out=offs[:, :, 0])
-        np.subtract(np.einsum("akj,aj->ak", self._dQ, dist), ref_rate, out=offs[:, :, 1])
+        np.einsum("akj,aj->ak", self._dP, dist, out=offs[:, :, 0])  # the base over the horizon, in place
+        offs[:, :, 0] -= ref
+        np.einsum("akj,aj->ak", self._dQ, dist, out=offs[:, :, 1])
+        offs[:, :, 1] -= ref_rate
         if weights and self.weights_due():
             self.refresh_weights(x0[:, 0] + offs[:, 0, 0], x0[:, 1] + offs[:, 0, 1])
         st.solves += 1

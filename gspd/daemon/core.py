@@ -332,9 +332,10 @@ class Daemon:
             if sent and not self.ready_sent:
                 service.notify("READY=1")  # after the first good tick
                 self.ready_sent = True
-        self.stabilization.add(self.pipeline.base_observed(), g.angles)
+        base = self.pipeline.base_observed()
+        self.stabilization.add(base, g.angles)
         if fresh and self.controlling:
-            self.sway.add(self.t, self.pipeline.base_observed())
+            self.sway.add(self.t, base)
         self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,
                              self._pulses, self._tick_compute_us, self._tick_jitter_us)
 

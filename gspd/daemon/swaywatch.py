@@ -98,8 +98,9 @@ class SwayWatch:
         if s.dominant and (was == 0 or abs(s.frequency_hz - was) > MOVED * was):
             self.announced[i] = s.frequency_hz
             self.absent_told[i] = False
-            return [{"axis": axis, "frequency_hz": round(s.frequency_hz, 4), "amplitude_deg": round(math.degrees(s.amplitude), 3),
-                     "share": round(s.share, 3), "modelled_hz": self.modelled[i], "advice": advice(axis, s, self.modelled[i])}]
+            fields = self._fields(i)
+            del fields["dominant"]  # an announced line is one
+            return [{"axis": axis, **fields, "advice": advice(axis, s, self.modelled[i])}]
         if was and s.share < GONE:
             self.announced[i] = 0.0
             return [{"axis": axis, "frequency_hz": None, "share": round(s.share, 3), "modelled_hz": self.modelled[i],
@@ -111,10 +112,13 @@ class SwayWatch:
                                f"{axis} in the last {WINDOW_S:g} s"}]
         return []
 
+    def _fields(self, i: int) -> dict:
+        """Axis `i`'s latest line as the status and the events carry it."""
+        s = self.lines[i]
+        return {"frequency_hz": round(s.frequency_hz, 4), "amplitude_deg": round(math.degrees(s.amplitude), 3),
+                "share": round(s.share, 3), "dominant": s.dominant, "modelled_hz": self.modelled[i]}
+
     def status(self) -> dict:
         """Per axis the latest line (null before `MIN_S` of base), for the 1 Hz status."""
-        out = {"window_s": round(self.span(), 1)}
-        for a, s, f in zip(AXES, self.lines, self.modelled):
-            out[a] = None if s is None else {"frequency_hz": round(s.frequency_hz, 4), "amplitude_deg": round(math.degrees(s.amplitude), 3),
-                                             "share": round(s.share, 3), "dominant": s.dominant, "modelled_hz": f}
-        return out
+        return {"window_s": round(self.span(), 1),
+                **{a: None if self.lines[i] is None else self._fields(i) for i, a in enumerate(AXES)}}
