@@ -108,8 +108,9 @@ def test_point_follow_and_neutral_through_commands(rig):
     # The follow centre tracks the estimator's base (through the follow filter), which overshoots the
     # pan's end by up to 1.4° and returns over 2 s (the tuned estimator is slow on the base's
     # acceleration, docs/control.md); the dead band then keeps the centre where the overshoot put
-    # it: 15° to 16.4°.
-    t = r.wait(lambda t: -0.5 < deg(t, "reference", 1) - 15 < 2.0 and -1.5 < deg(t, "attitude", 1) - 15 < 2.5, 5,
+    # it: 15° to 16.4°, and once 17.1° (a full `make test` on a loaded machine: the real daemon's
+    # missed ticks move the estimate's overshoot).
+    t = r.wait(lambda t: -0.5 < deg(t, "reference", 1) - 15 < 2.5 and -1.5 < deg(t, "attitude", 1) - 15 < 2.5, 5,
                "yaw follows the 20° pan less the 5° dead band")
     assert t["axis_modes"][1] == "follow"
     assert send(r, "attitude", {"yaw": 30, "yaw_frame": "earth"})["result"] == "accepted"
