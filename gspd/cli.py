@@ -25,6 +25,31 @@ class UsageError(Exception):
         self.code = code
 
 
+def number(kind: type, lo: float, hi: float = math.inf, *, above: bool = False):
+    """An argparse `type` for a finite number in [lo, hi] ((lo, hi] with `above`): a bad value is
+    refused while parsing, before any design or connection, naming the option and the range."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+        if not (math.isfinite(v) and (v > lo if above else v >= lo) and v <= hi):
+            where = (f"more than {lo:g}" if above else f"at least {lo:g}") + ("" if math.isinf(hi) else f" and at most {hi:g}")
+            raise argparse.ArgumentTypeError(f"must be {where}, got {text}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, exiting EX_USAGE (64) on a bad argument as gspd's own checks do (not argparse's 2)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def out_file(path: str | Path, option: str) -> Path:
     """An output file's path, checked before any work: its folder exists, it is not a folder."""
     p = Path(path)
@@ -250,7 +275,10 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     from .monitor import monitor
 
     rig, connect = _rig_and_connect(args)
-    return monitor(rig, connect, duration=args.duration, plot=args.plot)
+    if not monitor(rig, connect, duration=args.duration, plot=args.plot):
+        print(f"gspd: monitor: nothing received from rig {rig!r} at {connect}: {NO_DATA_HINT}", file=sys.stderr)
+        return EXIT_NO_DATA
+    return 0
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -260,13 +288,14 @@ def _cmd_record(args: argparse.Namespace) -> int:
     rig, connect = _rig_and_connect(args)
     counts = record(out, rig, connect, args.duration)
     if not sum(counts.values()):
-        print(f"gspd: record: nothing received from rig {rig!r} at {connect}: is the daemon running, with telemetry "
-              f"on, and reachable there? ({out} holds no messages)", file=sys.stderr)
+        print(f"gspd: record: nothing received from rig {rig!r} at {connect}: {NO_DATA_HINT} ({out} holds no messages)",
+              file=sys.stderr)
         return EXIT_NO_DATA
     return 0
 
 
 EXIT_NO_DATA = 66  # sysexits.h EX_NOINPUT: the input (the rig's telemetry) never came
+NO_DATA_HINT = "is the daemon running, with telemetry on, and reachable there?"
 
 
 def _cmd_foxglove(args: argparse.Namespace) -> int:
@@ -297,8 +326,7 @@ def _cmd_foxglove(args: argparse.Namespace) -> int:
         print(f"gspd: foxglove: {exc}", file=sys.stderr)
         return EXIT_UNAVAILABLE
     if not counts:
-        print(f"gspd: foxglove: nothing received from rig {rig!r} at {connect}: is the daemon running, with telemetry on, "
-              "and reachable there?", file=sys.stderr)
+        print(f"gspd: foxglove: nothing received from rig {rig!r} at {connect}: {NO_DATA_HINT}", file=sys.stderr)
         return EXIT_NO_DATA
     print("gspd foxglove: forwarded " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     return 0
@@ -408,13 +436,13 @@ def _write_fragment(text: str, out: Path | None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
+    p = _Parser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
                                 formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"gspd {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run the controller daemon on the devices named in the config")
     r.add_argument("--config", type=Path, required=True, help="gspd config TOML")
-    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until SIGTERM)")
+    r.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="stop after this many seconds (default: until SIGTERM)")
     r.add_argument("--status-lines", action="store_true", help="print one status line a second")
     r.set_defaults(func=_cmd_run)
     cf = sub.add_parser("config", help="config tools")
@@ -425,13 +453,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="serve the virtual rig on ptys in real time")
     s.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: built-in defaults)")
     s.add_argument("--run-dir", default="run", help="directory for the device symlinks (default: ./run)")
-    s.add_argument("--duration", type=float, default=None, help="seconds to run (default: the scenario's; 0 = until Ctrl-C)")
+    s.add_argument("--duration", type=number(float, 0.0), default=None, help="seconds to run (default: the scenario's; 0 = until Ctrl-C)")
     s.set_defaults(func=_cmd_sim)
     d = sub.add_parser("design", help="design the inner-loop controller and write the artifact")
     d.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
     d.add_argument("--out", default="controller.json", help="artifact path (default: controller.json)")
     d.add_argument("--pareto", default=None, help="also sweep gamma and save the front as PNG (+ .json)")
-    d.add_argument("--pareto-points", type=int, default=20, help="designs in the sweep")
+    d.add_argument("--pareto-points", type=number(int, 2, 1000), default=20, help="designs in the sweep")
     d.set_defaults(func=_cmd_design)
     tu = sub.add_parser("tune", help="tune the double loop's knobs for stability over the uncertainty set (whole-loop model), or the PID's gains")
     tu.add_argument("--config", type=Path, default=None, help="gspd config TOML: the start point and the set (default: built-in defaults)")
@@ -452,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
     mo.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
     mo.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
-    mo.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    mo.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="seconds (default: until Ctrl-C)")
     mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
     mo.set_defaults(func=_cmd_monitor)
     idf = sub.add_parser("identify", help="measure each servo (natural frequency, damping, slew) and the loop delay on the "
@@ -473,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     cm.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
     cm.add_argument("--user", default=None, help="zenoh user (commands.users; default: $GSPD_ZENOH_USER)")
     cm.add_argument("--password-file", default=None, help="file holding that user's password (default: $GSPD_ZENOH_PASSWORD)")
-    cm.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the reply")
+    cm.add_argument("--timeout", type=number(float, 0.0, 600.0, above=True), default=2.0, help="seconds to wait for the reply")
     cv = cm.add_subparsers(dest="verb", required=True)
     pt = cv.add_parser("point", help="attitude target (deg): pitch and roll locked to the horizon, yaw with the vehicle unless --yaw-frame earth")
     for a in ("pitch", "yaw", "roll"):
@@ -505,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
     rc.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
     rc.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
-    rc.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    rc.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="seconds (default: until Ctrl-C)")
     rc.set_defaults(func=_cmd_record)
     fx = sub.add_parser("foxglove", help="serve the rig's telemetry and 3-D frames to Foxglove (WebSocket, foxglove-sdk)")
     fx.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")
@@ -513,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
     fx.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (0.0.0.0: every interface)")
     fx.add_argument("--port", type=int, default=8765, help="WebSocket port (Foxglove's default 8765; 0: any free port)")
-    fx.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    fx.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="seconds (default: until Ctrl-C)")
     fx.add_argument("--layout", default=None, help="write the Foxglove layout for the rig (3-D frames, error and command "
                     "plots, mode) to this file and exit (the repo's docs/foxglove-layout.json is the default rig's)")
     fx.set_defaults(func=_cmd_foxglove)
@@ -528,8 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = bsub.add_parser("compare", help="every configuration on one scenario: the paper's Table 1 on our rig")
     c.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
     c.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: sim/scenarios/compare.toml)")
-    c.add_argument("--seeds", type=int, default=3, help="noise realizations per configuration (means and ranges)")
-    c.add_argument("--duration", type=float, default=None, help="seconds per run (default: the scenario's)")
+    c.add_argument("--seeds", type=number(int, 1, 1000), default=3, help="noise realizations per configuration (means and ranges)")
+    c.add_argument("--duration", type=number(float, 2.0), default=None, help="seconds per run, at least 2: the first second settles (default: the scenario's)")
     c.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
     c.add_argument("--plot", type=Path, default=None, help="write the comparison figure (PNG) here")
     c.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
@@ -541,8 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
     rb.add_argument("--scheduler", default=None, help="run on the dask.distributed cluster at this scheduler address "
                     "(tcp://host:8786; the optional `cluster` extra) instead of local processes")
-    rb.add_argument("--seed", type=int, default=1, help="seed of the hypercube")
-    rb.add_argument("--duration", type=float, default=10.0, help="seconds of closed loop per run")
+    rb.add_argument("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of the hypercube")
+    rb.add_argument("--duration", type=number(float, 2.0), default=10.0, help="seconds of closed loop per run (at least 2: the first second settles)")
     rb.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
     rb.add_argument("--plot", type=Path, default=None, help="write tracking RMS against each parameter (PNG) here")
     rb.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
@@ -560,7 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scenario", type=Path, default=None, help="base motion and noise (default: sim/scenarios/compare.toml); its reference is replaced by the sweep")
     sw.add_argument("--amplitude", type=float, default=60.0, help="the staircase's widest pitch, degrees (10–75)")
     sw.add_argument("--rigs", type=int, default=12, help="rigs drawn from the set (Latin hypercube) besides the nominal")
-    sw.add_argument("--seed", type=int, default=1, help="seed of the hypercube")
+    sw.add_argument("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of the hypercube")
     sw.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
     sw.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
     sw.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
@@ -576,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.set_defaults(func=lambda a: __import__("gspd.paper.bench", fromlist=["x"]).main(a))
     t = bsub.add_parser("tick", help="per-tick compute time of each stage, and the MPC against cvxpy")
     t.add_argument("--config", type=Path, default=None, help="gspd config TOML (default: built-in defaults)")
-    t.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of closed loop to time")
+    t.add_argument("--seconds", type=number(float, 2.0), default=20.0, help="simulated seconds of closed loop to time (at least 2: the first second is warm-up, left out)")
     t.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
     t.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
     t.set_defaults(func=lambda a: __import__("gspd.bench", fromlist=["x"]).main_tick(a))

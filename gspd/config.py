@@ -229,7 +229,7 @@ CONFIG = Table(
         "estimator": Table(
             {
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (seed 000, gspd.design.delay_filter)"),
-                "kappa": Field(float, 1.5, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through; the defaults' knobs, tuned with the Kalman filter, leave the H∞ filter unstable on two of the uncertainty set's vertices at 1.5 and pass `gspd design`'s whole-loop check at 3; with a sway, `gspd bench robust` still finds corners of the set it loses, where the Kalman filter holds them: docs/control.md § A known sway)"),
+                "kappa": Field(float, 3.0, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through; with the defaults' knobs, tuned with the Kalman filter, 1.5 leaves the H∞ filter unstable on two of the uncertainty set's vertices and `gspd design` refuses it, 2 passes with moves that ring past 5 s, 3 passes: docs/control.md § A known sway; was 1.5)"),
                 "delay_s": Field(float, 0.0, 0.0, 0.5, doc="the delay the estimator predicts over; 0 = the loop's transport delay (SSC-32 frame hold + serial string + ahrs.latency_s, gspd.delays)"),
                 "disturbance_accel": Field(float, 3.769e-4, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise; `gspd tune`, as mpc.q_error; was 0.1, then 0.002)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
@@ -284,6 +284,10 @@ CONFIG = Table(
 
 
 LOOP_SECTIONS = ("estimator", "mpc", "shaping", "uncertainty")
+# keys of those tables the whole-loop check does not read: how the QP is solved and when, the frame
+# guard's jump bound, the soft limit's slacks (inactive in the linear law the check verifies)
+RUN_ONLY_KEYS = frozenset({"mpc.solve_ahead", "mpc.max_iter", "mpc.weight_every", "mpc.weight_update_tol",
+                           "mpc.attitude_limit_deg", "estimator.max_jump_deg"})
 
 
 @dataclass(frozen=True)
@@ -308,8 +312,10 @@ class Config:
     def loop_keys(self) -> dict[str, Any]:
         """The tables `gspd design`'s whole-loop check reads beyond the fingerprint's: the estimator,
         the MPC and its ID weights, and the uncertainty set it verifies over. The artifact records
-        them, so a loop retuned after its design is not run as if verified."""
-        return {k: dict(self.raw[k]) for k in LOOP_SECTIONS}
+        them, so a loop retuned after its design is not run as if verified; a key the check does not
+        read (`RUN_ONLY_KEYS`: an OSQP iteration bound, solving ahead) is left out, so changing it needs
+        no new design."""
+        return {k: {kk: v for kk, v in self.raw[k].items() if f"{k}.{kk}" not in RUN_ONLY_KEYS} for k in LOOP_SECTIONS}
 
 
 def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:

@@ -63,7 +63,9 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
 
 
 def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> int:
+    """The live view until `duration` (or Ctrl-C); returns how many status and telemetry messages came."""
     sub = Subscriber(rig, connect=connect)
+    seen = 0
     t_end = None if not duration else time.monotonic() + duration
     tty = out.isatty()
     live = _LivePlot() if plot else None
@@ -73,6 +75,7 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
             time.sleep(0.5)
             tel = sub.decoded("telemetry")
             status = sub.decoded("status")
+            seen = max(seen, len(tel) + len(status))
             if not status:
                 alive = sub.alive_rigs(timeout=0.3)
             text = render(tel[-1] if tel else None, status[-1] if status else None, sub.decoded("event"), rig, connect, alive)
@@ -84,7 +87,7 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
         pass
     finally:
         sub.close()
-    return 0
+    return seen
 
 
 class _LivePlot:

@@ -42,6 +42,23 @@ CASES = [
     (["bench", "pitch", "--rigs", "-1"], 64, "--rigs"),
     (["config", "check", "{tmp}/motion.toml"], 78, "guard.motion"),
     (["run", "--config", "{tmp}/band.toml"], 78, "guard.lowpass_hz"),
+    # numbers are refused while parsing, before a design or a session: NaN, negative, zero, too few
+    (["run", "--config", "{tmp}/band.toml", "--duration", "-1"], 64, "--duration: must be more than 0, got -1"),
+    (["sim", "--duration", "nan"], 64, "--duration: must be at least 0, got nan"),
+    (["monitor", "--duration", "-1"], 64, "--duration"),
+    (["record", "--out", "{tmp}/x.mcap", "--duration", "inf"], 64, "--duration"),
+    (["cmd", "--rig", "x", "--timeout", "nan", "neutral"], 64, "--timeout"),
+    (["design", "--pareto", "{tmp}/p.png", "--pareto-points", "1"], 64, "--pareto-points: must be at least 2"),
+    (["bench", "tick", "--seconds", "1"], 64, "--seconds: must be at least 2"),
+    (["bench", "compare", "--seeds", "0"], 64, "--seeds"),
+    (["bench", "compare", "--duration", "nan"], 64, "--duration"),
+    (["bench", "robust", "--duration", "0"], 64, "--duration: must be at least 2"),
+    (["bench", "robust", "--seed", "-1"], 64, "--seed"),
+    (["bench", "robust", "--samples", "x"], 64, "--samples: invalid int value"),
+    (["bench", "tick", "--seconds", "ten"], 64, "--seconds: not a number: 'ten'"),
+    (["config", "check"], 64, "the following arguments are required: file"),
+    # a live view that saw nothing says so and fails, as `gspd record` does (a script checks the daemon with it)
+    (["monitor", "--rig", "x", "--connect", "tcp/127.0.0.1:7999", "--duration", "1"], 66, "nothing received from rig 'x'"),
 ]
 
 

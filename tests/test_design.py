@@ -256,6 +256,11 @@ def test_an_artifact_runs_only_with_the_loop_keys_its_whole_loop_check_verified(
     write_artifact(tmp_path / "c.json", rig_design.K, fingerprint=cfg.design_fingerprint(), rig="kntu", kind="mixed", summary=summary)
     assert artifact_for(cfg) is not None
     assert artifact_for(config_from_dict({**here, "ahrs": {"port": "/dev/ttyACM3"}, "guard": {"margin": 2.0}})) is not None
+    # how the QP is solved is not what the check verified: an iteration bound needs no new design
+    assert artifact_for(config_from_dict({**here, "mpc": {"max_iter": 200, "solve_ahead": False}})) is not None
+    summary["whole_loop"]["keys"]["mpc"]["max_iter"] = 77  # as an older gspd recorded the run-only keys too
+    write_artifact(tmp_path / "c.json", rig_design.K, fingerprint=cfg.design_fingerprint(), rig="kntu", kind="mixed", summary=summary)
+    assert artifact_for(cfg) is not None
     for change, named in (({"estimator": {"sway_pitch_hz": 1.2}}, "estimator.sway_pitch_hz 0.0 → 1.2"),
                           ({"mpc": {"q_error": 5e4}}, "mpc.q_error"),
                           ({"uncertainty": {"ahrs_latency_s": [0.0, 0.02]}}, "uncertainty.ahrs_latency_s [0.0, 0.016] → [0.0, 0.02]")):

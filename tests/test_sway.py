@@ -130,11 +130,11 @@ def test_design_verifies_the_sway_model_over_the_set(tmp_path):
     assert bad.returncode == 65
     assert "unstable in the uncertainty set" in bad.stderr and "estimator.sway_noise (now 1)" in bad.stderr
     # The H∞ estimator (its γ bisection on the sway's model: DARE, seconds, not the 35 s of the recursion):
-    # at the default κ 1.5 it is not stable on the set (as without the sway), at 3 it is.
+    # at κ 1.5 it is not stable on the set (as without the sway), at the default 3 it is.
     hinf = "[estimator]\nkind = 'hinf'\nsway_pitch_hz = 1.2\nsway_roll_hz = 0.8\n"
-    bad = design(hinf)
+    bad = design(hinf + "kappa = 1.5\n")
     assert bad.returncode == 65 and "a larger estimator.kappa (now 1.5)" in bad.stderr, bad.stderr
-    ok = design(hinf + "kappa = 3.0\n")
+    ok = design(hinf)
     assert ok.returncode == 0 and ok.stdout.count("8/8 vertices and 50/50 sampled rigs stable") == 3, ok.stdout
 
 

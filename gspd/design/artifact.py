@@ -149,7 +149,9 @@ def loop_changes(art: Artifact, cfg) -> list[str]:
     if "keys" not in rec:
         raise ArtifactError(f"{cfg['controller']['artifact']}: holds no whole-loop check of its double loop "
                             "(written by a bench or an older gspd): run `gspd design` again")
-    was = _flat(rec["keys"])
+    from ..config import RUN_ONLY_KEYS
+
+    was = {k: v for k, v in _flat(rec["keys"]).items() if k not in RUN_ONLY_KEYS}  # an older gspd recorded them
     now = _flat(json.loads(json.dumps(_clean(cfg.loop_keys()))))
     return [f"{k} {was.get(k, '(none)')} → {now.get(k, '(none)')}" for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
 
