@@ -23,9 +23,10 @@ run: $(STAMP) build/controller.json
 	  echo "virtual rig: build/run/ahrs, build/run/servo (log: build/sim.log); zenoh on tcp/127.0.0.1:7447"; \
 	  OPENBLAS_NUM_THREADS=1 $(VENV)/bin/gspd run --config sim/virtual.toml --status-lines $(ARGS)'
 
-# Redesigned when the config or the code that sets the defaults and designs changes (a stale
-# artifact's fingerprint would make `gspd run` refuse it, exit 78).
-build/controller.json: $(STAMP) sim/virtual.toml gspd/config.py $(wildcard gspd/design/*.py gspd/model.py gspd/delays.py)
+# Redesigned when the config or the code that sets the defaults, designs or checks the whole loop
+# changes (`gspd run` refuses, exit 78, an artifact of another fingerprint or one whose whole-loop
+# record is missing or was made with other loop keys).
+build/controller.json: $(STAMP) sim/virtual.toml $(wildcard gspd/*.py gspd/design/*.py gspd/control/*.py)
 	mkdir -p build
 	$(VENV)/bin/gspd design --config sim/virtual.toml --out build/controller.json
 

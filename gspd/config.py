@@ -229,7 +229,7 @@ CONFIG = Table(
         "estimator": Table(
             {
                 "kind": Field(str, "kalman", choices=("kalman", "hinf"), doc="delay-aware estimator: Kalman (H2) or H∞ (seed 000, gspd.design.delay_filter)"),
-                "kappa": Field(float, 3.0, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through; with the defaults' knobs, tuned with the Kalman filter, 1.5 leaves the H∞ filter unstable on two of the uncertainty set's vertices and `gspd design` refuses it, 2 passes with moves that ring past 5 s, 3 passes: docs/control.md § A known sway; was 1.5)"),
+                "kappa": Field(float, 3.0, 1.0, 100.0, doc="H∞ filter at κ·γ_min (κ > 1 moves it toward Kalman, less noise feed-through; with the defaults' knobs, tuned with the Kalman filter, 1.5 leaves the H∞ filter unstable on two of the uncertainty set's vertices and `gspd design` refuses it, 2 passes with moves that ring past 5 s, 3 passes; in closed loop the Kalman filter still holds more of the set's corners: docs/control.md § A known sway; was 1.5)"),
                 "delay_s": Field(float, 0.0, 0.0, 0.5, doc="the delay the estimator predicts over; 0 = the loop's transport delay (SSC-32 frame hold + serial string + ahrs.latency_s, gspd.delays)"),
                 "disturbance_accel": Field(float, 3.769e-4, 1e-6, 1e6, doc="base-motion acceleration density, rad/s²/√Hz (sets the estimator bandwidth against the noise; `gspd tune`, as mpc.q_error; was 0.1, then 0.002)"),
                 "angle_noise": Field(float, 1.25e-4, 1e-9, 1.0, doc="AHRS angle noise density, rad/√Hz (0.08° at 250 Hz, Table 3)"),
