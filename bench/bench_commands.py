@@ -72,7 +72,7 @@ def main() -> None:
     try:
         time.sleep(1.0)
         sub = Subscriber("bench", connect=ep, keys="telemetry")
-        while not sub.decoded("telemetry") or sub.decoded("telemetry")[-1]["mode"] != "RUNNING":
+        while not sub.latest("telemetry") or sub.latest("telemetry")[-1]["mode"] != "RUNNING":
             time.sleep(0.2)
         time.sleep(1.0)
 

@@ -62,9 +62,12 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
     return "\n".join(lines)
 
 
+PLOTTED = 2000  # telemetry samples the live plot shows (10 s at 200 Hz)
+
+
 def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> int:
-    """The live view until `duration` (or Ctrl-C); returns how many status and telemetry messages came."""
-    sub = Subscriber(rig, connect=connect)
+    """The live view until `duration` (or Ctrl-C); returns whether any status or telemetry came (0: none)."""
+    sub = Subscriber(rig, connect=connect, keep=PLOTTED)  # a view of the newest: memory and decoding stay bounded
     seen = 0
     t_end = None if not duration else time.monotonic() + duration
     tty = out.isatty()
@@ -73,16 +76,16 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
     try:
         while t_end is None or time.monotonic() < t_end:
             time.sleep(0.5)
-            tel = sub.decoded("telemetry")
-            status = sub.decoded("status")
-            seen = max(seen, len(tel) + len(status))
+            tel = sub.latest("telemetry", PLOTTED if live is not None else 1)
+            status = sub.latest("status")
+            seen += len(tel) + len(status)
             if not status:
                 alive = sub.alive_rigs(timeout=0.3)
-            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.decoded("event"), rig, connect, alive)
+            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.latest("event", 3), rig, connect, alive)
             out.write(("\x1b[H\x1b[J" if tty else "") + text + "\n" + ("" if tty else "\n"))
             out.flush()
             if live is not None:
-                live.update(tel[-2000:])
+                live.update(tel)
     except KeyboardInterrupt:
         pass
     finally:

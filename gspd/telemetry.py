@@ -10,6 +10,7 @@ the publisher thread.
 from __future__ import annotations
 
 import collections
+import itertools
 import errno
 import ipaddress
 import json
@@ -262,21 +263,42 @@ class Telemetry:
 
 
 class Subscriber:
-    """For tools and tests: collect every gspd/<rig>/** sample as (key, dict)."""
+    """For tools and tests: collect every gspd/<rig>/** sample as (receive time, key, payload): the
+    last `keep` of them, and the last `keep` of each kind (telemetry, status, event, …) apart, so a
+    live view reads the newest few without decoding the whole run (at 200 Hz a monitor left open
+    for ten minutes would otherwise decode 120 000 messages twice a second)."""
 
-    def __init__(self, rig: str, connect: str = "", keys: str = "**", listen: str = ""):
+    def __init__(self, rig: str, connect: str = "", keys: str = "**", listen: str = "", keep: int = 1_000_000):
         import zenoh
 
         conf = zenoh_config({"mode": "peer", "listen": listen, "connect": connect, "multicast_scouting": False}, client_auth(), client_tls())
         self.session = zenoh.open(conf)
-        self.samples: collections.deque = collections.deque(maxlen=1_000_000)
+        self._keep(keep)
         self._sub = self.session.declare_subscriber(f"gspd/{rig}/{keys}", self._on)
 
+    def _keep(self, keep: int) -> None:
+        self.samples: collections.deque = collections.deque(maxlen=keep)
+        self._kinds: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=keep))
+
     def _on(self, sample) -> None:  # zenoh thread: copy and return, never block
-        self.samples.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+        item = (time.monotonic(), str(sample.key_expr), sample.payload.to_bytes())
+        self.samples.append(item)
+        self._kinds[item[1].rsplit("/", 1)[-1]].append(item)
 
     def decoded(self, suffix: str) -> list[dict]:
+        """Every kept sample whose key ends in `suffix`, decoded, oldest first."""
+        if "/" not in suffix:  # one kind: its own deque, without scanning the others
+            return [json.loads(p) for _, _, p in list(self._kinds.get(suffix, ()))]
         return [json.loads(p) for _, k, p in list(self.samples) if k.endswith("/" + suffix)]
+
+    def latest(self, kind: str, n: int = 1) -> list[dict]:
+        """The last `n` samples of one kind (the key's last part), decoded, oldest first; the
+        others are not decoded."""
+        kept = self._kinds.get(kind)
+        if not kept:
+            return []
+        raw = list(itertools.islice(reversed(kept), n))  # one C call under the GIL: the zenoh thread cannot interleave
+        return [json.loads(p) for _, _, p in reversed(raw)]
 
     def alive(self, rig: str) -> bool:
         return any(True for _ in self.session.liveliness().get(f"gspd/{rig}/alive"))

@@ -45,7 +45,7 @@ class CmdRig:
         return time.monotonic() - self.t0
 
     def last(self) -> dict:
-        tel = self.sub.decoded("telemetry")
+        tel = self.sub.latest("telemetry")  # not the whole run, decoded 20 times a second beside the rig
         return tel[-1] if tel else {}
 
     def wait(self, pred, timeout: float, what: str) -> dict:

@@ -152,3 +152,41 @@ def test_render_shows_the_base_sway_and_its_events():
     out = render(None, status, [{"t": 11.0, "kind": "sway", "axis": "pitch", "advice": "estimator.sway_pitch_hz = 1.200 would model it"}], "x")
     assert "base sway: pitch 1.200 Hz 4.10° (not modelled) · roll 0.800 Hz 4.10° (modelled 0.95 Hz) (last 30 s)" in out, out
     assert "yaw 1.200" not in out and "sway: axis=pitch, advice=estimator.sway_pitch_hz = 1.200 would model it" in out, out
+
+
+class _Payload:
+    def __init__(self, payload: dict):
+        self.data = json.dumps(payload).encode()
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:  # what zenoh hands the subscriber's callback
+    def __init__(self, key: str, payload: dict):
+        self.key_expr = key
+        self.payload = _Payload(payload)
+
+
+def test_a_live_view_decodes_the_newest_samples_only_and_keeps_a_bounded_history(monkeypatch):
+    """`gspd monitor` reads the newest telemetry, status and events twice a second: it decodes those,
+    not the run so far (at 200 Hz, 120 000 messages after ten minutes), and keeps `keep` per kind."""
+    import gspd.telemetry as telemetry
+
+    sub = object.__new__(telemetry.Subscriber)  # its bookkeeping, without a zenoh session
+    sub._keep(500)
+    for k in range(5000):
+        sub._on(_Sample("gspd/r/telemetry", {"seq": k}))
+        if k % 200 == 0:
+            sub._on(_Sample("gspd/r/status", {"seq": k}))
+        if k in (7, 9, 11, 4000):
+            sub._on(_Sample("gspd/r/event", {"seq": k}))
+    loads = []
+    real = telemetry.json.loads
+    monkeypatch.setattr(telemetry.json, "loads", lambda b: loads.append(1) or real(b))
+    assert sub.latest("telemetry") == [{"seq": 4999}] and len(loads) == 1
+    assert [m["seq"] for m in sub.latest("event", 3)] == [9, 11, 4000]  # oldest first, though 5000 telemetry came after
+    assert sub.latest("status")[0]["seq"] == 4800 and sub.latest("nothing") == []
+    assert [m["seq"] for m in sub.latest("telemetry", 3)] == [4997, 4998, 4999]
+    assert len(sub.samples) == 500 and len(sub._kinds["telemetry"]) == 500 and len(sub.decoded("event")) == 4
+    assert [m["seq"] for m in sub.decoded("telemetry")][:2] == [4500, 4501]
