@@ -338,6 +338,9 @@ EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE
 def _cmd_report(args: argparse.Namespace) -> int:
     from .report import ReportError, report
 
+    if not Path(args.file).is_file():  # before --out is created: a mistyped name leaves no empty folder
+        print(f"gspd: report: {args.file}: no such file", file=sys.stderr)
+        return EXIT_NO_DATA
     out = out_dir(args.out, "--out")
     from .config import load_config
 

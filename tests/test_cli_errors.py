@@ -34,7 +34,7 @@ CASES = [
     (["bench", "compare", "--workdir", "{tmp}/w", "--json", "{tmp}/missing/c.json"], 73, "does not exist"),
     (["sim", "--run-dir", "{file}", "--duration", "1"], 73, "is a file"),
     (["report", "{file}", "--out", "{file}"], 73, "is a file"),
-    (["report", "{tmp}/none.mcap", "--out", "{tmp}/r"], 65, "no such file"),
+    (["report", "{tmp}/none.mcap", "--out", "{tmp}/r"], 66, "no such file"),
     (["run", "--config", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
     (["config", "check", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
     (["config", "check", "{tmp}/tls.toml"], 78, "telemetry.tls_ca_file"),

@@ -139,7 +139,7 @@ def test_bad_recordings_are_named(tmp_path, recording):
     r = gspd("report", str(empty), "--out", str(tmp_path / "c"))
     assert r.returncode == 65 and "no gspd telemetry" in r.stderr and "gspd/x/status" in r.stderr
     r = gspd("report", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "d"))
-    assert r.returncode == 65 and "no such file" in r.stderr
+    assert r.returncode == 66 and "no such file" in r.stderr and not (tmp_path / "d").exists()  # nothing made for it
 
 
 def test_render_shows_the_base_sway_and_its_events():
