@@ -65,10 +65,10 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
 PLOTTED = 2000  # telemetry samples the live plot shows (10 s at 200 Hz)
 
 
-def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> int:
-    """The live view until `duration` (or Ctrl-C); returns whether any status or telemetry came (0: none)."""
+def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> bool:
+    """The live view until `duration` (or Ctrl-C); returns whether any status or telemetry came."""
     sub = Subscriber(rig, connect=connect, keep=PLOTTED)  # a view of the newest: memory and decoding stay bounded
-    seen = 0
+    seen = False
     t_end = None if not duration else time.monotonic() + duration
     tty = out.isatty()
     live = _LivePlot() if plot else None
@@ -78,7 +78,7 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
             time.sleep(0.5)
             tel = sub.latest("telemetry", PLOTTED if live is not None else 1)
             status = sub.latest("status")
-            seen += len(tel) + len(status)
+            seen = seen or bool(tel or status)
             if not status:
                 alive = sub.alive_rigs(timeout=0.3)
             text = render(tel[-1] if tel else None, status[-1] if status else None, sub.latest("event", 3), rig, connect, alive)
