@@ -48,6 +48,10 @@ CASES = [
     (["monitor", "--duration", "-1"], 64, "--duration"),
     (["record", "--out", "{tmp}/x.mcap", "--duration", "inf"], 64, "--duration"),
     (["cmd", "--rig", "x", "--timeout", "nan", "neutral"], 64, "--timeout"),
+    # a command the daemon would deny is not sent: its own check (gspd.commands.parse) runs first
+    (["cmd", "--rig", "x", "point", "--pitch", "nan"], 64, "--pitch: must be a finite number, got nan"),
+    (["cmd", "--rig", "x", "follow", "--axis", "yaw", "--deadband", "-1"], 64, "not sent: deadband_deg must be in [0, 90]"),
+    (["cmd", "--rig", "x", "point", "--quaternion", "0", "0", "0", "0"], 64, "not sent: quaternion must be a unit quaternion"),
     (["design", "--pareto", "{tmp}/p.png", "--pareto-points", "1"], 64, "--pareto-points: must be at least 2"),
     (["bench", "tick", "--seconds", "1"], 64, "--seconds: must be at least 2"),
     (["bench", "compare", "--seeds", "0"], 64, "--seeds"),
