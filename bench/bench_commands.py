@@ -11,7 +11,6 @@ Prints figures; not a pass/fail test.
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -23,17 +22,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_hil import free_port  # noqa: E402 - one helper for tests and benches
+from gspd.cli import Parser, number  # noqa: E402 - gspd's argument checks: one line, exit 64
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0, help="seconds of each kind, quiet and flooded")
-    ap.add_argument("--blocks", type=int, default=10, help="quiet and flooded windows alternate this many times")
-    ap.add_argument("--rate", type=float, default=1000.0, help="commands a second in the flood")
+    ap = Parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=number(float, 1.0), default=10.0, help="seconds of each kind, quiet and flooded")
+    ap.add_argument("--blocks", type=number(int, 1, 1000), default=10, help="quiet and flooded windows alternate this many times")
+    ap.add_argument("--rate", type=number(float, 0.0, 1e5, above=True), default=1000.0, help="commands a second in the flood")
     ap.add_argument("--key", default="cmd/rate", help="where under gspd/bench/ the flood goes: a key nobody serves (e.g. "
                     "'nothing') loads the machine alike but leaves the daemon out, and so tells its cost from the harness's")
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
-    ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
+    ap.add_argument("--fifo", type=number(int, 0, 99), default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
                     "lab deploys it (gspd.service allows it; needs CAP_SYS_NICE): 0 = normal scheduling")
     ap.add_argument("--isolate", action="store_true", help="the daemon's control thread pinned to the last CPU (realtime.cpu), "
                     "this bench and the virtual rig kept off it, as a lab keeps the loop's core for it (isolcpus; the "

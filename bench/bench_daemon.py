@@ -10,7 +10,6 @@ thread at SCHED_FIFO off its CPU: on a shared VM that, not the daemon, bounds th
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -20,6 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from gspd.cli import Parser, number  # noqa: E402 - gspd's argument checks: one line, exit 64
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,18 +52,18 @@ def platform_baseline(seconds: float, priority: int) -> dict | None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=60.0)
+    ap = Parser()
+    ap.add_argument("--seconds", type=number(float, 5.0), default=60.0)
     ap.add_argument("--configuration", default="idmpc/mixed")
-    ap.add_argument("--fifo", type=int, default=0, help="realtime.sched_fifo_priority for the control thread (needs root/CAP_SYS_NICE)")
-    ap.add_argument("--spin-us", type=float, default=200.0, help="realtime.spin_us")
-    ap.add_argument("--switch-s", type=float, default=0.0005, help="realtime.switch_interval_s")
+    ap.add_argument("--fifo", type=number(int, 0, 99), default=0, help="realtime.sched_fifo_priority for the control thread (needs root/CAP_SYS_NICE)")
+    ap.add_argument("--spin-us", type=number(float, 0.0, 5000.0), default=200.0, help="realtime.spin_us")
+    ap.add_argument("--switch-s", type=number(float, 1e-5, 0.1), default=0.0005, help="realtime.switch_interval_s")
     ap.add_argument("--telemetry", default="peer", choices=("peer", "off"))
     ap.add_argument("--guard", default="on", choices=("on", "off"),
                     help="guard.enabled: on the demo scenario the loop guard hands the double loop to the PID within a second; "
                          "off times the double loop itself")
     ap.add_argument("--pin", action="store_true", help="control thread on CPU 0, the simulator on CPU 1 (an isolated core, as on the lab PC)")
-    ap.add_argument("--baseline-s", type=float, default=10.0,
+    ap.add_argument("--baseline-s", type=number(float, 0.0), default=10.0,
                     help="first measure the machine itself: oslat (rt-tests) spins a C thread at SCHED_FIFO on CPU 0 "
                          "beside the simulator for this long and reports the longest interruption; 0 = skip")
     ap.add_argument("--record", action="store_true",

@@ -10,7 +10,6 @@ Prints figures; not a pass/fail test.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -20,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from gspd.cli import Parser, number  # noqa: E402 - gspd's argument checks: one line, exit 64
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
@@ -37,9 +37,9 @@ def free_port() -> int:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--rate", type=float, default=200.0)
+    ap = Parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=number(float, 1.0), default=20.0)
+    ap.add_argument("--rate", type=number(float, 1.0, 10000.0), default=200.0)
     args = ap.parse_args()
     import zenoh
 

@@ -14,25 +14,25 @@ figures; not a pass/fail test.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from gspd.cli import Parser, number  # noqa: E402 - gspd's argument checks: one line, exit 64
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=5)
+    ap = Parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=number(int, 1, 1000), default=5)
     ap.add_argument("--design", action="store_true", help="also design from identified and true values and compare tracking")
     ap.add_argument("--retune", action="store_true", help="also re-tune the double loop and the PID on the identified values "
                     "and their narrowed set, and compare them with the defaults on the rig")
-    ap.add_argument("--budget", type=int, default=150, help="whole-loop evaluations of the double loop's re-tuning")
+    ap.add_argument("--budget", type=number(int, 1, 100000), default=150, help="whole-loop evaluations of the double loop's re-tuning")
     a = ap.parse_args()
     from firmware_protocol import ssc32
     from gspd import identify as idn

@@ -44,7 +44,7 @@ def number(kind: type, lo: float, hi: float = math.inf, *, above: bool = False):
     return parse
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """argparse, exiting EX_USAGE (64) on a bad argument as gspd's own checks do (not argparse's 2)."""
 
     def error(self, message: str):
@@ -445,7 +445,7 @@ def _write_fragment(text: str, out: Path | None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
+    p = Parser(prog="gspd", description="Controller service for a 3-axis gyro-stabilized camera platform.",
                                 formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"gspd {_version()}")
     sub = p.add_subparsers(dest="command", required=True)

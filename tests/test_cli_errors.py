@@ -157,3 +157,20 @@ def test_bench_robust_refuses_bad_campaigns_in_one_line(tmp_path, args, code, wo
     r = gspd(*[a.format(tmp=tmp_path) for a in args], "--workdir", tmp_path / "w")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == code and len(lines) == 1 and words in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("script,args,words", [
+    ("bench_daemon.py", ["--seconds", "nan"], "--seconds: must be at least 5"),
+    ("bench_commands.py", ["--blocks", "0"], "--blocks: must be at least 1"),
+    ("bench_foxglove.py", ["--rate", "0"], "--rate: must be at least 1"),
+    ("bench_identify.py", ["--seeds", "0"], "--seeds: must be at least 1"),
+])
+def test_the_bench_scripts_refuse_bad_numbers_in_one_line(script, args, words):
+    """The README's bench commands are typed by users too: gspd's argument checks, not a traceback
+    (they raised ZeroDivisionError, StopIteration or IndexError, or hung on NaN)."""
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parent.parent / "bench"
+    r = subprocess.run([sys.executable, str(bench / script), *args], capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 64 and len(lines) == 1 and words in lines[0], r.stderr
