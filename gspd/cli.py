@@ -44,6 +44,9 @@ def number(kind: type, lo: float, hi: float = math.inf, *, above: bool = False):
     return parse
 
 
+FINITE = number(float, -math.inf)  # any finite float: its range is the daemon's to judge (gspd.commands)
+
+
 class Parser(argparse.ArgumentParser):
     """argparse, exiting EX_USAGE (64) on a bad argument as gspd's own checks do (not argparse's 2)."""
 
@@ -251,7 +254,7 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 def _cmd_cmd(args: argparse.Namespace) -> int:
     from . import cmd
-    from .commands import SCHEMAS
+    from .commands import SCHEMAS, Reply, parse
 
     if args.verb == "schema":
         if args.name not in SCHEMAS:
@@ -269,8 +272,6 @@ def _cmd_cmd(args: argparse.Namespace) -> int:
     if rig == "*":
         raise UsageError("name the rig: --rig NAME or --config FILE")
     verb, body = cmd.payload_of(args)
-    from .commands import Reply, parse
-
     refused = parse(verb, json.dumps(body).encode())  # the daemon's own check, before any session
     if isinstance(refused, Reply):
         raise UsageError(f"not sent: {refused.reason} (the daemon would answer {refused.result})")
@@ -514,20 +515,20 @@ def build_parser() -> argparse.ArgumentParser:
     cv = cm.add_subparsers(dest="verb", required=True)
     pt = cv.add_parser("point", help="attitude target (deg): pitch and roll locked to the horizon, yaw with the vehicle unless --yaw-frame earth")
     for a in ("pitch", "yaw", "roll"):
-        pt.add_argument(f"--{a}", type=number(float, -math.inf), default=None, help=f"{a} target, deg (left out: unchanged)")
-    pt.add_argument("--quaternion", type=number(float, -math.inf), nargs=4, metavar=("W", "X", "Y", "Z"), default=None, help="target as a quaternion instead")
+        pt.add_argument(f"--{a}", type=FINITE, default=None, help=f"{a} target, deg (left out: unchanged)")
+    pt.add_argument("--quaternion", type=FINITE, nargs=4, metavar=("W", "X", "Y", "Z"), default=None, help="target as a quaternion instead")
     pt.add_argument("--yaw-frame", choices=("vehicle", "earth"), default=None, help="yaw relative to the vehicle or locked in the earth frame")
     pt.add_argument("--pitch-follow", action="store_true", help="pitch relative to the vehicle instead of the horizon")
     pt.add_argument("--roll-follow", action="store_true", help="roll relative to the vehicle instead of the horizon")
     rt = cv.add_parser("rate", help="angular rate per axis (deg/s), held for commands.rate_timeout_s")
     for a in ("pitch", "yaw", "roll"):
-        rt.add_argument(f"--{a}", type=number(float, -math.inf), default=None, help=f"{a} rate, deg/s")
+        rt.add_argument(f"--{a}", type=FINITE, default=None, help=f"{a} rate, deg/s")
     fo = cv.add_parser("follow", help="follow the vehicle on one axis, with a dead band and a speed")
     fo.add_argument("--axis", required=True, choices=("pitch", "yaw", "roll"), help="the axis")
-    fo.add_argument("--deadband", type=number(float, -math.inf), default=0.0, help="dead band, deg")
-    fo.add_argument("--speed", type=number(float, -math.inf), default=None, help="follow speed, deg/s (default: as fast as the generator allows)")
-    fo.add_argument("--lpf", type=number(float, -math.inf), default=None, help="follow low-pass corner, Hz (default: commands.follow_lpf_hz)")
-    fo.add_argument("--offset", type=number(float, -math.inf), default=0.0, help="angle relative to the vehicle, deg")
+    fo.add_argument("--deadband", type=FINITE, default=0.0, help="dead band, deg")
+    fo.add_argument("--speed", type=FINITE, default=None, help="follow speed, deg/s (default: as fast as the generator allows)")
+    fo.add_argument("--lpf", type=FINITE, default=None, help="follow low-pass corner, Hz (default: commands.follow_lpf_hz)")
+    fo.add_argument("--offset", type=FINITE, default=0.0, help="angle relative to the vehicle, deg")
     fo.add_argument("--off", action="store_true", help="stop following: lock the axis where it points")
     cf = cv.add_parser("configuration", help="switch the running controller, bumplessly")
     cf.add_argument("name", help="nlpid, pid, or mpc/<kind>, idmpc/<kind> of the loaded artifact")

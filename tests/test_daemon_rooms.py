@@ -137,7 +137,7 @@ def test_scheduler_keeps_deadlines_on_the_period_grid_and_never_hides_an_overrun
         start = s.deadline
         end = start + compute
         out = s.finished(end, None if arrival is None else start + arrival, locked=True)
-        assert s.deadline >= end  # the next tick never starts inside this one
+        assert s.deadline >= end - 1e-12  # the next tick never starts inside this one (to float rounding)
         assert s.deadline - start <= period * (out.missed + 1) + TickScheduler.LOCK_STEP + 1e-12
         if compute < period - TickScheduler.LOCK_STEP:
             assert out.missed == 0

@@ -240,7 +240,9 @@ def test_the_running_daemon_announces_the_base_sway(tmp_path):
         assert "estimator.sway_pitch_hz = 1.2" in p["advice"] and p["modelled_hz"] == 0.0, p
         assert q["frequency_hz"] == pytest.approx(0.8, abs=0.02) and "estimator.sway_roll_hz = 0.95 is 16 % off" in q["advice"], q
         assert 10.0 <= min(p["t"], q["t"]) - running["t"] <= 20.0, (running["t"], p["t"], q["t"])
-        st = r.sub.decoded("status")[-1]["sway"]
+        end = time.monotonic() + 3.0  # the status that follows the second announcement (1 Hz)
+        while not all((st := r.sub.latest("status")[-1]["sway"])[a] for a in ("pitch", "roll")) and time.monotonic() < end:
+            time.sleep(0.2)
         assert st["pitch"]["dominant"] and st["roll"]["dominant"] and st["roll"]["modelled_hz"] == 0.95, st
         r.daemon.send_signal(signal.SIGTERM)
         assert r.daemon.wait(5) == 0
