@@ -343,17 +343,21 @@ EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .report import ReportError, report
+    from .report import ReportError, compare, load
 
-    if not Path(args.file).is_file():  # before --out is created: a mistyped name leaves no empty folder
-        print(f"gspd: report: {args.file}: no such file", file=sys.stderr)
-        return EXIT_NO_DATA
-    out = out_dir(args.out, "--out")
+    paths = [Path(f) for f in args.file]
+    for p in paths:
+        if not p.is_file():  # before --out is created: a mistyped name leaves no empty folder
+            print(f"gspd: report: {p}: no such file", file=sys.stderr)
+            return EXIT_NO_DATA
     from .config import load_config
 
     load_table = load_config(args.config)["load"]
+    if Path(args.out).exists():
+        out_dir(args.out, "--out")  # a file there is refused before the recordings are read
     try:
-        report(Path(args.file), out, load_table=load_table)
+        recs = [load(p) for p in paths]  # every file read before --out is made
+        compare(paths, out_dir(args.out, "--out"), load_table=load_table, recs=recs)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)
         return EXIT_DATA
@@ -555,9 +559,12 @@ def build_parser() -> argparse.ArgumentParser:
     fx.add_argument("--layout", default=None, help="write the Foxglove layout for the rig (3-D frames, error and command "
                     "plots, mode) to this file and exit (the repo's docs/foxglove-layout.json is the default rig's)")
     fx.set_defaults(func=_cmd_foxglove)
-    rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run")
-    rp.add_argument("file", help="a recording of `gspd record` (MCAP)")
-    rp.add_argument("--out", required=True, help="folder for the plots and summary (created if missing)")
+    rp = sub.add_parser("report", help="plots and a markdown summary of a recorded run; of several, also the "
+                        "controllers they ran compared")
+    rp.add_argument("file", nargs="+", help="recordings of `gspd record` (MCAP); the first's first controller is "
+                    "the baseline of the comparison (compare.md), a run that switched configuration compares within itself")
+    rp.add_argument("--out", required=True, help="folder for the plots and summaries (created if missing); with several "
+                    "files, each file's report goes to a folder of its name in it")
     rp.add_argument("--config", type=Path, default=None, help="gspd config TOML whose [load] gives the control moment "
                     "and power figures (default: built-in defaults)")
     rp.set_defaults(func=_cmd_report)

@@ -1,11 +1,14 @@
 """`gspd report run.mcap --out DIR`: plots and a markdown summary of a recorded run, with the comparison
-metrics of `gspd bench compare` (the same `closedloop.metrics`, on the measured attitude)."""
+metrics of `gspd bench compare` (the same `closedloop.metrics`, on the measured attitude).
+
+`gspd report a.mcap b.mcap … --out DIR`: the same per file, and the controllers the runs had compared
+side by side (`compare`): what a lab does on the real rig, where `gspd bench compare` cannot go."""
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,9 @@ class Recording:
     status: list[dict]
     events: list[dict]
     channels: list[str]
+    # per telemetry message, the configuration in command: the newest status's before it (the first
+    # status's for those before any status)
+    configuration: list[str] = field(default_factory=list)
 
 
 def load(path: Path) -> Recording:
@@ -35,15 +41,20 @@ def load(path: Path) -> Recording:
         raise ReportError(f"{path}: no such file")
     data = {"telemetry": [], "status": [], "event": []}
     channels: set[str] = set()
-    rig = None
+    rig, configuration, current = None, [], None
     try:
         with path.open("rb") as fh:
-            for _, channel, message in make_reader(fh).iter_messages():
+            for _, channel, message in make_reader(fh).iter_messages(log_time_order=True):
                 channels.add(channel.topic)
                 parts = channel.topic.split("/")
                 if len(parts) == 3 and parts[0] == "gspd" and parts[2] in data:
                     rig = parts[1]
-                    data[parts[2]].append(json.loads(message.data))
+                    payload = json.loads(message.data)
+                    data[parts[2]].append(payload)
+                    if parts[2] == "status":
+                        current = payload.get("configuration", current)
+                    elif parts[2] == "telemetry":
+                        configuration.append(current)
     except McapError as exc:
         kind = "not an MCAP file" if "magic" in type(exc).__name__.lower() or "magic" in str(exc).lower() else "a truncated or corrupt MCAP file"
         raise ReportError(f"{path}: {kind} ({type(exc).__name__}: {exc})") from None
@@ -52,7 +63,9 @@ def load(path: Path) -> Recording:
     if not data["telemetry"]:
         present = ", ".join(sorted(channels)) or "none"
         raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})")
-    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels))
+    first = next((c for c in configuration if c is not None), "unknown")
+    configuration = [first if c is None else c for c in configuration]
+    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration)
 
 
 def as_run(rec: Recording, load: dict | None = None) -> Run:
@@ -68,12 +81,13 @@ def as_run(rec: Recording, load: dict | None = None) -> Run:
                pulses=arr("pulse_us"), measured=att, stats={}, platform_rate=arr("rate"), joint_rate=joint, load=load)
 
 
-def report(path: Path, out: Path, log=print, load_table: dict | None = None) -> dict:
-    """`load_table`: the rig's [load] (a config's; default the built-in one) for the moment figures."""
+def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec: Recording | None = None) -> dict:
+    """`load_table`: the rig's [load] (a config's; default the built-in one) for the moment figures;
+    `rec`: the file already loaded."""
     from . import plots
     from .config import load_config
 
-    rec = load(path)
+    rec = rec if rec is not None else load(path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = as_run(rec, load_table if load_table is not None else load_config()["load"])
@@ -154,11 +168,161 @@ def sway_lines(sway: dict) -> list[str]:
                     "```toml", "[estimator]"] + [f"sway_{a}_hz = {v['frequency_hz']:.3f}" for a, v in found.items()] + ["```"]
 
 
-def _metrics_running(run: Run, running: np.ndarray) -> dict:
-    sub = Run(t=run.t[running], attitude=run.attitude[running], reference=run.reference[running],
-              base=None if run.base is None else run.base[running],
-              command=run.command[running], pulses=run.pulses[running], measured=run.measured[running], stats={},
-              platform_rate=run.platform_rate[running], joint_rate=run.joint_rate[running], load=run.load)
+def _sub_run(run: Run, keep: np.ndarray) -> Run:
+    """The samples of `run` where `keep`, on a clock from 0."""
+    sub = Run(t=run.t[keep], attitude=run.attitude[keep], reference=run.reference[keep],
+              base=None if run.base is None else run.base[keep],
+              command=run.command[keep], pulses=run.pulses[keep], measured=run.measured[keep], stats={},
+              platform_rate=run.platform_rate[keep], joint_rate=run.joint_rate[keep], load=run.load)
     sub.t = sub.t - sub.t[0]
-    return metrics(sub, disturbance_window=(0.0, float("inf")), settle_s=0.0)
+    return sub
 
+
+def _metrics_running(run: Run, running: np.ndarray) -> dict:
+    return metrics(_sub_run(run, running), disturbance_window=(0.0, float("inf")), settle_s=0.0)
+
+
+
+# A part of a run shorter than this is listed but not compared: its RMS says little, and a move's
+# settling would dominate it.
+MIN_SEGMENT_S = 2.0
+# Base motion below this RMS on an axis is nothing to stabilize against (as the status's ratio,
+# gspd.daemon.reporter.Stabilization).
+MIN_BASE_DEG = 0.2
+# Runs whose base moved by more than this factor apart on an axis are flagged: on a real rig two
+# runs never see the same motion, and then their error ÷ base motion is the fairer figure.
+BASE_ALIKE = 1.25
+
+
+def segments(rec: Recording) -> list[tuple[str, np.ndarray]]:
+    """The parts of the run a controller had the rig: each stretch of RUNNING or DEGRADED telemetry
+    with one configuration in command (DEGRADED's is the fallback's), labelled by it, with its
+    samples as a mask. A daemon restart (the clock starts again) also ends a stretch."""
+    tel = rec.telemetry
+    keys = [(c, m["mode"]) if m["mode"] in ("RUNNING", "DEGRADED") else None for c, m in zip(rec.configuration, tel)]
+    t = [m["t"] for m in tel]
+    out, start = [], None
+    for i in range(len(tel) + 1):
+        ends = i == len(tel) or keys[i] != keys[i - 1] or (i > 0 and t[i] <= t[i - 1])
+        if start is not None and ends:
+            mask = np.zeros(len(tel), bool)
+            mask[start:i] = True
+            c, mode = keys[start]
+            out.append((c if mode == "RUNNING" else f"{c} (DEGRADED)", mask))
+            start = None
+        if i < len(tel) and keys[i] is not None and start is None:
+            start = i
+    return out
+
+
+def segment_figures(run: Run, mask: np.ndarray) -> dict:
+    """The comparison metrics of one part, with its base motion (the attitude less the commanded
+    servo angle, RMS about its mean) and per axis the error ÷ that motion: the share of the base's
+    motion the loop let through, comparable across runs that saw different motion."""
+    from .config import AXES
+
+    sub = _sub_run(run, mask)
+    m = metrics(sub, disturbance_window=(0.0, float("inf")), settle_s=0.0)
+    base = np.degrees(sub.attitude - sub.command).std(axis=0)
+    per = m["per_axis_tracking_rms"]
+    through = {a: (per[a] / float(base[i]) if base[i] >= MIN_BASE_DEG else None) for i, a in enumerate(AXES)}
+    return {**m, "duration_s": float(sub.t[-1]), "samples": int(mask.sum()),
+            "base_rms": {a: float(base[i]) for i, a in enumerate(AXES)}, "error_over_base": through}
+
+
+def _names(paths: list[Path]) -> list[str]:
+    """A folder name per file: its stem, numbered where two stems are alike."""
+    names, seen = [], {}
+    for p in paths:
+        stem = Path(p).stem
+        seen[stem] = seen.get(stem, 0) + 1
+        names.append(stem if seen[stem] == 1 else f"{stem}-{seen[stem]}")
+    return names
+
+
+def compare(paths: list[Path], out: Path, log=print, load_table: dict | None = None,
+            recs: list[Recording] | None = None) -> dict:
+    """Each recording's own report (in `out`/<name> when there are several, else in `out`) and the
+    controllers they ran compared: per configuration stretch the tracking, its ratio to the first
+    stretch's, the base motion and the error ÷ base motion, the effort; compare.md, compare.json and
+    compare.png (every stretch's error per axis on one scale). Every file is read (or `recs`, the
+    files already loaded) before anything is written, so a bad one leaves no half-made folder."""
+    from . import plots
+    from .config import AXES, load_config
+
+    paths = [Path(p) for p in paths]
+    recs = recs if recs is not None else [load(p) for p in paths]
+    load_table = load_table if load_table is not None else load_config()["load"]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    several = len(paths) > 1
+    rows, runs, short = [], {}, []
+    for name, path, rec in zip(_names(paths), paths, recs):
+        report(path, out / name if several else out, log, load_table, rec=rec)
+        run = as_run(rec, load_table)
+        labels: dict[str, int] = {}
+        for conf, mask in segments(rec):
+            labels[conf] = labels.get(conf, 0) + 1
+            label = (f"{name}: " if several else "") + conf + (f" #{labels[conf]}" if labels[conf] > 1 else "")
+            if mask.sum() < 3 or run.t[mask][-1] - run.t[mask][0] < MIN_SEGMENT_S:
+                short.append(label)
+                continue
+            f = segment_figures(run, mask)
+            rows.append({"label": label, "file": str(path), "rig": rec.rig, "configuration": conf,
+                         "t_start_s": float(run.t[mask][0]), **f})
+            runs[label] = _sub_run(run, mask)
+    summary = {"files": [str(p) for p in paths], "rows": rows, "too_short": short, "min_segment_s": MIN_SEGMENT_S}
+    if len(rows) < 2:
+        why = ("one controller stretch" if rows else "no controller stretch") + f" of {MIN_SEGMENT_S:g} s or more"
+        summary["compared"] = False
+        if several or short:
+            log(f"no comparison: the recording{'s' if several else ''} had {why}"
+                + (f" ({len(short)} shorter: {', '.join(short)})" if short else ""))
+        return summary
+    first = rows[0]
+    for r in rows:
+        r["tracking_rms_over_first"] = r["tracking_rms"] / first["tracking_rms"] if first["tracking_rms"] > 0 else None
+        r["base_unlike_first"] = [a for a in AXES if max(r["base_rms"][a], first["base_rms"][a]) >= MIN_BASE_DEG
+                                  and max(r["base_rms"][a], first["base_rms"][a])
+                                  > BASE_ALIKE * max(min(r["base_rms"][a], first["base_rms"][a]), 1e-9)]
+    summary["compared"] = True
+    summary["plot"] = plots.compare_grid(runs, {k: r["per_axis_tracking_rms"] for k, r in zip(runs, rows)},
+                                         out / "compare.png", "tracking error per controller stretch").name
+    (out / "compare.json").write_text(json.dumps(summary, indent=1))
+    (out / "compare.md").write_text("\n".join(compare_lines(summary)) + "\n")
+    log(f"wrote {out}/compare.md, compare.json and compare.png: {len(rows)} controller stretches compared")
+    return summary
+
+
+def compare_lines(summary: dict) -> list[str]:
+    """compare.md: the table, and which rows saw a base motion unlike the first's."""
+    from .config import AXES
+
+    def trio(d: dict, fmt: str = "{:.2f}") -> str:
+        return " / ".join("–" if d[a] is None else fmt.format(d[a]) for a in AXES)
+
+    rows = summary["rows"]
+    lines = ["# Controllers compared: " + ", ".join(Path(f).name for f in summary["files"]), "",
+             "Each row is a stretch of RUNNING (or DEGRADED) with one configuration in command, in the order the "
+             f"recordings give; stretches under {summary['min_segment_s']:g} s are left out. Degrees, per axis "
+             "pitch / yaw / roll; the control moment in mN·m.", "",
+             "| stretch | rig | s | tracking RMS | ÷ first | max | RMS per axis | base motion RMS | error ÷ base motion "
+             "| command rate (°/s) | moment |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratio = r["tracking_rms_over_first"]
+        lines.append(f"| {r['label']} | {r['rig']} | {r['duration_s']:.1f} | {r['tracking_rms']:.3f} | "
+                     f"{'–' if ratio is None else f'{ratio:.2f}'} | {r['tracking_max']:.2f} | "
+                     f"{trio(r['per_axis_tracking_rms'])} | {trio(r['base_rms'])} | {trio(r['error_over_base'])} | "
+                     f"{r['effort_rate_rms']:.1f} | {r.get('control_moment_rms', float('nan')):.1f} |")
+    lines += ["", "The base motion is the attitude less the commanded servo angle, RMS about its mean (the servo's "
+              "lag adds to it); error ÷ base motion is the share of it the loop let through (– where the base "
+              f"moved under {MIN_BASE_DEG:g}° RMS). On a real rig no two runs see the same motion: where it differs, "
+              "compare that share, not the RMS."]
+    unlike = [(r["label"], r["base_unlike_first"]) for r in rows[1:] if r["base_unlike_first"]]
+    lines += [""] + ([f"- {label}: the base moved more than {BASE_ALIKE:g}× unlike the first stretch's on "
+                      f"{', '.join(axes)}" for label, axes in unlike] or ["- Every stretch saw a base motion within "
+                                                                           f"{BASE_ALIKE:g}× of the first's on every axis."])
+    if summary["too_short"]:
+        lines += [f"- Left out, under {summary['min_segment_s']:g} s: {', '.join(summary['too_short'])}."]
+    return lines + ["", f"![tracking error]({summary['plot']})"]

@@ -98,6 +98,20 @@ def test_report_renders_and_its_metrics_are_the_recordings(recording, tmp_path):
     assert all("base" in m for m in tel)  # the estimator's base, plotted beside the attitude
 
 
+def test_a_recording_compared_with_itself_is_level_with_it(recording, tmp_path):
+    """The daemon's own recording (its status names the configuration): two files of one run compare
+    at 1.00, each stretch of RUNNING between the stall's SAFE a row of its own."""
+    out, _, _ = recording
+    r = gspd("report", str(out), str(out), "--out", str(tmp_path / "cmp"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    rows = {row["label"]: row for row in s["rows"]}
+    assert s["rows"][0]["label"] == "run: pid" and "run-2: pid" in rows  # the rig runs the PID
+    assert rows["run: pid"]["tracking_rms_over_first"] == rows["run-2: pid"]["tracking_rms_over_first"] == 1.0
+    assert rows["run: pid"]["duration_s"] >= 2.0 and rows["run: pid"]["tracking_rms"] > 0
+    assert (tmp_path / "cmp" / "run" / "summary.md").exists() and (tmp_path / "cmp" / "run-2" / "summary.md").exists()
+
+
 def test_monitor_shows_mode_axes_and_loop(recording):
     _, _, mon = recording
     assert mon.returncode == 0, mon.stderr

@@ -1,0 +1,128 @@
+"""`gspd report a.mcap b.mcap`: the controllers recorded runs had, compared side by side, on
+recordings made here with known errors (no rig: the figures are checked against the numbers put in)."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+from mcap.writer import Writer
+
+from gspd.report import compare, load, segments
+
+pytestmark = pytest.mark.cli
+
+DT = 0.02  # 50 Hz, as a recording at decimation 4
+
+
+def _stretch(t0: float, seconds: float, mode: str, err_deg: float, base_deg: float, freq: float = 1.0):
+    """Telemetry samples: a pitch error sin of `err_deg` amplitude, a base sway of `base_deg` on roll
+    (the attitude less the command), yaw still."""
+    out = []
+    for k in range(int(round(seconds / DT))):
+        t = t0 + k * DT
+        e = math.radians(err_deg) * math.sin(2 * math.pi * freq * t)
+        b = math.radians(base_deg) * math.sin(2 * math.pi * 0.8 * t)
+        att = [e, 0.0, 0.0]
+        out.append({"v": 1, "t": t, "seq": k, "mode": mode, "faults": 0, "fresh": True, "attitude": att,
+                    "rate": [0.0, 0.0, 0.0], "reference": [0.0, 0.0, 0.0], "error": att, "base": [0.0, 0.0, b],
+                    "command": [0.0, 0.0, -b], "pulse_us": [1500, 1500, 1500], "tick": {"compute_us": 500, "jitter_us": 20}})
+    return out
+
+
+def write(path, parts):
+    """`parts`: (configuration, telemetry samples); a status naming the configuration before each."""
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ch = {k: w.register_channel(f"gspd/lab/{k}", "json", sid) for k in ("telemetry", "status", "event")}
+        n = 0
+        for conf, samples in parts:
+            n += 1
+            w.add_message(ch["status"], log_time=n, publish_time=n, data=json.dumps(
+                {"v": 1, "t": samples[0]["t"], "mode": samples[0]["mode"], "faults": 0, "configuration": conf}).encode())
+            for m in samples:
+                n += 1
+                w.add_message(ch["telemetry"], log_time=n, publish_time=n, data=json.dumps(m).encode())
+        w.finish()
+    return path
+
+
+def rms_of_sin(amplitude_deg: float) -> float:
+    return amplitude_deg / math.sqrt(2)
+
+
+def test_stretches_are_split_by_configuration_mode_and_restart(tmp_path):
+    f = write(tmp_path / "run.mcap", [("pid", _stretch(0.0, 3.0, "RUNNING", 2.0, 3.0)),
+                                      ("pid", _stretch(3.0, 1.0, "SAFE", 0.0, 3.0)),
+                                      ("idmpc/mixed", _stretch(4.0, 3.0, "RUNNING", 1.0, 3.0)),
+                                      ("pid", _stretch(7.0, 2.5, "DEGRADED", 1.0, 3.0)),
+                                      ("idmpc/mixed", _stretch(0.0, 2.5, "RUNNING", 1.0, 3.0))])  # restarted: t from 0
+    rec = load(f)
+    got = [(label, int(mask.sum())) for label, mask in segments(rec)]
+    assert got == [("pid", 150), ("idmpc/mixed", 150), ("pid (DEGRADED)", 125), ("idmpc/mixed", 125)]
+
+
+def test_two_recordings_compared_against_the_first(tmp_path):
+    a = write(tmp_path / "pid.mcap", [("pid", _stretch(0.0, 4.0, "RUNNING", 2.0, 3.0))])
+    b = write(tmp_path / "dl.mcap", [("idmpc/mixed", _stretch(0.0, 4.0, "RUNNING", 1.0, 6.0)),
+                                     ("mpc/hinf", _stretch(4.0, 1.0, "RUNNING", 0.5, 6.0))])  # under 2 s: left out
+    s = compare([a, b], tmp_path / "out", log=lambda *_: None)
+    assert s["compared"] and [r["label"] for r in s["rows"]] == ["pid: pid", "dl: idmpc/mixed"]
+    pid, dl = s["rows"]
+    # the error is on pitch alone: the 3-axis RMS is the pitch RMS ÷ √3
+    assert pid["per_axis_tracking_rms"]["pitch"] == pytest.approx(rms_of_sin(2.0), rel=1e-3)
+    assert dl["tracking_rms"] == pytest.approx(rms_of_sin(1.0) / math.sqrt(3), rel=1e-3)
+    assert dl["tracking_rms_over_first"] == pytest.approx(0.5, rel=1e-3)
+    # the base (the attitude less the command): roll 3° then 6° in amplitude, all of it taken out; on
+    # pitch the servo stood still while the platform moved, so all of that motion went through; yaw
+    # still (no share to take)
+    assert pid["base_rms"]["roll"] == pytest.approx(rms_of_sin(3.0), rel=2e-2)
+    assert dl["error_over_base"]["roll"] == 0.0 and dl["error_over_base"]["yaw"] is None
+    assert dl["error_over_base"]["pitch"] == pytest.approx(1.0)
+    assert dl["base_unlike_first"] == ["pitch", "roll"] and pid["base_unlike_first"] == []
+    assert s["too_short"] == ["dl: mpc/hinf"]
+    out = tmp_path / "out"
+    for name in ("pid", "dl"):  # each file's own report beside the comparison
+        assert (out / name / "summary.md").exists() and (out / name / "attitude.png").stat().st_size > 10_000
+    md = (out / "compare.md").read_text()
+    assert "| dl: idmpc/mixed | lab | 4.0 | 0.408 | 0.50 |" in md
+    assert "dl: idmpc/mixed: the base moved more than 1.25× unlike the first stretch's on pitch, roll" in md
+    assert "Left out, under 2 s: dl: mpc/hinf" in md
+    assert (out / "compare.png").stat().st_size > 10_000
+    assert json.loads((out / "compare.json").read_text())["rows"][1]["tracking_rms_over_first"] == pytest.approx(0.5, rel=1e-3)
+
+
+def gspd(*args):
+    return subprocess.run([sys.executable, "-m", "gspd", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_the_cli_compares_and_refuses_a_bad_file_before_making_anything(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = write(tmp_path / "a" / "run.mcap", [("pid", _stretch(0.0, 3.0, "RUNNING", 2.0, 3.0))])
+    b = write(tmp_path / "b" / "run.mcap", [("idmpc/mixed", _stretch(0.0, 3.0, "RUNNING", 1.5, 3.0))])
+    r = gspd("report", str(a), str(b), "--out", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "run" / "summary.md").exists() and (tmp_path / "out" / "run-2" / "summary.md").exists()
+    assert "0.75 |" in (tmp_path / "out" / "compare.md").read_text()
+    assert "2 controller stretches compared" in r.stdout
+    # a single run that switched controller compares within itself, in its own folder
+    one = write(tmp_path / "switch.mcap", [("pid", _stretch(0.0, 3.0, "RUNNING", 2.0, 3.0)),
+                                           ("mpc/hinf", _stretch(3.0, 3.0, "RUNNING", 0.5, 3.0))])
+    r = gspd("report", str(one), "--out", str(tmp_path / "one"))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "one" / "summary.md").exists() and "| mpc/hinf | lab | 3.0 |" in (tmp_path / "one" / "compare.md").read_text()
+    # one stretch alone: its report, no comparison and nothing said of one
+    r = gspd("report", str(a), "--out", str(tmp_path / "single"))
+    assert r.returncode == 0 and not (tmp_path / "single" / "compare.md").exists() and "comparison" not in r.stdout
+    # a bad or missing second file: one line, and no --out folder made
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap at all" * 20)
+    r = gspd("report", str(a), str(bad), "--out", str(tmp_path / "x"))
+    assert r.returncode == 65 and "bad.mcap: not an MCAP file" in r.stderr and not (tmp_path / "x").exists()
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = gspd("report", str(a), str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "y"))
+    assert r.returncode == 66 and "nope.mcap: no such file" in r.stderr and not (tmp_path / "y").exists()
