@@ -392,7 +392,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from .config import design_key, load_config
     from .design.lmi import SynthesisError
     from .design.rig import design_rig
-    from .design.tune import format_figure, tune, with_values
+    from .design.tune import MAX_HINF, format_figure, tune, with_values
     from sim.scenario import SCENARIO_DIR, load_scenario
 
     if args.budget < 1:
@@ -423,7 +423,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         print(f"gspd: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN
     try:
-        res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3, objective_of=args.objective,
+        res = tune(cfg, K, sc, budget=args.budget, margin_s=args.margin_ms / 1e3, max_hinf=args.max_hinf or MAX_HINF,
+                   objective_of=args.objective,
                    progress=lambda k, best: print(f"\rgspd tune: {k}/{args.budget} evaluations, {args.objective} "
                                                   + format_figure(args.objective, best),
                                                   end="", file=sys.stderr, flush=True))
@@ -435,7 +436,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     print(f"worst case over the set: {res.format(res.start_worst)} -> {res.format(res.tuned_worst)}; nominal plant "
           f"{res.format(res.tuned_nominal)}; {res.evaluations} evaluations")
     if not math.isfinite(res.tuned_worst):
-        print("gspd: tune failed: no candidate was stable on every vertex of the set; nothing written", file=sys.stderr)
+        print("gspd: tune failed: no candidate was stable on every vertex of the set with at most --max-hinf "
+              f"{args.max_hinf or MAX_HINF:g} of the base's motion through; nothing written", file=sys.stderr)
         return EXIT_DESIGN
     return _write_fragment(res.fragment(), out)
 
@@ -486,6 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "its sway and bumps alone, the worst vertex's error, the nominal plant's, or their mean; stable on the whole "
                     "set in every case")
     tu.add_argument("--margin-ms", type=float, default=3.0, help="the set's vertices are also checked with this much extra delay")
+    tu.add_argument("--max-hinf", type=number(float, 1.0, 1e6), default=None, help="with that delay, the most of the base's "
+                    "motion the loop may pass at a vertex (the whole loop's disturbance H-inf; stable is not enough: above "
+                    "about 15 the lockstep rig's slow, late corners swung) (default: 15, gspd.design.tune.MAX_HINF)")
     tu.add_argument("--out", default=None, help="write the tuned knobs as a config fragment (TOML) here (default: print it)")
     tu.add_argument("--pid", action="store_true", help="tune the PID baseline's gains instead (the NLPID shares them): lockstep "
                     "runs of the training scenario on the config's nominal rig (a run ≈ 1–3 s here; --budget 60 is plenty)")

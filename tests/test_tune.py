@@ -11,7 +11,7 @@ import pytest
 from gspd.config import config_from_dict
 from gspd.design import wholeloop as wl
 from gspd.design.rig import design_rig
-from gspd.design.tune import BEFORE, KNOBS, bumps_of, tune
+from gspd.design.tune import BEFORE, KNOBS, MAX_HINF, bumps_of, set_plants, tune
 from sim.scenario import SCENARIO_DIR, load_scenario
 
 pytestmark = pytest.mark.design
@@ -23,7 +23,7 @@ def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
     start = config_from_dict(DETUNED)
     K = design_rig(start).K
     assert not wl.check(start, K, samples=0)["set_stable"]
-    res = tune(start, K, COMPARE, budget=25, objective_of="worst")
+    res = tune(start, K, COMPARE, budget=40, objective_of="worst")
     assert math.isfinite(res.tuned_worst) and not math.isfinite(res.start_worst)
     assert set(res.tuned) == {f"{s}.{k}" for s, k, _, _ in KNOBS}
     assert all(lo <= res.tuned[f"{s}.{k}"] <= hi for s, k, lo, hi in KNOBS)
@@ -31,8 +31,13 @@ def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
     frag = tomllib.loads(res.fragment())
     merged = {sec: {**DETUNED.get(sec, {}), **frag.get(sec, {})} for sec in set(DETUNED) | set(frag)}
     cfg = config_from_dict(merged)
-    chk = wl.check(cfg, design_rig(cfg).K, samples=0)
+    K2 = design_rig(cfg).K
+    chk = wl.check(cfg, K2, samples=0)
     assert all(a["vertices_stable"] == a["vertices"] for a in chk["axes"].values()), chk["axes"]
+    # Stable is not all: with the margin's 3 ms more delay no vertex passes more than MAX_HINF of the
+    # base's motion (the lockstep rig's slow, late corners swung above it)
+    c = wl.controllers(cfg, K2)[0]
+    assert max(wl.disturbance_hinf(c, p) for p in set_plants(cfg, "pitch", 0.003)[8:]) <= MAX_HINF
     # Every rig of the set rejects the training disturbance: the worst vertex's error is well below
     # the disturbance itself (the error with no control: the sway's RMS, each bump's over its 2 s).
     t = np.arange(400) / 200.0
@@ -43,9 +48,10 @@ def test_tune_walks_an_unstable_loop_into_one_stable_on_every_vertex():
 
 def test_the_pid_ratio_objective_scores_the_whole_motion_against_the_pid_and_keeps_the_set_stable():
     """The default objective: the training scenario's sway, vibration and bumps with the AHRS's noise,
-    the double loop's error ÷ the tuned PID's on the nominal plant and every vertex, per axis. From
-    the knobs of before the last tuning (estimator 0.002, inner gain 0.362) a short search does no
-    worse, and what it finds is stable on every vertex."""
+    the double loop's error ÷ the tuned PID's on the nominal plant and every vertex, per axis. The
+    knobs of before the last tuning (estimator 0.002, inner gain 0.362) are stable on every vertex
+    but pass 37× the base's motion at the slow, lightly damped, late one (with the 3 ms margin):
+    outside the bound. A short search walks them inside it, stable on every vertex."""
     from gspd.design.tune import _Ratio
 
     start = config_from_dict({"estimator": {"disturbance_accel": 0.002, "gyro_noise": 5.2e-4},
@@ -56,15 +62,32 @@ def test_the_pid_ratio_objective_scores_the_whole_motion_against_the_pid_and_kee
     assert all(0.0 < q < np.radians(5.0) for a in ratio.axes for q in a[4])  # the PID's error on each plant, rad RMS
     res = tune(start, K, COMPARE, budget=14)
     assert res.objective == "pid-ratio" and "gyro_noise" in res.fragment()
-    assert math.isfinite(res.start_worst) and res.tuned_worst <= res.start_worst * 1.05
-    assert 0.3 < res.tuned_nominal < 1.5, res.tuned_nominal  # a ratio, not radians
+    assert not math.isfinite(res.start_worst) and math.isfinite(res.tuned_worst)
+    # a ratio, not radians (those would be under 0.05); 14 evaluations only walk into the bounds, the
+    # first point inside them slower than the PID
+    assert 0.3 < res.tuned_nominal < 3.0, res.tuned_nominal
     cfg = config_from_dict({sec: {k.split(".")[1]: v for k, v in res.tuned.items() if k.startswith(sec + ".")}
                             for sec in ("estimator", "mpc", "design")})
-    chk = wl.check(cfg, design_rig(cfg).K, samples=0)
+    K2 = design_rig(cfg).K
+    chk = wl.check(cfg, K2, samples=0)
     assert all(a["vertices_stable"] == a["vertices"] for a in chk["axes"].values()), chk["axes"]
+    c = wl.controllers(cfg, K2)[0]
+    assert max(wl.disturbance_hinf(c, p) for p in set_plants(cfg, "pitch", 0.003)[8:]) <= MAX_HINF
 
 
 @pytest.mark.cli
+def test_a_loop_stable_everywhere_but_passing_too_much_base_motion_is_outside_the_bounds():
+    """The defaults pass 12.2× the base's motion at the slow, late vertex with 3 ms more delay: inside
+    the default bound. No loop passes less than all of the base's fastest motion (the error is the
+    base's there), so at a bound of 1 no candidate is inside."""
+    cfg = config_from_dict({})
+    K = design_rig(config_from_dict({"design": {"inner_gain": 1.0}})).K
+    assert math.isfinite(tune(cfg, K, COMPARE, budget=1).tuned_worst)
+    res = tune(cfg, K, COMPARE, budget=4, max_hinf=1.0)
+    assert not math.isfinite(res.start_worst) and not math.isfinite(res.tuned_worst)
+    assert res.format(res.tuned_worst) == "unstable, or passing more base motion than the bound, somewhere"
+
+
 def test_tune_takes_the_pure_hinf_loop_whose_k_leaves_the_inner_integral_alone():
     """design.kind = hinf: its K all but ignores the inner error integral, which then holds at
     1 − 5e-8 per tick, a mode that never moves the servo. The search bounds the modes that do
@@ -79,7 +102,8 @@ def test_tune_takes_the_pure_hinf_loop_whose_k_leaves_the_inner_integral_alone()
     assert math.isfinite(res.start_worst) and res.start_worst < 2.0, res.start_worst  # a ratio to the PID
 
 
-@pytest.mark.parametrize("args, needle", [(["--budget", "0"], "--budget"), (["--margin-ms", "-1"], "--margin-ms")])
+@pytest.mark.parametrize("args, needle", [(["--budget", "0"], "--budget"), (["--margin-ms", "-1"], "--margin-ms"),
+                                         (["--max-hinf", "0.5"], "--max-hinf"), (["--max-hinf", "nan"], "--max-hinf")])
 def test_tune_bad_arguments_are_one_line_errors(args, needle):
     p = subprocess.run([sys.executable, "-m", "gspd", "tune", *args], capture_output=True, text=True, timeout=120)
     assert p.returncode == 64 and needle in p.stderr and "Traceback" not in p.stderr

@@ -185,6 +185,14 @@ def test_the_set_check_reports_every_axis(artifacts):
     assert wl.check(coupled, artifacts["mixed"], samples=1, seed=1)["axes"]["roll"]["vertices"] == 16
     lines = wl.describe(chk)
     assert len(lines) == 6 and all("whole loop" in ln or "uncertainty set" in ln for ln in lines)
+    # the worst vertex is the one that passes the most base motion (every vertex's spectral radius is
+    # the estimator's slow mode): with the defaults the slow, well-damped, late one, with its margin
+    c = wl.controllers(CFG, artifacts["mixed"])[0]
+    hs = [wl.disturbance_hinf(c, p) for p in wl.vertex_plants(CFG, "pitch")]
+    w = chk["axes"]["pitch"]["worst_vertex"]
+    assert w["disturbance_hinf"] == pytest.approx(max(hs)) and max(hs) > 3 * chk["axes"]["pitch"]["nominal"]["disturbance_hinf"]
+    assert w["natural_freq_hz"] < CFG["servos"]["pitch"]["natural_freq_hz"] and 0.002 < w["delay_margin_s"] < 0.05
+    assert f"disturbance H-inf {w['disturbance_hinf']:.3g}, delay margin" in lines[1]
 
 
 @pytest.mark.cli

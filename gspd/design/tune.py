@@ -15,8 +15,9 @@ docs/control.md § Over the uncertainty set). This is
 multi-model tuning in the sense of MATLAB's `systune` with several plants: the nominal plant is
 one member of the set, not the design point. The search is Nelder–Mead in log space
 (scipy.optimize), each candidate judged by `gspd.design.wholeloop`; an unstable candidate scores
-100 + its excess spectral radius, so the search walks back into the stable region. The result is a
-config fragment, to be judged in closed loop with `gspd bench robust`.
+200 + its excess spectral radius, and a stable one that passes more of the base's motion than
+`max_hinf` at a vertex 100 + the log of the excess, so the search walks back into the set's bounds.
+The result is a config fragment, to be judged in closed loop with `gspd bench robust`.
 """
 
 from __future__ import annotations
@@ -54,12 +55,26 @@ START_GRID = [{"estimator.disturbance_accel": dq, "design.inner_gain": dg} for d
 # (`wholeloop.radius_seen`: the defaults' slowest is 0.9986; the inner integral the servo never
 # sees sits at 0.99997 in the mixed loop and at 1 − 5e-8 in the H∞ one)
 STABLE_BELOW = 1.0 - 1e-5
+# The most base motion the tuned loop may pass at a vertex of the set with the margin's extra delay:
+# the whole loop's disturbance H∞ (base attitude → error, `wholeloop.disturbance_hinf`). Stable is
+# not enough there. On the lockstep rig's corners (`gspd bench robust --corners`), knobs at 12.2 (the
+# defaults) held all 32; at 15 the mixed rows held them and ID-MPC/H∞ reached 15°; at 20, 44 and
+# 4300 ID-MPC/H2-H∞ was unstable on 4, 4 and 6 of them, every vertex stable on the model
+# (docs/control.md § "Three more levers").
+MAX_HINF = 15.0
+# the objective's values: a candidate unstable somewhere scores from UNSTABLE up, one that passes
+# more than `max_hinf` from OUTSIDE up (so the search walks back into the set's bounds)
+OUTSIDE, UNSTABLE = 100.0, 200.0
 
 
 def format_figure(objective: str, v: float) -> str:
     """A worst or nominal figure (or the objective's value) in its unit."""
-    if not math.isfinite(v) or v >= 100.0:
+    if not math.isfinite(v):  # a worst case: the candidate was outside the bounds
+        return "unstable, or passing more base motion than the bound, somewhere"
+    if v >= UNSTABLE:
         return "unstable somewhere"
+    if v >= OUTSIDE:
+        return "more base motion through than the bound somewhere"
     return f"{v:.3f}× the PID" if objective == "pid-ratio" else f"{math.degrees(v):.3f}° RMS"
 
 
@@ -161,16 +176,20 @@ class _Ratio:
 
 
 def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, margin_s: float = 0.003,
-         objective_of: str = "pid-ratio", progress: Callable[[int, float], None] = lambda k, best: None) -> TuneResult:
+         max_hinf: float = MAX_HINF, objective_of: str = "pid-ratio",
+         progress: Callable[[int, float], None] = lambda k, best: None) -> TuneResult:
     """Tune KNOBS against the set's vertices: `pid-ratio` on every axis the training scenario moves,
-    the others on `axis` (the axes share servos by default). `K` is the synthesized inner loop at
-    design.inner_gain = 1 (design.hinf_inner_gain for the pure H∞ design: its gain is one of the knobs)."""
+    the others on `axis` (the axes share servos by default); stable on every vertex with and without
+    `margin_s` more delay, and passing at most `max_hinf` of the base's motion with it. `K` is the
+    synthesized inner loop at design.inner_gain = 1 (design.hinf_inner_gain for the pure H∞ design:
+    its gain is one of the knobs)."""
     if objective_of not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective_of!r}")
     sway = sway_of(scenario, required=objective_of != "pid-ratio")
     ratio = _Ratio(cfg, scenario) if objective_of == "pid-ratio" else None
     checked = [AXES[a[0]] for a in ratio.axes] if ratio else [axis]  # the axes whose stability is judged
     plants = {a: set_plants(cfg, a, margin_s) for a in checked}
+    margin_plants = {a: ps[len(ps) // 2:] for a, ps in plants.items()}  # the vertices with the margin's delay
     nominal = wl.nominal_plant(cfg, axis)
     gain = config.design_key(cfg, "inner_gain")  # the pure H∞ design has its own
 
@@ -212,7 +231,11 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
         count[0] += 1
         cs = controllers(x)
         excess = max(wl.radius_seen(cs[AXES.index(a)], p) for a in checked for p in plants[a]) - STABLE_BELOW
-        val = 100.0 + 100.0 * excess if excess > 0 else figures(cs)[0]
+        if excess > 0:
+            val = UNSTABLE + 100.0 * excess
+        else:
+            h = max(wl.disturbance_hinf(cs[AXES.index(a)], p) for a in checked for p in margin_plants[a])
+            val = OUTSIDE + math.log10(h / max_hinf) if h > max_hinf else figures(cs)[0]
         best[0] = min(best[0], val)
         progress(count[0], best[0])
         return val
@@ -233,8 +256,8 @@ def tune(cfg: Config, K, scenario, *, axis: str = "pitch", budget: int = 250, ma
     res = minimize(objective, xs[k], method="Nelder-Mead",
                    options={"maxfev": max(1, budget - len(xs)), "xatol": 0.01, "fatol": 1e-5, "adaptive": True})
     x, fx = (res.x, res.fun) if res.fun <= fs[k] else (xs[k], fs[k])
-    start_worst = figures(controllers(x0))[1] if f0 < 100 else math.inf
+    start_worst = figures(controllers(x0))[1] if f0 < OUTSIDE else math.inf
     _, worst, nom = figures(controllers(x))
     return TuneResult(start=start, tuned={n: float(v) for n, v in zip(names, 10 ** np.clip(x, lo, hi))},
-                      start_worst=start_worst, tuned_worst=worst if fx < 100 else math.inf,
+                      start_worst=start_worst, tuned_worst=worst if fx < OUTSIDE else math.inf,
                       tuned_nominal=nom, evaluations=count[0], sway=sway, objective=objective_of)

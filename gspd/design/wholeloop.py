@@ -345,14 +345,20 @@ def check(cfg: Config, K, samples: int = 50, seed: int = 0) -> dict:
     for axis, c in zip(AXES, cs):
         rep = analyse(c, nominal_plant(cfg, axis), axis)
         verts = vertex_plants(cfg, axis)
-        vr, seen = zip(*(radii(c, p) for p in verts))  # the worst vertex: the slowest in what moves the servo
+        vr, seen = zip(*(radii(c, p) for p in verts))
         sr = [spectral_radius(c, p) for p in sampled_plants(cfg, axis, samples, seed)] if samples else []
-        worst = int(np.argmax(seen))
+        # the worst vertex: an unstable one, else the one that passes the most base motion (the
+        # spectral radius is the estimator's slow mode on every vertex, and says nothing of the edge)
+        hs = [disturbance_hinf(c, p) if r < 1 - 1e-9 else math.inf for p, r in zip(verts, vr)]
+        worst = int(np.argmax(hs))
+        w = verts[worst]
         out["axes"][axis] = {
             "nominal": {"spectral_radius": rep.spectral_radius, "radius_seen": radius_seen(c, rep.plant), "stable": rep.stable,
                         "gain_margin": rep.gain_margin, "delay_margin_s": rep.delay_margin_s, "disturbance_hinf": rep.disturbance_hinf},
             "vertices": len(verts), "vertices_stable": int(sum(r < 1 - 1e-9 for r in vr)),
-            "worst_vertex": {**verts[worst].__dict__, "spectral_radius": vr[worst], "radius_seen": seen[worst]},
+            "worst_vertex": {**w.__dict__, "spectral_radius": vr[worst], "radius_seen": seen[worst],
+                             "disturbance_hinf": hs[worst] if math.isfinite(hs[worst]) else None,
+                             "delay_margin_s": delay_margin(c, w) if math.isfinite(hs[worst]) else 0.0},
             "sampled_stable": int(sum(r < 1 - 1e-9 for r in sr)),
         }
     out["nominal_stable"] = all(a["nominal"]["stable"] for a in out["axes"].values())
@@ -372,9 +378,11 @@ def describe(chk: dict) -> list[str]:
         else:
             lines.append(f"{axis:5s} whole loop, nominal: UNSTABLE (spectral radius {n['spectral_radius']:.5f})")
         w = a["worst_vertex"]
+        at = (f"servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay {1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}")
+        edge = (f"worst vertex {at}: disturbance H-inf {w['disturbance_hinf']:.3g}, delay margin {1e3 * w['delay_margin_s']:.1f} ms"
+                if w.get("disturbance_hinf") is not None else f"worst vertex {at}: UNSTABLE (spectral radius {w['spectral_radius']:.5f})")
         lines.append(f"{'':5s} uncertainty set: {a['vertices_stable']}/{a['vertices']} vertices and {a['sampled_stable']}/{chk['samples']} "
-                     f"sampled rigs stable; worst vertex servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay "
-                     f"{1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}: spectral radius {w['radius_seen']:.5f}{_unseen(w)}")
+                     f"sampled rigs stable; {edge}")
     return lines
 
 
