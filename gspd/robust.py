@@ -249,6 +249,7 @@ class Campaign:
     cpu_s: float
     corners: list[dict] = field(default_factory=list)  # `--corners`: the set's corners (corner_rigs)
     corner_results: list[dict] = field(default_factory=list)
+    sampled_wall_s: float | None = None  # until the last sampled rig's last run (the corners' queue after them)
 
     def summary(self) -> dict:
         out = summarize(self.results)
@@ -303,7 +304,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
               duration if i < len(rigs) else scenario["duration"], guarded)
              for i, rig in enumerate(rigs + cnr) for name in CONFIGURATIONS]
     results: list[dict] = [{} for _ in rigs + cnr]
-    cpu = 0.0
+    cpu, left, sampled_wall = 0.0, len(rigs) * len(CONFIGURATIONS), None
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -317,6 +318,9 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
         for i, name, m, dt in _results(tasks, workers, scheduler):
             results[i][name] = m
             cpu += dt if i < len(rigs) else 0.0  # the sampled runs' rate (the corners' runs are longer)
+            left -= i < len(rigs)
+            if left == 0 and sampled_wall is None:
+                sampled_wall = time.perf_counter() - t0
             if bar is not None:
                 bar.update()
     finally:
@@ -329,7 +333,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
                 os.environ[k] = v
     order = list(CONFIGURATIONS)
     results = [{n: r[n] for n in order} for r in results]
-    return Campaign(rigs, results[:len(rigs)], time.perf_counter() - t0, workers, cpu, cnr, results[len(rigs):])
+    return Campaign(rigs, results[:len(rigs)], time.perf_counter() - t0, workers, cpu, cnr, results[len(rigs):], sampled_wall)
 
 
 def plot(c: Campaign, path: Path) -> Path:
@@ -376,8 +380,10 @@ def main(args) -> int:
         raise UsageError(str(exc), exc.code) from None
     s = c.summary()
     runs = len(c.rigs) * len(c.results[0])
-    print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {c.wall_s:.0f} s on {c.workers} worker(s): "
-          f"{len(c.rigs) / c.wall_s:.3f} rigs/s, {runs / c.cpu_s:.2f} runs/s per worker")
+    wall = c.sampled_wall_s or c.wall_s
+    print(f"{len(c.rigs)} rigs × {len(c.results[0])} configurations in {wall:.0f} s"
+          + (f" (with the {len(c.corners)} corners, {c.wall_s:.0f} s in all)" if c.corners else "")
+          + f" on {c.workers} worker(s): {len(c.rigs) / wall:.3f} rigs/s, {runs / c.cpu_s:.2f} runs/s per worker")
     print(f"{'configuration':13s} {'stable':>7s} {'≤0.6×PID':>9s} {'≤1.0×PID':>9s} {'max≤10°':>8s} {'RMS med':>8s} "
           f"{'RMS worst':>9s} {'max worst':>9s} {'÷PID med':>8s} {'moment med':>10s} {'rate med':>8s}"
           + (f" {'guard':>6s}" if args.guarded else ""))
@@ -403,7 +409,7 @@ def main(args) -> int:
     if json_out:
         doc = {"samples": len(c.rigs), "seed": args.seed, "duration_s": args.duration, "guarded": args.guarded,
                "uncertainty": {k: list(v) for k, v in cfg["uncertainty"].items()},
-               "wall_s": c.wall_s, "workers": c.workers, "summary": s,
+               "wall_s": c.wall_s, "sampled_wall_s": c.sampled_wall_s, "workers": c.workers, "summary": s,
                "rigs": [{"rig": rig, "results": res} for rig, res in zip(c.rigs, c.results)]}
         if cs:
             doc["corners"] = {"duration_s": sc["duration"], "summary": cs,

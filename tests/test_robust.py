@@ -165,3 +165,27 @@ def test_bench_robust_runs_the_corners_in_a_table_of_their_own(tmp_path):
     assert doc["corners"]["duration_s"] == 3.0 and len(doc["corners"]["rigs"]) == 2
     assert {r["rig"]["operating_pitch_deg"] for r in doc["corners"]["rigs"]} == {-10.0, 10.0}
     assert "holds" in doc["corners"]["summary"]["idmpc/mixed"] and "meets_issue_10" not in doc["corners"]["summary"]["idmpc/mixed"]
+
+
+def test_the_sampled_rigs_time_is_told_apart_from_the_corners(monkeypatch, tmp_path):
+    """The campaign's time for its sampled rigs (issue 10's figure) ends with their last run; the
+    corners' runs, queued after them, are in the total only. Runs faked: one clock tick each."""
+    import gspd.robust as robust
+
+    ticks = iter(range(10_000))
+    monkeypatch.setattr(robust.time, "perf_counter", lambda: float(next(ticks)))
+    order = []
+
+    def fake(tasks, workers, scheduler, fn=None):
+        for t in tasks:
+            order.append(t[0])
+            next(ticks)  # the run takes one tick
+            yield t[0], t[1], {}, 1.0
+
+    monkeypatch.setattr(robust, "_results", fake)
+    c = campaign(CFG, load_scenario(SCENARIO_DIR / "compare.toml"), samples=3, workers=2, seed=1, duration=2.0,
+                 workdir=tmp_path, progress=False, controllers={"mixed": None, "hinf": None}, corners=True)
+    runs = 3 * len(c.results[0])
+    assert order[:runs] == sorted(order[:runs]) and set(order[runs:]) == set(range(3, 3 + len(c.corners)))
+    # the clock read after the last sampled run: its runs' ticks (and the reading's own); the total, every run's
+    assert runs <= c.sampled_wall_s < runs + 2 and c.wall_s >= len(order) == runs + 6 * len(c.corners)
