@@ -329,3 +329,22 @@ def test_commands_over_tls_need_a_client_certificate_the_lab_ca_signed(tmp_path,
         r.wait(lambda t: abs(deg(t, "attitude", 0) + 25) < 1.0, 5, "the operator points the camera over TLS")
     finally:
         r.close()
+
+
+def test_a_pointing_move_is_not_read_as_base_motion_let_through(tmp_path):
+    """The status's stabilization ratio is the platform's error from its reference ÷ the base's motion:
+    a 20° pitch command under a 1 Hz pitch sway stays a fraction of the sway through the second of
+    the move. Taken on the platform's attitude (before), that second read 660 %."""
+    r = CmdRig(tmp_path, scenario="[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 2.0\nfrequency_hz = 1.0\n")
+    try:
+        r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+        time.sleep(2.5)  # a full second of sway in the window
+        assert send(r, "attitude", {"pitch": -20})["result"] == "accepted"
+        t_cmd = r.last()["t"]
+        r.wait(lambda t: abs(deg(t, "attitude", 0) + 20) < 1.0, 5, "pitch at -20°")
+        time.sleep(2.5)
+        st = [s for s in r.sub.decoded("status") if s["mode"] == "RUNNING" and s.get("stabilization")]
+        during = [s["stabilization"]["pitch"] for s in st if t_cmd <= s["t"] <= t_cmd + 3.0]
+        assert len(during) >= 2 and all(x is not None and x < 1.5 for x in during), during
+    finally:
+        r.close()

@@ -253,7 +253,7 @@ class Pipeline:
         """The base's attitude per axis as the newest sample shows it (rad): the measured attitude less
         the servo angle the estimator's model has the servo at. d (`base_estimate`) is the smooth part
         the controllers act on (the estimator trusts its model: a slow base estimate) and leaves out
-        the tremor; this one, what a status's platform/base ratio is taken against, does not (on the
+        the tremor; this one, what a status's error/base ratio is taken against, does not (on the
         demo scenario, pitch: 1.62° RMS against the true 1.49°, d 0.88°)."""
         np.subtract(self._angles, self.estimator.x[0::4], out=self._base_obs)
         return self._base_obs

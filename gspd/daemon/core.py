@@ -20,6 +20,8 @@ import signal
 import sys
 import time
 
+import numpy as np
+
 from .. import service
 from ..commands import Reply
 from ..config import AXES, Config, credentials, tls_files
@@ -109,6 +111,7 @@ class Daemon:
         self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])
         self.injector = Injector(cfg["inject"])
         self.stabilization = Stabilization(int(round(cfg["loop"]["rate_hz"])))
+        self._stab_error = np.zeros(3)
         self.sway = SwayWatch(cfg["loop"]["rate_hz"], sway_hz(cfg))
         self.timing = Timing()
         self.counters: collections.Counter = collections.Counter()
@@ -333,7 +336,9 @@ class Daemon:
                 service.notify("READY=1")  # after the first good tick
                 self.ready_sent = True
         base = self.pipeline.base_observed()
-        self.stabilization.add(base, g.angles)
+        # the platform's error, not its attitude: a pointing move or a followed turn is not base motion let through
+        np.subtract(g.angles, self.pipeline.reference(self.pipeline.t)[0], out=self._stab_error)
+        self.stabilization.add(base, self._stab_error)
         if fresh and self.controlling:
             self.sway.add(self.t, base)
         self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,

@@ -74,8 +74,8 @@ class Reporter:
     @staticmethod
     def status_line(status: dict, angles: np.ndarray, pipeline, pulses: list[int]) -> str:
         """Per axis: the base's attitude (the newest sample less the modelled servo angle), the
-        platform's, and their RMS ratio over the last second (what stabilization removes), so a
-        newcomer sees the platform held while the base sways."""
+        platform's, and the platform's error RMS ÷ the base's over the last second (what
+        stabilization leaves), so a newcomer sees the platform held while the base sways."""
         d = math.degrees
         base = pipeline.base_observed()
         axes = " ".join(f"{a[0]}: base {d(base[i]):+6.2f} plat {d(angles[i]):+6.2f}" for i, a in enumerate(AXES))
@@ -84,13 +84,15 @@ class Reporter:
         tm = status["timing"]
         timing = f" jitter p99 {tm['jitter_us']['p99']:.0f}us overruns {tm['overruns']}" if tm else ""
         return (f"t={status['t']:7.1f}s {status['mode']:8s} faults={','.join(status['fault_names']) or '-'} "
-                f"deg {axes} | platform/base rms {rs} | pulses {pulses}{timing}")
+                f"deg {axes} | error/base rms {rs} | pulses {pulses}{timing}")
 
 
 class Stabilization:
-    """Per axis, the RMS of the platform's attitude over the base's over the last `n` ticks (about
-    their means): 0 % is a platform held still, 100 % one that moves as the base does. None while
-    the base moves less than `min_base_deg` RMS (nothing to stabilize against)."""
+    """Per axis, the RMS of the platform's error (attitude − reference, as the daemon feeds it) over
+    the base's motion's over the last `n` ticks (about their means): 0 % is a platform held on its
+    reference, 100 % one that moves off it as much as the base moves (what `gspd report`'s comparison
+    calls the error ÷ base motion); a pointing move or a followed turn is no error. None while the
+    base moves less than `min_base_deg` RMS (nothing to stabilize against)."""
 
     def __init__(self, n: int, min_base_deg: float = 0.2):
         self.n = n
