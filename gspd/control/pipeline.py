@@ -245,6 +245,11 @@ class Pipeline:
             self.t += self.dt
         self.stats.coasted += n
 
+    @property
+    def reference_now(self) -> np.ndarray:
+        """The reference the last tick controlled to (rad; held while the pipeline does not tick)."""
+        return self._ref
+
     def base_estimate(self) -> np.ndarray:
         """The base's attitude per axis as the estimator sees it (rad): its disturbance states d."""
         return self.estimator.x[2::4]

@@ -337,7 +337,7 @@ class Daemon:
                 self.ready_sent = True
         base = self.pipeline.base_observed()
         # the platform's error, not its attitude: a pointing move or a followed turn is not base motion let through
-        np.subtract(g.angles, self.pipeline.reference(self.pipeline.t)[0], out=self._stab_error)
+        np.subtract(g.angles, self.pipeline.reference_now, out=self._stab_error)
         self.stabilization.add(base, self._stab_error)
         if fresh and self.controlling:
             self.sway.add(self.t, base)
