@@ -145,3 +145,31 @@ def test_the_status_ratio_is_taken_against_the_base_the_samples_show():
     for i, a in enumerate(("pitch", "yaw", "roll")):
         assert abs(got[a] - truth[i]) < 0.1, (a, got[a], truth[i])
     assert was["pitch"] - truth[0] > 0.25, (was["pitch"], truth[0])  # what the status showed before
+
+
+def test_telemetry_records_the_reference_the_tick_controlled_to():
+    """During a move the record's reference and error are the tick's, not the next tick's: on the
+    compare scenario's 15° pan (1 s) a tick moves the reference by up to 0.12°, which the record
+    used to show one tick ahead (the generator called again at the advanced time)."""
+    from gspd.closedloop import reference_of
+    from gspd.config import load_config
+    from gspd.control.pipeline import Pipeline
+    from gspd.daemon.reporter import Reporter
+    from sim.scenario import SCENARIO_DIR, load_scenario
+
+    cfg, sc = load_config(), load_scenario(SCENARIO_DIR / "compare.toml")
+    ref = reference_of(sc)
+    p = Pipeline(cfg, "pid", reference=ref)
+    p.start([1500, 1500, 1500], np.zeros(3), np.zeros(3))
+    sent = []
+    rep = Reporter(type("T", (), {"submit": lambda self, ch, payload: sent.append(payload)})(), lambda s: None, 1, False)
+    angles = np.zeros(3)
+    while p.t < 6.5:  # mid-pan
+        t_tick = p.t
+        p.tick(angles, np.zeros(3), True)
+    rep.record(t_tick, "RUNNING", 0, True, angles, np.zeros(3), p, [1500] * 3, 0.0, 0.0)
+    tick_ref = ref.horizon(np.array([t_tick]))[0][:, 0]
+    next_ref = ref.horizon(np.array([p.t]))[0][:, 0]
+    assert abs(np.degrees(next_ref[1] - tick_ref[1])) > 0.1  # the case: the pan moves it per tick
+    assert np.allclose(sent[-1]["reference"], tick_ref, atol=1e-12)
+    assert np.allclose(sent[-1]["error"], angles - tick_ref, atol=1e-12)

@@ -47,7 +47,7 @@ class Reporter:
         self.seq += 1
         if self.seq % self.decimation:
             return
-        r = pipeline.reference(pipeline.t)[0]
+        r = pipeline.reference_now  # what this tick controlled to (the generator has moved on to the next)
         lim = pipeline.limits
         self.telemetry.submit("telemetry", {
             "v": SCHEMA_VERSION, "t": t, "seq": self.seq, "mode": mode, "faults": faults,
