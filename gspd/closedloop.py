@@ -110,12 +110,14 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
 
 
 def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, seed: int | None = None,
-        guard: tuple | None = None, missed=(), coast: bool = True) -> Run:
+        guard: tuple | None = None, missed=(), coast: bool = True, switch: tuple | None = None) -> Run:
     """Close `pipeline` around the lockstep rig for `duration` s; `seed` overrides the scenario's.
     `guard` = (LoopGuard, fallback Pipeline): the daemon's run-time guard, in simulated time; when it
     trips, the fallback takes over (stats["guard_trip"] = (t, reason)). `missed`: the ticks after
     which the loop misses a deadline, as an overrunning daemon does (the rig goes a period on with
-    the pulses it has; the pipeline `coast`s through it, unless `coast` is False)."""
+    the pulses it has; the pipeline `coast`s through it, unless `coast` is False). `switch` = (t, Pipeline):
+    at rig time `t` after the start that pipeline takes over bumplessly, as the daemon's `configuration`
+    command or its adoption of a measured sway hands the gimbal over."""
     missed = set(missed)
     rig = Lockstep(scenario, seed=seed)
     dec = host_setup(rig, cfg)
@@ -137,6 +139,9 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
         if fresh:
             f = frames[-1]
             angles[:], rates[:] = f.slots[0], f.slots[1]
+        if switch is not None and rig.t - t_start >= switch[0]:
+            switch[1].take_over(pipeline, list(pipeline.limits.last), angles, rates)
+            pipeline, switch = switch[1], None
         pulses = pipeline.tick(angles, rates, fresh)
         if guard is not None and trip is None:
             why = guard[0].update(pipeline.error, pipeline.correction, pipeline.ref_rate)

@@ -237,6 +237,7 @@ CONFIG = Table(
                 "sway_pitch_hz": Field(float, 0.0, 0.0, 3.0, doc="the base's sway frequency on pitch, when it has one (a vehicle's or a ship's dominant mode): the estimator and the MPC carry its internal model (docs/control.md § A known sway); 0 = none"),
                 "sway_yaw_hz": Field(float, 0.0, 0.0, 3.0, doc="the same on yaw; 0 = none"),
                 "sway_roll_hz": Field(float, 0.0, 0.0, 3.0, doc="the same on roll; 0 = none"),
+                "sway_adopt": Field(bool, False, doc="model the sway the running daemon measures: once a dominant line has held 20 s of base, the whole loop is checked with its resonator over the uncertainty set (as `gspd design` does, and within `gspd tune`'s disturbance H∞ bound) and, where it holds, the double loops switch to it bumplessly (`sway_model` events; docs/daemon.md § Modelling the sway it measures); off: the `sway` events only advise the config lines"),
                 "sway_noise": Field(float, 0.05, 1e-3, 100.0, doc="the sway resonator's driving noise ÷ disturbance_accel: how fast the estimate follows the sway's amplitude and phase (higher: faster, and less robust to the servo and the delay; 0.1 let ID-MPC/H∞ reach 12° on the set's slow, lightly damped, late corner, docs/control.md)"),
                 "max_jump_deg": Field(float, 20.0, 0.1, 360.0, doc="a sample more than this from the estimate, or a tick's move from the last trusted frame (scaled up over a gap), is implausible"),
             }
@@ -287,7 +288,7 @@ LOOP_SECTIONS = ("estimator", "mpc", "shaping", "uncertainty")
 # keys of those tables the whole-loop check does not read: how the QP is solved and when, the frame
 # guard's jump bound, the soft limit's slacks (inactive in the linear law the check verifies)
 RUN_ONLY_KEYS = frozenset({"mpc.solve_ahead", "mpc.max_iter", "mpc.weight_every", "mpc.weight_update_tol",
-                           "mpc.attitude_limit_deg", "estimator.max_jump_deg"})
+                           "mpc.attitude_limit_deg", "estimator.max_jump_deg", "estimator.sway_adopt"})
 
 
 @dataclass(frozen=True)

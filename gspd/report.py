@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .closedloop import Run, metrics
+from .config import AXES
 
 
 class ReportError(ValueError):
@@ -30,6 +31,17 @@ class Recording:
     # per telemetry message, the configuration in command: the newest status's before it (the first
     # status's for those before any status)
     configuration: list[str] = field(default_factory=list)
+
+
+def configuration_label(status: dict, current: str | None = None) -> str | None:
+    """What a status says is in command: the configuration, and for a double loop the sway its
+    estimator models (`sway_model_hz`: the config's, or one the daemon adopted while it ran), so a
+    run that adopted a sway compares before against after."""
+    name = status.get("configuration", current)
+    sway = status.get("sway_model_hz") or ()
+    if name and "/" in name and any(sway):
+        name += " + sway " + ", ".join(f"{a} {f:.2f} Hz" for a, f in zip(AXES, sway) if f)
+    return name
 
 
 def load(path: Path) -> Recording:
@@ -52,7 +64,7 @@ def load(path: Path) -> Recording:
                     payload = json.loads(message.data)
                     data[parts[2]].append(payload)
                     if parts[2] == "status":
-                        current = payload.get("configuration", current)
+                        current = configuration_label(payload, current)
                     elif parts[2] == "telemetry":
                         configuration.append(current)
     except McapError as exc:

@@ -35,6 +35,7 @@ STATUS = {
                    "telemetry": {"type": "object", "description": "zenoh session state (up/connecting/down) and why"},
                    "stabilization": {"type": "object", "description": "per axis: the platform's error (attitude - reference) RMS / the base's RMS over the last second (null: base still)"},
                    "sway": {"type": "object", "description": "the base's sway as the daemon sees it (gspd.daemon.swaywatch): window_s, the seconds of base analysed (30 at most), and per axis the strongest line in 0.2-3 Hz, frequency_hz, amplitude_deg, share of the band's power, dominant (share >= 0.5, amplitude >= 0.5 deg, a peak of the whole spectrum) and the config's modelled_hz (0: none); an axis is null before 10 s of base"},
+                   "sway_model_hz": {**_VEC3, "description": "the sway frequency per axis (pitch, yaw, roll; Hz, 0: none) the double loops' estimator models: the config's estimator.sway_<axis>_hz, or what the daemon adopted while it ran (estimator.sway_adopt)"},
                    "guard": {"type": ["object", "null"], "description": "the loop guard: level and peak (÷ bound; 1 trips), per axis whether it judges the correction's rate on the move bound (moving), and its bounds; null: no double loop watched"},
                    "counters": {"type": "object"}},
     "required": ["v", "t", "mode", "faults"],

@@ -32,17 +32,19 @@ def _stretch(t0: float, seconds: float, mode: str, err_deg: float, base_deg: flo
 
 
 def write(path, parts):
-    """`parts`: (configuration, telemetry samples); a status naming the configuration before each."""
+    """`parts`: (configuration, telemetry samples[, more status fields]); a status naming the
+    configuration before each."""
     with path.open("wb") as fh:
         w = Writer(fh)
         w.start()
         sid = w.register_schema("s", "jsonschema", b"{}")
         ch = {k: w.register_channel(f"gspd/lab/{k}", "json", sid) for k in ("telemetry", "status", "event")}
         n = 0
-        for conf, samples in parts:
+        for conf, samples, *more in parts:
             n += 1
             w.add_message(ch["status"], log_time=n, publish_time=n, data=json.dumps(
-                {"v": 1, "t": samples[0]["t"], "mode": samples[0]["mode"], "faults": 0, "configuration": conf}).encode())
+                {"v": 1, "t": samples[0]["t"], "mode": samples[0]["mode"], "faults": 0, "configuration": conf,
+                 **(more[0] if more else {})}).encode())
             for m in samples:
                 n += 1
                 w.add_message(ch["telemetry"], log_time=n, publish_time=n, data=json.dumps(m).encode())
@@ -126,3 +128,14 @@ def test_the_cli_compares_and_refuses_a_bad_file_before_making_anything(tmp_path
     assert len(r.stderr.strip().splitlines()) == 1
     r = gspd("report", str(a), str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "y"))
     assert r.returncode == 66 and "nope.mcap: no such file" in r.stderr and not (tmp_path / "y").exists()
+
+
+def test_a_sway_adopted_mid_run_splits_the_run_before_and_after(tmp_path):
+    """A daemon with `estimator.sway_adopt` models a sway mid-run: its status's sway_model_hz names
+    it, and the comparison has the stretch before and the one after as two rows."""
+    f = write(tmp_path / "adopt.mcap", [("idmpc/mixed", _stretch(0.0, 4.0, "RUNNING", 2.0, 3.0), {"sway_model_hz": [0.0, 0.0, 0.0]}),
+                                        ("idmpc/mixed", _stretch(4.0, 4.0, "RUNNING", 1.0, 3.0), {"sway_model_hz": [1.8, 0.0, 0.9]})])
+    s = compare([f], tmp_path / "out", log=lambda *_: None)
+    rows = s["rows"]
+    assert s["compared"] and [r["configuration"] for r in rows] == ["idmpc/mixed", "idmpc/mixed + sway pitch 1.80 Hz, roll 0.90 Hz"], rows
+    assert rows[1]["tracking_rms_over_first"] == pytest.approx(0.5, rel=0.05)

@@ -161,6 +161,33 @@ class Estimator:
         self.sway[:] = 0.0
         self.ready = True
 
+    def take_state(self, other: "Estimator") -> bool:
+        """Continue from `other`'s estimate, an estimator of the same delay with another sway model:
+        per axis the servo, the base and the delay line carry over, the sway's states where both
+        model one (else they start at zero, the base carrying all of it). False, and nothing taken,
+        when the delays differ or `other` has no estimate yet."""
+        if other.N != self.N or not other.ready:
+            return False
+        for i, f in enumerate(self.filters):
+            n, m = f.L.shape[0], other.filters[i].L.shape[0]
+            new, old = self.xi[self._starts[i]:self._starts[i + 1]], other.xi[other._starts[i]:other._starts[i + 1]]
+            if len(new) - n != len(old) - m:
+                return False
+        for i, f in enumerate(self.filters):
+            n, m = f.L.shape[0], other.filters[i].L.shape[0]
+            new, old = self.xi[self._starts[i]:self._starts[i + 1]], other.xi[other._starts[i]:other._starts[i + 1]]
+            new[:] = 0.0
+            new[:4] = old[:4]
+            if n == 6 and m == 6:
+                new[4:6] = old[4:6]
+            elif m == 6:  # the sway folded into the base it is a part of
+                new[2:4] += old[4:6]
+            new[n:] = old[m:]
+        self.x[:] = self.L @ self.xi
+        self._sway[:] = self.Ls @ self.xi
+        self.ready = True
+        return True
+
     def plausible(self, angles, rates) -> bool:
         """In range, and within `max_jump_deg` of the estimate."""
         if not in_range(angles, rates):

@@ -76,6 +76,12 @@ class InnerLoop:
         self.xi[:] = 0.0
         self._k = 0
 
+    def take_state(self, other: "InnerLoop") -> None:
+        """Continue where `other` (the same K) is: its state, its integral, its fade-in done."""
+        self.x[:] = other.x
+        self.xi[:] = other.xi
+        self._k = other._k
+
     def step(self, e: np.ndarray, edot: np.ndarray, saturated: np.ndarray, cut: np.ndarray | None = None) -> np.ndarray:
         """Correction v (rad) for this tick. `saturated[i]` is +1/−1 when the previous command on axis i
         was cut by the limits in that direction, 0 when it went through; `cut` (observer anti-windup)

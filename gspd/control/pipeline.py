@@ -159,9 +159,19 @@ class Pipeline:
 
     def take_over(self, other: "Pipeline", pulses_now: list[int], angles, rates) -> None:
         """Take the gimbal from `other` bumplessly: its clock (the reference goes on where it was),
-        the pulses the servos hold, the newest sample (the loop guard's hand-over to a baseline)."""
+        the pulses the servos hold, the newest sample (the loop guard's hand-over to a baseline).
+        From a pipeline of the same configuration and inner loop (the daemon's adoption of a measured
+        sway: another estimator model), its state carries over too: the estimate
+        (`Estimator.take_state`), the inner loop's and the MPC's integral. Restarted from the sample,
+        the base estimate would take the gyro's vibration for the base's rate, and the command jumped
+        by up to 2° at the hand-over on `make run`'s walker."""
         self.t = other.t
         self.start(pulses_now, angles, rates)
+        if (self.double and other.double and other.configuration == self.configuration
+                and other.inner.x.shape == self.inner.x.shape and self.estimator.take_state(other.estimator)):
+            self.inner.take_state(other.inner)
+            self._xi_outer[:] = other._xi_outer
+            self._xi_live[:] = other._xi_live
 
     def tick(self, angles, rates, fresh: bool) -> list[int]:
         """One control period. `angles` (pitch, yaw, roll) and `rates` (gyro x, y, z: body rates) are

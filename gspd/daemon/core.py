@@ -41,6 +41,7 @@ from .commands import CommandServer, apply as apply_command
 from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
 from .supervisor import CONTROLLING, Supervisor
+from .swayadopt import Adoption, SwayAdopter, config_lines, describe as describe_sway
 from .swaywatch import SwayWatch
 from .timing import Timing
 
@@ -113,6 +114,10 @@ class Daemon:
         self.stabilization = Stabilization(int(round(cfg["loop"]["rate_hz"])))
         self._stab_error = np.zeros(3)
         self.sway = SwayWatch(cfg["loop"]["rate_hz"], sway_hz(cfg))
+        self.sway_model = sway_hz(cfg)  # what the double loops' estimator models (Hz per axis; 0: none)
+        self._sway_worker = None  # the process that checks a measured sway (gspd.design.swaycheck), while it runs
+        self.adopter = SwayAdopter(self._build_sway, self.sway_model) \
+            if cfg["estimator"]["sway_adopt"] and any(p.double for p in self.pipelines.values()) else None
         self.timing = Timing()
         self.counters: collections.Counter = collections.Counter()
         self.t = 0.0
@@ -189,6 +194,8 @@ class Daemon:
         self.ahrs.close()
         self.servo.close()
         self.telemetry.close()
+        if self._sway_worker is not None and self._sway_worker.poll() is None:
+            self._sway_worker.kill()  # a check under way is moot: nothing it finds would be used
 
     # ---- the loop -------------------------------------------------------------------------------
     def _loop(self, duration: float | None) -> None:
@@ -426,9 +433,73 @@ class Daemon:
             return False
 
     # ---- status -----------------------------------------------------------------------------------
+    def _build_sway(self, freqs: tuple[float, float, float]) -> Adoption:
+        """Background thread: the loop with the sway modelled at `freqs` verified over the set, in a
+        worker process (`gspd.design.swaycheck`; seconds of numpy in this process would hold the GIL
+        against the ticks: 90 overruns on `make run`'s rig); where it holds, every double-loop
+        pipeline built with it (tens of ms of Python, which yields the GIL every switch interval)."""
+        import pickle
+        import subprocess
+
+        t0 = time.monotonic()
+        names = [n for n, p in self.pipelines.items() if p.double]
+        proc = self._sway_worker = subprocess.Popen(
+            [sys.executable, "-m", "gspd.design.swaycheck"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, start_new_session=True)
+        out, err = proc.communicate(pickle.dumps((self.cfg, self.artifact, freqs, names if self.loopguard is not None else [])))
+        try:
+            kind, value = pickle.loads(out)
+        except Exception:
+            tail = err.decode(errors="replace").strip().splitlines()[-1:] or [f"exit {proc.returncode}"]
+            raise RuntimeError(f"the check's worker process ended without a verdict ({tail[0]})") from None
+        if kind != "ok":
+            raise RuntimeError(value)
+        v, bounds = value
+        if not v.ok:
+            return Adoption(freqs, False, v.reason, time.monotonic() - t0)
+        pipes = {n: Pipeline(v.cfg, n, self.artifact, reference=self.reference) for n in names}
+        return Adoption(freqs, True, v.reason, time.monotonic() - t0, pipes, bounds)
+
+    def _adopt_sway(self) -> None:
+        """At a status: propose a settled sway (RUNNING only), or switch to a verified one."""
+        a = self.adopter
+        done = a.take()
+        if done is None:
+            if self.mode == "RUNNING":
+                freqs = a.consider(self.sway.lines, self.sway.span())
+                if freqs is not None:
+                    self.event("sway_model", state="checking", frequencies_hz=list(freqs), modelled_hz=list(self.sway_model),
+                               reason=f"the base sways at {describe_sway(freqs)}: checking the loop with it over the uncertainty set")
+            return
+        if not done.ok:
+            self.event("sway_model", state="refused", frequencies_hz=list(done.freqs), modelled_hz=list(self.sway_model),
+                       seconds=round(done.seconds, 2), reason=done.reason)
+            return
+        running = self.pipeline is self.primary
+        self.pipelines.update(done.pipelines)
+        if self.loopguard is not None:
+            self.guard_bounds.update(done.guard_bounds)
+        new = self.pipelines.get(self.configuration, self.primary)
+        if new is not self.primary:
+            if running and self.controlling:
+                new.take_over(self.primary, list(self._pulses), self.guard.angles, self.guard.rates)
+            if running:
+                self.pipeline, self.limits = new, new.limits
+            self.primary = new
+            if self.loopguard is not None and self.configuration in self.guard_bounds:
+                self.loopguard.bounds = self.guard_bounds[self.configuration]
+                self.loopguard.reset()
+        self.sway_model = self.sway.modelled = done.freqs
+        self.event("sway_model", state="adopted", frequencies_hz=list(done.freqs), seconds=round(done.seconds, 2),
+                   reason=done.reason, config=config_lines(done.freqs),
+                   advice=f"{self.configuration} models the sway at {describe_sway(done.freqs)} now (bumpless); "
+                          f"to start with it: {config_lines(done.freqs)}, then gspd design")
+
     def _status(self) -> None:
         for e in self.sway.update():
             self.event("sway", **e)
+        if self.adopter is not None:
+            self._adopt_sway()
         p = self.pipeline
         solver = None
         if p.double:
@@ -447,6 +518,7 @@ class Daemon:
             "timing": self.timing.summary(), "solver": solver,
             "stabilization": self.stabilization.ratios(),
             "sway": self.sway.status(),
+            "sway_model_hz": list(self.sway_model),
             "guard": self.loopguard.status() if self.loopguard is not None and self.primary.double else None,
             "counters": {
                 "ticks": p.stats.ticks, "frames": dec.frames if dec else 0,
