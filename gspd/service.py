@@ -38,6 +38,27 @@ def watchdog_interval() -> float | None:
     return int(usec) / 4e6
 
 
+def leave_realtime(rt: dict) -> list[str]:
+    """For a background thread the control thread started (a thread inherits its creator's
+    SCHED_FIFO and CPU pinning): the normal policy and the process's other CPUs, so that neither it
+    nor a process it starts competes with the ticks at their priority or on their CPU."""
+    done = []
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            done.append("SCHED_OTHER")
+    except (AttributeError, OSError):
+        pass
+    others = set(range(os.cpu_count() or 1)) - {rt["cpu"]}
+    if rt["cpu"] >= 0 and others:
+        try:
+            os.sched_setaffinity(0, others)
+            done.append(f"cpus {sorted(others)}")
+        except OSError:
+            pass
+    return done
+
+
 def apply_realtime(rt: dict) -> list[str]:
     """Set up the calling (control) thread; returns what was applied or refused, for the journal."""
     done = []

@@ -2,6 +2,7 @@
 verifies it, what the switch does to the loop, and the real daemon doing it over ptys."""
 
 import math
+import os
 import time
 
 import numpy as np
@@ -206,3 +207,33 @@ def test_the_running_daemon_adopts_the_walkers_sway_bumplessly(tmp_path):
         assert "Traceback" not in err, err[-2000:]
     finally:
         r.close()
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs")
+def test_a_thread_the_control_thread_starts_leaves_its_cpu_and_priority():
+    """The adopter's thread is started by the control thread and inherits its pinning (and its
+    SCHED_FIFO where granted): leave_realtime moves it, and the worker it starts, off the ticks' CPU."""
+    import threading
+
+    from gspd import service
+
+    seen = {}
+
+    def control():
+        os.sched_setaffinity(0, {0})  # what apply_realtime does with realtime.cpu = 0
+
+        def background():
+            seen["before"] = os.sched_getaffinity(0)
+            seen["done"] = service.leave_realtime({"cpu": 0})
+            seen["after"] = os.sched_getaffinity(0)
+
+        t = threading.Thread(target=background)
+        t.start()
+        t.join()
+        seen["control"] = os.sched_getaffinity(0)
+
+    t = threading.Thread(target=control)
+    t.start()
+    t.join()
+    assert seen["before"] == {0} and 0 not in seen["after"] and seen["after"], seen
+    assert seen["control"] == {0}  # the control thread keeps its CPU

@@ -442,6 +442,7 @@ class Daemon:
         import subprocess
 
         t0 = time.monotonic()
+        service.leave_realtime(self.cfg["realtime"])  # this thread was started by the control thread
         names = [n for n, p in self.pipelines.items() if p.double]
         proc = self._sway_worker = subprocess.Popen(
             [sys.executable, "-m", "gspd.design.swaycheck"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
