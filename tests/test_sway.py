@@ -193,7 +193,7 @@ def test_the_daemon_watches_the_sway_and_says_what_the_config_should_model():
     assert [e["axis"] for e in ev] == ["pitch"], ev
     _, ev = _watch(modelled=(0.0, 0.0, 0.8), seconds=60.0)
     assert [e["axis"] for e in ev] == ["pitch", "roll"], ev
-    assert ev[1]["frequency_hz"] is None and "sway_roll_hz = 0.8 is set, but the base has shown no sway on roll" in ev[1]["advice"]
+    assert ev[1]["frequency_hz"] is None and "sway_roll_hz = 0.8 is modelled, but the base has shown no sway on roll" in ev[1]["advice"]
     # the base keeps swaying: no new event; it changes pace by 10 %: announced again; it stops: over
     w, _ = _watch(seconds=20.0)
     w, ev = _watch(seconds=20.0, t0=20.0, w=w)

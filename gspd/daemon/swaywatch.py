@@ -108,7 +108,7 @@ class SwayWatch:
         if not was and not s.dominant and self.modelled[i] > 0 and not self.absent_told[i] and self.k >= self.n:
             self.absent_told[i] = True
             return [{"axis": axis, "frequency_hz": None, "share": round(s.share, 3), "modelled_hz": self.modelled[i],
-                     "advice": f"estimator.sway_{axis}_hz = {self.modelled[i]:g} is set, but the base has shown no sway on "
+                     "advice": f"estimator.sway_{axis}_hz = {self.modelled[i]:g} is modelled, but the base has shown no sway on "
                                f"{axis} in the last {WINDOW_S:g} s"}]
         return []
 
