@@ -237,3 +237,19 @@ def test_a_thread_the_control_thread_starts_leaves_its_cpu_and_priority():
     t.join()
     assert seen["before"] == {0} and 0 not in seen["after"] and seen["after"], seen
     assert seen["control"] == {0}  # the control thread keeps its CPU
+
+
+def test_a_line_is_settled_by_two_analyses_of_its_axis_not_by_one_read_twice():
+    """The watch analyses one axis a status, so the same line is there for three statuses: it is one
+    analysis. Two that disagree by more than 1 % are no settled line, however often they are read."""
+    from gspd.sway import Sway
+
+    a = SwayAdopter(Builds(), (0.0, 0.0, 0.0))
+    one = Sway(1.80, math.radians(4.0), 0.9, 0.03)
+    other = Sway(1.85, math.radians(4.0), 0.9, 0.03)
+    assert a.consider([one, None, None], ADOPT_S) is None
+    assert a.consider([one, None, None], ADOPT_S) is None  # the same analysis, read again
+    assert a.consider([other, None, None], ADOPT_S) is None  # 2.8 % off the one before
+    again = Sway(1.851, math.radians(4.0), 0.9, 0.03)
+    assert a.consider([again, None, None], ADOPT_S) == (1.851, 0.0, 0.0)
+    a._thread.join()

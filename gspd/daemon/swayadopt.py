@@ -47,7 +47,9 @@ class SwayAdopter:
         """`build(freqs) -> Adoption`: verify and build (runs in the background thread)."""
         self._build = build
         self.modelled = tuple(modelled)
+        self._line: list = [None, None, None]  # per axis the watch's line last looked at
         self._seen = [0.0, 0.0, 0.0]  # per axis the frequency of its previous analysis (0: not dominant)
+        self._settled = [0.0, 0.0, 0.0]  # per axis a line found twice in a row within AGREE (0: none)
         self._refused: list[tuple[float, float, float]] = []
         self._thread: threading.Thread | None = None
         self._done: Adoption | None = None
@@ -59,10 +61,13 @@ class SwayAdopter:
         settled, else None."""
         settled = list(self.modelled)
         for i, s in enumerate(lines):
-            f = s.frequency_hz if s is not None and s.dominant else 0.0
-            prev, self._seen[i] = self._seen[i], f
-            if span_s >= ADOPT_S and f > 0 and prev > 0 and abs(f - prev) <= AGREE * f and _differs(f, self.modelled[i]):
-                settled[i] = round(f, 3)
+            if s is not self._line[i]:  # a new analysis of this axis (the watch analyses one a status)
+                self._line[i] = s
+                f = s.frequency_hz if s is not None and s.dominant else 0.0
+                prev, self._seen[i] = self._seen[i], f
+                self._settled[i] = f if span_s >= ADOPT_S and f > 0 and prev > 0 and abs(f - prev) <= AGREE * f else 0.0
+            if _differs(self._settled[i], self.modelled[i]):
+                settled[i] = round(self._settled[i], 3)
         freqs = tuple(settled)
         if self._thread is not None or freqs == self.modelled or any(not any(_differs(a, b) for a, b in zip(freqs, r)) for r in self._refused):
             return None
