@@ -251,5 +251,8 @@ def test_a_line_is_settled_by_two_analyses_of_its_axis_not_by_one_read_twice():
     assert a.consider([one, None, None], ADOPT_S) is None  # the same analysis, read again
     assert a.consider([other, None, None], ADOPT_S) is None  # 2.8 % off the one before
     again = Sway(1.851, math.radians(4.0), 0.9, 0.03)
-    assert a.consider([again, None, None], ADOPT_S) == (1.851, 0.0, 0.0)
+    roll = Sway(0.90, math.radians(4.0), 0.9, 0.03)
+    assert a.consider([again, None, roll], ADOPT_S) is None  # pitch settled, roll on its way: wait for it
+    roll2 = Sway(0.901, math.radians(4.0), 0.9, 0.03)
+    assert a.consider([again, None, roll2], ADOPT_S) == (1.851, 0.0, 0.901)  # both at once: one hand-over
     a._thread.join()

@@ -4,7 +4,8 @@ done by the daemon, and only where `gspd design` would pass it.
 
 Once the watch (`SwayWatch`) has held a dominant line on an axis for `ADOPT_S` of base, found at the
 same frequency (within `AGREE`) on two analyses of that axis in a row, and the model is off it by
-more than the watch's `MOVED` (or has none), the frequencies are proposed. A background thread
+more than the watch's `MOVED` (or has none), and every axis showing such a line has settled (one
+proposal, one hand-over), the frequencies are proposed. A background thread
 verifies the loop with them over the uncertainty set (`gspd.design.swaycheck`: the whole-loop check,
 and the disturbance H∞ bound `gspd tune` keeps) and builds the double-loop pipelines with them
 (an OSQP setup and the guard's bounds: too slow for a tick). The tick thread then takes the result
@@ -59,7 +60,7 @@ class SwayAdopter:
         """At a status, the watch's latest line per axis (`Sway` or None) over `span_s` of base: the
         frequencies proposed (and verified in the background) when a line worth modelling has
         settled, else None."""
-        settled = list(self.modelled)
+        settled, pending = list(self.modelled), False
         for i, s in enumerate(lines):
             if s is not self._line[i]:  # a new analysis of this axis (the watch analyses one a status)
                 self._line[i] = s
@@ -68,8 +69,10 @@ class SwayAdopter:
                 self._settled[i] = f if span_s >= ADOPT_S and f > 0 and prev > 0 and abs(f - prev) <= AGREE * f else 0.0
             if _differs(self._settled[i], self.modelled[i]):
                 settled[i] = round(self._settled[i], 3)
+            elif s is not None and s.dominant and not self._settled[i] and _differs(s.frequency_hz, self.modelled[i]):
+                pending = True  # a line on its way to settling: propose all of them at once (3 s at most)
         freqs = tuple(settled)
-        if self._thread is not None or freqs == self.modelled or any(not any(_differs(a, b) for a, b in zip(freqs, r)) for r in self._refused):
+        if pending or self._thread is not None or freqs == self.modelled or any(not any(_differs(a, b) for a, b in zip(freqs, r)) for r in self._refused):
             return None
         self.proposed = freqs
         self._thread = threading.Thread(target=self._run, args=(freqs,), name="gspd-sway-adopt", daemon=True)
