@@ -168,15 +168,17 @@ def test_the_running_daemon_adopts_the_walkers_sway_bumplessly(tmp_path):
     from test_hil import Rig
 
     demo = (Path(__file__).parent.parent / "sim/scenarios/demo.toml").read_text()
+    # designed first (the sim serves 60 s from its start): ports and telemetry do not shape the design
+    (tmp_path / "design.toml").write_text("[estimator]\nsway_adopt = true\n")
+    p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(tmp_path / "design.toml"), "--out",
+                        str(tmp_path / "c.json")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
     r = Rig(tmp_path, scenario=demo, config="[estimator]\nsway_adopt = true\n", configuration="idmpc/mixed",
             artifact=tmp_path / "c.json")
     try:
-        p = subprocess.run([sys.executable, "-m", "gspd", "design", "--config", str(tmp_path / "rig.toml"), "--out",
-                            str(tmp_path / "c.json")], capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr
         r.start()
         running = r.wait_mode("RUNNING", 20)
-        end = time.monotonic() + ADOPT_S + 25.0
+        end = time.monotonic() + ADOPT_S + 30.0
         while time.monotonic() < end:
             model = [e for e in r.sub.decoded("event") if e["kind"] == "sway_model"]
             if any(e["state"] != "checking" for e in model):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+import os
 import select
 import signal
 import sys
@@ -444,9 +445,10 @@ class Daemon:
         t0 = time.monotonic()
         service.leave_realtime(self.cfg["realtime"])  # this thread was started by the control thread
         names = [n for n, p in self.pipelines.items() if p.double]
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # one core, no BLAS pool spinning on the others
         proc = self._sway_worker = subprocess.Popen(
             [sys.executable, "-m", "gspd.design.swaycheck"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, start_new_session=True)
+            stderr=subprocess.PIPE, start_new_session=True, env=env)
         out, err = proc.communicate(pickle.dumps((self.cfg, self.artifact, freqs, names if self.loopguard is not None else [])))
         try:
             kind, value = pickle.loads(out)

@@ -70,8 +70,9 @@ def check_and_bound(cfg: Config, artifact, freqs: tuple[float, float, float], co
 
 
 def worker() -> None:
-    """`python -m gspd.design.swaycheck`: the daemon's worker process, at the lowest CPU priority (the
-    daemon's ticks come first) and in a session of its own (a terminal's Ctrl-C is the daemon's to
+    """`python -m gspd.design.swaycheck`: the daemon's worker process, at a low CPU priority (nice 10:
+    the daemon's ticks come first; at 19, on a 2-CPU machine busy with the virtual rig and a
+    subscriber, the 6 s check took 25 s to over a minute) and in a session of its own (a terminal's Ctrl-C is the daemon's to
     handle). Reads a pickled (cfg, artifact, freqs, configurations) on stdin and writes a pickled
     ("ok", (verdict, bounds)) or ("error", message) on stdout."""
     import os
@@ -79,7 +80,7 @@ def worker() -> None:
     import sys
 
     try:
-        os.nice(19)
+        os.nice(10)
     except OSError:
         pass
     try:
