@@ -2,5 +2,5 @@ import sys
 
 from .cli import main
 
-if __name__ == "__main__":  # not when a worker process (multiprocessing's spawn) imports it
+if __name__ == "__main__":  # only when run (`python -m gspd`), never on an import
     sys.exit(main())

@@ -54,7 +54,6 @@ class SwayAdopter:
         self._refused: list[tuple[float, float, float]] = []
         self._thread: threading.Thread | None = None
         self._done: Adoption | None = None
-        self.proposed: tuple[float, float, float] | None = None
 
     def consider(self, lines, span_s: float) -> tuple[float, float, float] | None:
         """At a status, the watch's latest line per axis (`Sway` or None) over `span_s` of base: the
@@ -74,7 +73,6 @@ class SwayAdopter:
         freqs = tuple(settled)
         if pending or self._thread is not None or freqs == self.modelled or any(not any(_differs(a, b) for a, b in zip(freqs, r)) for r in self._refused):
             return None
-        self.proposed = freqs
         self._thread = threading.Thread(target=self._run, args=(freqs,), name="gspd-sway-adopt", daemon=True)
         self._thread.start()
         return freqs
@@ -90,7 +88,7 @@ class SwayAdopter:
         done = self._done
         if done is None:
             return None
-        self._done, self._thread, self.proposed = None, None, None
+        self._done, self._thread = None, None
         if done.ok:
             self.modelled = done.freqs
         else:

@@ -5,7 +5,8 @@ and on the axes that get one the disturbance H∞ at the vertices with 3 ms more
 `gspd tune`'s bound (`MAX_HINF`): a loop stable everywhere that passes more base motion than that
 swung the set's slow, late corners on the lockstep rig (docs/control.md § "Three more levers").
 
-numpy/scipy only (the daemon runs it in a background thread, never in a tick)."""
+numpy/scipy only. The daemon runs it in a worker process (`worker`, below), never in its own:
+seconds of numpy there would hold the GIL against the ticks."""
 
 from __future__ import annotations
 
