@@ -27,12 +27,13 @@ def free_port() -> int:
 class Rig:
     """`gspd sim` plus `gspd run` in a temporary directory, and a zenoh subscriber."""
 
-    def __init__(self, tmp: Path, scenario: str = "", config: str = "", configuration: str = "pid", artifact: Path | None = None):
+    def __init__(self, tmp: Path, scenario: str = "", config: str = "", configuration: str = "pid", artifact: Path | None = None,
+                 sim_s: float = 60.0):
         self.tmp = tmp
         self.port = free_port()
         (tmp / "scenario.toml").write_text(scenario)
         self.sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "scenario.toml"),
-                                     "--run-dir", str(tmp / "run"), "--duration", "60"],
+                                     "--run-dir", str(tmp / "run"), "--duration", str(sim_s)],
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         while self.sim.stdout.readline().strip() != "ready":
             assert self.sim.poll() is None, self.sim.stderr.read()
