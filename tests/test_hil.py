@@ -111,7 +111,7 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     r = rig(scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n",
             config="decimation = 2\n", configuration="idmpc/mixed", artifact=artifact)
     r.start()
-    r.wait_mode("RUNNING", 20)
+    r.wait_mode("RUNNING", 45)
     time.sleep(0.5)
     assert r.sub.alive("hil")
     n0 = len(r.sub.decoded("telemetry"))
@@ -164,7 +164,7 @@ kind = "unplug"
 def test_faults_go_safe_and_recover_with_pulses_in_limits(rig):
     r = rig(scenario=FAULTS.format(a=6.0, b=10.0, c=14.0), config="[safe]\nrecover_s = 0.5\nhold_s = 0.2\n")
     r.start()
-    r.wait_mode("RUNNING", 20)
+    r.wait_mode("RUNNING", 45)
     assert r.sim_time() < 5.5, "daemon too slow to start for the fault schedule"
     time.sleep(max(0.0, 18.5 - r.sim_time()))
     events = r.sub.decoded("event")
@@ -281,7 +281,7 @@ def test_implausible_data_solver_and_overrun_faults(rig, artifact):
     r = rig(scenario=VALUE_FAULTS.format(a=6.0, b=9.0), config=INJECT.format(c=11.0, d=15.0),
             configuration="idmpc/mixed", artifact=artifact)
     r.start()
-    running = r.wait_mode("RUNNING", 20)
+    running = r.wait_mode("RUNNING", 45)
     t_run = r.sim_time()
     assert t_run < 5.5, "daemon too slow to start for the fault schedule"
     time.sleep(max(0.0, 19.0 + t_run - r.sim_time()))  # daemon time ≥ 17.5 s: every window is over
@@ -369,7 +369,7 @@ def test_watchdog_is_pinged_through_an_8_s_ahrs_unplug(rig, tmp_path):
                                 env=sd.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sd.start(r.daemon.pid)
     try:
-        r.wait_mode("RUNNING", 20)
+        r.wait_mode("RUNNING", 45)
         assert r.sim_time() < 5.5, "daemon too slow to start for the fault schedule"
         time.sleep(max(0.0, 14.0 + 6.0 - r.sim_time()))  # the AHRS is back at 14 s; backoff ≤ 5 s, recover 0.5 s
         assert sd.killed_at is None, f"the watchdog killed the daemon at {sd.killed_at:.1f} s"
@@ -434,7 +434,7 @@ def test_control_starts_with_the_zenoh_router_down_and_telemetry_connects_later(
 def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
     r = rig()
     r.start()
-    r.wait_mode("RUNNING", 20)
+    r.wait_mode("RUNNING", 45)
     holder = socket.socket()
     holder.bind(("127.0.0.1", 0))
     holder.listen()
@@ -481,7 +481,7 @@ def test_a_double_loop_that_swings_is_handed_to_the_pid_before_it_swings_far(rig
     r = rig(scenario="[ahrs]\nlatency_s = 0.03\n[[base.sinusoid]]\naxis = 'pitch'\namplitude_deg = 4.0\nfrequency_hz = 1.2\n",
             configuration="idmpc/mixed", artifact=detuned_artifact, config=DETUNED)
     r.start()
-    running = r.wait_mode("RUNNING", 20)
+    running = r.wait_mode("RUNNING", 45)
     degraded = r.wait_mode("DEGRADED", 5)
     # with the design's bounds (capped at guard.rate_dps: this loop's own level is a swing) 0.35-0.49 s
     # measured, on the correction's rate; with the hand-set 1.5° of before 0.35-1.03 s

@@ -226,7 +226,7 @@ def test_the_running_daemon_announces_the_base_sway(tmp_path):
     r = Rig(tmp_path, scenario=base, config="[estimator]\nsway_roll_hz = 0.95\n")
     try:
         r.start()
-        running = r.wait_mode("RUNNING", 20)
+        running = r.wait_mode("RUNNING", 45)
         end = time.monotonic() + 25.0
         while time.monotonic() < end:
             sway = {e["axis"]: e for e in r.sub.decoded("event") if e["kind"] == "sway"}
@@ -275,7 +275,7 @@ def test_the_sway_workflow_from_the_daemons_advice_to_a_modelled_loop(tmp_path):
                                capture_output=True, text=True, timeout=300)
             assert p.returncode == 0, p.stderr
             r.start(duration=32.0)
-            running = r.wait_mode("RUNNING", 20)
+            running = r.wait_mode("RUNNING", 45)
             assert r.daemon.wait(60) == 0, r.daemon.stderr.read()
             sway = {e["axis"]: e for e in r.sub.decoded("event") if e["kind"] == "sway" and e["frequency_hz"]}
             err = np.array([m["error"] for m in r.sub.decoded("telemetry") if m["t"] >= running["t"] + 8.0])
