@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -21,22 +20,26 @@ def gspd(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "gspd", *args], capture_output=True, text=True, timeout=timeout)
 
 
+RECORD_S = 12.0  # the recording's length; the stall is at 10 s of the rig's time, 2 s or more after it starts
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lab")
     port = free_port()
     r = Rig(tmp, scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n"
-                          '[[faults]]\nat = 5.0\nduration = 0.6\ndevice = "ahrs"\nkind = "stall"\n',
+                          '[[faults]]\nat = 10.0\nduration = 0.6\ndevice = "ahrs"\nkind = "stall"\n',
             config="decimation = 4\n[safe]\nrecover_s = 0.3\n")
-    # the daemon listens; the recorder connects, as on the lab PC
-    (tmp / "rig.toml").write_text((tmp / "rig.toml").read_text().replace('listen = ""', f'listen = "tcp/127.0.0.1:{port}"')
-                                  .replace(f'connect = "tcp/127.0.0.1:{r.port}"', 'connect = ""'))
+    # the daemon listens, and the recorder connects, as on the lab PC (the daemon also reaches the
+    # test's subscriber, which tells when it runs: the recorder starts then, however slow the machine)
+    (tmp / "rig.toml").write_text((tmp / "rig.toml").read_text().replace('listen = ""', f'listen = "tcp/127.0.0.1:{port}"'))
     r.start()
-    time.sleep(1.5)
+    r.wait_mode("RUNNING", 45)
     out = tmp / "run.mcap"
-    rec = gspd("record", "--out", str(out), "--rig", "hil", "--connect", f"tcp/127.0.0.1:{port}", "--duration", "6", timeout=60)
+    rec = gspd("record", "--out", str(out), "--rig", "hil", "--connect", f"tcp/127.0.0.1:{port}", "--duration", str(RECORD_S), timeout=60)
     mon = gspd("monitor", "--rig", "hil", "--connect", f"tcp/127.0.0.1:{port}", "--duration", "1.2", timeout=60)
     r.close()
+    assert r.sim_time() < 60.0, "the rig stopped serving before the monitor ran"
     assert rec.returncode == 0, rec.stderr
     return out, rec, mon
 
@@ -59,10 +62,10 @@ def test_mcap_channels_schemas_and_counts(recording):
         tf = [m for _, ch, m in reader.iter_messages(topics=["gspd/hil/tf"])]
         seqs = [json.loads(m.data)["seq"] for _, _, m in reader.iter_messages(topics=["gspd/hil/telemetry"])]
     # decimation 4: every 4th tick, none lost between the daemon and the file (the stall's SAFE ticks
-    # are published too); 50 a second over ~6 s at 200 Hz, fewer where a slow machine misses ticks
+    # are published too); 50 a second over RECORD_S at 200 Hz, fewer where a slow machine misses ticks
     assert len(seqs) == counts["gspd/hil/telemetry"] and all(b - a == 4 for a, b in zip(seqs, seqs[1:]))
-    assert 0.5 * 50 * 6 < counts["gspd/hil/telemetry"] < 1.15 * 50 * 6
-    assert counts["gspd/hil/status"] == pytest.approx(6, abs=2)
+    assert 0.5 * 50 * RECORD_S < counts["gspd/hil/telemetry"] < 1.15 * 50 * RECORD_S
+    assert counts["gspd/hil/status"] == pytest.approx(RECORD_S, abs=2)
     assert counts["gspd/hil/event"] >= 2  # the stall: SAFE and back
     assert counts["gspd/hil/tf"] == counts["gspd/hil/telemetry"]
     from foxglove.messages import FrameTransforms  # noqa: F401 - the SDK that wrote them
