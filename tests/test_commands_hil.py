@@ -12,7 +12,7 @@ import pytest
 
 from gspd import cmd
 from gspd.telemetry import Subscriber, zenoh_config
-from test_hil import DETUNED, detuned_artifact, free_port, pulses_ok  # noqa: F401 - the fixture
+from test_hil import DETUNED, detuned_artifact, free_port, pulses_ok, unless_starved  # noqa: F401 - the fixture
 
 pytestmark = pytest.mark.hil
 
@@ -238,16 +238,18 @@ def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, mixed_artif
                configuration="idmpc/mixed", artifact=mixed_artifact)
     try:
         r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
-        for pitch, yaw in ((45, 0), (-45, 0), (-45, 45), (0, 0)):
-            assert send(r, "attitude", {"pitch": pitch, "yaw": yaw, "yaw_frame": "earth"})["result"] == "accepted"
-            r.wait(lambda t, p=pitch, y=yaw: abs(deg(t, "attitude", 0) - p) < 1.5 and abs(deg(t, "attitude", 1) - y) < 1.5, 5,
-                   f"pitch {pitch}°, yaw {yaw}°")
-        time.sleep(5.0)  # past the moves' settle time (2.25 s with the defaults) and a 1 Hz status after it
-        tel = r.sub.decoded("telemetry")
-        assert {t["mode"] for t in tel if t["t"] > tel[0]["t"] + 1.0} == {"RUNNING"}, [e.get("reason") for e in r.sub.decoded("event")
-                                                                                       if e["kind"] == "transition"]
-        moving = [st["guard"]["moving"] for st in r.sub.decoded("status") if st.get("guard")]
-        assert any(m[0] for m in moving) and any(m[1] for m in moving) and not any(moving[-1]), moving
+        assert pulses_ok(r.sub.decoded("telemetry"))
+        with unless_starved(r.sub):  # a loop performance in wall time
+            for pitch, yaw in ((45, 0), (-45, 0), (-45, 45), (0, 0)):
+                assert send(r, "attitude", {"pitch": pitch, "yaw": yaw, "yaw_frame": "earth"})["result"] == "accepted"
+                r.wait(lambda t, p=pitch, y=yaw: abs(deg(t, "attitude", 0) - p) < 1.5 and abs(deg(t, "attitude", 1) - y) < 1.5, 5,
+                       f"pitch {pitch}°, yaw {yaw}°")
+            time.sleep(5.0)  # past the moves' settle time (2.25 s with the defaults) and a 1 Hz status after it
+            tel = r.sub.decoded("telemetry")
+            assert {t["mode"] for t in tel if t["t"] > tel[0]["t"] + 1.0} == {"RUNNING"}, (
+                [e.get("reason") for e in r.sub.decoded("event") if e["kind"] == "transition"], r.sub.latest("status")[-1]["timing"])
+            moving = [st["guard"]["moving"] for st in r.sub.decoded("status") if st.get("guard")]
+            assert any(m[0] for m in moving) and any(m[1] for m in moving) and not any(moving[-1]), moving
         assert pulses_ok(tel)
     finally:
         r.close()
@@ -341,10 +343,11 @@ def test_a_pointing_move_is_not_read_as_base_motion_let_through(tmp_path):
         time.sleep(2.5)  # a full second of sway in the window
         assert send(r, "attitude", {"pitch": -20})["result"] == "accepted"
         t_cmd = r.last()["t"]
-        r.wait(lambda t: abs(deg(t, "attitude", 0) + 20) < 1.0, 5, "pitch at -20°")
-        time.sleep(2.5)
-        st = [s for s in r.sub.decoded("status") if s["mode"] == "RUNNING" and s.get("stabilization")]
-        during = [s["stabilization"]["pitch"] for s in st if t_cmd <= s["t"] <= t_cmd + 3.0]
-        assert len(during) >= 2 and all(x is not None and x < 1.5 for x in during), during
+        with unless_starved(r.sub):  # a loop performance in wall time
+            r.wait(lambda t: abs(deg(t, "attitude", 0) + 20) < 1.0, 5, "pitch at -20°")
+            time.sleep(2.5)
+            st = [s for s in r.sub.decoded("status") if s["mode"] == "RUNNING" and s.get("stabilization")]
+            during = [s["stabilization"]["pitch"] for s in st if t_cmd <= s["t"] <= t_cmd + 3.0]
+            assert len(during) >= 2 and all(x is not None and x < 1.5 for x in during), (during, st[-1]["timing"] if st else None)
     finally:
         r.close()

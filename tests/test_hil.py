@@ -1,5 +1,6 @@
 """HIL: the real daemon process against the virtual rig over ptys, watched through zenoh."""
 
+import contextlib
 import math
 import os
 import signal
@@ -75,6 +76,31 @@ class Rig:
                 except subprocess.TimeoutExpired:
                     p.kill()
         self.sub.close()
+
+
+def starved(statuses: list[dict], events: list[dict]) -> str | None:
+    """Where the daemon itself found the machine too slow for its tick (SAFE on overruns, or overruns
+    on more than 5 % of its ticks; an unloaded run here overruns on 0.3 %): what it measured, for a
+    wall-time test whose claim failed to say so and skip. None: the failure stands."""
+    safe = [e for e in events if e["kind"] == "transition" and e.get("reason") == "overrun"]
+    timing = statuses[-1].get("timing", {}) if statuses else {}
+    if safe or timing.get("overruns", 0) > 0.05 * max(timing.get("ticks", 1), 1):
+        at = ", ".join(f"{e['t']:.1f}" for e in safe) or "none"
+        return f"this machine did not hold the daemon's tick: SAFE on overruns at t = {at} s ({timing})"
+    return None
+
+
+@contextlib.contextmanager
+def unless_starved(sub):
+    """Around a wall-time test's claims: where one fails and the daemon (publishing to `sub`) found
+    the machine too slow for its tick, the test skips saying what it measured; else it fails."""
+    try:
+        yield
+    except AssertionError:
+        why = starved(sub.latest("status"), sub.decoded("event"))
+        if why:
+            pytest.skip(why)
+        raise
 
 
 @pytest.fixture

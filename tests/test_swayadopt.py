@@ -187,7 +187,7 @@ def test_the_running_daemon_adopts_the_walkers_sway_bumplessly(tmp_path):
     import sys
     from pathlib import Path
 
-    from test_hil import Rig
+    from test_hil import Rig, unless_starved
 
     demo = (Path(__file__).parent.parent / "sim/scenarios/demo.toml").read_text()
     # designed first (the sim serves from its start): ports and telemetry do not shape the design
@@ -209,17 +209,9 @@ def test_the_running_daemon_adopts_the_walkers_sway_bumplessly(tmp_path):
         time.sleep(2.5)  # two statuses after it
         events = r.sub.decoded("event")
         st = r.sub.latest("status")
-        try:
+        # the lockstep test above proves the switch in simulated time on a machine of any speed
+        with unless_starved(r.sub):
             _check_adoption(model, events, st[-1] if st else {}, r.sub.decoded("telemetry"))
-        except AssertionError:
-            # The daemon itself found the machine too slow for its loop (consecutive overruns: SAFE);
-            # the lockstep test above proves the switch in simulated time on any machine.
-            starved = [e for e in events if e["kind"] == "transition" and e.get("reason") == "overrun"]
-            timing = st[-1]["timing"] if st else {}
-            if starved or timing.get("overruns", 0) > 0.05 * timing.get("ticks", 1):
-                at = ", ".join(f"{e['t']:.1f}" for e in starved) or "none"
-                pytest.skip(f"this machine did not hold the 5 ms tick: SAFE on overruns at t = {at} s ({timing})")
-            raise
         r.daemon.send_signal(signal.SIGTERM)
         assert r.daemon.wait(10) == 0
         err = r.daemon.stderr.read()
