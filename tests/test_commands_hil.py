@@ -238,7 +238,6 @@ def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, mixed_artif
                configuration="idmpc/mixed", artifact=mixed_artifact)
     try:
         r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
-        assert pulses_ok(r.sub.decoded("telemetry"))
         with unless_starved(r.sub):  # a loop performance in wall time
             for pitch, yaw in ((45, 0), (-45, 0), (-45, 45), (0, 0)):
                 assert send(r, "attitude", {"pitch": pitch, "yaw": yaw, "yaw_frame": "earth"})["result"] == "accepted"
@@ -250,9 +249,11 @@ def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, mixed_artif
                 [e.get("reason") for e in r.sub.decoded("event") if e["kind"] == "transition"], r.sub.latest("status")[-1]["timing"])
             moving = [st["guard"]["moving"] for st in r.sub.decoded("status") if st.get("guard")]
             assert any(m[0] for m in moving) and any(m[1] for m in moving) and not any(moving[-1]), moving
-        assert pulses_ok(tel)
     finally:
-        r.close()
+        try:
+            assert pulses_ok(r.sub.decoded("telemetry"))  # on a machine of any speed, a skip included
+        finally:
+            r.close()
 
 
 def test_reset_out_of_degraded(tmp_path, detuned_artifact):  # noqa: F811 - the fixture imported from test_hil

@@ -5,9 +5,9 @@ done by the daemon, and only where `gspd design` would pass it.
 Once the watch (`SwayWatch`) has held a dominant line on an axis for `ADOPT_S` of base, found at the
 same frequency (within `AGREE`) on two analyses of that axis in a row, and the model is off it by
 more than the watch's `MOVED` (or has none), and every axis showing such a line has settled (one
-proposal, one hand-over), the frequencies are proposed. A background thread
-verifies the loop with them over the uncertainty set (`gspd.design.swaycheck`: the whole-loop check,
-and the disturbance H∞ bound `gspd tune` keeps) and builds the double-loop pipelines with them
+proposal, one hand-over), the frequencies are proposed. A background thread has a worker
+process verify the loop with them over the uncertainty set (`gspd.design.swaycheck`: the whole-loop
+check, and the disturbance H∞ bound `gspd tune` keeps) and builds the double-loop pipelines with them
 (an OSQP setup and the guard's bounds: too slow for a tick). The tick thread then takes the result
 at the next status and switches bumplessly, as a `configuration` command does. A proposal the check
 refuses is not tried again until its frequencies move by `MOVED`. Nothing is written to the config:
