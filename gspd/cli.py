@@ -55,12 +55,21 @@ class Parser(argparse.ArgumentParser):
 
 
 def out_file(path: str | Path, option: str) -> Path:
-    """An output file's path, checked before any work: its folder exists, it is not a folder."""
+    """An output file's path, checked before any work (a design or a campaign is not lost to a path
+    it cannot write): its folder exists, it is not a folder, it can be opened for writing."""
     p = Path(path)
     if p.is_dir():
         raise UsageError(f"{option} {p}: is a folder; give a file name", EXIT_CANTCREAT)
     if not p.parent.is_dir():
         raise UsageError(f"{option} {p}: folder {p.parent} does not exist", EXIT_CANTCREAT)
+    existed = p.exists()
+    try:  # opened for appending, so an existing file keeps its bytes; one created here is removed again
+        with open(p, "ab"):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{option} {p}: cannot write it ({exc.strerror or exc})", EXIT_CANTCREAT) from None
+    if not existed:
+        p.unlink(missing_ok=True)
     return p
 
 

@@ -30,6 +30,10 @@ CASES = [
     (["record", "--out", "{tmp}/x.mcap", "--connect", "foo:bar", "--duration", "1"], 64, "not a zenoh endpoint"),
     (["monitor", "--connect", "tcp/", "--duration", "1"], 64, "--connect"),
     (["design", "--out", "{tmp}/missing/c.json"], 73, "does not exist"),
+    # a folder nobody may write in (even root may not create a file in /proc): refused before the work
+    (["design", "--out", "/proc/gspd-c.json"], 73, "--out /proc/gspd-c.json: cannot write it"),
+    (["record", "--out", "/proc/gspd-x.mcap", "--duration", "1"], 73, "--out /proc/gspd-x.mcap: cannot write it"),
+    (["bench", "robust", "--samples", "1", "--plot", "/proc/gspd-r.png"], 73, "--plot /proc/gspd-r.png: cannot write it"),
     (["bench", "tick", "--workdir", "{file}"], 73, "is a file"),
     (["bench", "compare", "--workdir", "{tmp}/w", "--json", "{tmp}/missing/c.json"], 73, "does not exist"),
     (["sim", "--run-dir", "{file}", "--duration", "1"], 73, "is a file"),
@@ -174,3 +178,17 @@ def test_the_bench_scripts_refuse_bad_numbers_in_one_line(script, args, words):
     r = subprocess.run([sys.executable, str(bench / script), *args], capture_output=True, text=True, timeout=60)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 64 and len(lines) == 1 and words in lines[0], r.stderr
+
+
+def test_an_output_path_is_probed_without_touching_what_is_there(tmp_path):
+    """The check that an output can be written leaves an existing file's bytes and no new file behind."""
+    from gspd.cli import UsageError, out_file
+
+    kept = tmp_path / "kept.json"
+    kept.write_text("the last design")
+    assert out_file(kept, "--out") == kept and kept.read_text() == "the last design"
+    new = tmp_path / "new.json"
+    assert out_file(new, "--out") == new and not new.exists()
+    with pytest.raises(UsageError) as exc:
+        out_file("/proc/gspd-new.json", "--out")
+    assert exc.value.code == 73 and "cannot write it" in str(exc.value)
