@@ -173,3 +173,25 @@ def test_telemetry_records_the_reference_the_tick_controlled_to():
     assert abs(np.degrees(next_ref[1] - tick_ref[1])) > 0.1  # the case: the pan moves it per tick
     assert np.allclose(sent[-1]["reference"], tick_ref, atol=1e-12)
     assert np.allclose(sent[-1]["error"], angles - tick_ref, atol=1e-12)
+
+
+def test_the_daemons_log_lines_stay_whole_when_threads_log_at_once():
+    """The device threads, the reporter and the loop share stderr (the journal reads it by lines):
+    each line is written whole, never another thread's text before its newline. Measured on a pipe,
+    as systemd gives it: print's text and newline, written apart, broke 66 of 1600 such lines."""
+    import re
+    import subprocess
+    import sys
+
+    code = ("import sys, threading\n"
+            "from gspd.daemon.core import stderr_line\n"
+            "sys.setswitchinterval(1e-6)\n"  # switch threads as often as the interpreter can
+            "ts = [threading.Thread(target=lambda k=k: [stderr_line(f'gspd: thread {k}: line {i} ' + 'x' * 200)\n"
+            "                                           for i in range(400)]) for k in range(4)]\n"
+            "[t.start() for t in ts]; [t.join() for t in ts]\n")
+    r = subprocess.run([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stderr.split("\n")
+    assert lines[-1] == "" and len(lines) == 4 * 400 + 1
+    broken = [ln for ln in lines[:-1] if not re.fullmatch(r"gspd: thread \d: line \d+ x{200}", ln)]
+    assert not broken, broken[:3]

@@ -19,6 +19,7 @@ import os
 import select
 import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -53,6 +54,17 @@ class ListenInUse(Exception):
     """A telemetry listen endpoint is taken (another gspd on this machine?)."""
 
 
+_STDERR = threading.Lock()
+
+
+def stderr_line(s: str) -> None:
+    """One whole line to stderr (the journal's line), in one write under a lock: the device threads,
+    the reporter and the loop log at once, and print's text and newline, written apart, interleaved."""
+    with _STDERR:
+        sys.stderr.write(s + "\n")
+        sys.stderr.flush()
+
+
 def zenoh_auth(cfg: Config) -> dict | None:
     """With commands secured (commands.credentials_file): the daemon's usrpwd identity, the dictionary
     every peer must authenticate against, and the users whose queries on cmd/** zenoh drops."""
@@ -69,7 +81,7 @@ def zenoh_auth(cfg: Config) -> dict | None:
 class Daemon:
     def __init__(self, cfg: Config, *, log=None, status_lines: bool = False):
         self.cfg = cfg
-        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.log = log or stderr_line
         self.dt = 1.0 / cfg["loop"]["rate_hz"]
         self.configuration = cfg["controller"]["configuration"]
         self.artifact = artifact_for(cfg)  # ArtifactError: refuse to start
