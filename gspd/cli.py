@@ -246,6 +246,12 @@ def verified_line(whole: dict) -> str:
 def _rig_and_connect(args: argparse.Namespace) -> tuple[str, str]:
     """`--rig` (default: every rig, or the rig of `--config`) and the endpoint to reach it."""
     rig, connect = args.rig, args.connect
+    if rig is not None and rig != "*":
+        from .config import rig_name_problem
+
+        why = rig_name_problem(rig)
+        if why:
+            raise UsageError(f"--rig: {why}")
     if args.config is not None:
         from .config import load_config
         from .telemetry import endpoint_list

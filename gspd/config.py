@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,7 +53,8 @@ SERVOS = Table(
 
 CONFIG = Table(
     {
-        "rig": Table({"name": Field(str, "kntu", doc="rig name: zenoh keys are gspd/<name>/...")}),
+        "rig": Table({"name": Field(str, "kntu", doc="rig name: zenoh keys are gspd/<name>/..., so one key chunk: 1–64 "
+                                   "letters, digits, '.', '_' or '-', starting with a letter or digit")}),
         "servos": SERVOS,
         "ahrs": Table(
             {
@@ -319,7 +321,23 @@ class Config:
         return {k: {kk: v for kk, v in self.raw[k].items() if f"{k}.{kk}" not in RUN_ONLY_KEYS} for k in LOOP_SECTIONS}
 
 
+RIG_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def rig_name_problem(name: str) -> str | None:
+    """Why `name` cannot be a rig's name, or None. It is one chunk of the zenoh keys gspd/<name>/...: a
+    '/' would move the daemon's keys where `gspd/*/status` never looks, an empty chunk is no key at all,
+    and '*', '$', '?', '#' are zenoh's wildcards and reserved characters."""
+    if RIG_NAME.fullmatch(name):
+        return None
+    return (f"must be 1–64 letters, digits, '.', '_' or '-', starting with a letter or digit (one chunk of the "
+            f"zenoh keys gspd/<name>/...), got {name!r}")
+
+
 def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
+    why = rig_name_problem(raw["rig"]["name"])
+    if why:
+        raise ConfigError(source, "rig.name", why)
     chans = [raw["servos"][a]["channel"] for a in AXES]
     if len(set(chans)) != len(chans):
         raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")

@@ -45,6 +45,11 @@ CASES = [
     (["bench", "pitch", "--amplitude", "100"], 64, "--amplitude"),
     (["bench", "pitch", "--rigs", "-1"], 64, "--rigs"),
     (["config", "check", "{tmp}/motion.toml"], 78, "guard.motion"),
+    # a rig's name is one chunk of its zenoh keys: a '/' hid the daemon from `gspd monitor`, '' crashed its telemetry
+    (["config", "check", "{tmp}/slash.toml"], 78, "rig.name: must be 1–64 letters"),
+    (["run", "--config", "{tmp}/blank.toml"], 78, "rig.name: must be 1–64 letters"),
+    (["cmd", "--rig", "lab/2", "neutral"], 64, "--rig: must be 1–64 letters"),
+    (["monitor", "--rig", "lab*", "--duration", "1"], 64, "--rig: must be 1–64 letters"),
     (["run", "--config", "{tmp}/band.toml"], 78, "guard.lowpass_hz"),
     # numbers are refused while parsing, before a design or a session: NaN, negative, zero, too few
     (["run", "--config", "{tmp}/band.toml", "--duration", "-1"], 64, "--duration: must be more than 0, got -1"),
@@ -76,6 +81,8 @@ def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words)
     (tmp_path / "tls.toml").write_text('[telemetry]\nlisten = "tls/localhost:7447"\n')  # TLS without its files
     (tmp_path / "motion.toml").write_text('[guard]\nmotion = "no-such-scenario.toml"\n')
     (tmp_path / "band.toml").write_text('[guard]\nhighpass_hz = 5.0\nlowpass_hz = 4.0\n')
+    (tmp_path / "slash.toml").write_text('[rig]\nname = "lab/2"\n')
+    (tmp_path / "blank.toml").write_text('[rig]\nname = ""\n')
     t0 = time.monotonic()
     r = gspd(*[a.format(tmp=tmp_path, file=afile) for a in args])
     assert r.returncode == code, (r.returncode, r.stderr)
