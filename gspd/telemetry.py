@@ -191,12 +191,19 @@ class Telemetry:
         except Exception as exc:  # noqa: BLE001 - zenoh's ZError; the loop must not see it
             self._set_state("down", one_line(exc))
             return False
-        self._session = session
-        for kind in ("telemetry", "status", "event"):
-            self._pubs[kind] = session.declare_publisher(f"{self.prefix}/{kind}")
-        self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
-        if self.commands is not None:
-            self.commands.attach(session, self.prefix)
+        try:  # a key zenoh refuses, or a router that drops us here: the state says so, the thread lives on
+            pubs = {kind: session.declare_publisher(f"{self.prefix}/{kind}") for kind in ("telemetry", "status", "event")}
+            token = session.liveliness().declare_token(f"{self.prefix}/alive")
+            if self.commands is not None:
+                self.commands.attach(session, self.prefix)
+        except Exception as exc:  # noqa: BLE001 - zenoh's ZError
+            self._set_state("down", f"declaring {self.prefix}/...: {one_line(exc)}")
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001 - already failing; the state above says why
+                pass
+            return False
+        self._session, self._pubs, self._token = session, pubs, token
         self._set_state("up", "")
         return True
 

@@ -195,3 +195,27 @@ def test_the_daemons_log_lines_stay_whole_when_threads_log_at_once():
     assert lines[-1] == "" and len(lines) == 4 * 400 + 1
     broken = [ln for ln in lines[:-1] if not re.fullmatch(r"gspd: thread \d: line \d+ x{200}", ln)]
     assert not broken, broken[:3]
+
+
+def test_a_key_zenoh_refuses_leaves_telemetry_down_with_the_reason_not_a_dead_thread():
+    """The config refuses such a rig name (rig.name); should one get through, the publisher thread
+    says so in its state and keeps retrying, instead of dying with a traceback while the status says
+    'connecting' forever."""
+    import time
+
+    from gspd.config import load_config
+    from gspd.telemetry import Telemetry
+
+    tel = dict(load_config(None)["telemetry"], mode="peer", listen="", connect="")
+    states = []
+    t = Telemetry("", tel, on_state=lambda state, detail: states.append((state, detail)))  # keys gspd//...
+    t.RETRY_S = 0.05
+    t.open()
+    try:
+        end = time.monotonic() + 20
+        while not states and time.monotonic() < end:
+            time.sleep(0.02)
+        assert states and states[0][0] == "down" and "declaring gspd/" in states[0][1], states
+        assert t._thread.is_alive()
+    finally:
+        t.close()
