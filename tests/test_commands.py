@@ -169,3 +169,52 @@ def test_tls_needs_its_three_files_and_a_tls_endpoint(tmp_path):
 def test_follow_carries_its_filter_corner_or_leaves_it_to_the_config():
     assert parse("follow", b'{"axis": "yaw", "lpf_hz": 0.5}').args["lpf_hz"] == 0.5
     assert parse("follow", b'{"axis": "yaw"}').args["lpf_hz"] is None  # commands.follow_lpf_hz
+
+
+# Lines as eclipse-zenoh 1.10 writes them (colours and all) when the daemon turns its log on
+# (gspd.daemon.zenohlog.FILTER): a reader's denied query, the permissions zenoh lists when that
+# reader's peer declares a key (applied to no message), and usrpwd's three refusals.
+ZLOG = "\x1b[2m2026-12-22T00:53:03.709726Z\x1b[0m \x1b[35mTRACE\x1b[0m  rx-1 ThreadId(09) \x1b[2m{t}\x1b[0m\x1b[2m:\x1b[0m {m}\n"
+ACL_T, AUTH_T = "zenoh::net::routing::interceptor::access_control", "zenoh_transport::unicast::establishment::accept"
+WHO = "e383bcddc1e15204a1bc715dbf2d577c on Interface(lo)+Username(viewer)+Transport(Tcp)+e383bcddc1e15204a1bc715dbf2d577c"
+
+
+def test_zenohs_log_lines_become_refusals_and_its_chatter_is_dropped():
+    from gspd.daemon.zenohlog import ZenohLog
+
+    log = ZenohLog()
+    feed = lambda t, m: log.feed(ZLOG.format(t=t, m=m))  # noqa: E731
+    assert feed(ACL_T, "ACL (ingress): caching permissions for `gspd/lab/cmd` ...") is None
+    assert feed(ACL_T, f"{WHO} is unauthorized to Query (ingress) on gspd/lab/cmd") is None  # listed, not applied
+    assert feed(ACL_T, f"{WHO} is authorized to Put (ingress) on gspd/lab/cmd") is None
+    assert feed(ACL_T, f"{WHO} is unauthorized to Query (ingress) on gspd/lab/cmd/attitude") == {
+        "by": "access control", "reason": "not allowed to query (ingress)", "user": "viewer",
+        "key": "gspd/lab/cmd/attitude", "interface": "lo"}
+    src = " at /root/.cargo/git/checkouts/zenoh/io/zenoh-transport/src/unicast/establishment/ext/auth/usrpwd.rs:380."
+    for words, reason in (("Recv InitSyn. Expected extension.", "no credentials"), ("Recv OpenSyn. Invalid user.", "unknown user"),
+                          ("Recv OpenSyn. Invalid password.", "wrong password")):
+        assert feed(AUTH_T, f"UsrPwd extension - {words}{src}") == {
+            "by": "authentication", "reason": reason, "user": None, "key": None, "interface": None}
+    assert feed(AUTH_T, "New transport link accepted from a to b: TransportLinkUnicast { … }") is None
+    assert feed("zenoh::net::runtime", "some other target's line") == "2026-12-22T00:53:03.709726Z TRACE  rx-1 ThreadId(09) zenoh::net::runtime: some other target's line"
+    assert log.feed("not zenoh's format\n") == "not zenoh's format"
+    assert log.feed("\n") is None
+
+
+def test_refusals_are_summed_a_second_at_a_time():
+    from gspd.daemon.zenohlog import Refusals
+
+    now = [0.0]
+    r = Refusals(clock=lambda: now[0])
+    assert r.take() == []
+    viewer = {"by": "access control", "reason": "not allowed to query (ingress)", "user": "viewer", "key": "gspd/lab/cmd/rate", "interface": "lo"}
+    r.add(viewer)
+    assert r.take() == [dict(viewer, count=1)]  # the first at once
+    for _ in range(1000):  # a flood: one event with its count, a second later
+        r.add(viewer)
+    r.add({"by": "authentication", "reason": "wrong password", "user": None, "key": None, "interface": None})
+    assert r.take() == []
+    now[0] = 1.0
+    got = r.take()
+    assert sorted((e["by"], e["count"]) for e in got) == [("access control", 1000), ("authentication", 1)]
+    assert r.total == 1002 and r.take() == []

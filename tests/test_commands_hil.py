@@ -187,6 +187,18 @@ def test_commands_need_authentication_and_the_acl(tmp_path, monkeypatch):
         time.sleep(0.5)
         assert abs(r.last()["pulse_us"][0] - pitch_pulse) <= 20  # nothing moved (a -25° target is ≈ 280 µs)
         assert not [e for e in r.sub.decoded("event") if e["kind"] == "command"]
+        # zenoh told the application nothing, but logged each refusal: the daemon's events carry them
+        wanted = {("access control", "not allowed to query (ingress)", "viewer", "gspd/cmd/cmd/attitude"),
+                  ("authentication", "no credentials", None, None), ("authentication", "wrong password", None, None)}
+        end = time.monotonic() + 10
+        while time.monotonic() < end:
+            refused = [e for e in r.sub.decoded("event") if e["kind"] == "refused"]
+            if wanted <= {(e["by"], e["reason"], e["user"], e["key"]) for e in refused}:
+                break
+            time.sleep(0.1)
+        assert wanted <= {(e["by"], e["reason"], e["user"], e["key"]) for e in refused}, refused
+        assert all(e["count"] >= 1 for e in refused)
+        assert {e["key"] for e in refused if e["by"] == "access control"} == {"gspd/cmd/cmd/attitude"}, refused
         monkeypatch.setenv("GSPD_ZENOH_PASSWORD", "op-pw")
         assert send(r, "attitude", {"pitch": -25})["result"] == "accepted"
         r.wait(lambda t: abs(deg(t, "attitude", 0) + 25) < 1.0, 5, "the operator points the camera")

@@ -46,6 +46,7 @@ from .supervisor import CONTROLLING, Supervisor
 from .swayadopt import Adoption, SwayAdopter, config_lines, describe as describe_sway
 from .swaywatch import SwayWatch
 from .timing import Timing
+from .zenohlog import Refusals, ZenohLogTap
 
 EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE: a resource the daemon needs is taken
 
@@ -118,7 +119,10 @@ class Daemon:
         self.fallback = guard_fallback(cfg, self.reference) if self.loopguard else None  # not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.commands = CommandServer(c) if c["enabled"] else None
-        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=zenoh_auth(cfg),
+        auth = zenoh_auth(cfg)
+        # what zenoh's ACL and authentication refuse, read from its log (gspd.daemon.zenohlog): secured commands only
+        self.refusals = Refusals() if auth and tel["mode"] != "off" else None
+        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=auth,
                                    tls=tls_files(cfg.raw, cfg.source), commands=self.commands)
         self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
         self.supervisor = Supervisor(cfg["safe"])
@@ -171,6 +175,8 @@ class Daemon:
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGTERM, signal.SIGINT)}
         self.t0 = time.monotonic()
         try:
+            if self.refusals is not None:
+                ZenohLogTap(self.refusals, self.log).start()  # before the session: its refusals are logged from then on
             self.telemetry.open()
             self.event("starting", configuration=self.configuration,
                        artifact=self.artifact.fingerprint if self.artifact else None)
@@ -326,6 +332,9 @@ class Daemon:
                 p.finish(reply)
                 self.event("command", verb=reply.verb, result=reply.result, reason=reply.reason,
                            args={k: v for k, v in p.command.args.items()})
+        if self.refusals is not None:
+            for r in self.refusals.take():  # summed a second at a time: a flood of refusals is one event
+                self.event("refused", **r)
         self._poll_links(now)
         fresh = self._read_ahrs(now)
         bits = detect(self._observe(fresh), self.cfg["safe"])
