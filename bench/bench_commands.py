@@ -6,6 +6,7 @@ zenoh session fires `--rate` queries a second at gspd/<rig>/cmd/rate (`--seconds
 all), and prints the p50/p99 of both and how the flood was answered. Target (issue 12): p99 with the flood within 10 % of without,
 the control thread deployed as a lab deploys it (`--isolate --fifo 50`). `--key nothing` floods a key
 nobody serves: the same load on the machine, none on the daemon (what the harness alone costs).
+`--as-viewer` floods as a user the ACL refuses: what reading zenoh's refusals costs the loop.
 Prints figures; not a pass/fail test.
 """
 
@@ -32,6 +33,9 @@ def main() -> None:
     ap.add_argument("--rate", type=number(float, 0.0, 1e5, above=True), default=1000.0, help="commands a second in the flood")
     ap.add_argument("--key", default="cmd/rate", help="where under gspd/bench/ the flood goes: a key nobody serves (e.g. "
                     "'nothing') loads the machine alike but leaves the daemon out, and so tells its cost from the harness's")
+    ap.add_argument("--as-viewer", action="store_true", help="secure the commands (a credentials file, the ACL) and flood as a "
+                    "user the ACL refuses: zenoh drops every query, and the daemon reads each refusal from zenoh's log "
+                    "(gspd.daemon.zenohlog) into its summed `refused` events")
     ap.add_argument("--configuration", default="pid", help="pid needs no design; idmpc/mixed designs first (≈ 1 min)")
     ap.add_argument("--fifo", type=number(int, 0, 99), default=0, help="realtime.sched_fifo_priority of the daemon's control thread, as a "
                     "lab deploys it (gspd.service allows it; needs CAP_SYS_NICE): 0 = normal scheduling")
@@ -61,7 +65,14 @@ def main() -> None:
     (tmp / "sc.toml").write_text("[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n")
     (tmp / "rig.toml").write_text(f'[rig]\nname = "bench"\n[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n'
                                   f'[controller]\nconfiguration = "{a.configuration}"\n{art}[telemetry]\nlisten = "{ep}"\n'
-                                  f'[commands]\nenabled = true\n[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {cpu}\n')
+                                  f'[commands]\nenabled = true\n'
+                                  + (f'credentials_file = "{tmp / "creds.txt"}"\nusers = ["operator"]\n' if a.as_viewer else "")
+                                  + f'[realtime]\nsched_fifo_priority = {a.fifo}\ncpu = {cpu}\n')
+    auth = None
+    if a.as_viewer:
+        (tmp / "creds.txt").write_text("gspd:daemon-pw\noperator:op-pw\nviewer:view-pw\n")
+        auth = {"user": "viewer", "password": "view-pw"}
+        os.environ.update(GSPD_ZENOH_USER="viewer", GSPD_ZENOH_PASSWORD="view-pw")  # the Subscriber's login
     sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp / "sc.toml"), "--run-dir", str(tmp / "run"),
                             "--duration", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     while sim.stdout.readline().strip() != "ready":
@@ -71,12 +82,12 @@ def main() -> None:
                               preexec_fn=(lambda: os.sched_setaffinity(0, set(cpus))) if a.isolate else None)
     try:
         time.sleep(1.0)
-        sub = Subscriber("bench", connect=ep, keys="telemetry")
+        sub = Subscriber("bench", connect=ep)
         while not sub.latest("telemetry") or sub.latest("telemetry")[-1]["mode"] != "RUNNING":
             time.sleep(0.2)
         time.sleep(1.0)
 
-        client = zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": ep, "multicast_scouting": False}))
+        client = zenoh.open(zenoh_config({"mode": "peer", "listen": "", "connect": ep, "multicast_scouting": False}, auth))
         results: dict = {"sent": 0}
 
         def window(flood: bool, seconds: float) -> np.ndarray:
@@ -113,6 +124,11 @@ def main() -> None:
             print(f"{name:12s} ticks {len(j):5d}  jitter p50 {np.percentile(j, 50):6.0f} µs  p99 {np.percentile(j, 99):6.0f} µs  "
                   f"max {j.max():6.0f} µs")
         print(f"flood answered: {answered}")
+        if a.as_viewer:
+            time.sleep(1.5)  # the last second's refusals
+            refused = [e for e in sub.decoded("event") if e["kind"] == "refused"]
+            print(f"refused events: {len(refused)}, summing {sum(e['count'] for e in refused)} refusals "
+                  f"({sorted({(e['by'], e['user'], e['reason']) for e in refused})})")
         print(f"p99 with the flood / without: {np.percentile(flood, 99) / np.percentile(quiet, 99):.2f}")
         sub.close()
     finally:
