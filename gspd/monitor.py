@@ -58,7 +58,7 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
                          f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}"
                          + (f" {tel['axis_modes'][i]:>7s} {d(tel['target'][i]):7.2f}" if pointing else ""))
     for e in events[-3:]:
-        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "reason", "device", "state", "axis", "advice") if k in e))
+        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "by", "reason", "user", "key", "count", "device", "state", "axis", "advice") if k in e))
     return "\n".join(lines)
 
 

@@ -135,6 +135,13 @@ def test_render_shows_how_close_the_loop_guard_is():
     assert "pitch, roll on the move bound" in render(None, moving, [], "x")
 
 
+def test_render_names_who_zenoh_refused():
+    e = {"t": 3.0, "kind": "refused", "by": "access control", "reason": "not allowed to query (ingress)", "user": "viewer",
+         "key": "gspd/lab/cmd/attitude", "interface": "lo", "count": 12}
+    assert ("event t=3.0s refused: by=access control, reason=not allowed to query (ingress), user=viewer, "
+            "key=gspd/lab/cmd/attitude, count=12") in render(None, None, [e], "lab")
+
+
 def test_bad_recordings_are_named(tmp_path, recording):
     foreign = tmp_path / "foreign.mcap"
     foreign.write_bytes(b"PK\x03\x04 this is a zip, not an mcap" * 10)
