@@ -199,3 +199,19 @@ def test_an_output_path_is_probed_without_touching_what_is_there(tmp_path):
     with pytest.raises(UsageError) as exc:
         out_file("/proc/gspd-new.json", "--out")
     assert exc.value.code == 73 and "cannot write it" in str(exc.value)
+
+
+def test_a_secured_daemon_with_stdout_closed_runs_and_says_it_cannot_read_zenohs_refusals(tmp_path):
+    """The refusals are read from zenoh's log on fd 1 (gspd.daemon.zenohlog); a service started with
+    fd 1 closed runs all the same, and one line says what it will not record."""
+    import os
+
+    (tmp_path / "creds.txt").write_text("gspd:pw\nop:pw2\n")
+    (tmp_path / "sec.toml").write_text('[rig]\nname = "sec"\n[controller]\nconfiguration = "pid"\n[ahrs]\nport = "none"\n'
+                                       '[servo]\nport = "none"\n[telemetry]\nlisten = "tcp/127.0.0.1:0"\n'
+                                       '[commands]\nenabled = true\ncredentials_file = "creds.txt"\nusers = ["op"]\n')
+    r = subprocess.run([*GSPD, "run", "--config", str(tmp_path / "sec.toml"), "--duration", "1.5"], stderr=subprocess.PIPE,
+                       text=True, timeout=60, preexec_fn=lambda: os.close(1))
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    assert "gspd: zenoh's refusals will not be events: its log cannot be read (Bad file descriptor)" in r.stderr

@@ -176,7 +176,11 @@ class Daemon:
         self.t0 = time.monotonic()
         try:
             if self.refusals is not None:
-                ZenohLogTap(self.refusals, self.log).start()  # before the session: its refusals are logged from then on
+                try:  # before the session: its refusals are logged from then on
+                    ZenohLogTap(self.refusals, self.log).start()
+                except OSError as exc:  # no fd 1 to take over (a service started with stdout closed)
+                    self.refusals = None
+                    self.log(f"gspd: zenoh's refusals will not be events: its log cannot be read ({exc.strerror or exc})")
             self.telemetry.open()
             self.event("starting", configuration=self.configuration,
                        artifact=self.artifact.fingerprint if self.artifact else None)

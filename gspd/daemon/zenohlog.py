@@ -123,12 +123,15 @@ class ZenohLogTap:
     def start(self) -> None:
         import zenoh
 
-        sys.stdout.flush()
+        os.fstat(1)  # OSError when fd 1 is closed: a pipe made now could land on it
+        if sys.stdout is not None:
+            sys.stdout.flush()
         saved = os.dup(1)
         r, w = os.pipe()
         os.dup2(w, 1)
         os.close(w)
-        sys.stdout = open(saved, "w", buffering=1, closefd=False)  # Python's prints: the old stdout still
+        if sys.stdout is not None:
+            sys.stdout = open(saved, "w", buffering=1, closefd=False)  # Python's prints: the old stdout still
         self._thread = threading.Thread(target=self._read, args=(r,), name="gspd-zenoh-log", daemon=True)
         self._thread.start()
         zenoh.init_log_from_env_or(FILTER)  # RUST_LOG, when the service sets it, wins: zenoh's own rule
