@@ -363,7 +363,9 @@ def _cmd_report(args: argparse.Namespace) -> int:
     paths = [Path(f) for f in args.file]
     for p in paths:
         if not p.is_file():  # before --out is created: a mistyped name leaves no empty folder
-            print(f"gspd: report: {p}: no such file", file=sys.stderr)
+            why = (f"is a folder; give its recordings ({p}/*.mcap)" if p.is_dir() else
+                   "no such file" if not p.exists() else "not a regular file")
+            print(f"gspd: report: {p}: {why}", file=sys.stderr)
             return EXIT_NO_DATA
     from .config import load_config
 

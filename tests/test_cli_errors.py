@@ -39,6 +39,7 @@ CASES = [
     (["sim", "--run-dir", "{file}", "--duration", "1"], 73, "is a file"),
     (["report", "{file}", "--out", "{file}"], 73, "is a file"),
     (["report", "{tmp}/none.mcap", "--out", "{tmp}/r"], 66, "no such file"),
+    (["report", "{tmp}", "--out", "{tmp}/r"], 66, "is a folder; give its recordings"),
     (["run", "--config", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
     (["config", "check", "{tmp}/bad-endpoint.toml"], 78, "telemetry.connect"),
     (["config", "check", "{tmp}/tls.toml"], 78, "telemetry.tls_ca_file"),
