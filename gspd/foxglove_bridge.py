@@ -19,6 +19,7 @@ import time
 
 from .frames import foxglove_message
 from .schemas import BY_KIND
+from .service import STOP_SIGNALS
 
 MISSING = "gspd foxglove needs the foxglove-sdk: pip install 'gspd[foxglove]'"
 
@@ -96,10 +97,10 @@ class Bridge:
 
 
 def serve(rig: str, connect: str, listen: str, host: str, port: int, duration: float | None, log=print) -> dict:
-    """Run the bridge until `duration` or SIGINT/SIGTERM; the counts forwarded by kind."""
+    """Run the bridge until `duration` or SIGINT/SIGTERM/SIGHUP; the counts forwarded by kind."""
     bridge = Bridge(rig, connect=connect, listen=listen, host=host, port=port)
     stop = {"flag": False}
-    old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in STOP_SIGNALS}
     try:
         log(f"gspd foxglove: rig {rig!r} from {connect or listen}; Foxglove WebSocket on ws://{host}:{bridge.port} "
             f"(open it in Foxglove: {bridge.server.app_url()})")

@@ -12,11 +12,12 @@ from pathlib import Path
 
 from .frames import foxglove_message
 from .schemas import BY_KIND
+from .service import STOP_SIGNALS
 from .telemetry import Subscriber
 
 
 def record(out: Path, rig: str, connect: str, duration: float | None, log=print) -> dict:
-    """Record until `duration` (or SIGINT/SIGTERM); `rig` may be "*" (every rig: one channel set per
+    """Record until `duration` (or SIGINT/SIGTERM/SIGHUP); `rig` may be "*" (every rig: one channel set per
     rig seen). Returns the message counts by kind."""
     from mcap.writer import Writer
 
@@ -31,7 +32,7 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
         tf_schema = _frames_schema(w, log)
         counts["tf"] = 0
         sub = Subscriber(rig, connect=connect)
-        old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in (signal.SIGINT, signal.SIGTERM)}
+        old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in STOP_SIGNALS}
         try:
             log(f"recording rig {rig!r} from {connect}; rigs alive now: {', '.join(sub.alive_rigs()) or 'none'}")
             t_end = None if not duration else time.monotonic() + duration

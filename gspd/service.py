@@ -7,8 +7,13 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import signal
 import socket
 import sys
+
+# What ends a gspd process cleanly (the daemon parks the servos, a recorder closes its file): SIGINT,
+# SIGTERM, and SIGHUP, which a terminal sends when the ssh session it runs in drops.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def notify(message: str) -> bool:

@@ -19,6 +19,8 @@ import tty
 from pathlib import Path
 from typing import Callable
 
+from gspd.service import STOP_SIGNALS
+
 from .lockstep import DEVICES, Lockstep
 
 
@@ -106,12 +108,12 @@ class RigServer:
         ready: Callable[[], None] | None = None,
         period: float = 0.001,
     ) -> None:
-        """Run until `duration` s of rig time (0 = until stop()/SIGINT/SIGTERM)."""
+        """Run until `duration` s of rig time (0 = until stop()/SIGINT/SIGTERM/SIGHUP)."""
         for port in self.ports.values():
             port.open()
         if ready is not None:
             ready()
-        old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        old = {s: signal.signal(s, self.stop) for s in STOP_SIGNALS}
         t0 = time.monotonic()
         next_print = 1.0
         try:

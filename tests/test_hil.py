@@ -208,6 +208,25 @@ def test_faults_go_safe_and_recover_with_pulses_in_limits(rig):
     assert r.daemon.wait(5) == 0
 
 
+
+def test_a_hang_up_parks_the_servos_at_the_safe_pose_as_a_stop_does(rig):
+    """`gspd run` in an ssh session that drops gets SIGHUP: it parks and exits 0, not dies where it stands."""
+    r = rig(config="[safe]\npitch_deg = -20.0\n")  # a safe pose the running loop never commands
+    r.start()
+    r.wait_mode("RUNNING", 45)
+    time.sleep(1.0)
+    r.daemon.send_signal(signal.SIGHUP)
+    assert r.daemon.wait(10) == 0, r.daemon.stderr.read()
+    assert any(e["kind"] == "transition" and e["to"] == "STOPPING" and e["reason"] == "signal" for e in r.sub.decoded("event"))
+    time.sleep(1.2)  # the sim prints the plant's pulses once a second
+    r.sim.terminate()
+    out, _ = r.sim.communicate(timeout=10)
+    pitch, yaw, roll = map(int, [ln for ln in out.splitlines() if ln.startswith("t=")][-1].split("pulse_us[")[1].split("]")[0].split())
+    cfg = load_config()
+    sv = cfg["servos"]["pitch"]
+    parked = sv["center_us"] + sv["direction"] * math.radians(-20.0) * sv["us_per_rad"]
+    assert abs(pitch - parked) <= 2 and (yaw, roll) == (1500, 1500), (pitch, yaw, roll, parked)
+
 def test_random_bytes_on_the_ahrs_link_never_crash_it(rig):
     r = rig(scenario='[[faults]]\nat = 4.0\nduration = 3.0\ndevice = "ahrs"\nkind = "garbage"\nbytes_per_s = 20000.0\n'
                      '[[faults]]\nat = 8.0\nduration = 2.0\ndevice = "ahrs"\nkind = "bitflip"\nprobability = 0.05\n',

@@ -214,3 +214,22 @@ def test_a_live_view_decodes_the_newest_samples_only_and_keeps_a_bounded_history
     assert [m["seq"] for m in sub.latest("telemetry", 3)] == [4997, 4998, 4999]
     assert len(sub.samples) == 500 and len(sub._kinds["telemetry"]) == 500 and len(sub.decoded("event")) == 4
     assert [m["seq"] for m in sub.decoded("telemetry")][:2] == [4500, 4501]
+
+
+def test_a_recording_hung_up_is_closed_whole(tmp_path):
+    """`gspd record` in an ssh session that drops gets SIGHUP: the MCAP is finished (summary and
+    footer), as at SIGINT, not cut off mid-file."""
+    import signal
+
+    out = tmp_path / "hup.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "gspd", "record", "--out", str(out), "--rig", "nobody",
+                          "--connect", "tcp/127.0.0.1:7999"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().startswith("recording rig 'nobody'")
+        p.send_signal(signal.SIGHUP)
+        assert p.wait(20) == 66, p.stderr.read()  # stopped by the hang-up; nothing came
+    finally:
+        if p.poll() is None:
+            p.kill()
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None

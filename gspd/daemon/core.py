@@ -172,7 +172,8 @@ class Daemon:
             self.log(f"gspd: telemetry {state}: {detail}; control goes on, zenoh is retried in the background")
 
     def run(self, duration: float | None = None) -> int:
-        old = {s: signal.signal(s, self.stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        # SIGHUP too: a `gspd run` in an ssh session that drops must park the servos, not die where they stand
+        old = {s: signal.signal(s, self.stop) for s in service.STOP_SIGNALS}
         self.t0 = time.monotonic()
         try:
             if self.refusals is not None:
