@@ -660,10 +660,33 @@ def _with_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
+class Stopped(KeyboardInterrupt):
+    """A stop signal (service.STOP_SIGNALS) during a command without handlers of its own: raised where
+    the command is, so its `finally` runs (`gspd identify` parks the servo it was exciting)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_stopped(signum: int, _frame) -> None:
+    raise Stopped(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    from .service import STOP_SIGNALS
+
     args = _with_defaults(build_parser()).parse_args(argv)
+    for s in STOP_SIGNALS:  # the daemon, record, foxglove and sim set their own while they run
+        signal.signal(s, _raise_stopped)
     try:
         return args.func(args)
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, a hang-up: what was cleaned up was, one line
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        print(("\n" if sys.stderr.isatty() else "") + f"gspd {args.command}: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+        return 128 + signum
     except ConfigError as exc:
         print(f"gspd: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -79,9 +79,12 @@ def _results(tasks: list, workers: int, scheduler: str | None, fn=None):
         finally:
             client.close()
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
         for fut in as_completed([pool.submit(fn, t) for t in tasks]):
             yield fut.result()
+    finally:  # stopped early (Ctrl-C, SIGTERM, a run that raised): the queued runs are dropped, not run
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:

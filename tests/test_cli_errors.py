@@ -216,3 +216,18 @@ def test_a_secured_daemon_with_stdout_closed_runs_and_says_it_cannot_read_zenohs
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     assert "gspd: zenoh's refusals will not be events: its log cannot be read (Bad file descriptor)" in r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_a_command_stopped_by_a_signal_says_so_in_one_line(tmp_path, sig):
+    """Ctrl-C, SIGTERM or a hang-up in the middle of a design: one line and 128 + the signal, no
+    traceback, and no artifact half-written."""
+    p = subprocess.Popen([*GSPD, "design", "--out", str(tmp_path / "c.json")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    while "gspd design:" not in p.stderr.readline():  # it has started designing
+        assert p.poll() is None
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + sig, err
+    assert err.strip().splitlines()[-1] == f"gspd design: stopped by {signal.Signals(sig).name}" and "Traceback" not in err
+    assert not (tmp_path / "c.json").exists()

@@ -184,3 +184,40 @@ def test_identify_without_a_rig_says_which_port(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis", "roll",
                         "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 65 and "nowhere/ahrs" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.hil
+def test_identify_stopped_mid_run_parks_the_servo_and_says_so(tmp_path):
+    """SIGTERM (or a hang-up, or Ctrl-C) while a servo is being excited: the safe pose is sent, and the
+    tool says in one line what stopped it (exit 128 + the signal), no traceback."""
+    import signal
+
+    sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--run-dir", str(tmp_path / "run"), "--duration", "120"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ident = None
+    try:
+        while sim.stdout.readline().strip() != "ready":
+            assert sim.poll() is None, sim.stderr.read()
+        (tmp_path / "rig.toml").write_text('[ahrs]\nport = "run/ahrs"\n[servo]\nport = "run/servo"\n')
+        ident = subprocess.Popen([sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis",
+                                  "roll", "--out", str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        pulses = lambda line: [int(x) for x in line.split("pulse_us[")[1].split("]")[0].split()]  # noqa: E731
+        while True:  # the rig prints its pulses once a second: wait for the roll servo to be moving
+            line = sim.stdout.readline()
+            assert line and ident.poll() is None, (line, ident.poll())
+            if line.startswith("t=") and pulses(line)[2] != 1500:
+                break
+        ident.send_signal(signal.SIGTERM)
+        _, err = ident.communicate(timeout=30)
+        assert ident.returncode == 128 + signal.SIGTERM, err
+        assert "gspd identify: stopped by SIGTERM" in err and "Traceback" not in err
+        line, seen = "", 0
+        while not (line.startswith("t=") and pulses(line) == [1500, 1500, 1500]):
+            line = sim.stdout.readline()
+            seen += line.startswith("t=")
+            assert line and seen <= 5, f"the rig did not show the safe pose within 5 s of the stop: {line}"
+    finally:
+        for p in (ident, sim):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(10)
