@@ -685,7 +685,11 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, a hang-up: what was cleaned up was, one line
         signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
-        print(("\n" if sys.stderr.isatty() else "") + f"gspd {args.command}: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+        name = signal.Signals(signum).name
+        if args.command == "run":  # stopped while it set up, before it commanded anything: the stop asked for
+            print(f"gspd: stopped by {name} before the loop started; nothing was commanded", file=sys.stderr)
+            return 0  # as a stop in the loop exits: `systemctl stop` during start-up is no failure
+        print(("\n" if sys.stderr.isatty() else "") + f"gspd {args.command}: stopped by {name}", file=sys.stderr)
         return 128 + signum
     except ConfigError as exc:
         print(f"gspd: config error: {exc}", file=sys.stderr)

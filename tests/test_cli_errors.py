@@ -231,3 +231,21 @@ def test_a_command_stopped_by_a_signal_says_so_in_one_line(tmp_path, sig):
     assert p.returncode == 128 + sig, err
     assert err.strip().splitlines()[-1] == f"gspd design: stopped by {signal.Signals(sig).name}" and "Traceback" not in err
     assert not (tmp_path / "c.json").exists()
+
+
+def test_a_daemon_stopped_while_it_sets_up_exits_0(monkeypatch, capsys):
+    """`systemctl stop` while `gspd run` still builds its pipelines and guard bounds: nothing was
+    commanded, and the stop is what was asked for (exit 0, not a failed unit)."""
+    from gspd import cli
+
+    def setting_up(args):
+        raise cli.Stopped(signal.SIGTERM)
+
+    monkeypatch.setattr(cli, "_cmd_run", setting_up)
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        assert cli.main(["run", "--config", "gspd.toml"]) == 0
+    finally:  # main's handlers would stay in this process
+        for s, h in old.items():
+            signal.signal(s, h)
+    assert capsys.readouterr().err.strip() == "gspd: stopped by SIGTERM before the loop started; nothing was commanded"
