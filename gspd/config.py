@@ -374,11 +374,11 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
 def credentials(path: Path) -> dict[str, str]:
     """A zenoh usrpwd dictionary file: user → password (one `user:password` a line)."""
     out = {}
-    for line in path.read_text().splitlines():
+    for n, line in enumerate(path.read_text().splitlines(), 1):
         if line.strip():
             user, sep, pw = line.strip().partition(":")
-            if not sep or not user or not pw:
-                raise ValueError(f"a line is not user:password: {line.strip()[:40]!r}")
+            if not sep or not user or not pw:  # by number: the line may hold a password, and this goes to the journal
+                raise ValueError(f"line {n} is not user:password")
             out[user] = pw
     return out
 

@@ -48,6 +48,8 @@ CASES = [
     (["config", "check", "{tmp}/motion.toml"], 78, "guard.motion"),
     # a rig's name is one chunk of its zenoh keys: a '/' hid the daemon from `gspd monitor`, '' crashed its telemetry
     (["config", "check", "{tmp}/slash.toml"], 78, "rig.name: must be 1–64 letters"),
+    # a bad line of the credentials file is named by its number: it may hold a password, and this is the journal
+    (["config", "check", "{tmp}/creds.toml"], 78, "commands.credentials_file: {tmp}/creds.txt: line 2 is not user:password"),
     (["run", "--config", "{tmp}/blank.toml"], 78, "rig.name: must be 1–64 letters"),
     (["cmd", "--rig", "lab/2", "neutral"], 64, "--rig: must be 1–64 letters"),
     (["monitor", "--rig", "lab*", "--duration", "1"], 64, "--rig: must be 1–64 letters"),
@@ -84,11 +86,14 @@ def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words)
     (tmp_path / "band.toml").write_text('[guard]\nhighpass_hz = 5.0\nlowpass_hz = 4.0\n')
     (tmp_path / "slash.toml").write_text('[rig]\nname = "lab/2"\n')
     (tmp_path / "blank.toml").write_text('[rig]\nname = ""\n')
+    (tmp_path / "creds.txt").write_text("gspd:pw\noperator=s3cret\n")
+    (tmp_path / "creds.toml").write_text(f'[commands]\nenabled = true\ncredentials_file = "{tmp_path / "creds.txt"}"\nusers = ["gspd"]\n')
     t0 = time.monotonic()
     r = gspd(*[a.format(tmp=tmp_path, file=afile) for a in args])
     assert r.returncode == code, (r.returncode, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert len(lines) == 1 and words.format(tmp=tmp_path) in lines[0], r.stderr
+    assert "s3cret" not in r.stderr
     assert "Traceback" not in r.stderr
     assert time.monotonic() - t0 < 30  # refused before any work (a design, a zenoh session)
 
