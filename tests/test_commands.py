@@ -173,7 +173,7 @@ def test_follow_carries_its_filter_corner_or_leaves_it_to_the_config():
 
 # Lines as eclipse-zenoh 1.10 writes them (colours and all) when the daemon turns its log on
 # (gspd.daemon.zenohlog.FILTER): a reader's denied query, the permissions zenoh lists when that
-# reader's peer declares a key (applied to no message), and usrpwd's three refusals.
+# reader's peer declares a key (applied to no message), usrpwd's three refusals, TLS's two.
 ZLOG = "\x1b[2m2026-12-22T00:53:03.709726Z\x1b[0m \x1b[35mTRACE\x1b[0m  rx-1 ThreadId(09) \x1b[2m{t}\x1b[0m\x1b[2m:\x1b[0m {m}\n"
 ACL_T, AUTH_T = "zenoh::net::routing::interceptor::access_control", "zenoh_transport::unicast::establishment::accept"
 WHO = "e383bcddc1e15204a1bc715dbf2d577c on Interface(lo)+Username(viewer)+Transport(Tcp)+e383bcddc1e15204a1bc715dbf2d577c"
@@ -196,6 +196,12 @@ def test_zenohs_log_lines_become_refusals_and_its_chatter_is_dropped():
         assert feed(AUTH_T, f"UsrPwd extension - {words}{src}") == {
             "by": "authentication", "reason": reason, "user": None, "key": None, "interface": None}
     assert feed(AUTH_T, "New transport link accepted from a to b: TransportLinkUnicast { … }") is None
+    tls = "zenoh_link_tls::unicast"
+    hint = ". Hint: increase the system open file limit."
+    assert feed(tls, f"invalid peer certificate: UnknownIssuer{hint}") == {
+        "by": "tls", "reason": "a certificate the lab's CA did not sign (UnknownIssuer)", "user": None, "key": None, "interface": None}
+    assert feed(tls, f"received fatal alert: UnknownCA{hint}")["reason"] == "the peer does not trust this daemon's certificate (UnknownCA)"
+    assert feed(tls, "Accepted TLS connection on 127.0.0.1:7447: 127.0.0.1:45668. Common Name: operator.").endswith("Common Name: operator.")
     assert feed("zenoh::net::runtime", "some other target's line") == "2026-12-22T00:53:03.709726Z TRACE  rx-1 ThreadId(09) zenoh::net::runtime: some other target's line"
     assert log.feed("not zenoh's format\n") == "not zenoh's format"
     assert log.feed("\n") is None

@@ -328,17 +328,24 @@ def test_commands_over_tls_need_a_client_certificate_the_lab_ca_signed(tmp_path,
     try:
         r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING, read over TLS")
         pitch_pulse = r.last()["pulse_us"][0]
-        for who, ca in (("stranger", "other-ca"), (None, "ca")):
+        # a stranger's certificate (another CA signed it) with either CA trusted, then no certificate at all
+        for who, ca in (("stranger", "other-ca"), ("stranger", "ca"), (None, "ca")):
             client(who, ca)
             try:
                 assert send(r, "attitude", {"pitch": -25}) is None, who
-            except Exception as exc:  # noqa: BLE001 - no certificate: zenoh cannot even build the link
-                assert who is None and "TLS" in str(exc), exc
+            except Exception as exc:  # noqa: BLE001 - zenoh cannot build the link: the session does not open
+                assert "TLS" in str(exc) or "Unable to connect" in str(exc), (who, ca, exc)
         p = subprocess.run([sys.executable, "-m", "gspd", "cmd", "--config", str(r.tmp / "rig.toml"), "point", "--pitch", "-25"],
                            capture_output=True, text=True, timeout=30)
         assert p.returncode == 69 and "GSPD_ZENOH_TLS_CA" in p.stderr and "Traceback" not in p.stderr, p.stderr
         time.sleep(0.5)
         assert abs(r.last()["pulse_us"][0] - pitch_pulse) <= 20
+        # the daemon refused the stranger's certificate, and the stranger its: both are events
+        wanted = {"a certificate the lab's CA did not sign (UnknownIssuer)", "the peer does not trust this daemon's certificate (UnknownCA)"}
+        end = time.monotonic() + 10
+        while not wanted <= {e["reason"] for e in r.sub.decoded("event") if e["kind"] == "refused" and e["by"] == "tls"}:
+            assert time.monotonic() < end, [e for e in r.sub.decoded("event") if e["kind"] == "refused"]
+            time.sleep(0.1)
         client("operator")
         assert send(r, "attitude", {"pitch": -25})["result"] == "accepted"
         r.wait(lambda t: abs(deg(t, "attitude", 0) + 25) < 1.0, 5, "the operator points the camera over TLS")

@@ -119,11 +119,11 @@ class Daemon:
         self.fallback = guard_fallback(cfg, self.reference) if self.loopguard else None  # not mid-run
         self.safe_angles = [math.radians(cfg["safe"][f"{a}_deg"]) for a in AXES]
         self.commands = CommandServer(c) if c["enabled"] else None
-        auth = zenoh_auth(cfg)
-        # what zenoh's ACL and authentication refuse, read from its log (gspd.daemon.zenohlog): secured commands only
-        self.refusals = Refusals() if auth and tel["mode"] != "off" else None
-        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=auth,
-                                   tls=tls_files(cfg.raw, cfg.source), commands=self.commands)
+        auth, tls = zenoh_auth(cfg), tls_files(cfg.raw, cfg.source)
+        # what zenoh's ACL, authentication and TLS refuse, read from its log (gspd.daemon.zenohlog): secured commands only
+        self.refusals = Refusals() if c["enabled"] and (auth or tls) and tel["mode"] != "off" else None
+        self.telemetry = Telemetry(cfg["rig"]["name"], tel, on_state=self._telemetry_state, auth=auth, tls=tls,
+                                   commands=self.commands)
         self.reporter = Reporter(self.telemetry, self.log, tel["decimation"], status_lines)
         self.supervisor = Supervisor(cfg["safe"])
         self.guard = FrameGuard(self.dt, cfg["estimator"]["max_jump_deg"])

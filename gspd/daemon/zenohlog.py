@@ -1,10 +1,10 @@
-"""What zenoh refuses, as events: its access control and its user/password authentication.
+"""What zenoh refuses, as events: its access control, its user/password authentication, its mutual TLS.
 
 Zenoh (1.x) drops a query its ACL denies and a link whose credentials fail without telling the
 application; it only logs them, through Rust's `tracing`, to the process's standard output, and
 zenoh-python offers no hook but `init_log_from_env_or(filter)`. So the daemon, when its commands are
 secured, turns on exactly those log lines (`FILTER`: the ACL's denials are TRACE, the usrpwd
-failures DEBUG, anything else only at ERROR), points file descriptor 1 at a pipe, and reads the
+failures DEBUG, TLS's failed handshakes WARN, anything else only at ERROR), points file descriptor 1 at a pipe, and reads the
 pipe in a thread of its own: a refusal becomes a record for the `refused` event, zenoh's errors
 become journal lines, the rest of the targets' chatter is dropped. Python's own stdout keeps the
 original descriptor. Only zenoh's errors reach the journal, so the reader seldom writes, and a
@@ -25,12 +25,14 @@ import time
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 AUTH_TARGET = "zenoh_transport::unicast::establishment::accept"
-FILTER = f"error,{ACL_TARGET}=trace,{AUTH_TARGET}=debug"
+TLS_TARGET = "zenoh_link_tls::unicast"
+FILTER = f"error,{ACL_TARGET}=trace,{AUTH_TARGET}=debug,{TLS_TARGET}=warn"
 WINDOW_S = 1.0  # refusals are summed per second into one event per distinct refusal: a flood is a count
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _LINE = re.compile(r"^\S+\s+(?P<level>TRACE|DEBUG|INFO|WARN|ERROR)\s.*? (?P<target>zenoh[a-z_]*(?:::[a-z_0-9]+)*): (?P<msg>.*)$")
 _ACL = re.compile(r"^\S+ on (?P<subject>\S+) is unauthorized to (?P<message>.+?) \((?P<flow>\w+)\) on (?P<key>\S+)$")
+_CACHING = re.compile(r"^ACL \((?:ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
 _USER = re.compile(r"Username\(([^)]*)\)")
 _INTERFACE = re.compile(r"Interface\(([^)]*)\)")
 # usrpwd's refusals (zenoh-transport unicast/establishment/ext/auth/usrpwd.rs): its text → our reason
@@ -39,9 +41,12 @@ AUTH_REASONS = {
     "Recv OpenSyn. Invalid user": "unknown user",
     "Recv OpenSyn. Invalid password": "wrong password",
 }
-
-
-_CACHING = re.compile(r"^ACL \((?:ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
+# mutual TLS's failed handshakes (zenoh-link-tls, rustls's alerts): its words → our reason
+TLS_REASONS = {
+    "invalid peer certificate": "a certificate the lab's CA did not sign",
+    "received fatal alert": "the peer does not trust this daemon's certificate",
+}
+_HINT = re.compile(r"\.? Hint: .*$")  # zenoh appends a hint about open-file limits to every accept error
 
 
 class ZenohLog:
@@ -73,6 +78,13 @@ class ZenohLog:
             for words, reason in AUTH_REASONS.items():
                 if words in msg:
                     return {"by": "authentication", "reason": reason, "user": None, "key": None, "interface": None}
+        if target == TLS_TARGET:
+            for words, reason in TLS_REASONS.items():
+                if msg.startswith(words):
+                    detail = _HINT.sub("", msg[len(words):]).strip(" :.")
+                    return {"by": "tls", "reason": f"{reason} ({detail})" if detail else reason,
+                            "user": None, "key": None, "interface": None}
+            return text  # its other warnings and errors: the journal's
         if m["level"] == "ERROR" or target not in (ACL_TARGET, AUTH_TARGET):
             return text
         return None
