@@ -294,10 +294,14 @@ def _cmd_cmd(args: argparse.Namespace) -> int:
 
 
 def _cmd_monitor(args: argparse.Namespace) -> int:
-    from .monitor import monitor
+    from .monitor import PlotUnavailable, monitor
 
     rig, connect = _rig_and_connect(args)
-    if not monitor(rig, connect, duration=args.duration, plot=args.plot):
+    try:
+        seen = monitor(rig, connect, duration=args.duration, plot=args.plot)
+    except PlotUnavailable as exc:
+        raise UsageError(str(exc), EXIT_UNAVAILABLE) from None
+    if not seen:
         print(f"gspd: monitor: nothing received from rig {rig!r} at {connect}: {NO_DATA_HINT}", file=sys.stderr)
         return EXIT_NO_DATA
     return 0

@@ -11,6 +11,11 @@ from .config import AXES
 from .telemetry import Subscriber
 
 
+# what an event line shows, of the fields any kind has (docs/telemetry.md § event)
+EVENT_FIELDS = ("from", "to", "by", "reason", "user", "key", "count", "device", "state", "axis", "advice",
+                "compute_us", "jitter_us", "missed")
+
+
 def sway_line(sw: dict) -> str:
     """The status's base sway (gspd.daemon.swaywatch) as one line."""
     from .sway import MIN_S
@@ -58,7 +63,7 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
                          f"{d(tel['command'][i]):8.2f} {tel['pulse_us'][i]:6d}"
                          + (f" {tel['axis_modes'][i]:>7s} {d(tel['target'][i]):7.2f}" if pointing else ""))
     for e in events[-3:]:
-        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in ("from", "to", "by", "reason", "user", "key", "count", "device", "state", "axis", "advice") if k in e))
+        lines.append(f"event t={e['t']:.1f}s {e['kind']}: " + ", ".join(f"{k}={e[k]}" for k in EVENT_FIELDS if k in e))
     return "\n".join(lines)
 
 
@@ -67,11 +72,11 @@ PLOTTED = 2000  # telemetry samples the live plot shows (10 s at 200 Hz)
 
 def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = False, out=sys.stdout) -> bool:
     """The live view until `duration` (or Ctrl-C); returns whether any status or telemetry came."""
+    live = _LivePlot() if plot else None  # PlotUnavailable before any session
     sub = Subscriber(rig, connect=connect, keep=PLOTTED)  # a view of the newest: memory and decoding stay bounded
     seen = False
     t_end = None if not duration else time.monotonic() + duration
     tty = out.isatty()
-    live = _LivePlot() if plot else None
     alive: list[str] = []
     try:
         while t_end is None or time.monotonic() < t_end:
@@ -93,12 +98,23 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
     return seen
 
 
+NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}  # matplotlib's file-only backends
+
+
+class PlotUnavailable(RuntimeError):
+    """`--plot` where no window can open."""
+
+
 class _LivePlot:
     """A matplotlib window refreshed twice a second: attitude and reference per axis."""
 
     def __init__(self):
         import matplotlib.pyplot as plt
 
+        backend = plt.get_backend().lower()
+        if backend in NON_INTERACTIVE:  # matplotlib falls back to one silently: a window that never opens
+            raise PlotUnavailable(f"--plot needs a display: matplotlib has no window to draw in (backend {backend}; "
+                                  "DISPLAY and WAYLAND_DISPLAY unset?); the text view works without it")
         self.plt = plt
         plt.ion()
         self.fig, self.axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))

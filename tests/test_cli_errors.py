@@ -254,3 +254,15 @@ def test_a_daemon_stopped_while_it_sets_up_exits_0(monkeypatch, capsys):
         for s, h in old.items():
             signal.signal(s, h)
     assert capsys.readouterr().err.strip() == "gspd: stopped by SIGTERM before the loop started; nothing was commanded"
+
+
+def test_a_live_plot_without_a_display_is_one_line_before_any_session():
+    """matplotlib falls back to a file-only backend without a display: a window that never opens."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    r = subprocess.run([*GSPD, "monitor", "--plot", "--duration", "1"], capture_output=True, text=True, timeout=60,
+                       env=dict(env, MPLBACKEND="agg"))
+    assert r.returncode == 69, r.stderr
+    assert r.stderr.strip().splitlines() == ["gspd monitor: --plot needs a display: matplotlib has no window to draw in "
+                                             "(backend agg; DISPLAY and WAYLAND_DISPLAY unset?); the text view works without it"]

@@ -135,6 +135,11 @@ def test_render_shows_how_close_the_loop_guard_is():
     assert "pitch, roll on the move bound" in render(None, moving, [], "x")
 
 
+def test_render_shows_what_an_overrun_measured():
+    e = {"t": 5.4, "kind": "overrun", "compute_us": 1209, "jitter_us": 9820, "frame_wait_us": 741, "cpu_us": 992, "missed": 2}
+    assert "event t=5.4s overrun: compute_us=1209, jitter_us=9820, missed=2" in render(None, None, [e], "lab")
+
+
 def test_render_names_who_zenoh_refused():
     e = {"t": 3.0, "kind": "refused", "by": "access control", "reason": "not allowed to query (ingress)", "user": "viewer",
          "key": "gspd/lab/cmd/attitude", "interface": "lo", "count": 12}
