@@ -62,6 +62,10 @@ def out_file(path: str | Path, option: str) -> Path:
         raise UsageError(f"{option} {p}: is a folder; give a file name", EXIT_CANTCREAT)
     if not p.parent.is_dir():
         raise UsageError(f"{option} {p}: folder {p.parent} does not exist", EXIT_CANTCREAT)
+    if p.exists() and not p.is_file():  # a FIFO, a device: opening one to probe it could block; ask instead
+        if not os.access(p, os.W_OK):
+            raise UsageError(f"{option} {p}: cannot write it (Permission denied)", EXIT_CANTCREAT)
+        return p
     existed = p.exists()
     try:  # opened for appending, so an existing file keeps its bytes; one created here is removed again
         with open(p, "ab"):

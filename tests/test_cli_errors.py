@@ -195,6 +195,9 @@ def test_the_bench_scripts_refuse_bad_numbers_in_one_line(script, args, words):
 
 def test_an_output_path_is_probed_without_touching_what_is_there(tmp_path):
     """The check that an output can be written leaves an existing file's bytes and no new file behind."""
+    import os
+    from pathlib import Path
+
     from gspd.cli import UsageError, out_file
 
     kept = tmp_path / "kept.json"
@@ -205,6 +208,9 @@ def test_an_output_path_is_probed_without_touching_what_is_there(tmp_path):
     with pytest.raises(UsageError) as exc:
         out_file("/proc/gspd-new.json", "--out")
     assert exc.value.code == 73 and "cannot write it" in str(exc.value)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)  # opening it to probe would wait for a reader: it is only asked
+    assert out_file(fifo, "--out") == fifo and out_file("/dev/null", "--out") == Path("/dev/null")
 
 
 def test_a_secured_daemon_with_stdout_closed_runs_and_says_it_cannot_read_zenohs_refusals(tmp_path):
