@@ -287,6 +287,8 @@ def _cmd_cmd(args: argparse.Namespace) -> int:
             os.environ["GSPD_ZENOH_PASSWORD"] = Path(args.password_file).read_text().strip()
         except OSError as exc:
             raise UsageError(f"--password-file {args.password_file}: {exc.strerror}", EXIT_NO_DATA) from None
+        except UnicodeDecodeError:
+            raise UsageError(f"--password-file {args.password_file}: not a text file (the password, one line)") from None
     rig, connect = _rig_and_connect(args)
     if rig == "*":
         raise UsageError("name the rig: --rig NAME or --config FILE")

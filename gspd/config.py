@@ -374,7 +374,11 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
 def credentials(path: Path) -> dict[str, str]:
     """A zenoh usrpwd dictionary file: user → password (one `user:password` a line)."""
     out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError("not a text file (one user:password a line)") from None
+    for n, line in enumerate(text.splitlines(), 1):
         if line.strip():
             user, sep, pw = line.strip().partition(":")
             if not sep or not user or not pw:  # by number: the line may hold a password, and this goes to the journal

@@ -141,6 +141,9 @@ def load(path: str | Path, spec: Table) -> dict[str, Any]:
         raise ConfigError(path, "<file>", f"cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<syntax>", str(exc)) from None
+    except UnicodeDecodeError as exc:  # a binary file (a recording, an artifact) given where TOML belongs
+        raise ConfigError(path, "<file>", f"not a TOML text file (byte 0x{exc.object[exc.start]:02x} at {exc.start} is not "
+                                          "UTF-8)") from None
     return validate(data, spec, path)
 
 

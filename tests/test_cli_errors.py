@@ -46,6 +46,11 @@ CASES = [
     (["bench", "pitch", "--amplitude", "100"], 64, "--amplitude"),
     (["bench", "pitch", "--rigs", "-1"], 64, "--rigs"),
     (["config", "check", "{tmp}/motion.toml"], 78, "guard.motion"),
+    # a binary file where TOML belongs (a recording given as the scenario): named, not a UnicodeDecodeError
+    (["bench", "compare", "--scenario", "{tmp}/binary.toml"], 78, "binary.toml: <file>: not a TOML text file (byte 0xb5 at 0"),
+    (["config", "check", "{tmp}/binary.toml"], 78, "not a TOML text file"),
+    (["config", "check", "{tmp}/binart.toml"], 78, "binary.toml: not a controller artifact (not JSON text"),
+    (["cmd", "--rig", "x", "--password-file", "{tmp}/binary.toml", "neutral"], 64, "--password-file"),
     # a rig's name is one chunk of its zenoh keys: a '/' hid the daemon from `gspd monitor`, '' crashed its telemetry
     (["config", "check", "{tmp}/slash.toml"], 78, "rig.name: must be 1–64 letters"),
     # a bad line of the credentials file is named by its number: it may hold a password, and this is the journal
@@ -85,6 +90,8 @@ def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words)
     (tmp_path / "motion.toml").write_text('[guard]\nmotion = "no-such-scenario.toml"\n')
     (tmp_path / "band.toml").write_text('[guard]\nhighpass_hz = 5.0\nlowpass_hz = 4.0\n')
     (tmp_path / "slash.toml").write_text('[rig]\nname = "lab/2"\n')
+    (tmp_path / "binary.toml").write_bytes(b"\xb5!H<Y*\xb9\xa5 an MCAP's bytes")
+    (tmp_path / "binart.toml").write_text(f'[controller]\nconfiguration = "idmpc/mixed"\nartifact = "{tmp_path / "binary.toml"}"\n')
     (tmp_path / "blank.toml").write_text('[rig]\nname = ""\n')
     (tmp_path / "creds.txt").write_text("gspd:pw\noperator=s3cret\n")
     (tmp_path / "creds.toml").write_text(f'[commands]\nenabled = true\ncredentials_file = "{tmp_path / "creds.txt"}"\nusers = ["gspd"]\n')

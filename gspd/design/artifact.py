@@ -100,6 +100,8 @@ def load_artifact(path: str | Path) -> Artifact:
         raise ArtifactError(f"{path}: no such controller artifact (run `gspd design`)") from None
     except (OSError, json.JSONDecodeError) as exc:
         raise ArtifactError(f"{path}: not a readable controller artifact: {exc}") from None
+    except UnicodeDecodeError:  # a binary file given as the artifact
+        raise ArtifactError(f"{path}: not a controller artifact (not JSON text; run `gspd design`)") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ArtifactError(f"{path}: not a gspd controller artifact (format {doc.get('format') if isinstance(doc, dict) else None!r})")
     if doc.get("version") != VERSION:
