@@ -49,6 +49,11 @@ TLS_REASONS = {
 _HINT = re.compile(r"\.? Hint: .*$")  # zenoh appends a hint about open-file limits to every accept error
 
 
+def _refusal(by: str, reason: str, user: str | None = None, key: str | None = None, interface: str | None = None) -> dict:
+    """The `refused` event's fields (bar `count`, which `Refusals` adds)."""
+    return {"by": by, "reason": reason, "user": user, "key": key, "interface": interface}
+
+
 class ZenohLog:
     """zenoh's log, a line at a time (no pipe, no clock: the tap feeds it, the tests feed it text)."""
 
@@ -72,18 +77,17 @@ class ZenohLog:
             if a and a["key"] != self._caching:
                 self._caching = None
                 user, iface = _USER.search(a["subject"]), _INTERFACE.search(a["subject"])
-                return {"by": "access control", "reason": f"not allowed to {a['message'].lower()} ({a['flow']})",
-                        "user": user[1] if user else None, "key": a["key"], "interface": iface[1] if iface else None}
+                return _refusal("access control", f"not allowed to {a['message'].lower()} ({a['flow']})",
+                                user[1] if user else None, a["key"], iface[1] if iface else None)
         if target == AUTH_TARGET and "UsrPwd extension" in msg:
             for words, reason in AUTH_REASONS.items():
                 if words in msg:
-                    return {"by": "authentication", "reason": reason, "user": None, "key": None, "interface": None}
+                    return _refusal("authentication", reason)
         if target == TLS_TARGET:
             for words, reason in TLS_REASONS.items():
                 if msg.startswith(words):
                     detail = _HINT.sub("", msg[len(words):]).strip(" :.")
-                    return {"by": "tls", "reason": f"{reason} ({detail})" if detail else reason,
-                            "user": None, "key": None, "interface": None}
+                    return _refusal("tls", f"{reason} ({detail})" if detail else reason)
             return text  # its other warnings and errors: the journal's
         if m["level"] == "ERROR" or target not in (ACL_TARGET, AUTH_TARGET):
             return text
@@ -129,7 +133,6 @@ class ZenohLogTap:
     def __init__(self, refusals: Refusals, log=None):
         self.refusals = refusals
         self.log = log  # a whole line to the journal (gspd.daemon.core.stderr_line)
-        self.lines = 0
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
@@ -152,7 +155,6 @@ class ZenohLogTap:
         log = ZenohLog()
         with open(fd, "r", encoding="utf-8", errors="replace") as f:
             for line in f:
-                self.lines += 1
                 got = log.feed(line)
                 if isinstance(got, dict):
                     self.refusals.add(got)
