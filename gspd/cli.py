@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
@@ -314,11 +315,18 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from .record import record
+    from .mcapfile import FLUSH_S
+    from .record import RecordError, record
 
     out = out_file(args.out, "--out")
     rig, connect = _rig_and_connect(args)
-    counts = record(out, rig, connect, args.duration)
+    try:
+        counts = record(out, rig, connect, args.duration)
+    except RecordError as exc:
+        print(f"gspd: record: writing {out} failed after {exc.seconds:.1f} s ({exc.strerror}); it holds what reached it "
+              f"before, all but the last {FLUSH_S:g} s at most (gspd report reads it); received " +
+              ", ".join(f"{k} {v}" for k, v in exc.counts.items()), file=sys.stderr)
+        return EXIT_IOERR
     if not sum(counts.values()):
         print(f"gspd: record: nothing received from rig {rig!r} at {connect}: {NO_DATA_HINT} ({out} holds no messages)",
               file=sys.stderr)
@@ -326,6 +334,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_IOERR = 74  # sysexits.h EX_IOERR: writing an output failed part way (a full disk)
 EXIT_NO_DATA = 66  # sysexits.h EX_NOINPUT: the input (the rig's telemetry) never came
 NO_DATA_HINT = "is the daemon running, with telemetry on, and reachable there?"
 
@@ -384,6 +393,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
         out_dir(args.out, "--out")  # a file there is refused before the recordings are read
     try:
         recs = [load(p) for p in paths]  # every file read before --out is made
+        for p, rec in zip(paths, recs):
+            if rec.cut is not None:
+                t = [m["t"] for m in rec.telemetry]
+                print(f"gspd: report: {p}: {rec.cut}; reporting the {t[-1] - t[0]:.1f} s of telemetry before it", file=sys.stderr)
         compare(paths, out_dir(args.out, "--out"), load_table=load_table, recs=recs)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)
@@ -473,7 +486,9 @@ def _write_fragment(text: str, out: Path | None) -> int:
     if out is None:
         print(text, end="")
     else:
-        out.write_text(text)
+        from . import atomicfile
+
+        atomicfile.write_text(out, text)
         print(f"wrote {out}: `gspd design --config` with it, then `gspd bench robust --config` to judge it in closed loop")
     return 0
 
@@ -713,6 +728,15 @@ def main(argv: list[str] | None = None) -> int:
     except SynthesisError as exc:  # a design inside any command (bench compare, tick, robust)
         print(f"gspd {args.command}: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN
+    except OSError as exc:  # an output that the disk refused part way: a line, not a traceback
+        if exc.errno not in _WRITE_REFUSED:
+            raise
+        where = f" {exc.filename}" if exc.filename else " an output"
+        print(f"gspd {args.command}: writing{where} failed: {exc.strerror}", file=sys.stderr)
+        return EXIT_IOERR
+
+
+_WRITE_REFUSED = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}  # what a full or read-only disk raises
 
 
 if __name__ == "__main__":

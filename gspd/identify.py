@@ -32,6 +32,7 @@ import numpy as np
 
 from firmware_protocol import ssc32
 
+from . import atomicfile
 from .config import AXES, Config
 from .delays import SSC32_STRING_BYTES
 
@@ -464,7 +465,7 @@ def apply(cfg_path, fragment_text: str):
         else:
             base.setdefault(table, {}).update(vals)
     out = src.with_name(src.stem + ".identified.toml")
-    out.write_text(_toml(base))
+    atomicfile.write_text(out, _toml(base))
     load_config(out)
     return out
 
@@ -538,20 +539,24 @@ def load(path) -> Record:
     """A run saved by `save`; a file without its channels is refused, naming what is missing."""
     import json
 
-    from mcap.reader import make_reader
+    from .mcapfile import NotMcap, messages
 
     cmds, frames = [], []
     seen = set()
     try:
-        with open(path, "rb") as fh:
-            for _, channel, message in make_reader(fh).iter_messages():
-                seen.add(channel.topic)
-                if channel.topic.endswith("/identify/command"):
-                    cmds.append(json.loads(message.data))
-                elif channel.topic.endswith("/identify/frame"):
-                    frames.append(json.loads(message.data))
-    except Exception as exc:  # noqa: BLE001 - mcap raises its own errors for a file that is not MCAP
-        raise IdentifyError(f"{path}: not an MCAP recording ({type(exc).__name__}: {exc})") from None
+        found, cut = messages(path)
+        for channel, message in found:
+            seen.add(channel.topic)
+            if channel.topic.endswith("/identify/command"):
+                cmds.append(json.loads(message.data))
+            elif channel.topic.endswith("/identify/frame"):
+                frames.append(json.loads(message.data))
+    except NotMcap as exc:
+        raise IdentifyError(f"{path}: {exc}") from None
+    except (ValueError, OSError) as exc:
+        raise IdentifyError(f"{path}: a corrupt recording ({type(exc).__name__}: {exc})") from None
+    if cut is not None:  # the fit needs the whole excitation, its multisine's periods and steps
+        raise IdentifyError(f"{path}: {cut}; the fit needs the whole excitation: identify that axis again")
     if not cmds or not frames:
         missing = [k for k, v in (("identify/command", cmds), ("identify/frame", frames)) if not v]
         raise IdentifyError(f"{path}: no gspd/<rig>/{' or '.join(missing)} channel (present: {', '.join(sorted(seen)) or 'none'}); "
@@ -690,7 +695,7 @@ def main(args) -> int:
               f"{f.ci['damping']:.3f}  slew {'' if f.slew_reached else '≥ '}{f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
               f"{f.total_delay_s * 1e3:5.2f} ms  dead band {f.deadband_us:.1f} µs  residual {f.residual_rms_deg:.3f}°")
     frag = fragment(fits, cfg)
-    (out / "identified.toml").write_text(frag)
+    atomicfile.write_text(out / "identified.toml", frag)
     report(recs, fits, cfg, out)
     print(f"wrote {out / 'identified.toml'} and a plot per axis in {out}")
     if args.apply:

@@ -11,19 +11,33 @@ import time
 from pathlib import Path
 
 from .frames import foxglove_message
+from .mcapfile import FLUSH_S
 from .schemas import BY_KIND
 from .service import STOP_SIGNALS
 from .telemetry import Subscriber
 
 
+class RecordError(OSError):
+    """Writing the file failed (a full disk, a read-only or lost file system) after `seconds`: the file
+    holds what was written before (gspd.mcapfile reads it)."""
+
+    def __init__(self, exc: OSError, seconds: float, counts: dict):
+        super().__init__(exc.errno, exc.strerror)
+        self.seconds, self.counts = seconds, counts
+
+
 def record(out: Path, rig: str, connect: str, duration: float | None, log=print) -> dict:
     """Record until `duration` (or SIGINT/SIGTERM/SIGHUP); `rig` may be "*" (every rig: one channel set per
-    rig seen). Returns the message counts by kind."""
+    rig seen). Returns the message counts by kind. A chunk is written every FLUSH_S, so a recorder that is
+    killed loses at most that; a write that fails raises RecordError."""
     from mcap.writer import Writer
 
     counts = dict.fromkeys(BY_KIND, 0)
     stop = {"flag": False}
-    with open(out, "wb") as fh:  # fails before any zenoh session or signal handler exists
+    fh = open(out, "wb")  # fails before any zenoh session or signal handler exists
+    t0 = time.monotonic()
+    failed: OSError | None = None
+    try:
         w = Writer(fh)
         w.start(profile="", library="gspd")
         schemas = {kind: w.register_schema(name=f"gspd.{kind}", encoding="jsonschema", data=json.dumps(schema).encode())
@@ -35,9 +49,13 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
         old = {s: signal.signal(s, lambda *_: stop.update(flag=True)) for s in STOP_SIGNALS}
         try:
             log(f"recording rig {rig!r} from {connect}; rigs alive now: {', '.join(sub.alive_rigs()) or 'none'}")
-            t_end = None if not duration else time.monotonic() + duration
+            t_end = None if not duration else t0 + duration
+            t_flush = t0 + FLUSH_S
             while not stop["flag"] and (t_end is None or time.monotonic() < t_end):
                 time.sleep(0.05)
+                if time.monotonic() >= t_flush:  # the chunk so far to the file: a kill loses at most FLUSH_S
+                    w.flush()
+                    t_flush += FLUSH_S
                 while sub.samples:
                     _, key, payload = sub.samples.popleft()
                     kind = key.rsplit("/", 1)[-1]
@@ -54,7 +72,16 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
             for s, h in old.items():
                 signal.signal(s, h)
             sub.close()
-            w.finish()
+        w.finish()
+    except OSError as exc:
+        failed = exc
+    finally:
+        try:
+            fh.close()
+        except OSError as exc:  # the last buffered bytes: the disk was full for them too
+            failed = failed or exc
+    if failed is not None:
+        raise RecordError(failed, time.monotonic() - t0, counts)
     log(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return counts
 

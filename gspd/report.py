@@ -15,6 +15,7 @@ import numpy as np
 
 from .closedloop import Run, metrics
 from .config import AXES
+from .mcapfile import Cut
 
 
 class ReportError(ValueError):
@@ -31,6 +32,7 @@ class Recording:
     # per telemetry message, the configuration in command: the newest status's before it (the first
     # status's for those before any status)
     configuration: list[str] = field(default_factory=list)
+    cut: Cut | None = None  # gspd.mcapfile.Cut: where a damaged file stopped being readable (None: whole)
 
 
 def configuration_label(status: dict, current: str | None = None) -> str | None:
@@ -45,8 +47,9 @@ def configuration_label(status: dict, current: str | None = None) -> str | None:
 
 
 def load(path: Path) -> Recording:
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    """The recording in `path`; one cut off by a killed recorder is read as far as it is whole (its
+    `cut` says where), one with nothing readable is refused."""
+    from .mcapfile import NotMcap, messages
 
     path = Path(path)
     if not path.exists():
@@ -55,29 +58,29 @@ def load(path: Path) -> Recording:
     channels: set[str] = set()
     rig, configuration, current = None, [], None
     try:
-        with path.open("rb") as fh:
-            for _, channel, message in make_reader(fh).iter_messages(log_time_order=True):
-                channels.add(channel.topic)
-                parts = channel.topic.split("/")
-                if len(parts) == 3 and parts[0] == "gspd" and parts[2] in data:
-                    rig = parts[1]
-                    payload = json.loads(message.data)
-                    data[parts[2]].append(payload)
-                    if parts[2] == "status":
-                        current = configuration_label(payload, current)
-                    elif parts[2] == "telemetry":
-                        configuration.append(current)
-    except McapError as exc:
-        kind = "not an MCAP file" if "magic" in type(exc).__name__.lower() or "magic" in str(exc).lower() else "a truncated or corrupt MCAP file"
-        raise ReportError(f"{path}: {kind} ({type(exc).__name__}: {exc})") from None
-    except (EOFError, ValueError, KeyError, OSError) as exc:
-        raise ReportError(f"{path}: a truncated or corrupt MCAP file ({type(exc).__name__}: {exc})") from None
+        found, cut = messages(path)
+        for channel, message in found:
+            channels.add(channel.topic)
+            parts = channel.topic.split("/")
+            if len(parts) == 3 and parts[0] == "gspd" and parts[2] in data:
+                rig = parts[1]
+                payload = json.loads(message.data)
+                data[parts[2]].append(payload)
+                if parts[2] == "status":
+                    current = configuration_label(payload, current)
+                elif parts[2] == "telemetry":
+                    configuration.append(current)
+    except NotMcap as exc:
+        raise ReportError(f"{path}: {exc}") from None
+    except (ValueError, OSError) as exc:  # a whole chunk whose JSON is not JSON; a read error
+        raise ReportError(f"{path}: a corrupt recording ({type(exc).__name__}: {exc})") from None
     if not data["telemetry"]:
         present = ", ".join(sorted(channels)) or "none"
-        raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})")
+        raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})"
+                          + (f"; {cut}" if cut else ""))
     first = next((c for c in configuration if c is not None), "unknown")
     configuration = [first if c is None else c for c in configuration]
-    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration)
+    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration, cut)
 
 
 def as_run(rec: Recording, load: dict | None = None) -> Run:
@@ -120,11 +123,13 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
                "duration_s": float(run.t[-1] - run.t[0]), "telemetry_messages": len(rec.telemetry),
                "status_messages": len(rec.status), "events": len(rec.events), "metrics_while_running": m,
                "transitions": [{"t": e["t"], "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")} for e in transitions],
-               "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run)}
+               "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run),
+               "cut_off": None if rec.cut is None else str(rec.cut)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, daemon time {run.t[0]:.1f}–{run.t[-1]:.1f} s (the plots' "
              f"time axis), {len(rec.telemetry)} telemetry messages, "
-             f"{len(rec.status)} status, {len(rec.events)} events.", "", "## Metrics (while RUNNING; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
+             f"{len(rec.status)} status, {len(rec.events)} events.", *([] if rec.cut is None else ["", f"**Incomplete:** {rec.cut}; "
+             "this report covers what was recorded before it."]), "", "## Metrics (while RUNNING; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
     lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; `disturbance_rms`",

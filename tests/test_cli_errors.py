@@ -33,6 +33,10 @@ CASES = [
     # a folder nobody may write in (even root may not create a file in /proc): refused before the work
     (["design", "--out", "/proc/gspd-c.json"], 73, "--out /proc/gspd-c.json: cannot write it"),
     (["record", "--out", "/proc/gspd-x.mcap", "--duration", "1"], 73, "--out /proc/gspd-x.mcap: cannot write it"),
+    (["foxglove", "--layout", "/dev/full"], 74, "gspd foxglove: writing an output failed: No space left on device"),
+    # a disk that fills while recording: one line saying what the file holds, EX_IOERR
+    (["record", "--out", "/dev/full", "--connect", "tcp/127.0.0.1:1", "--duration", "3"], 74,
+     "writing /dev/full failed after"),
     (["bench", "robust", "--samples", "1", "--plot", "/proc/gspd-r.png"], 73, "--plot /proc/gspd-r.png: cannot write it"),
     (["bench", "tick", "--workdir", "{file}"], 73, "is a file"),
     (["bench", "compare", "--workdir", "{tmp}/w", "--json", "{tmp}/missing/c.json"], 73, "does not exist"),

@@ -120,7 +120,7 @@ def test_cli_run_from_and_apply(tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"not a record")
     bad = subprocess.run(run + ["--from", str(tmp_path / "junk.mcap"), "--out", str(tmp_path / "c")], capture_output=True,
                          text=True, timeout=60)
-    assert bad.returncode == 65 and "not an MCAP recording" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 65 and "not an MCAP file" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_a_recording_without_the_identify_channels_is_refused(tmp_path):

@@ -154,9 +154,16 @@ def test_bad_recordings_are_named(tmp_path, recording):
     assert r.returncode == 65 and "not an MCAP file" in r.stderr
     good = recording[0].read_bytes()
     trunc = tmp_path / "trunc.mcap"
-    trunc.write_bytes(good[: len(good) // 2])
+    trunc.write_bytes(good[: len(good) // 2])  # a recorder killed half way: what it had written is reported
     r = gspd("report", str(trunc), "--out", str(tmp_path / "b"))
-    assert r.returncode == 65 and ("truncated" in r.stderr or "no gspd telemetry" in r.stderr)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert "trunc.mcap: the file is cut off or damaged at byte" in r.stderr and "s of telemetry before it" in r.stderr
+    half = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert half["cut_off"] and 0.3 * RECORD_S < half["duration_s"] < 0.7 * RECORD_S, half["duration_s"]
+    assert "**Incomplete:**" in (tmp_path / "b" / "summary.md").read_text()
+    trunc.write_bytes(good[:400])  # cut before its first chunk: nothing to report
+    r = gspd("report", str(trunc), "--out", str(tmp_path / "b2"))
+    assert r.returncode == 65 and "no message before the damage" in r.stderr and "Traceback" not in r.stderr
     empty = tmp_path / "status-only.mcap"
     with empty.open("wb") as fh:
         w = Writer(fh)

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from .. import atomicfile
+
 FORMAT = "gspd-controller"
 VERSION = 1
 INPUTS = ["e_pitch", "e_yaw", "e_roll", "edot_pitch", "edot_yaw", "edot_roll", "xi_pitch", "xi_yaw", "xi_roll"]
@@ -88,7 +90,7 @@ def write_artifact(path: str | Path, K, *, fingerprint: str, rig: str, kind: str
         "design": _clean(summary),
         "software": _versions(),
     }
-    Path(path).write_text(json.dumps(doc, indent=1))
+    atomicfile.write_text(path, json.dumps(doc, indent=1))
     return doc
 
 
