@@ -32,6 +32,9 @@ class Recording:
     # per telemetry message, the configuration in command: the newest status's before it (the first
     # status's for those before any status)
     configuration: list[str] = field(default_factory=list)
+    # the recorder's receive time (s from the file's first message) of each telemetry message and event
+    received: list[float] = field(default_factory=list)
+    event_received: list[float] = field(default_factory=list)
     cut: Cut | None = None  # gspd.mcapfile.Cut: where a damaged file stopped being readable (None: whole)
 
 
@@ -57,8 +60,10 @@ def load(path: Path) -> Recording:
     data = {"telemetry": [], "status": [], "event": []}
     channels: set[str] = set()
     rig, configuration, current = None, [], None
+    received: dict[str, list[float]] = {"telemetry": [], "event": []}
     try:
         found, cut = messages(path)
+        t0 = found[0][1].log_time if found else 0
         for channel, message in found:
             channels.add(channel.topic)
             parts = channel.topic.split("/")
@@ -66,6 +71,8 @@ def load(path: Path) -> Recording:
                 rig = parts[1]
                 payload = json.loads(message.data)
                 data[parts[2]].append(payload)
+                if parts[2] in received:
+                    received[parts[2]].append((message.log_time - t0) * 1e-9)
                 if parts[2] == "status":
                     current = configuration_label(payload, current)
                 elif parts[2] == "telemetry":
@@ -80,7 +87,51 @@ def load(path: Path) -> Recording:
                           + (f"; {cut}" if cut else ""))
     first = next((c for c in configuration if c is not None), "unknown")
     configuration = [first if c is None else c for c in configuration]
-    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration, cut)
+    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration,
+                     received["telemetry"], received["event"], cut)
+
+
+@dataclass
+class Timeline:
+    """The report's time axis: the daemon's clock (its telemetry's `t`); where the daemon restarted
+    within the recording (its clock starts again), each later run follows the one before after the
+    time the recorder saw between them, so the axis only moves forward."""
+
+    t: np.ndarray  # per telemetry message
+    starts: list[int]  # the first message of each daemon run
+    offsets: list[float]  # added to a run's daemon time
+
+    @property
+    def restarted(self) -> bool:
+        return len(self.starts) > 1
+
+    def at(self, t: float, received: float, received_t: list[float], daemon_t: np.ndarray) -> float:
+        """Where a record of daemon time `t`, received at `received`, falls: in the run whose daemon
+        time and receive time it is nearest to (an event carries its run's clock)."""
+        ends = self.starts[1:] + [len(self.t)]
+
+        def off(lo, hi, x):
+            return max(lo - x, 0.0, x - hi)
+
+        k = min(range(len(self.starts)), key=lambda k: off(daemon_t[self.starts[k]], daemon_t[ends[k] - 1], t)
+                + off(received_t[self.starts[k]], received_t[ends[k] - 1], received))
+        return t + self.offsets[k]
+
+
+def run_starts(t) -> list[int]:
+    """The first sample of each daemon run in telemetry times `t`: its clock starts again at a restart."""
+    return [0] + [int(i) + 1 for i in np.flatnonzero(np.diff(np.asarray(t, dtype=float)) <= 0)]
+
+
+def timeline(rec: Recording) -> Timeline:
+    daemon = np.array([m["t"] for m in rec.telemetry], dtype=float)
+    rx = np.array(rec.received, dtype=float) if len(rec.received) == len(daemon) else daemon
+    starts = run_starts(daemon)
+    t, offsets = daemon.copy(), [0.0]
+    for k in starts[1:]:
+        offsets.append(float(t[k - 1] + max(rx[k] - rx[k - 1], 0.0) - daemon[k]))
+        t[k:] = daemon[k:] + offsets[-1]
+    return Timeline(t, starts, offsets)
 
 
 def as_run(rec: Recording, load: dict | None = None) -> Run:
@@ -90,7 +141,7 @@ def as_run(rec: Recording, load: dict | None = None) -> Run:
     arr = lambda k: np.array([m[k] for m in tel], dtype=float)  # noqa: E731
     att = arr("attitude")
     base = arr("base") if all("base" in m for m in tel) else None  # recordings before telemetry had a base have none
-    t, command = arr("t"), arr("command")
+    t, command = timeline(rec).t, arr("command")
     joint = np.gradient(command, t, axis=0) if len(t) > 1 else np.zeros_like(command)
     return Run(t=t, attitude=att, reference=arr("reference"), base=base, command=command,
                pulses=arr("pulse_us"), measured=att, stats={}, platform_rate=arr("rate"), joint_rate=joint, load=load)
@@ -106,36 +157,52 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = as_run(rec, load_table if load_table is not None else load_config()["load"])
+    tl = timeline(rec)
     running = np.array([m["mode"] in ("RUNNING", "DEGRADED") for m in rec.telemetry])  # a pipeline in command
     m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
-    axis = "daemon time (s)"  # the telemetry's t: the same clock as the summary's transitions
+    # the telemetry's t: the same clock as the summary's transitions (later daemon runs placed after the first)
+    axis = "daemon time (s)" + (f"; {len(tl.starts) - 1} restart(s): later runs placed at the recorder's time" if tl.restarted else "")
+    drawn = _broken(run, tl.starts)
     files = {
-        "attitude": plots.time_histories({rec.rig: run}, out / "attitude.png", title=f"{path.name}: attitude, reference",
+        "attitude": plots.time_histories({rec.rig: drawn}, out / "attitude.png", title=f"{path.name}: attitude, reference",
                                          time_label=axis),
-        "commands": plots.commands_pulses(run, out / "commands.png", time_label=axis),
+        "commands": plots.commands_pulses(drawn, out / "commands.png", time_label=axis),
         "timing": plots.timing_histogram([x.get("tick", {}).get("compute_us", np.nan) for x in rec.telemetry],
                                          [x.get("tick", {}).get("jitter_us", np.nan) for x in rec.telemetry], out / "timing.png"),
         "modes": plots.mode_timeline(run.t, [x["mode"] for x in rec.telemetry], [x.get("faults", 0) for x in rec.telemetry],
                                      out / "modes.png", time_label=axis),
     }
-    transitions = [e for e in rec.events if e.get("kind") == "transition"]
+    daemon_t = np.array([x["t"] for x in rec.telemetry], dtype=float)
+    rx = rec.event_received if len(rec.event_received) == len(rec.events) else [None] * len(rec.events)
+    transitions = [{"t": tl.at(e["t"], r, rec.received, daemon_t) if tl.restarted and r is not None else e["t"], "daemon_t": e["t"],
+                    "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")}
+                   for e, r in zip(rec.events, rx) if e.get("kind") == "transition"]
+    ends = tl.starts[1:] + [len(daemon_t)]
+    daemon_runs = [{"daemon_t_start_s": float(daemon_t[a]), "daemon_t_end_s": float(daemon_t[b - 1]), "t_start_s": float(run.t[a])}
+                   for a, b in zip(tl.starts, ends)]
     summary = {"file": str(path), "rig": rec.rig, "t_start_s": float(run.t[0]), "t_end_s": float(run.t[-1]),
                "duration_s": float(run.t[-1] - run.t[0]), "telemetry_messages": len(rec.telemetry),
-               "status_messages": len(rec.status), "events": len(rec.events), "metrics_while_running": m,
-               "transitions": [{"t": e["t"], "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")} for e in transitions],
-               "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run),
+               "status_messages": len(rec.status), "events": len(rec.events), "daemon_runs": daemon_runs,
+               "metrics_while_running": m, "transitions": transitions,
+               "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run, tl.starts[-1]),
                "cut_off": None if rec.cut is None else str(rec.cut)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, daemon time {run.t[0]:.1f}–{run.t[-1]:.1f} s (the plots' "
-             f"time axis), {len(rec.telemetry)} telemetry messages, "
-             f"{len(rec.status)} status, {len(rec.events)} events.", *([] if rec.cut is None else ["", f"**Incomplete:** {rec.cut}; "
+    restarts = ([] if not tl.restarted else [
+        "", f"The daemon restarted within the recording (its clock started again): {len(daemon_runs)} runs, daemon time "
+        + " and ".join(f"{d['daemon_t_start_s']:.1f}–{d['daemon_t_end_s']:.1f} s" for d in daemon_runs)
+        + f". The plots' time axis ({run.t[0]:.1f}–{run.t[-1]:.1f} s) is the first run's clock, each later run placed after "
+        "the one before at the time the recorder saw between them; so are the transitions below. The base sway is the last run's."])
+    span = f"daemon time {daemon_t[0]:.1f}–{daemon_t[-1]:.1f} s (the plots' time axis)" if not tl.restarted else "restarted (below)"
+    lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, {span}, {len(rec.telemetry)} telemetry messages, "
+             f"{len(rec.status)} status, {len(rec.events)} events.", *restarts, *([] if rec.cut is None else ["", f"**Incomplete:** {rec.cut}; "
              "this report covers what was recorded before it."]), "", "## Metrics (while RUNNING; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
     lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; `disturbance_rms`",
               "is taken over the whole RUNNING time; the moment and power from the gyro rates, the commanded servo angles'",
-              "rate and the config's [load] (gspd.effort).", "", "## Transitions (daemon time)", ""]
-    lines += [f"- t = {e['t']:.2f} s: {e.get('from')} → {e.get('to')} ({e.get('reason')})" for e in transitions] or ["- none"]
+              "rate and the config's [load] (gspd.effort).", "",
+              "## Transitions (" + ("the plots' time axis; its daemon time in brackets" if tl.restarted else "daemon time") + ")", ""]
+    lines += [_transition_line(e, tl.restarted) for e in transitions] or ["- none"]
     lines += ["", "## Base sway", ""] + sway_lines(summary["sway"])
     lines += ["", "## Plots", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
@@ -143,16 +210,15 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     return summary
 
 
-def base_sway(run: Run) -> dict:
+def base_sway(run: Run, start: int | None = None) -> dict:
     """Per axis the base's dominant line (`gspd.sway`), from the attitude less the commanded servo
-    angle; {"none": reason} when the recording is too short to tell."""
+    angle, over the samples from `start` (default: the last daemon run's first, where the clock
+    started again); {"none": reason} when the recording is too short to tell."""
     from .config import AXES
     from .sway import line
 
-    base, t = run.attitude - run.command, run.t
-    back = np.flatnonzero(np.diff(t) <= 0)
-    if len(back):  # the daemon restarted within the recording (its clock starts again): its last run
-        base, t = base[back[-1] + 1:], t[back[-1] + 1:]
+    start = run_starts(run.t)[-1] if start is None else start  # a restart within the recording: its last run
+    base, t = (run.attitude - run.command)[start:], run.t[start:]
     out = {}
     for i, a in enumerate(AXES):
         try:
@@ -183,6 +249,25 @@ def sway_lines(sway: dict) -> list[str]:
     return lines + ["", f"For the estimator's internal model of it (docs/control.md § A known sway; frequencies good to "
                     f"about {res / 10:.3f} Hz from this recording's length), in the config, then `gspd design` to verify it:", "",
                     "```toml", "[estimator]"] + [f"sway_{a}_hz = {v['frequency_hz']:.3f}" for a, v in found.items()] + ["```"]
+
+
+def _transition_line(e: dict, restarted: bool) -> str:
+    when = f"{e['t']:.2f} s" + (f" [{e['daemon_t']:.2f} s]" if restarted else "")
+    return f"- t = {when}: {e['from']} → {e['to']} ({e['reason']})"
+
+
+def _broken(run: Run, starts: list[int]) -> Run:
+    """`run` for drawing: a row of NaN before each later daemon run, so no line joins two runs."""
+    if len(starts) < 2:
+        return run
+    cut = np.array(starts[1:])
+
+    def gap(x):
+        return None if x is None else np.insert(np.asarray(x, dtype=float), cut, np.nan, axis=0)
+
+    return Run(t=np.insert(run.t, cut, run.t[cut - 1]), attitude=gap(run.attitude), reference=gap(run.reference),
+               base=gap(run.base), command=gap(run.command), pulses=gap(run.pulses), measured=gap(run.measured), stats={},
+               platform_rate=gap(run.platform_rate), joint_rate=gap(run.joint_rate), load=run.load)
 
 
 def _sub_run(run: Run, keep: np.ndarray) -> Run:

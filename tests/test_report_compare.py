@@ -139,3 +139,45 @@ def test_a_sway_adopted_mid_run_splits_the_run_before_and_after(tmp_path):
     rows = s["rows"]
     assert s["compared"] and [r["configuration"] for r in rows] == ["idmpc/mixed", "idmpc/mixed + sway pitch 1.80 Hz, roll 0.90 Hz"], rows
     assert rows[1]["tracking_rms_over_first"] == pytest.approx(0.5, rel=0.05)
+
+
+def test_a_daemon_restart_within_a_recording_keeps_the_time_axis_moving_forward(tmp_path):
+    """The telemetry's t starts again at a restart: the report places the later run after the first
+    at the recorder's time between them, the transitions with it, and draws no line across."""
+    from gspd.report import _broken, as_run, report, timeline
+
+    first = _stretch(100.0, 6.0, "RUNNING", 2.0, 3.0)
+    second = _stretch(0.5, 10.5, "RUNNING", 1.0, 3.0)
+    path = tmp_path / "restart.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ch = {k: w.register_channel(f"gspd/lab/{k}", "json", sid) for k in ("telemetry", "status", "event")}
+
+        def put(kind, body, received_s):
+            ns = int(round((1000.0 + received_s) * 1e9))
+            w.add_message(ch[kind], log_time=ns, publish_time=ns, data=json.dumps(body).encode())
+
+        put("status", {"v": 1, "t": 100.0, "mode": "RUNNING", "faults": 0, "configuration": "pid"}, 0.0)
+        for m in first:
+            put("telemetry", m, m["t"] - 100.0)  # received 0–6 s into the recording
+        put("event", {"v": 1, "t": 105.99, "kind": "transition", "from": "RUNNING", "to": "STOPPING", "reason": "signal"}, 6.0)
+        put("event", {"v": 1, "t": 0.4, "kind": "transition", "from": "STARTING", "to": "RUNNING", "reason": "start-up complete"}, 8.9)
+        for m in second:
+            put("telemetry", m, 9.0 + m["t"] - 0.5)  # 3 s later: the daemon started again, its clock from 0
+        w.finish()
+    rec = load(path)
+    tl = timeline(rec)
+    assert tl.starts == [0, len(first)] and (tl.t[1:] > tl.t[:-1]).all()
+    assert tl.t[len(first)] == pytest.approx(first[-1]["t"] + (9.0 - (first[-1]["t"] - 100.0)), abs=1e-6)  # 109.0
+    drawn = _broken(as_run(rec), tl.starts)
+    assert len(drawn.t) == len(tl.t) + 1 and math.isnan(drawn.attitude[len(first), 0])  # no line across the restart
+    s = report(path, tmp_path / "out", log=lambda *_: None, rec=rec)
+    assert s["t_start_s"] == 100.0 and s["t_end_s"] == pytest.approx(109.0 + 10.48, abs=1e-6)
+    assert [round(d["daemon_t_start_s"], 2) for d in s["daemon_runs"]] == [100.0, 0.5]
+    assert [round(e["t"], 2) for e in s["transitions"]] == [105.99, 108.9] and s["transitions"][1]["daemon_t"] == 0.4
+    assert s["sway"]["roll"]["frequency_hz"] == pytest.approx(0.8, abs=0.01)  # the last run's 10.5 s
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "The daemon restarted within the recording" in md and "2 runs, daemon time 100.0–106.0 s and 0.5–11.0 s" in md, md
+    assert "- t = 108.90 s [0.40 s]: STARTING → RUNNING (start-up complete)" in md
