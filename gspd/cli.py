@@ -377,7 +377,7 @@ EXIT_UNAVAILABLE = 69  # sysexits.h EX_UNAVAILABLE
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .report import ReportError, compare, load
+    from .report import ReportError, compare, load_rigs, timeline
 
     paths = [Path(f) for f in args.file]
     for p in paths:
@@ -392,11 +392,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
     if Path(args.out).exists():
         out_dir(args.out, "--out")  # a file there is refused before the recordings are read
     try:
-        recs = [load(p) for p in paths]  # every file read before --out is made
-        for p, rec in zip(paths, recs):
-            if rec.cut is not None:
-                t = [m["t"] for m in rec.telemetry]
-                print(f"gspd: report: {p}: {rec.cut}; reporting the {t[-1] - t[0]:.1f} s of telemetry before it", file=sys.stderr)
+        pairs = [(p, rec) for p in paths for rec in load_rigs(p, args.rig)]  # every file read before --out is made
+        paths, recs = [p for p, _ in pairs], [rec for _, rec in pairs]
+        for p in dict.fromkeys(paths):
+            cut = [rec for q, rec in pairs if q == p and rec.cut is not None]
+            if cut:
+                t = timeline(cut[0]).t
+                print(f"gspd: report: {p}: {cut[0].cut}; reporting the {t[-1] - t[0]:.1f} s of telemetry before it", file=sys.stderr)
         compare(paths, out_dir(args.out, "--out"), load_table=load_table, recs=recs)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)
@@ -614,6 +616,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "files, each file's report goes to a folder of its name in it")
     rp.add_argument("--config", type=Path, default=None, help="gspd config TOML whose [load] gives the control moment "
                     "and power figures (default: built-in defaults)")
+    rp.add_argument("--rig", default=None, help="report only this rig of recordings that hold several (default: each rig "
+                    "its own report, in a folder <file>-<rig>, compared)")
     rp.set_defaults(func=_cmd_report)
     b = sub.add_parser("bench", help="controller benchmarks on the lockstep rig")
     bsub = b.add_subparsers(dest="bench", required=True)

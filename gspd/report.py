@@ -49,46 +49,63 @@ def configuration_label(status: dict, current: str | None = None) -> str | None:
     return name
 
 
-def load(path: Path) -> Recording:
-    """The recording in `path`; one cut off by a killed recorder is read as far as it is whole (its
-    `cut` says where), one with nothing readable is refused."""
+def load(path: Path, rig: str | None = None) -> Recording:
+    """The recording of one rig in `path` (`rig`, or the only one it holds); see `load_rigs`."""
+    recs = load_rigs(path, rig)
+    if len(recs) > 1:
+        raise ReportError(f"{path}: holds rigs {', '.join(r.rig for r in recs)}: name one")
+    return recs[0]
+
+
+def load_rigs(path: Path, rig: str | None = None) -> list[Recording]:
+    """The recording in `path`, one Recording per rig it holds (`gspd record` records every rig by
+    default; two daemons' telemetry is two runs, never one), in the order they first appear, or only
+    `rig`'s. One cut off by a killed recorder is read as far as it is whole (its `cut` says where),
+    one with nothing readable is refused."""
     from .mcapfile import NotMcap, messages
 
     path = Path(path)
     if not path.exists():
         raise ReportError(f"{path}: no such file")
-    data = {"telemetry": [], "status": [], "event": []}
     channels: set[str] = set()
-    rig, configuration, current = None, [], None
-    received: dict[str, list[float]] = {"telemetry": [], "event": []}
+    per: dict[str, dict] = {}  # rig → its messages as they come
     try:
         found, cut = messages(path)
         t0 = found[0][1].log_time if found else 0
         for channel, message in found:
             channels.add(channel.topic)
             parts = channel.topic.split("/")
-            if len(parts) == 3 and parts[0] == "gspd" and parts[2] in data:
-                rig = parts[1]
-                payload = json.loads(message.data)
-                data[parts[2]].append(payload)
-                if parts[2] in received:
-                    received[parts[2]].append((message.log_time - t0) * 1e-9)
-                if parts[2] == "status":
-                    current = configuration_label(payload, current)
-                elif parts[2] == "telemetry":
-                    configuration.append(current)
+            if not (len(parts) == 3 and parts[0] == "gspd" and parts[2] in ("telemetry", "status", "event")):
+                continue
+            d = per.setdefault(parts[1], {"telemetry": [], "status": [], "event": [], "configuration": [], "current": None,
+                                          "rx_telemetry": [], "rx_event": []})
+            payload = json.loads(message.data)
+            d[parts[2]].append(payload)
+            if parts[2] != "status":
+                d["rx_" + parts[2]].append((message.log_time - t0) * 1e-9)
+            if parts[2] == "status":
+                d["current"] = configuration_label(payload, d["current"])
+            elif parts[2] == "telemetry":
+                d["configuration"].append(d["current"])
     except NotMcap as exc:
         raise ReportError(f"{path}: {exc}") from None
     except (ValueError, OSError) as exc:  # a whole chunk whose JSON is not JSON; a read error
         raise ReportError(f"{path}: a corrupt recording ({type(exc).__name__}: {exc})") from None
-    if not data["telemetry"]:
+    with_telemetry = [r for r, d in per.items() if d["telemetry"]]
+    if rig is not None and rig not in with_telemetry:
+        raise ReportError(f"{path}: no telemetry of rig {rig!r} (rigs with telemetry: {', '.join(with_telemetry) or 'none'})")
+    if not with_telemetry:
         present = ", ".join(sorted(channels)) or "none"
         raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})"
                           + (f"; {cut}" if cut else ""))
-    first = next((c for c in configuration if c is not None), "unknown")
-    configuration = [first if c is None else c for c in configuration]
-    return Recording(rig, data["telemetry"], data["status"], data["event"], sorted(channels), configuration,
-                     received["telemetry"], received["event"], cut)
+    out = []
+    for name in [rig] if rig is not None else with_telemetry:
+        d = per[name]
+        first = next((c for c in d["configuration"] if c is not None), "unknown")
+        configuration = [first if c is None else c for c in d["configuration"]]
+        out.append(Recording(name, d["telemetry"], d["status"], d["event"], sorted(channels), configuration,
+                             d["rx_telemetry"], d["rx_event"], cut))
+    return out
 
 
 @dataclass
@@ -332,11 +349,14 @@ def segment_figures(run: Run, mask: np.ndarray) -> dict:
             "base_rms": {a: float(base[i]) for i, a in enumerate(AXES)}, "error_over_base": through}
 
 
-def _names(paths: list[Path]) -> list[str]:
-    """A folder name per file: its stem, numbered where two stems are alike."""
+def _names(paths: list[Path], rigs: list[str] | None = None) -> list[str]:
+    """A folder name per recording: its file's stem (and its rig's name where the file holds several
+    rigs), numbered where two are alike."""
     names, seen = [], {}
-    for p in paths:
-        stem = Path(p).stem
+    rigs = rigs or [None] * len(paths)
+    for p, rig in zip(paths, rigs):
+        shared = sum(1 for q in paths if q == p) > 1  # one file, several rigs
+        stem = Path(p).stem + (f"-{rig}" if shared else "")
         seen[stem] = seen.get(stem, 0) + 1
         names.append(stem if seen[stem] == 1 else f"{stem}-{seen[stem]}")
     return names
@@ -359,7 +379,7 @@ def compare(paths: list[Path], out: Path, log=print, load_table: dict | None = N
     out.mkdir(parents=True, exist_ok=True)
     several = len(paths) > 1
     rows, runs, short = [], {}, []
-    for name, path, rec in zip(_names(paths), paths, recs):
+    for name, path, rec in zip(_names(paths, [r.rig for r in recs]), paths, recs):
         report(path, out / name if several else out, log, load_table, rec=rec)
         run = as_run(rec, load_table)
         labels: dict[str, int] = {}

@@ -9,7 +9,7 @@ import sys
 import pytest
 from mcap.writer import Writer
 
-from gspd.report import compare, load, segments
+from gspd.report import ReportError, compare, load, segments
 
 pytestmark = pytest.mark.cli
 
@@ -181,3 +181,39 @@ def test_a_daemon_restart_within_a_recording_keeps_the_time_axis_moving_forward(
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "The daemon restarted within the recording" in md and "2 runs, daemon time 100.0–106.0 s and 0.5–11.0 s" in md, md
     assert "- t = 108.90 s [0.40 s]: STARTING → RUNNING (start-up complete)" in md
+
+
+def test_a_recording_of_two_rigs_is_two_runs_compared(tmp_path):
+    """`gspd record` takes every rig by default: two daemons' telemetry is never read as one run."""
+    path = tmp_path / "both.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        n = 0
+        for rig, conf, err in (("east", "pid", 2.0), ("west", "idmpc/mixed", 1.0)):
+            st = w.register_channel(f"gspd/{rig}/status", "json", sid)
+            w.add_message(st, log_time=n, publish_time=n, data=json.dumps(
+                {"v": 1, "t": 0.0, "mode": "RUNNING", "faults": 0, "configuration": conf}).encode())
+        chans = {rig: w.register_channel(f"gspd/{rig}/telemetry", "json", sid) for rig in ("east", "west")}
+        east, west = _stretch(10.0, 4.0, "RUNNING", 2.0, 3.0), _stretch(0.0, 4.0, "RUNNING", 1.0, 3.0)
+        for a, b in zip(east, west):  # interleaved as they arrive, each on its own clock
+            for rig, m in (("east", a), ("west", b)):
+                n += 1
+                w.add_message(chans[rig], log_time=n * 10_000_000, publish_time=n, data=json.dumps(m).encode())
+        w.finish()
+    with pytest.raises(ReportError, match="holds rigs east, west: name one"):
+        load(path)
+    r = gspd("report", str(path), "--out", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr
+    cmp = json.loads((tmp_path / "out" / "compare.json").read_text())
+    assert [row["label"] for row in cmp["rows"]] == ["both-east: pid", "both-west: idmpc/mixed"]
+    assert cmp["rows"][1]["tracking_rms_over_first"] == pytest.approx(0.5, rel=1e-3)
+    east_summary = json.loads((tmp_path / "out" / "both-east" / "summary.json").read_text())
+    assert east_summary["rig"] == "east" and east_summary["daemon_runs"] == [
+        {"daemon_t_start_s": 10.0, "daemon_t_end_s": pytest.approx(13.98), "t_start_s": 10.0}]
+    r = gspd("report", str(path), "--rig", "west", "--out", str(tmp_path / "w"))
+    assert r.returncode == 0 and json.loads((tmp_path / "w" / "summary.json").read_text())["rig"] == "west"
+    r = gspd("report", str(path), "--rig", "north", "--out", str(tmp_path / "n"))
+    assert r.returncode == 65 and "no telemetry of rig 'north' (rigs with telemetry: east, west)" in r.stderr
+    assert not (tmp_path / "n").exists()
