@@ -191,7 +191,7 @@ def test_a_recording_of_two_rigs_is_two_runs_compared(tmp_path):
         w.start()
         sid = w.register_schema("s", "jsonschema", b"{}")
         n = 0
-        for rig, conf, err in (("east", "pid", 2.0), ("west", "idmpc/mixed", 1.0)):
+        for rig, conf in (("east", "pid"), ("west", "idmpc/mixed")):
             st = w.register_channel(f"gspd/{rig}/status", "json", sid)
             w.add_message(st, log_time=n, publish_time=n, data=json.dumps(
                 {"v": 1, "t": 0.0, "mode": "RUNNING", "faults": 0, "configuration": conf}).encode())
