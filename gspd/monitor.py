@@ -28,8 +28,12 @@ def sway_line(sw: dict) -> str:
     return "base sway: " + (" · ".join(found) if found else "none") + f" (last {sw['window_s']:.0f} s)"
 
 
-def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, connect: str = "", alive: list[str] | None = None) -> str:
+def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, connect: str = "", alive: list[str] | None = None,
+           watched: str | None = None, others: list[str] | None = None) -> str:
+    """`watched`: with `rig` "*", the rig shown (the first heard); `others`: the other rigs heard."""
     shown = "every rig" if rig == "*" else f"rig {rig}"
+    if rig == "*" and watched is not None:
+        shown = f"rig {watched}" + (f" (the first heard; also heard: {', '.join(others)}; --rig NAME to watch one)" if others else "")
     lines = [f"gspd monitor — {shown}"]
     if status:
         tm = status.get("timing", {})
@@ -81,12 +85,16 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
     try:
         while t_end is None or time.monotonic() < t_end:
             time.sleep(0.5)
-            tel = sub.latest("telemetry", PLOTTED if live is not None else 1)
-            status = sub.latest("status")
+            heard = list(sub.heard)
+            watched = heard[0] if rig == "*" and heard else None  # every rig asked: one shown, never two interleaved
+            one = watched if len(heard) > 1 else None
+            tel = sub.latest("telemetry", PLOTTED if live is not None else 1, one)
+            status = sub.latest("status", 1, one)
             seen = seen or bool(tel or status)
             if not status:
                 alive = sub.alive_rigs(timeout=0.3)
-            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.latest("event", 3), rig, connect, alive)
+            text = render(tel[-1] if tel else None, status[-1] if status else None, sub.latest("event", 3, one), rig, connect, alive,
+                          watched, heard[1:])
             out.write(("\x1b[H\x1b[J" if tty else "") + text + "\n" + ("" if tty else "\n"))
             out.flush()
             if live is not None:

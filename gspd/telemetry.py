@@ -286,11 +286,13 @@ class Subscriber:
     def _keep(self, keep: int) -> None:
         self.samples: collections.deque = collections.deque(maxlen=keep)
         self._kinds: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=keep))
+        self.heard: dict[str, None] = {}  # the rigs samples came from, in the order first heard
 
     def _on(self, sample) -> None:  # zenoh thread: copy and return, never block
         item = (time.monotonic(), str(sample.key_expr), sample.payload.to_bytes())
         self.samples.append(item)
         self._kinds[item[1].rsplit("/", 1)[-1]].append(item)
+        self.heard.setdefault(item[1].split("/", 2)[1] if item[1].count("/") >= 2 else "", None)
 
     def decoded(self, suffix: str) -> list[dict]:
         """Every kept sample whose key ends in `suffix`, decoded, oldest first."""
@@ -298,13 +300,17 @@ class Subscriber:
             return [json.loads(p) for _, _, p in list(self._kinds.get(suffix, ()))]
         return [json.loads(p) for _, k, p in list(self.samples) if k.endswith("/" + suffix)]
 
-    def latest(self, kind: str, n: int = 1) -> list[dict]:
-        """The last `n` samples of one kind (the key's last part), decoded, oldest first; the
-        others are not decoded."""
+    def latest(self, kind: str, n: int = 1, rig: str | None = None) -> list[dict]:
+        """The last `n` samples of one kind (the key's last part), of one rig if given, decoded,
+        oldest first; the others are not decoded."""
         kept = self._kinds.get(kind)
         if not kept:
             return []
-        raw = list(itertools.islice(reversed(kept), n))  # one C call under the GIL: the zenoh thread cannot interleave
+        if rig is None:
+            raw = list(itertools.islice(reversed(kept), n))  # one C call under the GIL: the zenoh thread cannot interleave
+        else:
+            prefix = f"gspd/{rig}/"
+            raw = list(itertools.islice((it for it in reversed(list(kept)) if it[1].startswith(prefix)), n))
         return [json.loads(p) for _, _, p in reversed(raw)]
 
     def alive(self, rig: str) -> bool:

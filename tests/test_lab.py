@@ -245,3 +245,21 @@ def test_a_recording_hung_up_is_closed_whole(tmp_path):
             p.kill()
     with open(out, "rb") as f:
         assert make_reader(f).get_summary() is not None
+
+
+def test_a_live_view_of_every_rig_shows_one_never_two_interleaved():
+    """`gspd monitor` without --rig, two daemons publishing: the first heard is shown, the other named."""
+    import gspd.telemetry as telemetry
+
+    sub = object.__new__(telemetry.Subscriber)
+    sub._keep(500)
+    for k in range(100):
+        sub._on(_Sample("gspd/east/telemetry", {"seq": k, "rig": "east"}))
+        sub._on(_Sample("gspd/west/telemetry", {"seq": k, "rig": "west"}))
+    sub._on(_Sample("gspd/west/event", {"t": 1.0, "kind": "transition"}))
+    assert list(sub.heard) == ["east", "west"]
+    assert [m["rig"] for m in sub.latest("telemetry", 3, "east")] == ["east"] * 3
+    assert sub.latest("telemetry", 1)[0]["rig"] == "west" and sub.latest("event", 3, "east") == []
+    out = render(None, None, [], "*", watched="east", others=["west"])
+    assert out.startswith("gspd monitor — rig east (the first heard; also heard: west; --rig NAME to watch one)")
+    assert render(None, None, [], "*", watched="east", others=[]).startswith("gspd monitor — rig east\n")
