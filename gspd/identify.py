@@ -542,15 +542,11 @@ def load(path) -> Record:
     from .mcapfile import NotMcap, messages
 
     cmds, frames = [], []
-    seen = set()
     try:
-        found, cut = messages(path)
-        for channel, message in found:
-            seen.add(channel.topic)
-            if channel.topic.endswith("/identify/command"):
-                cmds.append(json.loads(message.data))
-            elif channel.topic.endswith("/identify/frame"):
-                frames.append(json.loads(message.data))
+        lists = {"command": cmds, "frame": frames}
+        read = messages(path, lambda topic, _, data: lists[topic.rsplit("/", 1)[1]].append(json.loads(data)),
+                        lambda topic: topic.endswith(("/identify/command", "/identify/frame")))
+        cut, seen = read.cut, read.topics
     except NotMcap as exc:
         raise IdentifyError(f"{path}: {exc}") from None
     except (ValueError, OSError) as exc:

@@ -7,10 +7,15 @@ starts from the summary at the end) refuses the whole file."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 FLUSH_S = 1.0  # a chunk is closed at least this often: what a killed recorder can lose
+
+
+class _Consumer(Exception):
+    """An error raised by the caller's `on`, carried past the handlers meant for the file's damage."""
 
 
 class NotMcap(ValueError):
@@ -30,35 +35,72 @@ class Cut:
                 "killed, out of disk or without power leaves such a file)")
 
 
-def messages(path: str | Path) -> tuple[list, Cut | None]:
-    """Every message of the file as (channel, message) in log-time order, and where the file was cut
-    (None for a whole file). Raises NotMcap for a file that is not MCAP or has no readable record."""
+@dataclass(frozen=True)
+class Read:
+    """What a file held besides its messages: every topic in it, and where it was cut (None for a
+    whole file)."""
+
+    topics: set[str]
+    cut: Cut | None
+
+
+def messages(path: str | Path, on: Callable[[str, int, bytes], None], want: Callable[[str], bool] = lambda topic: True) -> Read:
+    """Hands `on(topic, log_time ns, data)` each message of the topics `want` keeps, in log-time
+    order, as it reads them (nothing is held: a report of an hour at 200 Hz holds no raw record).
+    A file without its summary is read from its start, in file order (gspd's writers write in
+    log-time order), as far as it is whole; one with a damaged chunk up to that chunk. Raises
+    NotMcap for a file that is not MCAP or has no readable message."""
     from mcap.exceptions import InvalidMagic
     from mcap.reader import NonSeekingReader, make_reader
 
     path = Path(path)
+    size = path.stat().st_size
+    topics: set[str] = set()
+    count = good = 0  # messages handed on; the end of the last chunk one came from
+
+    def each(reader, log_time_order: bool, fh) -> None:
+        nonlocal count, good
+        for _, ch, m in reader.iter_messages(log_time_order=log_time_order):
+            topics.add(ch.topic)
+            if want(ch.topic):
+                try:
+                    on(ch.topic, m.log_time, m.data)
+                except Exception as exc:  # the reader's own error, not the file's: passed on as it is
+                    raise _Consumer(exc) from exc
+            count, good = count + 1, fh.tell()
+
     with path.open("rb") as fh:
+        whole = None  # why the end of the file is not a whole footer
         try:
-            return [(ch, m) for _, ch, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=True)], None
+            reader = make_reader(fh, validate_crcs=True)
+            summary = reader.get_summary()
         except InvalidMagic as exc:
             raise NotMcap(f"not an MCAP file ({exc})") from None
         except Exception as exc:  # noqa: BLE001 - mcap's, struct's and the decompressors' own errors alike
-            whole = f"{type(exc).__name__}: {exc}"
-        size = path.stat().st_size
+            summary, whole = None, f"{type(exc).__name__}: {exc}"
+        if summary is not None and summary.chunk_indexes:
+            try:
+                each(reader, True, fh)
+                return Read(topics, None)
+            except _Consumer as exc:
+                raise exc.__cause__ from None
+            except Exception as exc:  # noqa: BLE001 - a damaged chunk: what came before it was handed on
+                if not count:
+                    raise NotMcap(f"a corrupt MCAP file ({type(exc).__name__}: {exc}); no message before the damage") from None
+                return Read(topics, Cut(min(good, size), size, f"{type(exc).__name__}: {exc}".rstrip(": ")))
         fh.seek(0)
-        out: list = []
-        good = 0  # the end of the last chunk a message came from
-        try:  # from the start, record by record, with the chunks' CRCs checked: what is whole is kept
-            for _, ch, m in NonSeekingReader(fh, validate_crcs=True).iter_messages(log_time_order=False):
-                out.append((ch, m))
-                good = fh.tell()
+        try:  # from the start, record by record, with the chunks' CRCs checked
+            each(NonSeekingReader(fh, validate_crcs=True), False, fh)
         except InvalidMagic as exc:
             raise NotMcap(f"not an MCAP file ({exc})") from None
+        except _Consumer as exc:
+            raise exc.__cause__ from None
         except Exception as exc:  # noqa: BLE001 - a damaged chunk raises its decompressor's or struct's own errors
             reason = f"{type(exc).__name__}: {exc}".rstrip(": ")
         else:
+            if whole is None:  # a whole file written without a summary or chunks: nothing was lost
+                return Read(topics, None)
             reason = f"its summary is unreadable ({whole})"
-        if not out:
+        if not count:
             raise NotMcap(f"a truncated or corrupt MCAP file ({whole}); no message before the damage")
-        out.sort(key=lambda cm: cm[1].log_time)
-        return out, Cut(min(good, size), size, reason)
+        return Read(topics, Cut(min(good, size), size, reason))

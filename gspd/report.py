@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +26,7 @@ class ReportError(ValueError):
 @dataclass
 class Recording:
     rig: str
-    telemetry: list[dict]
+    telemetry: Telemetry
     status: list[dict]
     events: list[dict]
     channels: list[str]
@@ -49,6 +50,55 @@ def configuration_label(status: dict, current: str | None = None) -> str | None:
     return name
 
 
+def _reported(topic: str) -> bool:
+    """The keys a report reads: gspd/<rig>/telemetry, status and event (not the 3-D frames)."""
+    parts = topic.split("/")
+    return len(parts) == 3 and parts[0] == "gspd" and parts[2] in ("telemetry", "status", "event")
+
+
+VECTORS = ("attitude", "rate", "reference", "base", "command", "pulse_us")  # 3 per record, pitch/yaw/roll
+
+
+class Telemetry:
+    """A rig's telemetry records as columns, what a report reads of them (docs/telemetry.md): an hour
+    at 200 Hz is 720 000 records, which as decoded dicts took 3 KB each; as columns, 200 bytes."""
+
+    def __init__(self):
+        self._n = 0
+        self._t, self._faults, self._compute, self._jitter = (array("d") for _ in range(4))
+        self.mode: list[str] = []
+        self._vec = {k: array("d") for k in VECTORS}
+        self._has_base = True
+
+    def append(self, m: dict) -> None:
+        t, mode = m["t"], m["mode"]  # a record without them is refused before any column grows
+        if not all(len(m[k]) == 3 for k in VECTORS if k != "base"):
+            raise ValueError("a telemetry vector without 3 values")
+        self._n += 1
+        self._t.append(t)
+        self.mode.append(mode)
+        self._faults.append(m.get("faults", 0))
+        tick = m.get("tick") if isinstance(m.get("tick"), dict) else {}
+        self._compute.append(tick.get("compute_us", math.nan))
+        self._jitter.append(tick.get("jitter_us", math.nan))
+        self._has_base = self._has_base and "base" in m  # recordings before telemetry had a base have none
+        for k, col in self._vec.items():
+            col.extend(m.get(k, (math.nan,) * 3) if k == "base" else m[k])
+
+    def __len__(self) -> int:
+        return self._n
+
+    def column(self, name: str) -> np.ndarray:
+        """`t`, `faults`, `compute_us`, `jitter_us` (N,) or a vector (N, 3); `base` is None where a
+        record had none."""
+        if name in self._vec:
+            if name == "base" and not self._has_base:
+                return None
+            return np.frombuffer(self._vec[name], dtype=float).reshape(-1, 3).copy()
+        return np.frombuffer({"t": self._t, "faults": self._faults, "compute_us": self._compute,
+                              "jitter_us": self._jitter}[name], dtype=float).copy()
+
+
 def load(path: Path, rig: str | None = None) -> Recording:
     """The recording of one rig in `path` (`rig`, or the only one it holds); see `load_rigs`."""
     recs = load_rigs(path, rig)
@@ -67,30 +117,34 @@ def load_rigs(path: Path, rig: str | None = None) -> list[Recording]:
     path = Path(path)
     if not path.exists():
         raise ReportError(f"{path}: no such file")
-    channels: set[str] = set()
     per: dict[str, dict] = {}  # rig → its messages as they come
+    t0: list[int] = []  # the first message's log time
+
+    def on(topic: str, log_time: int, data: bytes) -> None:
+        _, name, kind = topic.split("/")
+        if not t0:
+            t0.append(log_time)
+        d = per.setdefault(name, {"telemetry": Telemetry(), "status": [], "event": [], "configuration": [],
+                                  "current": None, "rx_telemetry": [], "rx_event": []})
+        payload = json.loads(data)
+        d[kind].append(payload)
+        if kind != "status":
+            d["rx_" + kind].append((log_time - t0[0]) * 1e-9)
+        if kind == "status":
+            d["current"] = configuration_label(payload, d["current"])
+        elif kind == "telemetry":
+            d["configuration"].append(d["current"])
+
     try:
-        found, cut = messages(path)
-        t0 = found[0][1].log_time if found else 0
-        for channel, message in found:
-            channels.add(channel.topic)
-            parts = channel.topic.split("/")
-            if not (len(parts) == 3 and parts[0] == "gspd" and parts[2] in ("telemetry", "status", "event")):
-                continue
-            d = per.setdefault(parts[1], {"telemetry": [], "status": [], "event": [], "configuration": [], "current": None,
-                                          "rx_telemetry": [], "rx_event": []})
-            payload = json.loads(message.data)
-            d[parts[2]].append(payload)
-            if parts[2] != "status":
-                d["rx_" + parts[2]].append((message.log_time - t0) * 1e-9)
-            if parts[2] == "status":
-                d["current"] = configuration_label(payload, d["current"])
-            elif parts[2] == "telemetry":
-                d["configuration"].append(d["current"])
+        read = messages(path, on, _reported)
+        cut, channels = read.cut, read.topics
     except NotMcap as exc:
         raise ReportError(f"{path}: {exc}") from None
     except (ValueError, OSError) as exc:  # a whole chunk whose JSON is not JSON; a read error
         raise ReportError(f"{path}: a corrupt recording ({type(exc).__name__}: {exc})") from None
+    except (KeyError, TypeError) as exc:  # a record of another shape than docs/telemetry.md's
+        raise ReportError(f"{path}: a telemetry record without the fields a report reads ({type(exc).__name__}: {exc}; "
+                          f"each needs t, mode and {', '.join(VECTORS[:3])}, ... as 3 numbers)") from None
     with_telemetry = [r for r, d in per.items() if d["telemetry"]]
     if rig is not None and rig not in with_telemetry:
         raise ReportError(f"{path}: no telemetry of rig {rig!r} (rigs with telemetry: {', '.join(with_telemetry) or 'none'})")
@@ -141,7 +195,7 @@ def run_starts(t) -> list[int]:
 
 
 def timeline(rec: Recording) -> Timeline:
-    daemon = np.array([m["t"] for m in rec.telemetry], dtype=float)
+    daemon = rec.telemetry.column("t")
     rx = np.array(rec.received, dtype=float) if len(rec.received) == len(daemon) else daemon
     starts = run_starts(daemon)
     t, offsets = daemon.copy(), [0.0]
@@ -154,14 +208,12 @@ def timeline(rec: Recording) -> Timeline:
 def as_run(rec: Recording, load: dict | None = None) -> Run:
     """The recording as a Run; with `load` (a config's [load]) the moment figures come from the
     AHRS's gyro rates and the rate of the commanded servo angles (a real rig reports no joint angle)."""
-    tel = rec.telemetry
-    arr = lambda k: np.array([m[k] for m in tel], dtype=float)  # noqa: E731
-    att = arr("attitude")
-    base = arr("base") if all("base" in m for m in tel) else None  # recordings before telemetry had a base have none
-    t, command = timeline(rec).t, arr("command")
+    col = rec.telemetry.column
+    att = col("attitude")
+    t, command = timeline(rec).t, col("command")
     joint = np.gradient(command, t, axis=0) if len(t) > 1 else np.zeros_like(command)
-    return Run(t=t, attitude=att, reference=arr("reference"), base=base, command=command,
-               pulses=arr("pulse_us"), measured=att, stats={}, platform_rate=arr("rate"), joint_rate=joint, load=load)
+    return Run(t=t, attitude=att, reference=col("reference"), base=col("base"), command=command,
+               pulses=col("pulse_us"), measured=att, stats={}, platform_rate=col("rate"), joint_rate=joint, load=load)
 
 
 def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec: Recording | None = None) -> dict:
@@ -175,7 +227,7 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     out.mkdir(parents=True, exist_ok=True)
     run = as_run(rec, load_table if load_table is not None else load_config()["load"])
     tl = timeline(rec)
-    running = np.array([m["mode"] in ("RUNNING", "DEGRADED") for m in rec.telemetry])  # a pipeline in command
+    running = np.array([m in ("RUNNING", "DEGRADED") for m in rec.telemetry.mode])  # a pipeline in command
     m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
     # the telemetry's t: the same clock as the summary's transitions (later daemon runs placed after the first)
     axis = "daemon time (s)" + (f"; {len(tl.starts) - 1} restart(s): later runs placed at the recorder's time" if tl.restarted else "")
@@ -184,12 +236,11 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
         "attitude": plots.time_histories({rec.rig: drawn}, out / "attitude.png", title=f"{path.name}: attitude, reference",
                                          time_label=axis),
         "commands": plots.commands_pulses(drawn, out / "commands.png", time_label=axis),
-        "timing": plots.timing_histogram([x.get("tick", {}).get("compute_us", np.nan) for x in rec.telemetry],
-                                         [x.get("tick", {}).get("jitter_us", np.nan) for x in rec.telemetry], out / "timing.png"),
-        "modes": plots.mode_timeline(run.t, [x["mode"] for x in rec.telemetry], [x.get("faults", 0) for x in rec.telemetry],
+        "timing": plots.timing_histogram(rec.telemetry.column("compute_us"), rec.telemetry.column("jitter_us"), out / "timing.png"),
+        "modes": plots.mode_timeline(run.t, rec.telemetry.mode, rec.telemetry.column("faults"),
                                      out / "modes.png", time_label=axis),
     }
-    daemon_t = np.array([x["t"] for x in rec.telemetry], dtype=float)
+    daemon_t = rec.telemetry.column("t")
     rx = rec.event_received if len(rec.event_received) == len(rec.events) else [None] * len(rec.events)
     transitions = [{"t": tl.at(e["t"], r, rec.received, daemon_t) if tl.restarted and r is not None else e["t"], "daemon_t": e["t"],
                     "from": e.get("from"), "to": e.get("to"), "reason": e.get("reason")}
@@ -273,8 +324,38 @@ def _transition_line(e: dict, restarted: bool) -> str:
     return f"- t = {when}: {e['from']} → {e['to']} ({e['reason']})"
 
 
+DRAWN_BUCKETS = 2000  # a plot is 1000 px wide: more than the extremes of this many slices draws nothing more
+
+
+def _envelope(run: Run, starts: list[int], buckets: int = DRAWN_BUCKETS) -> tuple[Run, list[int]]:
+    """`run` thinned for drawing: in each of `buckets` slices of it, the samples where any drawn
+    column (attitude, reference, base, command, pulses) has its minimum or maximum, so every peak
+    is drawn where it was; and where each daemon run starts in it. An hour at 200 Hz drew 720 000
+    points a line (1.2 GB, tens of seconds); now at most a few tens of thousands."""
+    n = len(run.t)
+    if n <= 8 * buckets:
+        return run, starts
+    cols = np.hstack([c for c in (run.attitude, run.reference, run.base, run.command, run.pulses) if c is not None])
+    size = -(-n // buckets)
+    padded = np.pad(cols, ((0, buckets * size - n), (0, 0)), mode="edge").reshape(buckets, size, -1)
+    base = (np.arange(buckets) * size)[:, None]
+    ends = [0, n - 1] + [i for k in starts[1:] for i in (k - 1, k)]
+    idx = np.unique(np.concatenate([(padded.argmin(axis=1) + base).ravel(), (padded.argmax(axis=1) + base).ravel(), ends]))
+    idx = idx[idx < n]
+
+    def pick(x):
+        return None if x is None else x[idx]
+
+    thin = Run(t=run.t[idx], attitude=pick(run.attitude), reference=pick(run.reference), base=pick(run.base),
+               command=pick(run.command), pulses=pick(run.pulses), measured=pick(run.measured), stats={},
+               platform_rate=pick(run.platform_rate), joint_rate=pick(run.joint_rate), load=run.load)
+    return thin, [int(i) for i in np.searchsorted(idx, starts)]
+
+
 def _broken(run: Run, starts: list[int]) -> Run:
-    """`run` for drawing: a row of NaN before each later daemon run, so no line joins two runs."""
+    """`run` for drawing: thinned to its extremes (`_envelope`), with a row of NaN before each later
+    daemon run, so no line joins two runs."""
+    run, starts = _envelope(run, starts)
     if len(starts) < 2:
         return run
     cut = np.array(starts[1:])
@@ -318,8 +399,8 @@ def segments(rec: Recording) -> list[tuple[str, np.ndarray]]:
     with one configuration in command (DEGRADED's is the fallback's), labelled by it, with its
     samples as a mask. A daemon restart (the clock starts again) also ends a stretch."""
     tel = rec.telemetry
-    keys = [(c, m["mode"]) if m["mode"] in ("RUNNING", "DEGRADED") else None for c, m in zip(rec.configuration, tel)]
-    t = [m["t"] for m in tel]
+    keys = [(c, m) if m in ("RUNNING", "DEGRADED") else None for c, m in zip(rec.configuration, tel.mode)]
+    t = tel.column("t")
     out, start = [], None
     for i in range(len(tel) + 1):
         ends = i == len(tel) or keys[i] != keys[i - 1] or (i > 0 and t[i] <= t[i - 1])

@@ -33,13 +33,19 @@ def whole(tmp_path_factory):
     return _written(tmp_path_factory.mktemp("mcap") / "whole.mcap")
 
 
+def _read(path):
+    got = []
+    r = messages(path, lambda topic, t, data: got.append((topic, t, data)))
+    return got, r.cut
+
+
 def _seqs(found) -> list[int]:
-    return [json.loads(m.data)["seq"] for _, m in found]
+    return [json.loads(data)["seq"] for _, _, data in found]
 
 
 def test_a_whole_file_reads_whole(tmp_path, whole):
     (tmp_path / "w.mcap").write_bytes(whole)
-    found, cut = messages(tmp_path / "w.mcap")
+    found, cut = _read(tmp_path / "w.mcap")
     assert cut is None and _seqs(found) == list(range(N))
 
 
@@ -50,7 +56,7 @@ def test_a_file_cut_anywhere_reads_a_prefix_of_its_whole_chunks(tmp_path, whole,
     p = tmp_path / "cut.mcap"
     p.write_bytes(whole[:end])
     try:
-        found, cut = messages(p)
+        found, cut = _read(p)
     except NotMcap as exc:
         assert "not an MCAP file" in str(exc) or "no message before the damage" in str(exc)
         return
@@ -70,7 +76,7 @@ def test_a_damaged_chunk_ends_the_reading_there(tmp_path, whole):
     bad = bytearray(whole)
     end = third.chunk_start_offset + third.chunk_length  # the chunk's data ends its record
     bad[end - 12:end - 4] = b"\xff" * 8
-    found, cut = messages(_copy(tmp_path, bytes(bad)))
+    found, cut = _read(_copy(tmp_path, bytes(bad)))
     assert cut is not None and cut.at_byte <= third.chunk_start_offset, cut
     assert _seqs(found) == list(range(2 * EVERY))  # the two chunks before it, nothing of it or after
 
@@ -79,7 +85,7 @@ def test_a_file_that_is_not_mcap_is_refused(tmp_path):
     p = tmp_path / "zip.mcap"
     p.write_bytes(b"PK\x03\x04 a zip" * 10)
     with pytest.raises(NotMcap, match="not an MCAP file"):
-        messages(p)
+        _read(p)
 
 
 def _copy(tmp_path, data: bytes):
@@ -125,11 +131,11 @@ def test_a_recorder_killed_mid_run_leaves_all_but_its_last_second(tmp_path, monk
     t.start()
     record_mod.record(out, "lab", "tcp/127.0.0.1:1", 3.5, log=lambda *_: None)
     t.join()
-    found, cut = messages(_copy(tmp_path, snap["bytes"]))
+    found, cut = _read(_copy(tmp_path, snap["bytes"]))
     assert cut is not None and len(found) > 0  # the default 1 MB chunk would hold all of it in memory still
     seqs = _seqs(found)
     assert seqs == list(range(len(seqs)))
-    whole, cut = messages(out)
+    whole, cut = _read(out)
     assert cut is None and len(whole) > len(found)
 
 
@@ -141,3 +147,16 @@ def test_a_full_disk_is_a_record_error_after_what_was_written(monkeypatch):
     assert exc.value.strerror == "No space left on device" and exc.value.counts["telemetry"] > 0
     assert exc.value.seconds < 4.0  # the first flush found it, not the end of the run
 
+
+
+def test_an_error_of_the_reader_is_its_own_not_a_cut_file(tmp_path, whole):
+    p = _copy(tmp_path, whole)
+
+    def on(topic, t, data):
+        raise KeyError("attitude")
+
+    with pytest.raises(KeyError, match="attitude"):
+        messages(p, on)
+    p.write_bytes(whole[: len(whole) // 2])  # and through the reading of a cut file
+    with pytest.raises(KeyError, match="attitude"):
+        messages(p, on)

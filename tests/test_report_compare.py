@@ -217,3 +217,29 @@ def test_a_recording_of_two_rigs_is_two_runs_compared(tmp_path):
     r = gspd("report", str(path), "--rig", "north", "--out", str(tmp_path / "n"))
     assert r.returncode == 65 and "no telemetry of rig 'north' (rigs with telemetry: east, west)" in r.stderr
     assert not (tmp_path / "n").exists()
+
+
+def test_a_long_recording_is_drawn_by_its_extremes_and_read_as_columns(tmp_path):
+    """An hour at 200 Hz is 720 000 records: held as columns, drawn thinned to each slice's extremes,
+    every peak where it was, no line across a restart."""
+    import numpy as np
+
+    from gspd.report import DRAWN_BUCKETS, _broken, as_run
+
+    first = _stretch(0.0, 400.0, "RUNNING", 2.0, 3.0, freq=1.3)
+    second = _stretch(0.0, 300.0, "RUNNING", 1.0, 3.0, freq=0.7)
+    second[1234]["attitude"][2] = math.radians(9.0)  # one spike: it must be drawn
+    f = write(tmp_path / "long.mcap", [("pid", first), ("pid", second)])
+    rec = load(f)
+    assert len(rec.telemetry) == len(first) + len(second) and rec.telemetry.column("attitude").shape == (35000, 3)
+    run = as_run(rec)
+    drawn = _broken(run, [0, len(first)])
+    assert len(drawn.t) < 0.5 * len(run.t) and len(drawn.t) <= 2 * 15 * DRAWN_BUCKETS + 4
+    for name in ("attitude", "command", "reference"):
+        full, thin = getattr(run, name), getattr(drawn, name)
+        assert np.array_equal(np.nanmax(thin, axis=0), full.max(axis=0)) and np.array_equal(np.nanmin(thin, axis=0), full.min(axis=0))
+    gap = np.flatnonzero(np.isnan(drawn.attitude[:, 0]))
+    assert len(gap) == 1 and drawn.t[gap[0] - 1] <= run.t[len(first) - 1] < run.t[len(first)] <= drawn.t[gap[0] + 1]
+    bad = write(tmp_path / "bad.mcap", [("pid", [{k: v for k, v in first[0].items() if k != "attitude"}])])
+    r = gspd("report", str(bad), "--out", str(tmp_path / "b"))
+    assert r.returncode == 65 and "a telemetry record without the fields a report reads (KeyError: 'attitude'" in r.stderr
