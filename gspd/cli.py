@@ -319,6 +319,9 @@ def _cmd_record(args: argparse.Namespace) -> int:
     from .record import RecordError, record
 
     out = out_file(args.out, "--out")
+    if not args.overwrite and _holds_messages(out):
+        raise UsageError(f"--out {out}: holds a recording already; give another name, or --overwrite to replace it",
+                         EXIT_CANTCREAT)
     rig, connect = _rig_and_connect(args)
     try:
         counts = record(out, rig, connect, args.duration)
@@ -332,6 +335,21 @@ def _cmd_record(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_NO_DATA
     return 0
+
+
+def _holds_messages(path: Path) -> bool:
+    """Whether a file there is more than an empty recording (a recording that got nothing, or an
+    empty file): a cut or foreign file counts, since it may be all that is left of a run."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return False
+    try:
+        from mcap.reader import make_reader
+
+        with path.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+        return summary is None or summary.statistics is None or summary.statistics.message_count > 0
+    except Exception:  # noqa: BLE001 - not MCAP, or cut off: kept, as a recording may be
+        return True
 
 
 EXIT_IOERR = 74  # sysexits.h EX_IOERR: writing an output failed part way (a full disk)
@@ -597,6 +615,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--config", type=Path, default=None, help="take the rig and endpoint from this daemon config")
     rc.add_argument("--connect", default=None, help=f"zenoh endpoint of the daemon (default: {DEFAULT_CONNECT}, or --config's)")
     rc.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="seconds (default: until Ctrl-C)")
+    rc.add_argument("--overwrite", action="store_true", help="replace a recording already at --out (refused otherwise: "
+                    "the command run again from the shell's history must not erase the last run)")
     rc.set_defaults(func=_cmd_record)
     fx = sub.add_parser("foxglove", help="serve the rig's telemetry and 3-D frames to Foxglove (WebSocket, foxglove-sdk)")
     fx.add_argument("--rig", default=None, help="rig name (default: every rig, or the rig of --config)")

@@ -151,6 +151,31 @@ def test_a_recording_that_received_nothing_says_so_and_fails(tmp_path):
     assert r.returncode == 66 and "nothing received" in r.stderr and "rig '*'" in r.stderr, r.stderr
 
 
+def test_a_recording_is_never_written_over_unless_asked(tmp_path):
+    """`gspd record --out run.mcap` again from the shell's history: the last run is kept."""
+    from mcap.writer import Writer
+
+    run = tmp_path / "run.mcap"
+    with run.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        ch = w.register_channel("gspd/lab/telemetry", "json", w.register_schema("s", "jsonschema", b"{}"))
+        w.add_message(ch, log_time=1, publish_time=1, data=b"{}")
+        w.finish()
+    kept = run.read_bytes()
+    r = gspd("record", "--out", run, "--connect", "tcp/127.0.0.1:1", "--duration", "1")
+    assert r.returncode == 73 and "holds a recording already; give another name, or --overwrite" in r.stderr
+    assert run.read_bytes() == kept
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(kept[:-30])  # a recorder killed: may be all that is left of a run, kept too
+    assert gspd("record", "--out", cut, "--connect", "tcp/127.0.0.1:1", "--duration", "1").returncode == 73
+    empty = tmp_path / "empty.mcap"  # a recording that got nothing is no run to keep
+    assert gspd("record", "--out", empty, "--connect", "tcp/127.0.0.1:1", "--duration", "1").returncode == 66
+    assert gspd("record", "--out", empty, "--connect", "tcp/127.0.0.1:1", "--duration", "1").returncode == 66
+    r = gspd("record", "--out", run, "--connect", "tcp/127.0.0.1:1", "--duration", "1", "--overwrite")
+    assert r.returncode == 66 and run.read_bytes() != kept
+
+
 def test_record_stops_on_sigint(tmp_path):
     p = subprocess.Popen([*GSPD, "record", "--out", str(tmp_path / "x.mcap"), "--connect", "tcp/127.0.0.1:1"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
