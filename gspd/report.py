@@ -436,7 +436,7 @@ def _names(paths: list[Path], rigs: list[str] | None = None) -> list[str]:
     names, seen = [], {}
     rigs = rigs or [None] * len(paths)
     for p, rig in zip(paths, rigs):
-        shared = sum(1 for q in paths if q == p) > 1  # one file, several rigs
+        shared = len({r for q, r in zip(paths, rigs) if q == p}) > 1  # one file, several rigs
         stem = Path(p).stem + (f"-{rig}" if shared else "")
         seen[stem] = seen.get(stem, 0) + 1
         names.append(stem if seen[stem] == 1 else f"{stem}-{seen[stem]}")

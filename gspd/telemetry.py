@@ -192,6 +192,12 @@ class Telemetry:
             self._set_state("down", one_line(exc))
             return False
         try:  # a key zenoh refuses, or a router that drops us here: the state says so, the thread lives on
+            if self._held_elsewhere(session):  # two rigs of one name: every tool would mix them, a command move both
+                self._set_state("down", f"rig name {self.prefix.split('/', 1)[1]!r} is held by another daemon on this zenoh "
+                                f"network (its {self.prefix}/alive token): give each rig its own rig.name; nothing is "
+                                "published or commanded meanwhile")
+                session.close()
+                return False
             pubs = {kind: session.declare_publisher(f"{self.prefix}/{kind}") for kind in ("telemetry", "status", "event")}
             token = session.liveliness().declare_token(f"{self.prefix}/alive")
             if self.commands is not None:
@@ -206,6 +212,13 @@ class Telemetry:
         self._session, self._pubs, self._token = session, pubs, token
         self._set_state("up", "")
         return True
+
+    CLAIM_S = 1.0  # how long the liveliness query waits for another daemon of this rig name to answer
+
+    def _held_elsewhere(self, session) -> bool:
+        """Whether a daemon elsewhere on this network holds this rig's liveliness token. One that
+        died without closing holds it until zenoh's lease drops it (seconds): retried meanwhile."""
+        return any(r.ok is not None for r in session.liveliness().get(f"{self.prefix}/alive", timeout=self.CLAIM_S))
 
     def _set_state(self, state: str, detail: str) -> None:
         changed = (state, detail) != (self.state, self.detail)

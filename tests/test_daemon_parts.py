@@ -219,3 +219,52 @@ def test_a_key_zenoh_refuses_leaves_telemetry_down_with_the_reason_not_a_dead_th
         assert t._thread.is_alive()
     finally:
         t.close()
+
+
+def test_a_rig_name_another_daemon_holds_is_not_published_or_commanded_until_it_is_free():
+    """Two rigs configured from one file share rig.name: the second publishes nothing (a tool would
+    mix the two, a command move both) and says why, until the first is gone."""
+    import time
+
+    import zenoh
+
+    from gspd.config import load_config
+    from gspd.telemetry import Subscriber, Telemetry, zenoh_config
+    from test_hil import free_port
+
+    port = free_port()
+    tel = dict(load_config(None)["telemetry"], mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    first = zenoh.open(zenoh_config(tel))  # stands in for the first daemon: its token
+    token = first.liveliness().declare_token("gspd/twin/alive")
+    states = []
+    own = free_port()  # the second daemon listens on its own port, where the tools reach it
+    t = Telemetry("twin", dict(tel, listen=[f"tcp/127.0.0.1:{own}"], connect=[f"tcp/127.0.0.1:{port}"]),
+                  on_state=lambda state, detail: states.append((state, detail)))
+    t.RETRY_S = t.RETRY_MAX_S = 0.2
+    sub = Subscriber("twin", connect=f"tcp/127.0.0.1:{own}")
+    t.open()
+    try:
+        end = time.monotonic() + 20
+        while not states and time.monotonic() < end:
+            time.sleep(0.05)
+        assert states and states[0][0] == "down" and "rig name 'twin' is held by another daemon" in states[0][1], states
+        for _ in range(20):
+            t.submit("status", {"mode": "RUNNING"})
+            t.kick()
+            time.sleep(0.05)
+        assert not sub.latest("status")  # nothing under the other's name
+        token.undeclare()
+        end = time.monotonic() + 20
+        while states[-1][0] != "up" and time.monotonic() < end:
+            time.sleep(0.05)
+        assert states[-1][0] == "up", states
+        end = time.monotonic() + 10
+        while not sub.latest("status") and time.monotonic() < end:
+            t.submit("status", {"mode": "RUNNING"})
+            t.kick()
+            time.sleep(0.1)
+        assert sub.latest("status"), "published once the name was free"
+    finally:
+        t.close()
+        sub.close()
+        first.close()
