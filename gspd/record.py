@@ -36,6 +36,9 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
     stop = {"flag": False}
     fh = open(out, "wb")  # fails before any zenoh session or signal handler exists
     t0 = time.monotonic()
+    # log times: the wall clock when the recording starts, then the monotonic clock's steps, so a
+    # clock that NTP steps back mid-recording cannot reorder the file's messages (readers sort by it)
+    wall0, mono0 = time.time_ns(), time.monotonic_ns()
     failed: OSError | None = None
     try:
         w = Writer(fh)
@@ -63,7 +66,7 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
                         continue
                     if key not in channels:
                         channels[key] = w.register_channel(topic=key, message_encoding="json", schema_id=schemas[kind])
-                    now = time.time_ns()
+                    now = wall0 + time.monotonic_ns() - mono0  # the wall clock at the start, then monotonic
                     w.add_message(channels[key], log_time=now, data=payload, publish_time=now, sequence=counts[kind])
                     counts[kind] += 1
                     if kind == "telemetry" and tf_schema is not None:

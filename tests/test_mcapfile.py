@@ -160,3 +160,18 @@ def test_an_error_of_the_reader_is_its_own_not_a_cut_file(tmp_path, whole):
     p.write_bytes(whole[: len(whole) // 2])  # and through the reading of a cut file
     with pytest.raises(KeyError, match="attitude"):
         messages(p, on)
+
+
+def test_a_wall_clock_stepped_back_mid_recording_does_not_reorder_it(tmp_path, monkeypatch):
+    """NTP steps a lab PC's clock at boot: the recording's log times stay in the order received."""
+    monkeypatch.setattr(record_mod, "Subscriber", _Feed)
+    monkeypatch.setattr(record_mod, "_frames_schema", lambda w, log: None)
+    real = time.time_ns
+    start = real()
+    monkeypatch.setattr(record_mod.time, "time_ns", lambda: real() - (3_600_000_000_000 if real() - start > 0.7e9 else 0))
+    out = tmp_path / "r.mcap"
+    record_mod.record(out, "lab", "tcp/127.0.0.1:1", 1.5, log=lambda *_: None)
+    found, cut = _read(out)
+    assert cut is None and _seqs(found) == list(range(len(found))) and len(found) > 100
+    times = [t for _, t, _ in found]
+    assert times == sorted(times) and abs(times[0] - start) < 5e9  # near the wall clock of the start
