@@ -481,6 +481,11 @@ def compare(paths: list[Path], out: Path, log=print, load_table: dict | None = N
         if several or short:
             log(f"no comparison: the recording{'s' if several else ''} had {why}"
                 + (f" ({len(short)} shorter: {', '.join(short)})" if short else ""))
+        stale = [f for f in (out / "compare.md", out / "compare.json", out / "compare.png") if f.is_file()]
+        for f in stale:  # an earlier report's comparison in the same --out would read as this one's
+            f.unlink()
+        if stale:
+            log(f"removed the comparison an earlier report left in {out} ({', '.join(f.name for f in stale)})")
         return summary
     first = rows[0]
     for r in rows:

@@ -120,6 +120,10 @@ def test_the_cli_compares_and_refuses_a_bad_file_before_making_anything(tmp_path
     # one stretch alone: its report, no comparison and nothing said of one
     r = gspd("report", str(a), "--out", str(tmp_path / "single"))
     assert r.returncode == 0 and not (tmp_path / "single" / "compare.md").exists() and "comparison" not in r.stdout
+    # into the folder of an earlier comparison: that one is not left to read as this report's
+    r = gspd("report", str(a), "--out", str(tmp_path / "one"))
+    assert r.returncode == 0 and not (tmp_path / "one" / "compare.md").exists() and not (tmp_path / "one" / "compare.png").exists()
+    assert "removed the comparison an earlier report left in" in r.stdout
     # a bad or missing second file: one line, and no --out folder made
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap at all" * 20)
