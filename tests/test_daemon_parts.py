@@ -268,3 +268,31 @@ def test_a_rig_name_another_daemon_holds_is_not_published_or_commanded_until_it_
         t.close()
         sub.close()
         first.close()
+
+
+def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
+    """A port held by another program (pyserial's exclusive lock: 'Resource temporarily unavailable'),
+    one missing, one the daemon's user may not open: each named with what it means on a lab PC."""
+    import errno
+    import fcntl
+    import os
+    import pty
+
+    from gspd.io.ports import Port, _os_words
+
+    master, slave = pty.openpty()
+    path = os.ttyname(slave)
+    held = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a serial terminal or a second daemon holds it
+    try:
+        p = Port(path, 115200)
+        assert not p.try_open(0.0)
+        assert "another program holds it" in p.last_error and f"fuser -v {path}" in p.last_error, p.last_error
+        gone = Port(str(tmp_path / "gspd-imu"), 115200)
+        assert not gone.try_open(0.0) and "unplugged, or the udev rule" in gone.last_error
+        denied = _os_words(PermissionError(errno.EACCES, "Permission denied"), "/dev/gspd-ssc32")
+        assert denied.startswith("[Errno 13] Permission denied: ") and "dialout group" in denied
+    finally:
+        os.close(held)
+        os.close(slave)
+        os.close(master)

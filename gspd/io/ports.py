@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 
 import serial
@@ -45,7 +46,7 @@ class Port:
             self.last_error = ""
             return True
         except (OSError, serial.SerialException, ValueError) as exc:
-            self.last_error = _os_words(exc)
+            self.last_error = _os_words(exc, self.path)
             self.failed_opens += 1
             self._next_try = now + self._backoff
             self._backoff = min(self._backoff * 2, self.backoff_max)
@@ -95,9 +96,20 @@ class Port:
 
 
 
-def _os_words(exc: Exception) -> str:
-    """`[Errno 2] No such file or directory`, without pyserial's repetition of the path."""
-    errno = getattr(exc, "errno", None)
-    if errno:
-        return f"[Errno {errno}] {os.strerror(errno)}"
+# What each refusal to open a serial port means on a lab PC, and what to do about it.
+OPEN_HINTS = {
+    errno.ENOENT: "not there: unplugged, or the udev rule that names it is not installed (README: Running on the real rig)",
+    errno.EACCES: "the daemon's user may not open it: add it to the dialout group (README: useradd --groups dialout)",
+    errno.EAGAIN: "another program holds it (ModemManager, a serial terminal, a second daemon): `fuser -v PATH` names it",
+    errno.EBUSY: "another program holds it (ModemManager, a serial terminal, a second daemon): `fuser -v PATH` names it",
+    errno.ENXIO: "no device behind it (the adapter is there but its device went away)",
+}
+
+
+def _os_words(exc: Exception, path: str = "PATH") -> str:
+    """`[Errno 2] No such file or directory: ...what it means`, without pyserial's repetition of the path."""
+    code = getattr(exc, "errno", None)
+    if code:
+        hint = OPEN_HINTS.get(code)
+        return f"[Errno {code}] {os.strerror(code)}" + (f": {hint.replace('PATH', path)}" if hint else "")
     return str(exc)
