@@ -296,3 +296,28 @@ def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
         os.close(held)
         os.close(slave)
         os.close(master)
+
+
+def test_a_device_that_answers_nothing_is_named_with_its_port_and_baud():
+    """A wrong port (the AHRS's path given as the servo's) or a wrong baud answers nothing the
+    decoder reads: the journal line asks about both, naming the config key."""
+    import os
+    import pty
+
+    from gspd.io.devices import AhrsLink
+    from gspd.io.ports import Port
+
+    master, slave = pty.openpty()
+    lines = []
+    link = AhrsLink(Port(os.ttyname(slave), 57600), 5000, False, lines.append)
+    try:
+        now = 0.0
+        while not lines and now < 5.0:
+            link.poll(now)
+            now += 0.01
+        assert lines and "hand-shake failed" in lines[0] and "no reply to" in lines[0], lines
+        assert "(is this the ahrs's port, at ahrs.baud = 57600?)" in lines[0], lines
+    finally:
+        link.port.lose(0.0)
+        os.close(slave)
+        os.close(master)

@@ -115,6 +115,8 @@ class Link:
         self._runner = None
         self.handshake_failures += 1
         self.port.lose(now)
+        if "no reply to" in why:  # a wrong port or baud answers nothing the decoder reads
+            why += f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}?)"
         self.log(f"gspd: {self.name} hand-shake failed: {why}")
 
     def _report_open_failure(self, now: float) -> None:
