@@ -224,6 +224,9 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.artifact import ArtifactError, artifact_for
 
+    if args.file is None and args.config is None or None not in (args.file, args.config) and args.file != args.config:
+        raise UsageError("give the config file once: gspd config check FILE (or --config FILE)")
+    args.file = args.file or args.config
     cfg = load_config(args.file)
     try:
         art = artifact_for(cfg)  # the same check `gspd run` makes
@@ -526,7 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     cf = sub.add_parser("config", help="config tools")
     cfs = cf.add_subparsers(dest="config_command", required=True)
     ck = cfs.add_parser("check", help="validate a config file and its controller artifact")
-    ck.add_argument("file", type=Path, help="gspd config TOML")
+    ck.add_argument("file", type=Path, nargs="?", default=None, help="gspd config TOML")
+    ck.add_argument("--config", type=Path, default=None, help="the same, as the other commands take it")
     ck.set_defaults(func=_cmd_config_check)
     s = sub.add_parser("sim", help="serve the virtual rig on ptys in real time")
     s.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: built-in defaults)")
@@ -752,6 +756,9 @@ def main(argv: list[str] | None = None) -> int:
     except SynthesisError as exc:  # a design inside any command (bench compare, tick, robust)
         print(f"gspd {args.command}: design failed: {exc}", file=sys.stderr)
         return EXIT_DESIGN
+    except BrokenPipeError:  # `gspd ... | head`: the reader has what it wanted; no traceback at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except OSError as exc:  # an output that the disk refused part way: a line, not a traceback
         if exc.errno not in _WRITE_REFUSED:
             raise

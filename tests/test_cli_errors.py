@@ -26,6 +26,8 @@ def afile(tmp_path):
 
 CASES = [
     # (arguments, exit code, words the one line must hold)
+    (["config", "check"], 64, "give the config file once: gspd config check FILE (or --config FILE)"),
+    (["config", "check", "{file}", "--config", "{tmp}/other.toml"], 64, "give the config file once"),
     (["record", "--out", "{tmp}/missing/x.mcap", "--duration", "1"], 73, "does not exist"),
     (["record", "--out", "{tmp}/x.mcap", "--connect", "foo:bar", "--duration", "1"], 64, "not a zenoh endpoint"),
     (["monitor", "--connect", "tcp/", "--duration", "1"], 64, "--connect"),
@@ -81,7 +83,6 @@ CASES = [
     (["bench", "robust", "--seed", "-1"], 64, "--seed"),
     (["bench", "robust", "--samples", "x"], 64, "--samples: invalid int value"),
     (["bench", "tick", "--seconds", "ten"], 64, "--seconds: not a number: 'ten'"),
-    (["config", "check"], 64, "the following arguments are required: file"),
     # a live view that saw nothing says so and fails, as `gspd record` does (a script checks the daemon with it)
     (["monitor", "--rig", "x", "--connect", "tcp/127.0.0.1:7999", "--duration", "1"], 66, "nothing received from rig 'x'"),
 ]
@@ -308,3 +309,11 @@ def test_a_live_plot_without_a_display_is_one_line_before_any_session():
     assert r.returncode == 69, r.stderr
     assert r.stderr.strip().splitlines() == ["gspd monitor: --plot needs a display: matplotlib has no window to draw in "
                                              "(backend agg; DISPLAY and WAYLAND_DISPLAY unset?); the text view works without it"]
+
+
+def test_output_into_a_closed_pipe_is_no_traceback():
+    """`gspd monitor | head -1`: once the reader is gone, gspd exits 141 quietly."""
+    p = subprocess.run(f"{' '.join(map(str, GSPD))} monitor --connect tcp/127.0.0.1:1 --duration 4 | head -1 > /dev/null; "
+                       "exit ${PIPESTATUS[0]}", shell=True, executable="/bin/bash", capture_output=True, text=True, timeout=60)
+    assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+    assert p.returncode == 141, (p.returncode, p.stderr)
