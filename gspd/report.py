@@ -228,7 +228,8 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     run = as_run(rec, load_table if load_table is not None else load_config()["load"])
     tl = timeline(rec)
     running = np.array([m in ("RUNNING", "DEGRADED") for m in rec.telemetry.mode])  # a pipeline in command
-    m = _metrics_running(run, running if running.sum() >= 2 else np.ones(len(running), bool))
+    ran = bool(running.sum() >= 2)
+    m = _metrics_running(run, running if ran else np.ones(len(running), bool))
     # the telemetry's t: the same clock as the summary's transitions (later daemon runs placed after the first)
     axis = "daemon time (s)" + (f"; {len(tl.starts) - 1} restart(s): later runs placed at the recorder's time" if tl.restarted else "")
     drawn = _broken(run, tl.starts)
@@ -251,7 +252,7 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     summary = {"file": str(path), "rig": rec.rig, "t_start_s": float(run.t[0]), "t_end_s": float(run.t[-1]),
                "duration_s": float(run.t[-1] - run.t[0]), "telemetry_messages": len(rec.telemetry),
                "status_messages": len(rec.status), "events": len(rec.events), "daemon_runs": daemon_runs,
-               "metrics_while_running": m, "transitions": transitions,
+               "metrics_while_running": m, "loop_ran": ran, "transitions": transitions,
                "plots": {k: str(v.name) for k, v in files.items()}, "sway": base_sway(run, tl.starts[-1]),
                "cut_off": None if rec.cut is None else str(rec.cut)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -263,7 +264,8 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     span = f"daemon time {daemon_t[0]:.1f}–{daemon_t[-1]:.1f} s (the plots' time axis)" if not tl.restarted else "restarted (below)"
     lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, {span}, {len(rec.telemetry)} telemetry messages, "
              f"{len(rec.status)} status, {len(rec.events)} events.", *restarts, *([] if rec.cut is None else ["", f"**Incomplete:** {rec.cut}; "
-             "this report covers what was recorded before it."]), "", "## Metrics (while RUNNING; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
+             "this report covers what was recorded before it."]), "", "## Metrics (" + ("while RUNNING" if ran else "over the whole recording: the loop never ran in it (never RUNNING or "
+             "DEGRADED), so these are of the safe pose") + "; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]
     lines += ["", "Definitions as in `gspd bench compare` (docs/control.md), on the measured attitude; `disturbance_rms`",

@@ -247,3 +247,15 @@ def test_a_long_recording_is_drawn_by_its_extremes_and_read_as_columns(tmp_path)
     bad = write(tmp_path / "bad.mcap", [("pid", [{k: v for k, v in first[0].items() if k != "attitude"}])])
     r = gspd("report", str(bad), "--out", str(tmp_path / "b"))
     assert r.returncode == 65 and "a telemetry record without the fields a report reads (KeyError: 'attitude'" in r.stderr
+
+
+def test_a_recording_in_which_the_loop_never_ran_says_its_figures_are_of_the_safe_pose(tmp_path):
+    from gspd.report import report
+
+    f = write(tmp_path / "safe.mcap", [("pid", _stretch(0.0, 3.0, "SAFE", 0.5, 2.0))])
+    s = report(f, tmp_path / "out", log=lambda *_: None)
+    assert s["loop_ran"] is False
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "## Metrics (over the whole recording: the loop never ran in it" in md and "while RUNNING" not in md
+    f = write(tmp_path / "ran.mcap", [("pid", _stretch(0.0, 3.0, "RUNNING", 0.5, 2.0))])
+    assert report(f, tmp_path / "out2", log=lambda *_: None)["loop_ran"] is True
