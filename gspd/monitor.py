@@ -28,13 +28,23 @@ def sway_line(sw: dict) -> str:
     return "base sway: " + (" · ".join(found) if found else "none") + f" (last {sw['window_s']:.0f} s)"
 
 
+STALE_S = 3.0  # the status comes every second: three missed and the figures shown are a stopped daemon's
+
+
 def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, connect: str = "", alive: list[str] | None = None,
-           watched: str | None = None, others: list[str] | None = None) -> str:
-    """`watched`: with `rig` "*", the rig shown (the first heard); `others`: the other rigs heard."""
+           watched: str | None = None, others: list[str] | None = None, silent_s: float | None = None) -> str:
+    """`watched`: with `rig` "*", the rig shown (the first heard); `others`: the other rigs heard;
+    `silent_s`: seconds since its last status (or telemetry) arrived."""
     shown = "every rig" if rig == "*" else f"rig {rig}"
     if rig == "*" and watched is not None:
         shown = f"rig {watched}" + (f" (the first heard; also heard: {', '.join(others)}; --rig NAME to watch one)" if others else "")
     lines = [f"gspd monitor — {shown}"]
+    if status and silent_s is not None and silent_s > STALE_S:
+        name = watched or rig
+        gone = alive is not None and name not in alive
+        lines.append(f"!! NOTHING FROM {name.upper()} FOR {silent_s:.0f} s: "
+                     + ("its daemon is gone (no liveliness token)" if gone else "the daemon stalled or is unreachable")
+                     + f"; below are its last figures, not the rig's state now")
     if status:
         tm = status.get("timing", {})
         j, c = tm.get("jitter_us", {}), tm.get("compute_us", {})
@@ -91,10 +101,12 @@ def monitor(rig: str, connect: str, duration: float | None = None, plot: bool = 
             tel = sub.latest("telemetry", PLOTTED if live is not None else 1, one)
             status = sub.latest("status", 1, one)
             seen = seen or bool(tel or status)
-            if not status:
+            ages = [a for a in (sub.age("status", one), sub.age("telemetry", one)) if a is not None]
+            silent = min(ages) if ages else None
+            if not status or (silent is not None and silent > STALE_S):
                 alive = sub.alive_rigs(timeout=0.3)
             text = render(tel[-1] if tel else None, status[-1] if status else None, sub.latest("event", 3, one), rig, connect, alive,
-                          watched, heard[1:])
+                          watched, heard[1:], silent)
             out.write(("\x1b[H\x1b[J" if tty else "") + text + "\n" + ("" if tty else "\n"))
             out.flush()
             if live is not None:

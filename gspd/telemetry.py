@@ -326,6 +326,15 @@ class Subscriber:
             raw = list(itertools.islice((it for it in reversed(list(kept)) if it[1].startswith(prefix)), n))
         return [json.loads(p) for _, _, p in reversed(raw)]
 
+    def age(self, kind: str, rig: str | None = None) -> float | None:
+        """Seconds since the newest sample of one kind (of one rig if given) arrived; None if none has."""
+        kept = self._kinds.get(kind)
+        if not kept:
+            return None
+        prefix = None if rig is None else f"gspd/{rig}/"
+        newest = next((it[0] for it in reversed(list(kept)) if prefix is None or it[1].startswith(prefix)), None)
+        return None if newest is None else time.monotonic() - newest
+
     def alive(self, rig: str) -> bool:
         return any(True for _ in self.session.liveliness().get(f"gspd/{rig}/alive"))
 

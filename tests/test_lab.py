@@ -263,3 +263,21 @@ def test_a_live_view_of_every_rig_shows_one_never_two_interleaved():
     out = render(None, None, [], "*", watched="east", others=["west"])
     assert out.startswith("gspd monitor — rig east (the first heard; also heard: west; --rig NAME to watch one)")
     assert render(None, None, [], "*", watched="east", others=[]).startswith("gspd monitor — rig east\n")
+
+
+def test_a_live_view_of_a_daemon_that_went_silent_says_so_above_its_last_figures():
+    """Killed, the daemon's last status would read RUNNING for as long as the monitor stayed open."""
+    import gspd.telemetry as telemetry
+
+    status = {"mode": "RUNNING", "fault_names": [], "links": {"ahrs": "up", "servo": "up"}, "configuration": "pid"}
+    fresh = render(None, status, [], "lab", alive=["lab"], silent_s=0.4)
+    assert "NOTHING FROM" not in fresh and "mode RUNNING" in fresh
+    stalled = render(None, status, [], "lab", alive=["lab"], silent_s=7.2)
+    assert stalled.splitlines()[1].startswith("!! NOTHING FROM LAB FOR 7 s: the daemon stalled or is unreachable"), stalled
+    gone = render(None, status, [], "*", alive=[], watched="lab", others=[], silent_s=9.0)
+    assert "!! NOTHING FROM LAB FOR 9 s: its daemon is gone (no liveliness token)" in gone
+    sub = object.__new__(telemetry.Subscriber)
+    sub._keep(10)
+    assert sub.age("status") is None
+    sub._on(_Sample("gspd/lab/status", {"mode": "RUNNING"}))
+    assert 0 <= sub.age("status") < 1.0 and sub.age("status", "other") is None
