@@ -44,7 +44,7 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
         gone = alive is not None and name not in alive
         lines.append(f"!! NOTHING FROM {name.upper()} FOR {silent_s:.0f} s: "
                      + ("its daemon is gone (no liveliness token)" if gone else "the daemon stalled or is unreachable")
-                     + f"; below are its last figures, not the rig's state now")
+                     + "; below are its last figures, not the rig's state now")
     if status:
         tm = status.get("timing", {})
         j, c = tm.get("jitter_us", {}), tm.get("compute_us", {})
