@@ -150,8 +150,9 @@ def load_rigs(path: Path, rig: str | None = None) -> list[Recording]:
         raise ReportError(f"{path}: no telemetry of rig {rig!r} (rigs with telemetry: {', '.join(with_telemetry) or 'none'})")
     if not with_telemetry:
         present = ", ".join(sorted(channels)) or "none"
+        hint = ("; an identification recording: `gspd identify --from` reads it" if any("/identify/" in c for c in channels) else "")
         raise ReportError(f"{path}: no gspd telemetry (channel gspd/<rig>/telemetry missing or empty; channels present: {present})"
-                          + (f"; {cut}" if cut else ""))
+                          + hint + (f"; {cut}" if cut else ""))
     out = []
     for name in [rig] if rig is not None else with_telemetry:
         d = per[name]

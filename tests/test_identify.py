@@ -221,3 +221,15 @@ def test_identify_stopped_mid_run_parks_the_servo_and_says_so(tmp_path):
             if p is not None and p.poll() is None:
                 p.terminate()
                 p.wait(10)
+
+
+def test_an_identification_recording_given_to_report_says_where_it_goes(tmp_path):
+    """The other way round: gspd report of gspd identify's recording points at `identify --from`."""
+    import subprocess
+    import sys
+
+    rec = idn.Record(0, np.array([0.0, 0.01]), np.array([0.0, 0.1]), np.array([0.0, 0.01]), np.zeros((2, 3)), np.array([0.0, 0.01]))
+    idn.save(rec, tmp_path / "pitch.mcap", "lab")
+    r = subprocess.run([sys.executable, "-m", "gspd", "report", str(tmp_path / "pitch.mcap"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 65 and "an identification recording: `gspd identify --from` reads it" in r.stderr, r.stderr
