@@ -88,7 +88,7 @@ class Telemetry:
     def __len__(self) -> int:
         return self._n
 
-    def column(self, name: str) -> np.ndarray:
+    def column(self, name: str) -> np.ndarray | None:
         """`t`, `faults`, `compute_us`, `jitter_us` (N,) or a vector (N, 3); `base` is None where a
         record had none."""
         if name in self._vec:
