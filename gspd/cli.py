@@ -224,9 +224,10 @@ def _cmd_config_check(args: argparse.Namespace) -> int:
     from .config import load_config
     from .design.artifact import ArtifactError, artifact_for
 
-    if args.file is None and args.config is None or None not in (args.file, args.config) and args.file != args.config:
+    given = {p for p in (args.file, args.config) if p is not None}
+    if len(given) != 1:  # none, or two that differ
         raise UsageError("give the config file once: gspd config check FILE (or --config FILE)")
-    args.file = args.file or args.config
+    args.file = given.pop()
     cfg = load_config(args.file)
     try:
         art = artifact_for(cfg)  # the same check `gspd run` makes

@@ -76,6 +76,8 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
                 signal.signal(s, h)
             sub.close()
         w.finish()
+    except BrokenPipeError:  # our own stdout's reader left (`gspd record | head`): not the file's failure
+        raise
     except OSError as exc:
         failed = exc
     finally:
