@@ -319,11 +319,11 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from .mcapfile import FLUSH_S
+    from .mcapfile import FLUSH_S, holds_messages
     from .record import RecordError, record
 
     out = out_file(args.out, "--out")
-    if not args.overwrite and _holds_messages(out):
+    if not args.overwrite and holds_messages(out):
         raise UsageError(f"--out {out}: holds a recording already; give another name, or --overwrite to replace it",
                          EXIT_CANTCREAT)
     rig, connect = _rig_and_connect(args)
@@ -339,21 +339,6 @@ def _cmd_record(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_NO_DATA
     return 0
-
-
-def _holds_messages(path: Path) -> bool:
-    """Whether a file there is more than an empty recording (a recording that got nothing, or an
-    empty file): a cut or foreign file counts, since it may be all that is left of a run."""
-    if not path.is_file() or path.stat().st_size == 0:
-        return False
-    try:
-        from mcap.reader import make_reader
-
-        with path.open("rb") as fh:
-            summary = make_reader(fh).get_summary()
-        return summary is None or summary.statistics is None or summary.statistics.message_count > 0
-    except Exception:  # noqa: BLE001 - not MCAP, or cut off: kept, as a recording may be
-        return True
 
 
 EXIT_IOERR = 74  # sysexits.h EX_IOERR: writing an output failed part way (a full disk)

@@ -104,3 +104,19 @@ def messages(path: str | Path, on: Callable[[str, int, bytes], None], want: Call
         if not count:
             raise NotMcap(f"a truncated or corrupt MCAP file ({whole}); no message before the damage")
         return Read(topics, Cut(min(good, size), size, reason))
+
+
+def holds_messages(path: str | Path) -> bool:
+    """Whether a file there is more than an empty recording (one that got nothing, or an empty
+    file): a cut or foreign file counts, since it may be all that is left of a run."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return False
+    try:
+        from mcap.reader import make_reader
+
+        with path.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+        return summary is None or summary.statistics is None or summary.statistics.message_count > 0
+    except Exception:  # noqa: BLE001 - not MCAP, or cut off: kept, as a recording may be
+        return True

@@ -346,13 +346,7 @@ def _envelope(run: Run, starts: list[int], buckets: int = DRAWN_BUCKETS) -> tupl
     idx = np.unique(np.concatenate([(padded.argmin(axis=1) + base).ravel(), (padded.argmax(axis=1) + base).ravel(), ends]))
     idx = idx[idx < n]
 
-    def pick(x):
-        return None if x is None else x[idx]
-
-    thin = Run(t=run.t[idx], attitude=pick(run.attitude), reference=pick(run.reference), base=pick(run.base),
-               command=pick(run.command), pulses=pick(run.pulses), measured=pick(run.measured), stats={},
-               platform_rate=pick(run.platform_rate), joint_rate=pick(run.joint_rate), load=run.load)
-    return thin, [int(i) for i in np.searchsorted(idx, starts)]
+    return _mapped(run, lambda x: x[idx]), [int(i) for i in np.searchsorted(idx, starts)]
 
 
 def _broken(run: Run, starts: list[int]) -> Run:
@@ -362,21 +356,25 @@ def _broken(run: Run, starts: list[int]) -> Run:
     if len(starts) < 2:
         return run
     cut = np.array(starts[1:])
+    gapped = _mapped(run, lambda x: np.insert(np.asarray(x, dtype=float), cut, np.nan, axis=0))
+    gapped.t = np.insert(run.t, cut, run.t[cut - 1])  # the NaN rows at the time before them
+    return gapped
 
-    def gap(x):
-        return None if x is None else np.insert(np.asarray(x, dtype=float), cut, np.nan, axis=0)
 
-    return Run(t=np.insert(run.t, cut, run.t[cut - 1]), attitude=gap(run.attitude), reference=gap(run.reference),
-               base=gap(run.base), command=gap(run.command), pulses=gap(run.pulses), measured=gap(run.measured), stats={},
-               platform_rate=gap(run.platform_rate), joint_rate=gap(run.joint_rate), load=run.load)
+def _mapped(run: Run, f) -> Run:
+    """`run` with `f` applied to each of its per-sample arrays (t and the series; a missing base stays
+    None): the one place a report derives a Run from another."""
+    def g(x):
+        return None if x is None else f(x)
+
+    return Run(t=f(run.t), attitude=g(run.attitude), reference=g(run.reference), base=g(run.base), command=g(run.command),
+               pulses=g(run.pulses), measured=g(run.measured), stats={}, platform_rate=g(run.platform_rate),
+               joint_rate=g(run.joint_rate), load=run.load)
 
 
 def _sub_run(run: Run, keep: np.ndarray) -> Run:
     """The samples of `run` where `keep`, on a clock from 0."""
-    sub = Run(t=run.t[keep], attitude=run.attitude[keep], reference=run.reference[keep],
-              base=None if run.base is None else run.base[keep],
-              command=run.command[keep], pulses=run.pulses[keep], measured=run.measured[keep], stats={},
-              platform_rate=run.platform_rate[keep], joint_rate=run.joint_rate[keep], load=run.load)
+    sub = _mapped(run, lambda x: x[keep])
     sub.t = sub.t - sub.t[0]
     return sub
 
