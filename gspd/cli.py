@@ -319,16 +319,21 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from .mcapfile import FLUSH_S, holds_messages
+    from .mcapfile import FLUSH_S, Busy, being_written, holds_messages
     from .record import RecordError, record
 
     out = out_file(args.out, "--out")
+    busy = f"--out {out}: another gspd record is writing it now; give another name"
+    if being_written(out):
+        raise UsageError(busy, EXIT_CANTCREAT)
     if not args.overwrite and holds_messages(out):
         raise UsageError(f"--out {out}: holds a recording already; give another name, or --overwrite to replace it",
                          EXIT_CANTCREAT)
     rig, connect = _rig_and_connect(args)
     try:
         counts = record(out, rig, connect, args.duration)
+    except Busy:  # it started between the check above and the open
+        raise UsageError(busy, EXIT_CANTCREAT) from None
     except RecordError as exc:
         print(f"gspd: record: writing {out} failed after {exc.seconds:.1f} s ({exc.strerror}); it holds what reached it "
               f"before, all but the last {FLUSH_S:g} s at most (gspd report reads it); received " +
@@ -405,7 +410,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
             cut = [rec for q, rec in pairs if q == p and rec.cut is not None]
             if cut:
                 t = timeline(cut[0]).t
-                print(f"gspd: report: {p}: {cut[0].cut}; reporting the {t[-1] - t[0]:.1f} s of telemetry before it", file=sys.stderr)
+                print(f"gspd: report: {p}: {cut[0].cut}; reporting the {t[-1] - t[0]:.1f} s of telemetry recorded {cut[0].cut.until}", file=sys.stderr)
         compare(paths, out_dir(args.out, "--out"), load_table=load_table, recs=recs)
     except ReportError as exc:
         print(f"gspd: report: {exc}", file=sys.stderr)

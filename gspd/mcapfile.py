@@ -7,6 +7,9 @@ starts from the summary at the end) refuses the whole file."""
 
 from __future__ import annotations
 
+import fcntl
+import os
+import stat
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,10 +32,53 @@ class Cut:
     at_byte: int
     size: int
     reason: str
+    live: bool = False  # a recorder still writes the file (being_written): its end is not written yet, not lost
+
+    @property
+    def until(self) -> str:
+        """How a report names the part it covers."""
+        return "so far" if self.live else "before it"
 
     def __str__(self) -> str:
+        if self.live:
+            return (f"the file is still being recorded (a gspd record holds it): read up to byte {self.at_byte} of "
+                    f"{self.size}, the last {FLUSH_S:g} s at most not yet written")
         return (f"the file is cut off or damaged at byte {self.at_byte} of {self.size} ({self.reason}; a recorder "
                 "killed, out of disk or without power leaves such a file)")
+
+
+class Busy(OSError):
+    """Another recorder is writing the file."""
+
+
+def open_for_recording(path: str | Path):
+    """The file opened for writing from its start, under the advisory lock (flock) a recorder holds
+    while it writes: a second recorder on the same path is refused (Busy) before anything is
+    truncated, and a reader knows the file is still growing (`being_written`)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise Busy(f"{path}: another gspd record is writing it now") from None
+    if stat.S_ISREG(os.fstat(fd).st_mode):  # not a device (/dev/null, a FIFO) one cannot truncate
+        os.ftruncate(fd, 0)
+    return os.fdopen(fd, "wb")
+
+
+def being_written(path: str | Path) -> bool:
+    """Whether a recorder holds the file's lock (`open_for_recording`) now."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
 
 
 @dataclass(frozen=True)
@@ -101,9 +147,13 @@ def messages(path: str | Path, on: Callable[[str, int, bytes], None], want: Call
             if whole is None:  # a whole file written without a summary or chunks: nothing was lost
                 return Read(topics, None)
             reason = f"its summary is unreadable ({whole})"
+        live = being_written(path)
         if not count:
+            if live:
+                raise NotMcap(f"still being recorded, and no message written yet (a chunk is written every {FLUSH_S:g} s "
+                              "once messages come)")
             raise NotMcap(f"a truncated or corrupt MCAP file ({whole}); no message before the damage")
-        return Read(topics, Cut(min(good, size), size, reason))
+        return Read(topics, Cut(min(good, size), size, reason, live))
 
 
 def holds_messages(path: str | Path) -> bool:

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from .frames import foxglove_message
-from .mcapfile import FLUSH_S
+from .mcapfile import FLUSH_S, open_for_recording
 from .schemas import BY_KIND
 from .service import STOP_SIGNALS
 from .telemetry import Subscriber
@@ -34,7 +34,7 @@ def record(out: Path, rig: str, connect: str, duration: float | None, log=print)
 
     counts = dict.fromkeys(BY_KIND, 0)
     stop = {"flag": False}
-    fh = open(out, "wb")  # fails before any zenoh session or signal handler exists
+    fh = open_for_recording(out)  # fails (Busy, or the OS's error) before any zenoh session or signal handler exists
     t0 = time.monotonic()
     # log times: the wall clock when the recording starts, then the monotonic clock's steps, so a
     # clock that NTP steps back mid-recording cannot reorder the file's messages (readers sort by it)

@@ -265,7 +265,7 @@ def report(path: Path, out: Path, log=print, load_table: dict | None = None, rec
     span = f"daemon time {daemon_t[0]:.1f}–{daemon_t[-1]:.1f} s (the plots' time axis)" if not tl.restarted else "restarted (below)"
     lines = [f"# Run report: {path.name}", "", f"Rig `{rec.rig}`, {span}, {len(rec.telemetry)} telemetry messages, "
              f"{len(rec.status)} status, {len(rec.events)} events.", *restarts, *([] if rec.cut is None else ["", f"**Incomplete:** {rec.cut}; "
-             "this report covers what was recorded before it."]), "", "## Metrics (" + ("while RUNNING" if ran else "over the whole recording: the loop never ran in it (never RUNNING or "
+             f"this report covers what was recorded {rec.cut.until}."]), "", "## Metrics (" + ("while RUNNING" if ran else "over the whole recording: the loop never ran in it (never RUNNING or "
              "DEGRADED), so these are of the safe pose") + "; degrees, except control_moment_rms in mN·m and power_mean in W)", "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4f} |" for k, v in m.items() if isinstance(v, float)]

@@ -173,6 +173,14 @@ def test_a_recording_is_never_written_over_unless_asked(tmp_path):
     empty = tmp_path / "empty.mcap"  # a recording that got nothing is no run to keep
     assert gspd("record", "--out", empty, "--connect", "tcp/127.0.0.1:1", "--duration", "1").returncode == 66
     assert gspd("record", "--out", empty, "--connect", "tcp/127.0.0.1:1", "--duration", "1").returncode == 66
+    from gspd.mcapfile import open_for_recording
+
+    with open_for_recording(tmp_path / "live.mcap") as fh:  # another recorder writes it: refused, even --overwrite
+        fh.write(kept)
+        fh.flush()
+        r = gspd("record", "--out", tmp_path / "live.mcap", "--connect", "tcp/127.0.0.1:1", "--duration", "1", "--overwrite")
+        assert r.returncode == 73 and "another gspd record is writing it now" in r.stderr
+        assert (tmp_path / "live.mcap").read_bytes() == kept
     r = gspd("record", "--out", run, "--connect", "tcp/127.0.0.1:1", "--duration", "1", "--overwrite")
     assert r.returncode == 66 and run.read_bytes() != kept
 

@@ -157,7 +157,7 @@ def test_bad_recordings_are_named(tmp_path, recording):
     trunc.write_bytes(good[: len(good) // 2])  # a recorder killed half way: what it had written is reported
     r = gspd("report", str(trunc), "--out", str(tmp_path / "b"))
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
-    assert "trunc.mcap: the file is cut off or damaged at byte" in r.stderr and "s of telemetry before it" in r.stderr
+    assert "trunc.mcap: the file is cut off or damaged at byte" in r.stderr and "s of telemetry recorded before it" in r.stderr
     half = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert half["cut_off"] and 0.3 * RECORD_S < half["duration_s"] < 0.7 * RECORD_S, half["duration_s"]
     assert "**Incomplete:**" in (tmp_path / "b" / "summary.md").read_text()

@@ -139,6 +139,39 @@ def test_a_recorder_killed_mid_run_leaves_all_but_its_last_second(tmp_path, monk
     assert cut is None and len(whole) > len(found)
 
 
+def test_a_file_read_while_it_is_recorded_says_so_and_a_second_recorder_is_refused(tmp_path, monkeypatch):
+    """`gspd report` of a run still being recorded reads what is written; a second `gspd record` to
+    the same path (another terminal, the shell's history) is refused before it truncates anything."""
+    from gspd.mcapfile import Busy, being_written
+
+    monkeypatch.setattr(record_mod, "Subscriber", _Feed)
+    monkeypatch.setattr(record_mod, "_frames_schema", lambda w, log: None)
+    out, seen = tmp_path / "r.mcap", {}
+
+    def meanwhile():
+        time.sleep(0.3)
+        try:
+            _read(out)
+        except NotMcap as exc:  # nothing written yet: said so, not "corrupt"
+            seen["early"] = str(exc)
+        time.sleep(2.3)
+        seen["live"] = being_written(out)
+        seen["found"], seen["cut"] = _read(out)
+        before = out.read_bytes()
+        with pytest.raises(Busy):
+            record_mod.record(out, "lab", "tcp/127.0.0.1:1", 1.0, log=lambda *_: None)
+        seen["kept"] = out.read_bytes()[: len(before)] == before
+
+    t = threading.Thread(target=meanwhile)
+    t.start()
+    record_mod.record(out, "lab", "tcp/127.0.0.1:1", 3.5, log=lambda *_: None)
+    t.join()
+    assert "still being recorded, and no message written yet" in seen["early"]
+    assert seen["live"] and seen["kept"] and len(seen["found"]) > 0
+    assert seen["cut"].live and "still being recorded" in str(seen["cut"]) and "killed" not in str(seen["cut"])
+    assert not being_written(out) and _read(out)[1] is None  # finished: whole, and no longer held
+
+
 def test_a_full_disk_is_a_record_error_after_what_was_written(monkeypatch):
     monkeypatch.setattr(record_mod, "Subscriber", _Feed)
     monkeypatch.setattr(record_mod, "_frames_schema", lambda w, log: None)
