@@ -102,7 +102,7 @@ def endpoint(value: str, option: str) -> str:
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.lockstep import Lockstep
     from sim.scenario import load_scenario
-    from sim.server import RigServer
+    from sim.server import LAG_EVERY_S, LAG_S, RigServer
 
     scenario = load_scenario(args.scenario)
     duration = scenario["duration"] if args.duration is None else args.duration
@@ -110,8 +110,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     for name, path in server.paths().items():
         print(f"{name}: {path}", flush=True)
 
+    lag = {"max": 0.0, "since": 0.0}  # the worst lag not yet said, and the rig time it was last said
+
     def line(rig) -> None:
         print(rig.state_line(), flush=True)
+        lag["max"] = max(lag["max"], server.lag_s)
+        if lag["max"] > LAG_S and (not lag["since"] or rig.t >= lag["since"] + LAG_EVERY_S):
+            # the rig's physics hold; its timing against the host's did not (at most every LAG_EVERY_S)
+            print(f"gspd sim: t={rig.t:.0f} s: behind real time by up to {lag['max'] * 1e3:.0f} ms (a loaded host): the "
+                  "host's bytes reached the virtual devices that late", file=sys.stderr, flush=True)
+            lag.update(max=0.0, since=rig.t)
 
     server.serve(duration=duration, every_second=line, ready=lambda: print("ready", flush=True))
     return 0

@@ -23,6 +23,9 @@ from gspd.service import STOP_SIGNALS
 
 from .lockstep import DEVICES, Lockstep
 
+LAG_S = 0.005  # a gap a quarter of the SSC-32's 20 ms frame: a command that late can miss its frame
+LAG_EVERY_S = 10.0  # `gspd sim` says it lagged at most this often (a loaded host would fill a journal)
+
 
 class PtyPort:
     """One pty pair; the symlink points at the slave, the rig holds the master."""
@@ -90,6 +93,7 @@ class RigServer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ports = {name: PtyPort(self.run_dir / name) for name in DEVICES}
         self._stop = False
+        self.lag_s = 0.0  # the longest gap between two passes since the last every_second (s)
         # The pty's own buffer is part of the host's unread backlog (the firmware's overflow rule).
         for name, port in self.ports.items():
             link = rig.links[name]
@@ -116,9 +120,14 @@ class RigServer:
         old = {s: signal.signal(s, self.stop) for s in STOP_SIGNALS}
         t0 = time.monotonic()
         next_print = 1.0
+        before = 0.0
         try:
             while not self._stop:
                 now = time.monotonic() - t0
+                # a pass later than LAG_S after the one before: the host's bytes of that gap reach
+                # the devices that late (a loaded host), where a real device takes them as they come
+                self.lag_s = max(self.lag_s, now - before)
+                before = now
                 if duration and now >= duration:
                     break
                 # The rig first runs to now, then takes what the host wrote meanwhile, at now: a byte
@@ -138,6 +147,7 @@ class RigServer:
                 if every_second is not None and self.rig.t >= next_print:
                     every_second(self.rig)
                     next_print += 1.0
+                    self.lag_s = 0.0
                 self._wait(period)
         finally:
             for s, h in old.items():

@@ -166,16 +166,17 @@ def test_identify_on_the_ports_of_gspd_sim(tmp_path):
         r = subprocess.run([sys.executable, "-m", "gspd", "identify", "--config", str(tmp_path / "rig.toml"), "--axis", "roll",
                             "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
-        frag = tomllib.loads((tmp_path / "out" / "identified.toml").read_text())["servos"]["roll"]
-        # wall-clock time on a shared machine: when the tool itself says the host stalled, its
-        # numbers are held to a looser band (it said they are less sure)
-        k = 3 if "the host was stalled" in r.stdout else 1
-        assert frag["natural_freq_hz"] == pytest.approx(8.5, rel=0.05 * k)
-        assert frag["damping"] == pytest.approx(0.5, rel=0.10 * k)
-        assert frag["slew_deg_s"] == pytest.approx(420.0, rel=0.10 * k)
     finally:
         sim.terminate()
-        sim.wait(10)
+        _, sim_err = sim.communicate(timeout=10)
+    frag = tomllib.loads((tmp_path / "out" / "identified.toml").read_text())["servos"]["roll"]
+    # wall-clock time on a shared machine: when the tool itself says the host stalled, or the
+    # virtual rig says it fell behind real time (its devices took the host's bytes late, which no
+    # real device does), the numbers are held to a looser band: both said they are less sure
+    k = 3 if "the host was stalled" in r.stdout or "behind real time" in sim_err else 1
+    assert frag["natural_freq_hz"] == pytest.approx(8.5, rel=0.05 * k)
+    assert frag["damping"] == pytest.approx(0.5, rel=0.10 * k)
+    assert frag["slew_deg_s"] == pytest.approx(420.0, rel=0.10 * k)
 
 
 @pytest.mark.hil

@@ -233,3 +233,24 @@ def test_every_fault_kind_is_observable(sim):
     a2 = port(s.paths["ahrs"])
     a2.write(y.encode_command(0xDE))
     assert a2.read(4) == b"\x00\x00\x00\x00"  # replugged: USB power cycle, header back to default
+
+
+def test_a_sim_that_falls_behind_real_time_says_how_far(tmp_path, monkeypatch):
+    """One pass of the serve loop 30 ms late (a loaded host): the second it fell in reports it."""
+    from sim import server as srv
+    from sim.lockstep import Lockstep
+    from sim.scenario import load_scenario
+
+    calls = {"n": 0}
+
+    def clock():  # 1 ms a pass, and one gap of 30 ms at 1.5 s
+        calls["n"] += 1
+        return 1000.0 + calls["n"] * 0.001 + (0.030 if calls["n"] > 1500 else 0.0)
+
+    monkeypatch.setattr(srv.time, "monotonic", clock)
+    server = srv.RigServer(Lockstep(load_scenario(None)), tmp_path / "run")
+    monkeypatch.setattr(server, "_wait", lambda period: None)
+    seen = []
+    server.serve(duration=3.0, every_second=lambda rig: seen.append(round(server.lag_s, 4)))
+    assert len(seen) >= 2 and seen[0] <= 0.0011 and seen[1] == pytest.approx(0.031, abs=0.0005)
+    assert max(seen[1:2]) > srv.LAG_S > max(seen[2:] + [seen[0]])
