@@ -153,6 +153,24 @@ def test_the_loop_that_adopts_the_walkers_sway_tracks_it_better_after_a_bumpless
     assert np.all(np.isfinite(adopted.pulses)) and adopted.pulses.min() >= 500 and adopted.pulses.max() <= 2500
 
 
+def test_a_status_right_after_a_hand_over_shows_the_base_the_sample_shows(artifacts):
+    """The daemon's status can come between the hand-over and the new pipeline's first tick: its
+    base (the sample less the modelled servo) was read against a sample of zeros then (`make run`
+    printed the walker's 15° yaw turn as -0.07° for that one line)."""
+    from gspd.control.pipeline import Pipeline
+
+    art = artifacts["mixed"]
+    old = Pipeline(CFG, "idmpc/mixed", art)
+    angles, rates = np.radians([3.0, 15.0, -2.0]), np.zeros(3)
+    old.start([1500] * 3, angles, rates)
+    for _ in range(5):
+        pulses = old.tick(angles, rates, True)
+    new = Pipeline(CFG, "idmpc/mixed", art)
+    new.take_over(old, pulses, angles, rates)
+    np.testing.assert_allclose(new.base_observed(), angles - new.estimator.x[0::4], atol=1e-12)
+    assert abs(math.degrees(new.base_observed()[1]) - 15.0) < 2.0  # the servo moved a little in 5 ticks
+
+
 def _check_adoption(model: list, events: list, st: dict, tel: list) -> None:
     """The HIL adoption's claims, on what the subscriber received."""
     assert [e["state"] for e in model] == ["checking", "adopted"], (

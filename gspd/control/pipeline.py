@@ -146,6 +146,8 @@ class Pipeline:
         if angles is not None:
             rates_from_gyro(angles, rates, self._euler_rates)
             self.estimator.reset(angles, self._euler_rates, self.u_real)
+            self._angles[:] = angles  # the sample a status shows until the first tick (`base_observed`)
+            self._rates[:] = self._euler_rates
         else:
             self.estimator.ready = False
         if self.double:
