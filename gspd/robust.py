@@ -55,7 +55,7 @@ def _dask_client(address: str):
     try:
         from distributed import Client
     except ImportError:
-        raise RobustError("--scheduler needs dask.distributed: pip install 'gspd[cluster]'") from None
+        raise SchedulerError("--scheduler needs dask.distributed: pip install 'gspd[cluster]'") from None
     try:
         return Client(address, timeout="10s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:

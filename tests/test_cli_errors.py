@@ -325,3 +325,16 @@ def test_output_into_a_closed_pipe_is_no_traceback():
                        "exit ${PIPESTATUS[0]}", shell=True, executable="/bin/bash", capture_output=True, text=True, timeout=60)
     assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
     assert p.returncode == 141, (p.returncode, p.stderr)
+
+
+@pytest.mark.parametrize("blocked, args, says", [
+    ("distributed", ["bench", "robust", "--samples", "2", "--scheduler", "tcp://127.0.0.1:8786", "--no-progress"],
+     "--scheduler needs dask.distributed: pip install 'gspd[cluster]'"),
+    ("foxglove", ["foxglove", "--duration", "1"], "needs the foxglove-sdk: pip install 'gspd[foxglove]'"),
+])
+def test_an_optional_extra_not_installed_is_one_line_and_unavailable(blocked, args, says):
+    """A plain `pip install` has neither the cluster nor the foxglove extra: asked for, each is one
+    line naming the extra, exit 69 (README's table), before any work."""
+    code = f"import sys; sys.modules[{blocked!r}] = None; from gspd.cli import main; sys.exit(main({args!r}))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 69 and says in r.stderr and "Traceback" not in r.stderr, (r.returncode, r.stderr)
