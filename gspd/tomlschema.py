@@ -8,6 +8,7 @@ typo must never silently fall back to a default.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,7 +141,7 @@ def load(path: str | Path, spec: Table) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError(path, "<file>", f"cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<syntax>", str(exc)) from None
+        raise ConfigError(path, "<syntax>", str(exc) + _quoted_line(path, str(exc))) from None
     except UnicodeDecodeError as exc:  # a binary file (a recording, an artifact) given where TOML belongs
         raise ConfigError(path, "<file>", f"not a TOML text file (byte 0x{exc.object[exc.start]:02x} at {exc.start} is not "
                                           "UTF-8)") from None
@@ -169,3 +170,16 @@ def reference(spec: Table, prefix: str = "") -> list[str]:
 
 
 __all__ = ["ArrayOf", "ConfigError", "EXIT_CONFIG", "Field", "REQUIRED", "Table", "defaults", "load", "reference", "validate"]
+
+
+def _quoted_line(path: Path, message: str) -> str:
+    """The line a TOML syntax error names, quoted (`9 Hz`, `9,5`, a missing quote are seen at once)."""
+    m = re.search(r"at line (\d+), column \d+", message)
+    if not m:
+        return ""
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return ""
+    n = int(m.group(1))
+    return f": {lines[n - 1].strip()!r}" if 0 < n <= len(lines) and lines[n - 1].strip() else ""

@@ -467,6 +467,10 @@ def test_bad_toml_file_names_the_file(tmp_path):
     with pytest.raises(ConfigError) as exc:
         load_scenario(p)
     assert exc.value.file == str(p) and exc.value.key == "<syntax>"
+    p.write_text("[ahrs]\nlatency_s = 4 ms\n")  # the line it names is quoted: the unit is seen at once
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(p)
+    assert "(at line 2, column" in exc.value.reason and exc.value.reason.endswith(": 'latency_s = 4 ms'")
 
 
 def test_shipped_scenarios_load():
