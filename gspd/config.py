@@ -138,6 +138,7 @@ CONFIG = Table(
                 "corrupt_per_s": Field(float, 20.0, 0.1, 1e6, doc="corrupt-frame rate (errors/s over 1 s) that counts as a fault"),
                 "solver_fail_streak": Field(int, 25, 1, 100000, doc="consecutive MPC fallbacks that count as a fault"),
                 "overrun_streak": Field(int, 20, 1, 100000, doc="consecutive overrun ticks that count as a fault"),
+                "unresponsive_resyncs": Field(int, 2, 1, 1000, doc="estimator resyncs within 5 s that count as the servos not moving as commanded (servo_unresponsive: their supply VS off, a servo jammed, unplugged or on another channel); a resync is the attitude staying more than estimator.max_jump_deg from the estimate for 0.1 s, where the frames themselves are sound"),
                 "reopen_backoff_s": Field(float, 0.2, 0.01, 60.0, doc="first retry delay when a port is lost (doubles to 5 s)"),
             }
         ),

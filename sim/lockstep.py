@@ -126,6 +126,8 @@ class Lockstep:
             dev.jump = Rotation.from_euler("x", f.offset_deg, degrees=True).as_matrix() if start else None
         elif f.kind == "nonfinite":
             dev.nonfinite = start
+        elif f.kind == "unpowered":  # the servos' supply (VS) off: the board answers, no servo moves
+            self.plant.vs_off = start
         elif f.kind == "garbage":
             link.garbage_rate = f.bytes_per_s if start else 0.0
         elif f.kind in ("bitflip", "drop"):

@@ -176,6 +176,7 @@ class Plant:
         self.target = [0.0, 0.0, 0.0]
         self.powered = [False, False, False]  # no pulses yet: the servo is limp
         self.pulse_in = [0.0, 0.0, 0.0]  # last pulse width seen per axis, µs (0 = off)
+        self.vs_off = False  # the servos' own supply (the SSC-32's VS) is off: every servo limp, pulses or not
 
     def set_pulse(self, axis: int, pulse_us: float) -> None:
         """A pulse reached servo `axis` (the SSC-32 frame); 0 means no pulses: the servo goes limp."""
@@ -193,7 +194,7 @@ class Plant:
         """One integration step: θ̈ = ωn²(u − θ) − 2ζωn θ̇, |θ̇| ≤ slew (semi-implicit Euler)."""
         dt = self.dt
         for i, p in enumerate(self.params):
-            if not self.powered[i]:
+            if not self.powered[i] or self.vs_off:  # a limp servo's gear train holds where it is
                 self.rate[i] = 0.0
                 continue
             acc = p.wn * p.wn * (self.target[i] - self.angle[i]) - 2.0 * p.zeta * p.wn * self.rate[i]

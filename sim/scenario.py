@@ -13,8 +13,9 @@ from typing import Any
 from gspd.config import AXES, SERVOS
 from gspd.effort import LOAD
 from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
-FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset", "implausible", "nonfinite")
+FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset", "implausible", "nonfinite", "unpowered")
 AHRS_ONLY_FAULTS = ("implausible", "nonfinite")  # well-framed packets with impossible values
+SERVO_ONLY_FAULTS = ("unpowered",)  # the servos' supply (the SSC-32's VS) off, its logic (VL) on
 DEVICES = ("ahrs", "servo")
 BAUDS = (1200, 2400, 4800, 9600, 19200, 28800, 38400, 57600, 115200, 230400, 460800, 921600)
 
@@ -186,6 +187,8 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     for i, f in enumerate(raw["faults"]):
         if f["kind"] in AHRS_ONLY_FAULTS and f["device"] != "ahrs":
             raise ConfigError(source, f"faults[{i}].device", f"a {f['kind']!r} fault acts on the AHRS's values: device must be 'ahrs'")
+        if f["kind"] in SERVO_ONLY_FAULTS and f["device"] != "servo":
+            raise ConfigError(source, f"faults[{i}].device", f"a {f['kind']!r} fault acts on the servos' supply: device must be 'servo'")
     from firmware_protocol.sessions import identity_problems
 
     for problem in identity_problems(raw["ahrs"]["firmware"], raw["ahrs"]["hardware"].ljust(32)):

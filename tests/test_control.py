@@ -206,6 +206,36 @@ def test_estimator_rejects_what_is_not_physical_and_never_takes_nan_into_its_sta
     assert est.x[2] == pytest.approx(0.1, abs=0.01) and est.x[10] == pytest.approx(-0.1, abs=0.01)
 
 
+def test_an_estimate_the_samples_keep_disagreeing_with_restarts_from_them():
+    """Sound samples, every one more than max_jump from the estimate for RESYNC_S: the estimate is
+    what went wrong (a servo that did not move as commanded), so it restarts from the sample, where
+    predicting alone it would never come back; a shorter disagreement (a glitch) is only rejected."""
+    from gspd.control.estimator import RESYNC_S
+
+    est = Estimator(CFG)
+    u = np.zeros(3)
+    for _ in range(50):
+        est.step([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], u, True)
+    far = [0.0, 0.0, math.radians(35.0)]  # the base rolled by 35° as the estimator sees it (the servo did not move)
+    n = int(math.ceil(RESYNC_S * CFG["loop"]["rate_hz"]))
+    for _ in range(n - 1):
+        est.step(far, [0.0, 0.0, 0.0], u, True)
+    assert est.stats.resyncs == 0 and not est.used and abs(est.x[10]) < math.radians(5.0)
+    est.step([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], u, True)  # one that agrees: the count starts again
+    for _ in range(n - 1):
+        est.step(far, [0.0, 0.0, 0.0], u, True)
+    assert est.stats.resyncs == 0
+    est.step(far, [0.0, 0.0, 0.0], u, True)
+    assert est.stats.resyncs == 1 and est.used and math.degrees(est.resync_gap[2]) > 20.0
+    assert est.x[10] == pytest.approx(far[2], abs=1e-9)  # the base read from the sample, the servo where commanded
+    for _ in range(20):
+        est.step(far, [0.0, 0.0, 0.0], u, True)
+    assert est.used and est.stats.resyncs == 1
+    for _ in range(3 * n):  # values no sensor reports are never resynced to
+        est.step([math.nan, 0.0, 0.0], [0.0, 0.0, 0.0], u, True)
+    assert est.stats.resyncs == 1 and np.all(np.isfinite(est.xi))
+
+
 def test_estimator_gains_are_computed_once_per_parameter_set():
     """A campaign builds a pipeline per run: the Riccati recursions run once per set of parameters."""
     a, b = Estimator(CFG), Estimator(CFG)

@@ -67,6 +67,10 @@ RULES = [
     (Observations(ahrs_ready=True, servo_ready=True, solver_fail_streak=10**6, overrun_streak=10**6), []),  # not running
     (Observations(ahrs_ready=True, servo_ready=True, running=True, solver_fail_streak=SAFE["solver_fail_streak"],
                   overrun_streak=SAFE["overrun_streak"]), ["solver", "overrun"]),
+    (Observations(ahrs_ready=True, servo_ready=True, running=True, resyncs_recent=SAFE["unresponsive_resyncs"]),
+     ["servo_unresponsive"]),
+    (Observations(ahrs_ready=True, servo_ready=True, running=True, resyncs_recent=SAFE["unresponsive_resyncs"] - 1), []),
+    (Observations(ahrs_ready=True, servo_ready=True, resyncs_recent=99), []),  # not running: nothing commanded
 ]
 
 
@@ -277,3 +281,40 @@ def test_reset_leaves_safe_and_the_degraded_latch_once_no_fault_is_active():
     events = sup.reset()
     assert sup.mode == "RUNNING" and sup.faults == 0 and not sup.degraded
     assert events[0].kind == "recovered" and set(events[0].fields["cleared"]) == {"ahrs_stale", "degraded"}
+
+
+def test_servo_unresponsive_back_to_back_waits_twice_as_long_each_time():
+    """The servos' supply off: each SAFE spell (the safe pose held) waits twice the last before the
+    loop tries again, up to BACKOFF_MAX_S, so the servos are at the safe pose, not at a travel stop,
+    when the supply comes back; BACKOFF_CLEAR_S in control without it, and the next waits recover_s."""
+    from gspd.daemon.supervisor import BACKOFF_CLEAR_S, BACKOFF_MAX_S
+
+    UNRESP = FAULTS["servo_unresponsive"]
+    sup = Supervisor(SAFE)
+    sup.step(0.0, 0, True)
+    t, waits = 1.0, []
+    for _ in range(8):
+        assert sup.mode == "RUNNING"
+        sup.step(t, UNRESP, True)
+        assert sup.mode == "SAFE"
+        start = t + 0.001
+        t = start
+        while sup.mode == "SAFE":
+            sup.step(t, 0, True)
+            t = round(t + 0.001, 6)
+        waits.append(round(t - 0.001 - start, 2))
+        t += 0.5  # half a second in control, then the servos are found unresponsive again
+    r = SAFE["recover_s"]
+    assert waits[:4] == [r, 2 * r, 4 * r, 8 * r] and waits[-1] == BACKOFF_MAX_S, waits
+    sup.step(t, 0, True)
+    sup.step(t + BACKOFF_CLEAR_S, 0, True)  # in control long enough: the supply is back
+    sup.step(t + BACKOFF_CLEAR_S + 0.001, UNRESP, True)
+    assert sup.recover_wait() == r
+    ev = None
+    t = t + BACKOFF_CLEAR_S + 0.002
+    while sup.mode == "SAFE":
+        ev = sup.step(t, 0, True) or ev
+        t = round(t + 0.001, 6)
+    assert ev[0].kind == "recovered" and ev[0].fields["waited_s"] == pytest.approx(r, abs=0.002)
+    sup.step(t, STALE, False)  # another fault is not backed off
+    assert sup.recover_wait() == r

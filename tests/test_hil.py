@@ -349,6 +349,54 @@ def test_implausible_data_solver_and_overrun_faults(rig, artifact):
     assert r.daemon.wait(5) == 0
 
 
+VS_OFF = """
+[[base.sinusoid]]
+axis = "roll"
+amplitude_deg = 4.0
+frequency_hz = 0.9
+[[base.step]]
+axis = "pitch"
+at = 10.0
+amplitude_deg = 10.0
+rise_s = 1.0
+[[faults]]
+at = 8.0
+duration = 8.0
+device = "servo"
+kind = "unpowered"
+"""
+
+
+def test_after_the_servos_supply_was_off_the_loop_comes_back(rig, artifact):
+    """The SSC-32 answers but its servo supply (VS) is off for 8 s while the base sways and tilts by
+    10°: the platform does not move as commanded, and the estimator reads the commands it sees no
+    effect of as base motion (tens of degrees). When the supply returns the servos jump to their
+    commands and the samples leave the estimate by more than max_jump: the estimate restarts from
+    them (a `resync` event naming the servos' supply), and the loop stabilizes again. Before, the
+    estimator's gate rejected every sample from then on: the base estimate ran away and the gimbal
+    stayed at its travel stops for good."""
+    r = rig(scenario=VS_OFF, configuration="idmpc/mixed", artifact=artifact, sim_s=40.0)
+    r.start()
+    running = r.wait_mode("RUNNING", 45)
+    t_run = r.sim_time()
+    assert t_run < 7.0, "daemon too slow to start for the fault schedule"
+    time.sleep(max(0.0, 34.0 - r.sim_time()))
+    offset = t_run - running["t"]  # sim time − daemon time
+    events = r.sub.decoded("event")
+    resyncs = [e for e in events if e["kind"] == "resync"]
+    assert resyncs and all(8.0 <= e["t"] + offset <= 20.0 for e in resyncs), [e["t"] + offset for e in resyncs]
+    assert "their supply VS off" in resyncs[0]["reason"]
+    tel = [m for m in r.sub.decoded("telemetry") if 26.0 <= m["t"] + offset <= 33.5]
+    assert len(tel) > 100 and all(m["mode"] in ("RUNNING", "DEGRADED") for m in tel)
+    err = [math.degrees(abs(m["error"][i])) for m in tel for i in (0, 2)]  # pitch and roll (yaw follows the base)
+    assert math.sqrt(sum(e * e for e in err) / len(err)) < 1.5 and max(err) < 6.0, max(err)
+    base_pitch = sorted(math.degrees(m["base"][0]) for m in tel)
+    assert 7.0 < base_pitch[len(base_pitch) // 2] < 13.0, base_pitch[len(base_pitch) // 2]  # the base's real 10° tilt
+    assert pulses_ok(r.sub.decoded("telemetry"))
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(5) == 0
+
+
 class FakeSystemd:
     """A NOTIFY_SOCKET that enforces WatchdogSec as systemd does: a gap between WATCHDOG=1 pings
     longer than `watchdog_s` kills the service (SIGABRT) and is recorded. As systemd, it arms the

@@ -238,3 +238,28 @@ def test_missed_deadlines_keep_the_model_in_step(artifacts):
         peak[coast] = float(np.degrees(np.abs(r.attitude - r.reference)[r.t > 0.05]).max())
         assert p.stats.coasted == (len(missed) if coast else 0)
     assert peak[True] < 8.5 and peak[False] > CFG["guard"]["max_error_deg"], peak
+
+
+@pytest.mark.parametrize("off_at, off_s, tilt_at", [(5.0, 10.0, 8.0), (8.0, 8.0, 10.0), (3.0, 6.0, 5.0), (5.0, 5.0, 2.0)])
+def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, off_s, tilt_at):
+    """The servos' supply (VS) off while the base sways by 4° and tilts by 10°: the loop's commands
+    move nothing, the estimator reads them as base motion (tens of degrees), the guard hands the
+    gimbal to the PID. Before, once the estimate was more than max_jump from the samples its gate
+    rejected every one for good and the controllers acted on the estimate: on 3 of these 4 schedules
+    the gimbal stayed at its travel stops, 50–54° RMS off, long after the supply was back. Now the
+    controllers act on every sound sample and the estimate restarts from the samples (a resync):
+    5 s after the supply is back the platform tracks at 0.5–0.55° RMS, as without the fault."""
+    from sim.scenario import scenario_from_dict
+
+    sc = scenario_from_dict({"base": {"sinusoid": [{"axis": "roll", "amplitude_deg": 4.0, "frequency_hz": 0.9}],
+                                      "step": [{"axis": "pitch", "at": tilt_at, "amplitude_deg": 10.0, "rise_s": 1.0}]},
+                             "faults": [{"at": off_at, "duration": off_s, "device": "servo", "kind": "unpowered"}]}, "vs-off")
+    ref = reference_of(sc)
+    art = artifacts["mixed"]
+    g = (LoopGuard(CFG["guard"], 1.0 / CFG["loop"]["rate_hz"], guard_bounds(CFG, art, "idmpc/mixed")), guard_fallback(CFG, ref))
+    r = run(CFG, sc, Pipeline(CFG, "idmpc/mixed", art, reference=ref), off_at + off_s + 10.0, guard=g)
+    back = r.t > off_at + off_s + 5.0
+    err = np.degrees(r.attitude - r.reference)[back][:, [0, 2]]  # pitch and roll (the base moves those)
+    assert float(np.sqrt(np.mean(err ** 2))) < 0.8 and float(np.abs(err).max()) < 3.0, (np.sqrt(np.mean(err ** 2)), np.abs(err).max())
+    assert 1 <= r.stats["estimator"].resyncs <= 5
+    assert np.all(r.pulses >= 900) and np.all(r.pulses <= 2100)

@@ -94,6 +94,7 @@ class EstimatorStats:
     updates: int = 0
     rejected: int = 0  # samples not finite, out of range, or jumping impossibly
     predictions: int = 0  # ticks with no usable sample
+    resyncs: int = 0  # restarts from the sample after every sample for RESYNC_S disagreed with the estimate
 
 
 def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0, n: int = 4) -> None:
@@ -107,6 +108,9 @@ def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0, n:
     xi[3] = rate
     xi[n::2] = angle
     xi[n + 1::2] = rate
+
+
+RESYNC_S = 0.1  # every sample this long more than estimator.max_jump_deg from the estimate: restart from the sample
 
 
 class Estimator:
@@ -144,6 +148,9 @@ class Estimator:
         self.N = blocks[0].N
         self.gamma = [f.gamma for f in blocks]
         self.max_jump = math.radians(e["max_jump_deg"])
+        self._resync_after = max(1, int(math.ceil(RESYNC_S * cfg["loop"]["rate_hz"])))
+        self._disagreed = 0  # consecutive fresh, sound samples more than max_jump from the estimate
+        self.resync_gap = [0.0, 0.0, 0.0]  # per axis, how far the sample was from the estimate at the last resync (rad)
         self.xi = np.zeros(self.F.shape[0])  # augmented state
         self.x = np.zeros(12)
         self.y = np.zeros(6)  # [angle, rate] per axis, interleaved as the blocks expect
@@ -210,9 +217,21 @@ class Estimator:
         """One tick: `angles`/`rates` the newest sample (used when `fresh` and plausible), `u` the
         servo commands sent this tick (rad). Returns x = [θ_s, ω_s, d, ḋ] × 3."""
         use = fresh and self.plausible(angles, rates)
-        self.used = use
         if fresh and not use:
             self.stats.rejected += 1
+            # A sample sound in itself that disagrees with the estimate, again and again: the estimate
+            # is what went wrong (a servo that did not move as commanded: its supply off, jammed), not
+            # the sensor, whose jumps the daemon's frame guard judges against the frames before. Left
+            # to predict alone, the estimate would never come back within max_jump of the samples.
+            self._disagreed = self._disagreed + 1 if in_range(angles, rates) else 0
+            if self._disagreed >= self._resync_after:
+                self.resync_gap = [angle_gap(angles[i], self.x[4 * i] + self.x[4 * i + 2]) for i in range(3)]
+                self.reset(angles, rates, u)
+                self.stats.resyncs += 1
+                use = True
+        if use:
+            self._disagreed = 0
+        self.used = use
         if use and not self.ready:
             self.reset(angles, rates, u)
         y = self.y

@@ -22,7 +22,7 @@ from ..config import Config
 from ..design.artifact import Artifact
 from .baselines import PID
 from .decoupler import Decoupler
-from .estimator import Estimator
+from .estimator import Estimator, in_range
 from .euler import rates_from_gyro
 from .inner import InnerLoop
 from .limits import Limits
@@ -188,7 +188,9 @@ class Pipeline:
             st.stale += 1
         rates_from_gyro(angles, rates, self._euler_rates)
         x = self.estimator.step(angles, self._euler_rates, self.u_real, fresh)
-        if self.estimator.used:
+        # a sound sample the estimator's gate kept from its state is still what the controllers act on:
+        # the estimate may be what went wrong (the daemon's frame guard judges jumps, frame to frame)
+        if self.estimator.used or (fresh and in_range(angles, self._euler_rates)):
             self._angles[:] = angles
             self._rates[:] = self._euler_rates
         else:  # no usable sample: the estimate stands in (delay-compensated, noise-free)

@@ -27,7 +27,7 @@ import numpy as np
 from .. import service
 from ..commands import Reply
 from ..config import AXES, Config, credentials, tls_files
-from ..control.estimator import sway_hz
+from ..control.estimator import RESYNC_S, sway_hz
 from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
 from ..control.reference import Limits, ReferenceGenerator
@@ -35,7 +35,7 @@ from ..design.artifact import artifact_for
 from ..io.devices import AhrsLink, ServoLink
 from ..io.ports import Port, PortLost
 from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts
-from .faults import Observations, detect, fault_names
+from .faults import UNRESPONSIVE_WINDOW_S, Observations, detect, fault_names
 from .guard import FrameGuard
 from .injector import Injector
 from .loopguard import LoopGuard
@@ -143,6 +143,8 @@ class Daemon:
         self.limits.last[:] = list(self._pulses)
         self._obs = Observations()
         self._overrun_streak = 0
+        self._resyncs: collections.deque[float] = collections.deque()  # when the running estimator resynced
+        self._resync_of, self._resync_n = None, 0  # the pipeline whose estimator's resyncs are counted, and its count
         self._next_overrun_event = 0.0
         self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
         self._sent_at = 0.0
@@ -328,7 +330,29 @@ class Daemon:
         o.corrupt_last_s, o.implausible_last_s, o.frame_rejected = len(g.corrupt), len(g.implausible), fresh and not g.frame_ok
         o.running, o.overrun_streak = self.controlling, self._overrun_streak
         o.solver_fail_streak = p.mpc.stats.fail_streak if p.double else 0
+        while self._resyncs and self._resyncs[0] < self.t - UNRESPONSIVE_WINDOW_S:
+            self._resyncs.popleft()
+        o.resyncs_recent = len(self._resyncs)
         return o
+
+    def _count_resyncs(self) -> None:
+        """A resync of the running pipeline's estimator (gspd.control.estimator.RESYNC_S): an event
+        saying what it means; safe.unresponsive_resyncs of them within the window are a fault."""
+        est = self.pipeline.estimator
+        n = est.stats.resyncs
+        if self._resync_of is not self.pipeline:  # another pipeline took the gimbal: its count is its own
+            self._resync_of, self._resync_n = self.pipeline, n
+            return
+        if n == self._resync_n:
+            return
+        self._resync_n = n
+        self._resyncs.append(self.t)
+        far = [a for a, g in zip(AXES, est.resync_gap) if abs(g) > est.max_jump]
+        self.event("resync", axes=far, gap_deg=[round(math.degrees(g), 1) for g in est.resync_gap],
+                   reason=f"the attitude stayed more than {math.degrees(est.max_jump):g}° from where the estimator had the "
+                          f"platform for {RESYNC_S:g} s ({', '.join(far) or 'all axes'}); the estimate restarts from the "
+                          "sample. The servos did not move as commanded (their supply VS off? a servo jammed, unplugged or "
+                          "on another channel?), or the base turned faster than the estimator models")
 
     def _tick(self, now: float) -> None:
         if self.commands is not None and self.commands.inbox:
@@ -357,6 +381,7 @@ class Daemon:
             if self.injector:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
+            self._count_resyncs()
             if self.pipeline is self.primary and self.primary.double and self.loopguard is not None:
                 why = self.loopguard.update(self.pipeline.error, self.pipeline.correction, self.pipeline.ref_rate)
                 if why is not None:
@@ -386,6 +411,7 @@ class Daemon:
         if self.loopguard is not None:
             self.loopguard.reset()
         self._overrun_streak = 0
+        self._resyncs.clear()  # a new episode: resyncs before the SAFE spell do not count in it
 
     def _degrade(self, why: str) -> None:
         """The guard tripped: the fallback baseline takes the gimbal from the pulses just computed

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 MAV_AT_ROLL_LIMIT, MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT = 1, 2, 4
-MAV_ENCODER_ERROR, MAV_SOFTWARE_ERROR, MAV_COMMS_ERROR = 8, 64, 128
+MAV_ENCODER_ERROR, MAV_MOTOR_ERROR, MAV_SOFTWARE_ERROR, MAV_COMMS_ERROR = 8, 32, 64, 128
 FAULTS = {
     "ahrs_stale": (1 << 16) | MAV_COMMS_ERROR,
     "ahrs_lost": (1 << 17) | MAV_COMMS_ERROR,
@@ -19,7 +19,9 @@ FAULTS = {
     "solver": (1 << 21) | MAV_SOFTWARE_ERROR,
     "overrun": (1 << 22) | MAV_SOFTWARE_ERROR,
     "degraded": (1 << 23) | MAV_SOFTWARE_ERROR,  # the guard handed the gimbal to the fallback (not detected: latched)
+    "servo_unresponsive": (1 << 24) | MAV_MOTOR_ERROR,  # the platform did not move as the servos were commanded
 }
+UNRESPONSIVE_WINDOW_S = 5.0  # safe.unresponsive_resyncs estimator resyncs within this: servo_unresponsive
 LIMIT_BITS = (MAV_AT_PITCH_LIMIT, MAV_AT_YAW_LIMIT, MAV_AT_ROLL_LIMIT)  # in AXES order
 
 
@@ -40,11 +42,12 @@ class Observations:
     running: bool = False
     solver_fail_streak: int = 0
     overrun_streak: int = 0
+    resyncs_recent: int = 0  # the running pipeline's estimator resyncs in the last UNRESPONSIVE_WINDOW_S
 
 
 def detect(o: Observations, safe: dict) -> int:
     """The fault bits of one tick under the `[safe]` thresholds. The loop's own faults (solver,
-    overrun) exist only while it runs: SAFE retries after `recover_s`."""
+    overrun, servo_unresponsive) exist only while it runs: SAFE retries after `recover_s`."""
     bits = 0
     if not o.ahrs_ready:
         bits |= FAULTS["ahrs_lost"]
@@ -61,4 +64,6 @@ def detect(o: Observations, safe: dict) -> int:
             bits |= FAULTS["solver"]
         if o.overrun_streak >= safe["overrun_streak"]:
             bits |= FAULTS["overrun"]
+        if o.resyncs_recent >= safe["unresponsive_resyncs"]:
+            bits |= FAULTS["servo_unresponsive"]
     return bits

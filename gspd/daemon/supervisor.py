@@ -5,7 +5,8 @@ Pure: each tick it takes the time, the fault bits and whether a fresh frame came
 the servos do (`control`, `hold` the last pulses, or slew to the `safe_pose`) and what happened
 (events for the journal and telemetry). Faults latch until recovery, and a fault is reported as new
 once per episode, not on every flicker. In SAFE the last pulses are held for `safe.hold_s`, then the
-servos go to the safe pose; once the data has been good for `safe.recover_s`, RUNNING resumes.
+servos go to the safe pose; once the data has been good for `safe.recover_s`, RUNNING resumes
+(servo_unresponsive again and again: each spell twice the last, up to BACKOFF_MAX_S).
 DEGRADED (the loop guard handed the gimbal to the fallback baseline) is left by a reset command or
 a restart: a fault in it goes to SAFE as from RUNNING, and recovery comes back to DEGRADED. A reset
 in SAFE with no fault active resumes RUNNING at once.
@@ -16,6 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .faults import FAULTS, fault_names
+
+UNRESPONSIVE = FAULTS["servo_unresponsive"]
+BACKOFF_MAX_S = 30.0  # the longest SAFE spell a servo_unresponsive repeated back to back waits for
+BACKOFF_CLEAR_S = 30.0  # this long in control without it, and the next one waits recover_s again
 
 # (from, trigger, to, reason); "*" is any mode; a reason of None is the trigger's own.
 TRANSITIONS = (
@@ -48,6 +53,11 @@ class Supervisor:
         self._good_since: float | None = None
         self._fault_since = 0.0
         self.active = 0  # this tick's fault bits
+        # servo_unresponsive back to back (the servos' supply still off): each SAFE spell waits twice
+        # the last, so the servos sit at the safe pose rather than wherever the loop drove them when
+        # the supply comes back
+        self._unresponsive = 0  # such episodes since control last lasted BACKOFF_CLEAR_S
+        self._controlling_since = 0.0
 
     def _fire(self, trigger: str, reason: str | None, events: list[Event]) -> bool:
         for frm, trig, to, why in TRANSITIONS:
@@ -63,12 +73,15 @@ class Supervisor:
         events: list[Event] = []
         self.active = bits
         newly = bits & ~self.faults
+        if self.mode in CONTROLLING and now - self._controlling_since >= BACKOFF_CLEAR_S:
+            self._unresponsive = 0
         if bits:
             self.faults |= bits
             self._good_since = None
             if newly:
                 events.append(Event("fault", {"new": fault_names(newly)}))
             if self.mode in CONTROLLING:
+                self._unresponsive += bool(bits & UNRESPONSIVE & ~0xFFFF)
                 self._fire("fault", ",".join(fault_names(bits)), events)
                 self._fault_since = now
         elif self.mode == "SAFE" and self._good_since is None:
@@ -76,12 +89,22 @@ class Supervisor:
         if self.mode == "STARTING" and not bits and fresh:
             self.faults = 0
             self._fire("healthy", None, events)
-        elif self.mode == "SAFE" and self._good_since is not None and now - self._good_since >= self.recover_s:
+            self._controlling_since = now
+        elif self.mode == "SAFE" and self._good_since is not None and now - self._good_since >= self.recover_wait():
             sticky = FAULTS["degraded"] if self.degraded else 0
-            events.append(Event("recovered", {"cleared": fault_names(self.faults & ~sticky)}))
+            events.append(Event("recovered", {"cleared": fault_names(self.faults & ~sticky),
+                                              "waited_s": round(now - self._good_since, 3)}))
             self.faults = sticky
             self._fire("recovered_degraded" if self.degraded else "recovered", None, events)
+            self._controlling_since = now
         return events
+
+    def recover_wait(self) -> float:
+        """How long the data must be good before SAFE resumes control: recover_s, doubled for each
+        servo_unresponsive after the first in a row (at most BACKOFF_MAX_S)."""
+        if not self.faults & UNRESPONSIVE & ~0xFFFF or self._unresponsive <= 1:
+            return self.recover_s
+        return min(self.recover_s * 2.0 ** (self._unresponsive - 1), max(BACKOFF_MAX_S, self.recover_s))
 
     def degrade(self, reason: str) -> list[Event]:
         """The loop guard tripped: the fallback takes over, for good (until a restart)."""
@@ -107,6 +130,7 @@ class Supervisor:
             self.faults = 0
             self.degraded = False
             self._good_since = None
+            self._unresponsive = 0  # the operator says the servos are back
             self._fire("reset", None, events)
         return events
 
