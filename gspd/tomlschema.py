@@ -169,9 +169,6 @@ def reference(spec: Table, prefix: str = "") -> list[str]:
     return rows
 
 
-__all__ = ["ArrayOf", "ConfigError", "EXIT_CONFIG", "Field", "REQUIRED", "Table", "defaults", "load", "reference", "validate"]
-
-
 def _quoted_line(path: Path, message: str) -> str:
     """The line a TOML syntax error names, quoted (`9 Hz`, `9,5`, a missing quote are seen at once)."""
     m = re.search(r"at line (\d+), column \d+", message)
@@ -183,3 +180,7 @@ def _quoted_line(path: Path, message: str) -> str:
         return ""
     n = int(m.group(1))
     return f": {lines[n - 1].strip()!r}" if 0 < n <= len(lines) and lines[n - 1].strip() else ""
+
+
+__all__ = ["ArrayOf", "ConfigError", "EXIT_CONFIG", "Field", "REQUIRED", "Table", "defaults", "load", "reference", "validate"]
+
