@@ -110,16 +110,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     for name, path in server.paths().items():
         print(f"{name}: {path}", flush=True)
 
-    lag = {"max": 0.0, "since": 0.0}  # the worst lag not yet said, and the rig time it was last said
+    said = [-LAG_EVERY_S]  # the rig time a lag was last said
 
     def line(rig) -> None:
         print(rig.state_line(), flush=True)
-        lag["max"] = max(lag["max"], server.lag_s)
-        if lag["max"] > LAG_S and (not lag["since"] or rig.t >= lag["since"] + LAG_EVERY_S):
+        if server.lag_s > LAG_S and rig.t >= said[0] + LAG_EVERY_S:
             # the rig's physics hold; its timing against the host's did not (at most every LAG_EVERY_S)
-            print(f"gspd sim: t={rig.t:.0f} s: behind real time by up to {lag['max'] * 1e3:.0f} ms (a loaded host): the "
+            print(f"gspd sim: t={rig.t:.0f} s: behind real time by up to {server.lag_s * 1e3:.0f} ms (a loaded host): the "
                   "host's bytes reached the virtual devices that late", file=sys.stderr, flush=True)
-            lag.update(max=0.0, since=rig.t)
+            server.lag_s, said[0] = 0.0, rig.t
 
     server.serve(duration=duration, every_second=line, ready=lambda: print("ready", flush=True))
     return 0

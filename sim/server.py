@@ -93,7 +93,7 @@ class RigServer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ports = {name: PtyPort(self.run_dir / name) for name in DEVICES}
         self._stop = False
-        self.lag_s = 0.0  # the longest gap between two passes since the last every_second (s)
+        self.lag_s = 0.0  # the longest gap between two passes since the caller last set it to 0 (s)
         # The pty's own buffer is part of the host's unread backlog (the firmware's overflow rule).
         for name, port in self.ports.items():
             link = rig.links[name]
@@ -147,7 +147,6 @@ class RigServer:
                 if every_second is not None and self.rig.t >= next_print:
                     every_second(self.rig)
                     next_print += 1.0
-                    self.lag_s = 0.0
                 self._wait(period)
         finally:
             for s, h in old.items():

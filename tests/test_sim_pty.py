@@ -236,7 +236,8 @@ def test_every_fault_kind_is_observable(sim):
 
 
 def test_a_sim_that_falls_behind_real_time_says_how_far(tmp_path, monkeypatch):
-    """One pass of the serve loop 30 ms late (a loaded host): the second it fell in reports it."""
+    """One pass of the serve loop 30 ms late (a loaded host): the second it fell in reports it (the
+    caller sets lag_s back to 0 once it has said it, as `gspd sim` does)."""
     from sim import server as srv
     from sim.lockstep import Lockstep
     from sim.scenario import load_scenario
@@ -251,6 +252,11 @@ def test_a_sim_that_falls_behind_real_time_says_how_far(tmp_path, monkeypatch):
     server = srv.RigServer(Lockstep(load_scenario(None)), tmp_path / "run")
     monkeypatch.setattr(server, "_wait", lambda period: None)
     seen = []
-    server.serve(duration=3.0, every_second=lambda rig: seen.append(round(server.lag_s, 4)))
+
+    def each(rig):
+        seen.append(round(server.lag_s, 4))
+        server.lag_s = 0.0
+
+    server.serve(duration=3.0, every_second=each)
     assert len(seen) >= 2 and seen[0] <= 0.0011 and seen[1] == pytest.approx(0.031, abs=0.0005)
     assert max(seen[1:2]) > srv.LAG_S > max(seen[2:] + [seen[0]])

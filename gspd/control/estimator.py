@@ -151,6 +151,7 @@ class Estimator:
         self._resync_after = max(1, int(math.ceil(RESYNC_S * cfg["loop"]["rate_hz"])))
         self._disagreed = 0  # consecutive fresh, sound samples more than max_jump from the estimate
         self.resync_gap = [0.0, 0.0, 0.0]  # per axis, how far the sample was from the estimate at the last resync (rad)
+        self.resynced = False  # the last step restarted the estimate from its sample
         self.xi = np.zeros(self.F.shape[0])  # augmented state
         self.x = np.zeros(12)
         self.y = np.zeros(6)  # [angle, rate] per axis, interleaved as the blocks expect
@@ -217,6 +218,7 @@ class Estimator:
         """One tick: `angles`/`rates` the newest sample (used when `fresh` and plausible), `u` the
         servo commands sent this tick (rad). Returns x = [θ_s, ω_s, d, ḋ] × 3."""
         use = fresh and self.plausible(angles, rates)
+        self.resynced = False
         if fresh and not use:
             self.stats.rejected += 1
             # A sample sound in itself that disagrees with the estimate, again and again: the estimate
@@ -228,7 +230,7 @@ class Estimator:
                 self.resync_gap = [angle_gap(angles[i], self.x[4 * i] + self.x[4 * i + 2]) for i in range(3)]
                 self.reset(angles, rates, u)
                 self.stats.resyncs += 1
-                use = True
+                self.resynced = use = True
         if use:
             self._disagreed = 0
         self.used = use

@@ -144,7 +144,6 @@ class Daemon:
         self._obs = Observations()
         self._overrun_streak = 0
         self._resyncs: collections.deque[float] = collections.deque()  # when the running estimator resynced
-        self._resync_of, self._resync_n = None, 0  # the pipeline whose estimator's resyncs are counted, and its count
         self._next_overrun_event = 0.0
         self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
         self._sent_at = 0.0
@@ -339,13 +338,8 @@ class Daemon:
         """A resync of the running pipeline's estimator (gspd.control.estimator.RESYNC_S): an event
         saying what it means; safe.unresponsive_resyncs of them within the window are a fault."""
         est = self.pipeline.estimator
-        n = est.stats.resyncs
-        if self._resync_of is not self.pipeline:  # another pipeline took the gimbal: its count is its own
-            self._resync_of, self._resync_n = self.pipeline, n
+        if not est.resynced:
             return
-        if n == self._resync_n:
-            return
-        self._resync_n = n
         self._resyncs.append(self.t)
         far = [a for a, g in zip(AXES, est.resync_gap) if abs(g) > est.max_jump]
         self.event("resync", axes=far, gap_deg=[round(math.degrees(g), 1) for g in est.resync_gap],

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from .faults import FAULTS, fault_names
 
-UNRESPONSIVE = FAULTS["servo_unresponsive"]
+UNRESPONSIVE = FAULTS["servo_unresponsive"] & ~0xFFFF  # its own bit (the MAVLink bits below 16 are shared)
 BACKOFF_MAX_S = 30.0  # the longest SAFE spell a servo_unresponsive repeated back to back waits for
 BACKOFF_CLEAR_S = 30.0  # this long in control without it, and the next one waits recover_s again
 
@@ -81,7 +81,7 @@ class Supervisor:
             if newly:
                 events.append(Event("fault", {"new": fault_names(newly)}))
             if self.mode in CONTROLLING:
-                self._unresponsive += bool(bits & UNRESPONSIVE & ~0xFFFF)
+                self._unresponsive += bool(bits & UNRESPONSIVE)
                 self._fire("fault", ",".join(fault_names(bits)), events)
                 self._fault_since = now
         elif self.mode == "SAFE" and self._good_since is None:
@@ -102,7 +102,7 @@ class Supervisor:
     def recover_wait(self) -> float:
         """How long the data must be good before SAFE resumes control: recover_s, doubled for each
         servo_unresponsive after the first in a row (at most BACKOFF_MAX_S)."""
-        if not self.faults & UNRESPONSIVE & ~0xFFFF or self._unresponsive <= 1:
+        if not self.faults & UNRESPONSIVE or self._unresponsive <= 1:
             return self.recover_s
         return min(self.recover_s * 2.0 ** (self._unresponsive - 1), max(BACKOFF_MAX_S, self.recover_s))
 
