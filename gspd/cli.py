@@ -576,6 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--from", dest="from_", default=None, help="fit the recordings of an earlier run (a folder of *.mcap, "
                      "or one, as gspd identify wrote them) instead of running")
     idf.add_argument("--apply", action="store_true", help="also write <config>.identified.toml beside --config with the values (never over it)")
+    idf.add_argument("--overwrite", action="store_true", help="replace the recordings an earlier run left in --out (refused without it)")
     idf.set_defaults(func=lambda a: __import__("gspd.identify", fromlist=["x"]).main(a))
     cm = sub.add_parser("cmd", help="command a running daemon (commands.enabled): point, rate, follow, neutral, retract, "
                         "configuration, tare, reset; the reply is printed (exit 0 accepted, 77 denied, 70 failed, 69 no reply)")

@@ -649,8 +649,9 @@ class Progress:
 def main(args) -> int:
     from pathlib import Path
 
-    from .cli import UsageError, out_dir
+    from .cli import EXIT_CANTCREAT, UsageError, out_dir
     from .config import load_config
+    from .mcapfile import holds_messages
     from sim.scenario import load_scenario
 
     cfg = load_config(args.config)
@@ -667,6 +668,10 @@ def main(args) -> int:
         if not recs:
             raise UsageError(f"--from {src}: no record of {', '.join(axes)}", 66)
     else:
+        kept = [f"{a}.mcap" for a in axes if holds_messages(out / f"{a}.mcap")]
+        if kept and not args.overwrite:  # before the run, not after it: a rig's run is not to be lost
+            raise UsageError(f"--out {out}: holds {', '.join(kept)} of an earlier run; give another folder, --from {out} to "
+                             "refit them, or --overwrite to replace them", EXIT_CANTCREAT)
         scenario = load_scenario(args.scenario) if args.scenario else None  # None: the config's ports
         where = f"the virtual rig of {args.scenario} (simulated time)" if args.scenario else \
             f"the rig on {cfg['ahrs']['port']} and {cfg['servo']['port']}"

@@ -113,6 +113,15 @@ def test_cli_run_from_and_apply(tmp_path):
     # the knobs were tuned for other servos: the run says to re-tune for the identified ones
     assert f"gspd tune --config {tmp_path / 'rig.identified.toml'}" in r.stdout and "gspd tune --pid" in r.stdout
     assert (tmp_path / "a" / "roll.png").stat().st_size > 10_000
+    # a second run into the same folder is refused before it runs, the first run's recording kept
+    kept = (tmp_path / "a" / "roll.mcap").read_bytes()
+    twice = subprocess.run(run + ["--scenario", str(tmp_path / "sc.toml"), "--out", str(tmp_path / "a")],
+                           capture_output=True, text=True, timeout=60)
+    assert twice.returncode == 73 and "holds roll.mcap of an earlier run" in twice.stderr and "--overwrite" in twice.stderr
+    assert "identifying" not in twice.stdout and (tmp_path / "a" / "roll.mcap").read_bytes() == kept
+    replaced = subprocess.run(run + ["--scenario", str(tmp_path / "sc.toml"), "--out", str(tmp_path / "a"), "--overwrite"],
+                              capture_output=True, text=True, timeout=300)
+    assert replaced.returncode == 0, replaced.stderr
     again = subprocess.run(run + ["--from", str(tmp_path / "a"), "--out", str(tmp_path / "b")], capture_output=True, text=True,
                            timeout=300)
     assert again.returncode == 0, again.stderr
