@@ -175,6 +175,11 @@ class Telemetry:
         self._session = None
         self._pubs: dict[str, Any] = {}
         self._token = None
+        # this daemon's seniority among claims of its rig name: its start, then a random tie-break; kept
+        # across reconnects, so a daemon that was up keeps its name when a router comes back
+        self._order = f"{time.time_ns():020d}-{os.urandom(4).hex()}"
+        self._claim: list = []  # the claim token and the subscriber that watches rival claims
+        self._outranked = threading.Event()
 
     def open(self) -> None:
         """Start the publisher thread; it connects in the background."""
@@ -192,11 +197,8 @@ class Telemetry:
             self._set_state("down", one_line(exc))
             return False
         try:  # a key zenoh refuses, or a router that drops us here: the state says so, the thread lives on
-            if self._held_elsewhere(session):  # two rigs of one name: every tool would mix them, a command move both
-                self._set_state("down", f"rig name {self.prefix.split('/', 1)[1]!r} is held by another daemon on this zenoh "
-                                f"network (its {self.prefix}/alive token): give each rig its own rig.name; nothing is "
-                                "published or commanded meanwhile")
-                session.close()
+            if self._outranked_now(session) or self._held_elsewhere(session):  # two rigs of one name: every tool
+                self._yield(session)                                               # would mix them, a command move both
                 return False
             pubs = {kind: session.declare_publisher(f"{self.prefix}/{kind}") for kind in ("telemetry", "status", "event")}
             token = session.liveliness().declare_token(f"{self.prefix}/alive")
@@ -204,21 +206,65 @@ class Telemetry:
                 self.commands.attach(session, self.prefix)
         except Exception as exc:  # noqa: BLE001 - zenoh's ZError
             self._set_state("down", f"declaring {self.prefix}/...: {one_line(exc)}")
-            try:
-                session.close()
-            except Exception:  # noqa: BLE001 - already failing; the state above says why
-                pass
+            self._close_quietly(session)
             return False
         self._session, self._pubs, self._token = session, pubs, token
         self._set_state("up", "")
         return True
 
-    CLAIM_S = 1.0  # how long the liveliness query waits for another daemon of this rig name to answer
+    CLAIM_S = 1.0  # how long a new session waits for another daemon of this rig name to show itself
 
     def _held_elsewhere(self, session) -> bool:
         """Whether a daemon elsewhere on this network holds this rig's liveliness token. One that
         died without closing holds it until zenoh's lease drops it (seconds): retried meanwhile."""
         return any(r.ok is not None for r in session.liveliness().get(f"{self.prefix}/alive", timeout=self.CLAIM_S))
+
+    def _outranked_now(self, session) -> bool:
+        """Claim the rig name, and say whether an earlier daemon claims it too.
+
+        A session just opened answers a liveliness query with nothing for its first milliseconds
+        (seen: 3 ms on loopback), so two daemons that start together, or one that reconnects, can
+        each miss the other's `alive`. Each also holds a claim token (`<rig>/claim/<start>-<random>`)
+        for its whole life and watches the others' claims from the start: a new session waits
+        `CLAIM_S` for an earlier one, and one that is up yields when an earlier claim reaches it.
+        Both sides order the two keys alike, so exactly one keeps the name; a daemon that was up
+        keeps it against one started later."""
+        import zenoh
+
+        self._outranked.clear()
+        claims = f"{self.prefix}/claim"
+
+        def rival(sample) -> None:  # zenoh thread
+            if sample.kind == zenoh.SampleKind.PUT and str(sample.key_expr).rsplit("/", 1)[-1] < self._order:
+                self._outranked.set()
+
+        self._claim = [session.liveliness().declare_token(f"{claims}/{self._order}"),
+                       session.liveliness().declare_subscriber(f"{claims}/*", rival, history=True)]
+        return self._outranked.wait(self.CLAIM_S)
+
+    def _yield(self, session) -> None:
+        self._set_state("down", f"rig name {self.prefix.split('/', 1)[1]!r} is held by another daemon on this zenoh "
+                        f"network (its {self.prefix}/alive token): give each rig its own rig.name; nothing is "
+                        "published or commanded meanwhile")
+        self._close_quietly(session)
+
+    def _close_quietly(self, session) -> None:
+        """Undeclare what this session declared and close it; a failure here changes nothing the state has not said."""
+        if self.commands is not None and session is self._session:
+            self.commands.close()
+        for entity in [*self._pubs.values(), self._token, *self._claim] if session is self._session else self._claim:
+            try:
+                if entity is not None:
+                    entity.undeclare()
+            except Exception:  # noqa: BLE001 - the session is going anyway
+                pass
+        self._claim = []
+        if session is self._session:
+            self._session, self._pubs, self._token = None, {}, None
+        try:
+            session.close()
+        except Exception:  # noqa: BLE001 - already failing; the state says why
+            pass
 
     def _set_state(self, state: str, detail: str) -> None:
         changed = (state, detail) != (self.state, self.detail)
@@ -240,11 +286,19 @@ class Telemetry:
             self._wake.set()
 
     def _run(self) -> None:
-        retry = self.RETRY_S
-        while not self._stop.is_set() and not self._connect():
-            self._stop.wait(retry)
-            retry = min(retry * 2, self.RETRY_MAX_S)
         while not self._stop.is_set():
+            retry = self.RETRY_S
+            while not self._stop.is_set() and not self._connect():
+                self._stop.wait(retry)
+                retry = min(retry * 2, self.RETRY_MAX_S)
+            self._publish()
+            if self._outranked.is_set() and self._session is not None:  # an earlier claim reached us while up
+                self._yield(self._session)
+                self._stop.wait(self.RETRY_S)
+
+    def _publish(self) -> None:
+        """Send what the loop queued until closed, or until an earlier daemon of this rig name claims it."""
+        while not self._stop.is_set() and not self._outranked.is_set():
             self._wake.wait(0.1)
             self._wake.clear()
             while self.queue:
@@ -270,16 +324,8 @@ class Telemetry:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout)
-        if self._session is None:
-            return
-        if self.commands is not None:
-            self.commands.close()
-        for p in self._pubs.values():
-            p.undeclare()
-        if self._token is not None:
-            self._token.undeclare()
-        self._session.close()
-        self._session = None
+        if self._session is not None:
+            self._close_quietly(self._session)
 
 
 class Subscriber:

@@ -270,6 +270,67 @@ def test_a_rig_name_another_daemon_holds_is_not_published_or_commanded_until_it_
         first.close()
 
 
+def test_two_daemons_of_one_rig_name_that_miss_each_others_alive_token_leave_one_publishing():
+    """Two daemons that start together (a lab's PCs after a power cut, one config copied to both) can
+    each ask for `alive` before the other has declared it. Here the first-started one asks while the
+    later one is already up, and misses it: their claims settle it, the later one yields while up,
+    and comes back once the first is gone."""
+    import time
+
+    import zenoh
+
+    from gspd.config import load_config
+    from gspd.telemetry import Subscriber, Telemetry, zenoh_config
+    from test_hil import free_port
+
+    port = free_port()
+    tel = dict(load_config(None)["telemetry"], mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    hub = zenoh.open(zenoh_config(tel))  # the network both daemons reach
+    states: dict[str, list] = {"first": [], "later": []}
+    daemons = {}
+    for who in ("first", "later"):  # constructed in this order: the first is the senior claim
+        own = free_port()
+        daemons[who] = Telemetry("twin", dict(tel, listen=[f"tcp/127.0.0.1:{own}"], connect=[f"tcp/127.0.0.1:{port}"]),
+                                 on_state=lambda state, detail, who=who: states[who].append((state, detail)))
+        daemons[who].RETRY_S = daemons[who].RETRY_MAX_S = 0.2
+    first, later = daemons["first"], daemons["later"]
+    first._held_elsewhere = lambda session: False  # it asked before the later one's token reached it
+    sub = Subscriber("twin", connect=f"tcp/127.0.0.1:{port}")
+
+    def publishers(seconds: float) -> set:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for who, d in daemons.items():
+                d.submit("status", {"who": who})
+                d.kick()
+            time.sleep(0.05)
+        return {s["who"] for s in sub.latest("status", 10)}
+
+    def wait(who: str, state: str) -> None:
+        end = time.monotonic() + 20
+        while not (states[who] and states[who][-1][0] == state) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert states[who] and states[who][-1][0] == state, states
+
+    later.open()
+    try:
+        wait("later", "up")
+        first.open()
+        wait("first", "up")
+        wait("later", "down")
+        assert "rig name 'twin' is held by another daemon" in states["later"][-1][1]
+        assert [s for s, _ in states["first"]] == ["up"]  # the senior claim never yields to a later one
+        assert publishers(1.5) == {"first"}
+        first.close()
+        wait("later", "up")
+        assert publishers(1.5) == {"later"}
+    finally:
+        first.close()
+        later.close()
+        sub.close()
+        hub.close()
+
+
 def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
     """A port held by another program (pyserial's exclusive lock: 'Resource temporarily unavailable'),
     one missing, one the daemon's user may not open: each named with what it means on a lab PC."""

@@ -53,7 +53,8 @@ class CommandServer:
 
     # ---- command thread -----------------------------------------------------------------------
     def attach(self, session, prefix: str) -> None:
-        """Declare the queryable on the telemetry session and start serving it."""
+        """Declare the queryable on the telemetry session and start serving it (again, after a `close`)."""
+        self._stop = False
         self._queryable = session.declare_queryable(f"{prefix}/cmd/**")
         self._thread = threading.Thread(target=self._serve, args=(self._queryable, prefix), name="gspd-commands", daemon=True)
         self._thread.start()
