@@ -445,6 +445,14 @@ NEXT_STEPS = ("next: re-tune for these values before designing, or the loop keep
               "  merge both into the config, then gspd design; judge with gspd bench robust --config")
 
 
+def applied_path(cfg_path):
+    """Where `apply` writes: <name>.identified.toml beside the config, never over it."""
+    from pathlib import Path
+
+    src = Path(cfg_path)
+    return src.with_name(src.stem + ".identified.toml")
+
+
 def apply(cfg_path, fragment_text: str):
     """The config at `cfg_path` with the fragment's values, written beside it as <name>.identified.toml
     (never over it); the new file is checked like any config."""
@@ -464,7 +472,7 @@ def apply(cfg_path, fragment_text: str):
                 base.setdefault("servos", {}).setdefault(ax, {}).update(kv)
         else:
             base.setdefault(table, {}).update(vals)
-    out = src.with_name(src.stem + ".identified.toml")
+    out = applied_path(src)
     atomicfile.write_text(out, _toml(base))
     load_config(out)
     return out
@@ -649,12 +657,16 @@ class Progress:
 def main(args) -> int:
     from pathlib import Path
 
-    from .cli import EXIT_CANTCREAT, UsageError, out_dir
+    from .cli import EXIT_CANTCREAT, UsageError, out_dir, out_file
     from .config import load_config
     from .mcapfile import holds_messages
     from sim.scenario import load_scenario
 
     cfg = load_config(args.config)
+    if args.apply:  # before the run, not after it
+        if args.config is None:
+            raise UsageError("--apply needs --config: the file the identified one is written beside")
+        out_file(applied_path(args.config), "--apply")
     out = out_dir(args.out, "--out")
     axes = list(AXES) if args.axis == "all" else [args.axis]
     recs = []
@@ -700,8 +712,6 @@ def main(args) -> int:
     report(recs, fits, cfg, out)
     print(f"wrote {out / 'identified.toml'} and a plot per axis in {out}")
     if args.apply:
-        if args.config is None:
-            raise UsageError("--apply needs --config: the file the identified one is written beside")
         written = apply(args.config, frag)
         print(f"wrote {written} (checked; {args.config} is untouched)")
     else:

@@ -76,6 +76,8 @@ CASES = [
     (["cmd", "--rig", "x", "follow", "--axis", "yaw", "--deadband", "-1"], 64, "not sent: deadband_deg must be in [0, 90]"),
     (["cmd", "--rig", "x", "point", "--quaternion", "0", "0", "0", "0"], 64, "not sent: quaternion must be a unit quaternion"),
     (["design", "--pareto", "{tmp}/p.png", "--pareto-points", "1"], 64, "--pareto-points: must be at least 2"),
+    # checked before the rig is driven, not after its 19 s per axis
+    (["identify", "--apply", "--scenario", "{tmp}/binary.toml", "--out", "{tmp}/i"], 64, "--apply needs --config"),
     (["bench", "tick", "--seconds", "1"], 64, "--seconds: must be at least 2"),
     (["bench", "compare", "--seeds", "0"], 64, "--seeds"),
     (["bench", "compare", "--duration", "nan"], 64, "--duration"),
