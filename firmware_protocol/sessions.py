@@ -10,6 +10,10 @@ YEI 3-Space start-up (3-Space Manual §4; the order of the vendor's Python API
 `threespace_api.py`): stop a leftover stream (`F7 56 56`), settle and flush, read the firmware,
 hardware and serial strings, set the response header, the stream slots and timing, optionally tare,
 read the header back (committed settings can refuse it), then start the stream with a headed 0x55.
+The settings that decide what the output means (the Euler decomposition, the axis directions, the
+offset orientation) are read first, set to gspd's and read back: a sensor a lab once set up with
+the vendor's suite and committed would otherwise be read in another frame (the double loops swung
+by 30-44 deg RMS on a virtual sensor with one axis negated).
 SSC-32: `VER` must answer with a CR-terminated line (an unpowered logic side does not: Lynxmotion
 SSC-32U User Guide, "VER").
 """
@@ -148,11 +152,43 @@ class Session:
         # Bytes after a reply but before the next step's are stale: a session never pipelines.
 
 
+# What gspd reads the AHRS's output as, set at every start-up (volatile: the flash keeps what the lab
+# committed). gspd's angles are the default YXZ decomposition (3-Space Manual, command 16: code 5); its
+# rates are the corrected gyro on the natural axes (command 116: code 0), which the Euler angles keep
+# whatever the remapping (Manual §3.1.8), so any other code would make the two disagree; and its
+# attitude is the tared one with no offset orientation (commands 19-22), whose rotation the gyro does
+# not share either.
+EULER_ORDER_YXZ = 5
+NATURAL_AXES = 0
+NO_OFFSET = (0.0, 0.0, 0.0, 1.0)
+
+
 @dataclass
 class AhrsIdentity:
     firmware: str = ""
     hardware: str = ""
     serial: int = 0
+    # the settings the sensor started with (its committed ones), before the session set gspd's
+    euler_order: int | None = None
+    axis_directions: int | None = None
+    offset: tuple | None = None
+
+    def overridden(self) -> list[str]:
+        """The committed settings this session replaced, in words ([] when they were gspd's already)."""
+        out = []
+        if self.euler_order not in (None, EULER_ORDER_YXZ):
+            order = yei.EULER_ORDERS.get(self.euler_order, f"code {self.euler_order}")
+            out.append(f"Euler decomposition {order} (command 16 code {self.euler_order}) -> YXZ")
+        if self.axis_directions not in (None, NATURAL_AXES):
+            out.append(f"axis directions 0x{self.axis_directions:02X} (command 116) -> the natural axes (0)")
+        if self.offset is not None and not _identity_quat(self.offset):
+            out.append("an offset orientation (x, y, z, w) = (" + ", ".join(f"{v:.3f}" for v in self.offset)
+                       + ") (commands 19-22) -> none")
+        return out
+
+
+def _identity_quat(q) -> bool:
+    return abs(abs(q[3]) - 1.0) < 1e-4 and max(abs(v) for v in q[:3]) < 1e-4
 
 
 def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: int = int(yei.HEADER_GSPD),
@@ -176,7 +212,20 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
     def started(r):
         pass  # the headed reply parsed: success, echo, length and checksum all sound
 
-    configure = enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
+    def set_attr(name):
+        def on_reply(r):
+            setattr(ident, name, tuple(float(v) for v in r.values) if len(r.values) > 1 else int(r.values[0]))
+        return on_reply
+
+    def check(what, taken):
+        def on_reply(r):
+            if not taken(r.values):
+                raise HandshakeFailed(f"the {what} did not take (reads back {', '.join(f'{v:g}' for v in r.values)}; "
+                                      "a sensor that refuses it cannot be read as gspd reads it)")
+        return on_reply
+
+    configure = (enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
+                 + enc(0x10, EULER_ORDER_YXZ) + enc(0x74, NATURAL_AXES) + enc(0x14))
     if tare:
         configure += enc(0x60)
     steps = [
@@ -184,7 +233,16 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         Step("firmware version (0xDF)", enc(0xDF), reply=lambda: _YeiReply(0xDF, 0, set_fw)),
         Step("hardware version (0xE6)", enc(0xE6), reply=lambda: _YeiReply(0xE6, 0, set_hw)),
         Step("serial number (0xED)", enc(0xED), reply=lambda: _YeiReply(0xED, 0, set_serial)),
+        Step("Euler decomposition order (0x9C)", enc(0x9C), reply=lambda: _YeiReply(0x9C, 0, set_attr("euler_order"))),
+        Step("axis directions (0x8F)", enc(0x8F), reply=lambda: _YeiReply(0x8F, 0, set_attr("axis_directions"))),
+        Step("offset orientation (0x9F)", enc(0x9F), reply=lambda: _YeiReply(0x9F, 0, set_attr("offset"))),
         Step("response header read-back (0xDE)", configure + enc(0xDE), reply=lambda: _YeiReply(0xDE, 0, check_header)),
+        Step("Euler decomposition order read-back (0x9C)", enc(0x9C),
+             reply=lambda: _YeiReply(0x9C, 0, check("Euler decomposition order YXZ", lambda v: int(v[0]) == EULER_ORDER_YXZ))),
+        Step("axis directions read-back (0x8F)", enc(0x8F),
+             reply=lambda: _YeiReply(0x8F, 0, check("natural axis directions", lambda v: int(v[0]) == NATURAL_AXES))),
+        Step("offset orientation read-back (0x9F)", enc(0x9F),
+             reply=lambda: _YeiReply(0x9F, 0, check("offset orientation reset", _identity_quat))),
         Step("stream start (0x55)", enc(0x55, header=True), reply=lambda: _YeiReply(0x55, header, started)),
     ]
     return Session(steps), ident

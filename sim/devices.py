@@ -95,6 +95,8 @@ class VirtualYEI3Space:
         if cfg["committed_slots"]:
             committed["slots"] = yei.pad_slots(int(s, 0) for s in cfg["committed_slots"].split(","))
         committed["timing"] = (cfg["committed_interval_us"], 0xFFFFFFFF, 0)
+        committed["euler_order"] = cfg["committed_euler_order"]
+        committed["axis_directions"] = cfg["committed_axis_directions"]
         self.committed = committed
         self.out: list[tuple[float, bytes]] = []
         self.ignored = 0  # commands the device accepts and does nothing for (bootloader, calibration)

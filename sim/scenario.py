@@ -80,6 +80,8 @@ SCENARIO = Table(
                 "committed_header": Field(int, 0, 0, 0x7F, doc="header bitfield committed by earlier software (§1.11)"),
                 "committed_slots": Field(str, "", doc="comma-separated slot numbers committed earlier, '' = all empty"),
                 "committed_interval_us": Field(int, 10000, 0, 2**32 - 1, doc="committed streaming interval (default 10 ms)"),
+                "committed_euler_order": Field(int, 5, 0, 5, doc="Euler decomposition order committed earlier (command 16: 0 XYZ … 5 YXZ, the default)"),
+                "committed_axis_directions": Field(int, 0, 0, 0x3F, doc="axis directions committed earlier (command 116: axis order, bits 0x08/0x10/0x20 negate Z/Y/X)"),
                 "streaming_at_connect": Field(bool, False, doc="a previous session left it streaming (§1.11)"),
                 "stream_with_header_at_connect": Field(bool, True, doc="that leftover stream was started with 0xF9"),
                 "timestamp_start_us": Field(int, 0, 0, 2**32 - 1, doc="initial µs timestamp; near 2**32 tests the wrap"),

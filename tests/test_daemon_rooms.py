@@ -169,22 +169,37 @@ class FakeLine:
         return out
 
 
-def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD)):
+def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD), committed=None, refuses=()):
+    """A YEI that answers the start-up's reads; `committed`: its settings at power-on (euler_order,
+    axis_directions, offset); `refuses`: the settings whose set commands it ignores."""
+    settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), **(committed or {})}
+    sets = {0x10: "euler_order", 0x74: "axis_directions"}
+    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset"}
+
     def answer(data: bytes) -> bytes:
-        cmd = data[1]
-        if cmd == 0xDF:
-            return firmware
-        if cmd == 0xE6:
-            return ("TSS-USB".ljust(24) + "v2.0.1".ljust(8)).encode()
-        if cmd == 0xED:
-            return (0x12345678).to_bytes(4, "big")
-        if data.endswith(yei.encode_command(0xDE)):
-            return header_reads_back.to_bytes(4, "big")
-        if data[0] == 0xF9 and cmd == 0x55:
-            req = yei.DeviceParser()
-            req.receive_data(data)
-            return yei.encode_reply(req.next_event(), (), yei.HEADER_GSPD)
-        return b""
+        parser, out = yei.DeviceParser(), b""
+        parser.receive_data(data)
+        while (req := parser.next_event()) is not yei.NEED_DATA:
+            n = req.command.number
+            if n in sets and sets[n] not in refuses:
+                settings[sets[n]] = int(req.args[0])
+            elif n == 0x14 and "offset" not in refuses:
+                settings["offset"] = (0.0, 0.0, 0.0, 1.0)
+            elif n in reads:
+                v = settings[reads[n]]
+                out += yei.encode_reply(req, v if isinstance(v, tuple) else (v,), 0)
+            elif n == 0xDF:
+                out += firmware
+            elif n == 0xE6:
+                out += ("TSS-USB".ljust(24) + "v2.0.1".ljust(8)).encode()
+            elif n == 0xED:
+                out += (0x12345678).to_bytes(4, "big")
+            elif n == 0xDE:
+                out += header_reads_back.to_bytes(4, "big")
+            elif n == 0x55 and req.header:
+                out += yei.encode_reply(req, (), yei.HEADER_GSPD)
+        return out
+    answer.settings = settings
     return answer
 
 
@@ -201,7 +216,33 @@ def test_the_ahrs_start_up_session_reads_the_identity_and_starts_the_stream():
     assert drive(session, line).state == "done", session.error
     assert (ident.firmware, ident.hardware.split()[0], ident.serial) == ("21Aug2014A00", "TSS-USB", 0x12345678)
     assert line.written[0] == yei.encode_command(0x56) and line.written[-1] == yei.encode_command(0x55, header=True)
-    assert 0.1 <= line.t < 0.2  # the flush, then five round trips of a few ms
+    assert 0.1 <= line.t < 0.2  # the flush, then eleven round trips of a few ms
+    assert ident.overridden() == []  # its settings were gspd's already: nothing to say
+
+
+def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_says_what_it_replaced():
+    """A sensor a lab set up with the vendor's suite keeps what was committed: another Euler order,
+    negated or swapped axes, an offset orientation. Read as gspd reads it, the double loops swung by
+    30-44 deg RMS (one axis negated, the compare scenario); the session sets gspd's and reads them back."""
+    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239)})
+    session, ident = ahrs_startup(5000, tare=False, slots=SLOTS)
+    assert drive(session, FakeLine(device)).state == "done", session.error
+    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0)}
+    said = ident.overridden()
+    assert len(said) == 3 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
+    assert "axis directions 0x20" in said[1] and "0.383" in said[2]
+
+
+@pytest.mark.parametrize("setting,why", [
+    ("euler_order", "the Euler decomposition order YXZ did not take (reads back 3"),
+    ("axis_directions", "the natural axis directions did not take (reads back 32"),
+    ("offset", "the offset orientation reset did not take"),
+])
+def test_an_ahrs_that_will_not_take_gspds_frame_fails_the_start_up_naming_it(setting, why):
+    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239)},
+                        refuses=(setting,))
+    session, _ = ahrs_startup(5000, tare=False, slots=SLOTS)
+    assert drive(session, FakeLine(device)).state == "failed" and why in session.error, session.error
 
 
 @pytest.mark.parametrize("device,why", [

@@ -454,8 +454,11 @@ class FakeSystemd:
 
 def test_watchdog_is_pinged_through_an_8_s_ahrs_unplug(rig, tmp_path):
     """systemd's WatchdogSec=2s must not kill the daemon while it handles an unplugged AHRS itself
-    (SAFE, reopen with backoff), and the daemon must end RUNNING once the AHRS is back."""
-    r = rig(scenario='[[faults]]\nat = 6.0\nduration = 8.0\ndevice = "ahrs"\nkind = "unplug"\n',
+    (SAFE, reopen with backoff), and the daemon must end RUNNING once the AHRS is back. The AHRS
+    comes back with its committed settings, here not gspd's (a lab's earlier setup, one axis negated):
+    each start-up sets gspd's again and says so."""
+    r = rig(scenario='[ahrs]\ncommitted_axis_directions = 32\n'
+                     '[[faults]]\nat = 6.0\nduration = 8.0\ndevice = "ahrs"\nkind = "unplug"\n',
             config="[safe]\nrecover_s = 0.5\nhold_s = 0.2\n")
     sd = FakeSystemd(str(tmp_path / "notify.sock"), watchdog_s=2.0)
     r.daemon = subprocess.Popen([sys.executable, "-m", "gspd", "run", "--config", str(r.tmp / "rig.toml")],
@@ -477,6 +480,9 @@ def test_watchdog_is_pinged_through_an_8_s_ahrs_unplug(rig, tmp_path):
         r.daemon.send_signal(signal.SIGTERM)
         r.daemon.wait(10)
         sd.close()
+    journal = r.daemon.stderr.read()
+    said = [line for line in journal.splitlines() if "its committed settings are not gspd's" in line]
+    assert len(said) >= 2 and "axis directions 0x20 (command 116) -> the natural axes (0)" in said[0], journal[-3000:]
 
 
 def test_control_starts_with_the_zenoh_router_down_and_telemetry_connects_later(tmp_path):

@@ -263,3 +263,18 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
     assert float(np.sqrt(np.mean(err ** 2))) < 0.8 and float(np.abs(err).max()) < 3.0, (np.sqrt(np.mean(err ** 2)), np.abs(err).max())
     assert 1 <= r.stats["estimator"].resyncs <= 5
     assert np.all(r.pulses >= 900) and np.all(r.pulses <= 2100)
+
+
+@pytest.mark.parametrize("committed", [{"committed_axis_directions": 0x20}, {"committed_euler_order": 3},
+                                       {"committed_axis_directions": 0x01}])
+def test_a_sensor_set_up_in_another_frame_is_read_in_gspds(artifacts, committed):
+    """A YEI whose committed settings are not the factory's (another Euler order, negated or swapped
+    axes: a lab's earlier use of the vendor's suite): the start-up sets gspd's, and the loop is the
+    one it is on a factory-set sensor, to the last bit. Read as it was, the double loops swung by 30-44°
+    RMS (up to 122°) on the compare scenario with the X axis negated."""
+    def peak(scenario):
+        ref = reference_of(scenario)
+        r = run(CFG, scenario, Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=ref), 4.0)
+        return float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
+
+    assert peak(BASE.with_overrides(ahrs=committed)) == peak(BASE) < 5.0

@@ -164,6 +164,10 @@ class AhrsLink(Link):
         self.pending = self.decoder.feed(session.leftover)
         for problem in identity_problems(self.info.firmware, self.info.hardware):
             self.log(f"gspd: WARNING: ahrs identity: {problem}")
+        overridden = self.info.overridden()
+        if overridden:  # said at each start-up: the flash still holds them, and the lab's other software reads them
+            self.log(f"gspd: ahrs: its committed settings are not gspd's; set for this session (not committed): "
+                     f"{'; '.join(overridden)}")
 
     def pump(self, readable: bool = False) -> int:
         """Read what has arrived and decode it; frames wait in `pending`. Returns how many arrived."""
