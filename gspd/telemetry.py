@@ -200,6 +200,9 @@ class Telemetry:
             if self._outranked_now(session) or self._held_elsewhere(session):  # two rigs of one name: every tool
                 self._yield(session)                                               # would mix them, a command move both
                 return False
+            if self._stop.is_set():  # closed while it waited: declare nothing on a session nobody will close
+                self._close_quietly(session)
+                return False
             pubs = {kind: session.declare_publisher(f"{self.prefix}/{kind}") for kind in ("telemetry", "status", "event")}
             token = session.liveliness().declare_token(f"{self.prefix}/alive")
             if self.commands is not None:
@@ -240,7 +243,10 @@ class Telemetry:
 
         self._claim = [session.liveliness().declare_token(f"{claims}/{self._order}"),
                        session.liveliness().declare_subscriber(f"{claims}/*", rival, history=True)]
-        return self._outranked.wait(self.CLAIM_S)
+        end = time.monotonic() + self.CLAIM_S
+        while not self._outranked.is_set() and not self._stop.is_set() and time.monotonic() < end:
+            self._outranked.wait(0.05)  # a daemon stopped meanwhile (close) is not kept waiting
+        return self._outranked.is_set()
 
     def _yield(self, session) -> None:
         self._set_state("down", f"rig name {self.prefix.split('/', 1)[1]!r} is held by another daemon on this zenoh "

@@ -331,6 +331,33 @@ def test_two_daemons_of_one_rig_name_that_miss_each_others_alive_token_leave_one
         hub.close()
 
 
+def test_a_daemon_stopped_while_its_telemetry_waits_for_rival_claims_leaves_no_session_open():
+    """A new session waits up to Telemetry.CLAIM_S for an earlier claim of its rig name; a daemon
+    stopped meanwhile (a short `gspd run --duration`) must not go on to declare and keep a session
+    nobody closes (an unclosed zenoh session can hang interpreter exit)."""
+    import time
+
+    import zenoh
+
+    from gspd.config import load_config
+    from gspd.telemetry import Telemetry, zenoh_config
+    from test_hil import free_port
+
+    port = free_port()
+    tel = dict(load_config(None)["telemetry"], mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    hub = zenoh.open(zenoh_config(tel))
+    t = Telemetry("quick", dict(tel, listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[f"tcp/127.0.0.1:{port}"]))
+    t.CLAIM_S = 5.0  # longer than close()'s join: only a wait that sees the stop ends in time
+    try:
+        t.open()
+        time.sleep(0.3)  # the session is open, its claim declared, the wait under way
+        t.close()
+        assert not t._thread.is_alive() and t._session is None and t.state != "up"
+    finally:
+        t.close()
+        hub.close()
+
+
 def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
     """A port held by another program (pyserial's exclusive lock: 'Resource temporarily unavailable'),
     one missing, one the daemon's user may not open: each named with what it means on a lab PC."""
