@@ -339,6 +339,13 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     why = rig_name_problem(raw["rig"]["name"])
     if why:
         raise ConfigError(source, "rig.name", why)
+    for dev, example in (("ahrs", "/dev/gspd-imu"), ("servo", "/dev/gspd-ssc32")):
+        if not raw[dev]["port"].strip():  # Path('') is '.': the daemon would retry opening a folder for ever
+            raise ConfigError(source, f"{dev}.port", f"must be a serial device path (e.g. {example}), got {raw[dev]['port']!r}")
+    ports = [_beside(source, raw[dev]["port"]).resolve() for dev in ("ahrs", "servo")]  # symlinks followed while plugged
+    if ports[0] == ports[1]:
+        raise ConfigError(source, "servo.port", f"names the device ahrs.port names ({ports[0]}): the AHRS and the SSC-32 "
+                          "each need their own port")
     chans = [raw["servos"][a]["channel"] for a in AXES]
     if len(set(chans)) != len(chans):
         raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")

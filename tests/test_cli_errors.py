@@ -62,6 +62,9 @@ CASES = [
     # a bad line of the credentials file is named by its number: it may hold a password, and this is the journal
     (["config", "check", "{tmp}/creds.toml"], 78, "commands.credentials_file: {tmp}/creds.txt: line 2 is not user:password"),
     (["run", "--config", "{tmp}/blank.toml"], 78, "rig.name: must be 1–64 letters"),
+    # a port left empty opened '.' for ever; one device named twice made the two links fight for it
+    (["config", "check", "{tmp}/noport.toml"], 78, "ahrs.port: must be a serial device path (e.g. /dev/gspd-imu), got ''"),
+    (["run", "--config", "{tmp}/oneport.toml"], 78, "servo.port: names the device ahrs.port names"),
     (["cmd", "--rig", "lab/2", "neutral"], 64, "--rig: must be 1–64 letters"),
     (["monitor", "--rig", "lab*", "--duration", "1"], 64, "--rig: must be 1–64 letters"),
     (["run", "--config", "{tmp}/band.toml"], 78, "guard.lowpass_hz"),
@@ -100,6 +103,8 @@ def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words)
     (tmp_path / "binary.toml").write_bytes(b"\xb5!H<Y*\xb9\xa5 an MCAP's bytes")
     (tmp_path / "binart.toml").write_text(f'[controller]\nconfiguration = "idmpc/mixed"\nartifact = "{tmp_path / "binary.toml"}"\n')
     (tmp_path / "blank.toml").write_text('[rig]\nname = ""\n')
+    (tmp_path / "noport.toml").write_text('[ahrs]\nport = ""\n')
+    (tmp_path / "oneport.toml").write_text('[ahrs]\nport = "/dev/ttyUSB0"\n[servo]\nport = "/dev/../dev/ttyUSB0"\n')
     (tmp_path / "creds.txt").write_text("gspd:pw\noperator=s3cret\n")
     (tmp_path / "creds.toml").write_text(f'[commands]\nenabled = true\ncredentials_file = "{tmp_path / "creds.txt"}"\nusers = ["gspd"]\n')
     t0 = time.monotonic()
@@ -266,8 +271,8 @@ def test_a_secured_daemon_with_stdout_closed_runs_and_says_it_cannot_read_zenohs
     import os
 
     (tmp_path / "creds.txt").write_text("gspd:pw\nop:pw2\n")
-    (tmp_path / "sec.toml").write_text('[rig]\nname = "sec"\n[controller]\nconfiguration = "pid"\n[ahrs]\nport = "none"\n'
-                                       '[servo]\nport = "none"\n[telemetry]\nlisten = "tcp/127.0.0.1:0"\n'
+    (tmp_path / "sec.toml").write_text('[rig]\nname = "sec"\n[controller]\nconfiguration = "pid"\n[ahrs]\nport = "none-ahrs"\n'
+                                       '[servo]\nport = "none-servo"\n[telemetry]\nlisten = "tcp/127.0.0.1:0"\n'
                                        '[commands]\nenabled = true\ncredentials_file = "creds.txt"\nusers = ["op"]\n')
     r = subprocess.run([*GSPD, "run", "--config", str(tmp_path / "sec.toml"), "--duration", "1.5"], stderr=subprocess.PIPE,
                        text=True, timeout=60, preexec_fn=lambda: os.close(1))

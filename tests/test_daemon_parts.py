@@ -380,6 +380,11 @@ def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
         assert not gone.try_open(0.0) and "unplugged, or the udev rule" in gone.last_error
         denied = _os_words(PermissionError(errno.EACCES, "Permission denied"), "/dev/gspd-ssc32")
         assert denied.startswith("[Errno 13] Permission denied: ") and "dialout group" in denied
+        # a config's port that is no serial device: a file (pyserial's termios error carries no errno), a folder
+        null = Port("/dev/null", 115200)
+        assert not null.try_open(0.0) and "not a serial device" in null.last_error, null.last_error
+        folder = Port(str(tmp_path), 115200)
+        assert not folder.try_open(0.0) and "a folder, not a serial device" in folder.last_error, folder.last_error
     finally:
         os.close(held)
         os.close(slave)

@@ -103,12 +103,16 @@ OPEN_HINTS = {
     errno.EAGAIN: "another program holds it (ModemManager, a serial terminal, a second daemon): `fuser -v PATH` names it",
     errno.EBUSY: "another program holds it (ModemManager, a serial terminal, a second daemon): `fuser -v PATH` names it",
     errno.ENXIO: "no device behind it (the adapter is there but its device went away)",
+    errno.ENOTTY: "not a serial device (a file, or a device of another kind): check the config's port",
+    errno.EISDIR: "a folder, not a serial device: check the config's port",
 }
 
 
 def _os_words(exc: Exception, path: str = "PATH") -> str:
     """`[Errno 2] No such file or directory: ...what it means`, without pyserial's repetition of the path."""
     code = getattr(exc, "errno", None)
+    if not code and "Inappropriate ioctl for device" in str(exc):  # pyserial's "Could not configure port: (25, ...)"
+        code = errno.ENOTTY
     if code:
         hint = OPEN_HINTS.get(code)
         return f"[Errno {code}] {os.strerror(code)}" + (f": {hint.replace('PATH', path)}" if hint else "")
