@@ -240,8 +240,11 @@ def late_share(rec: Record) -> tuple[float, float]:
     return float(np.mean(late > LATE_WARN_S)), float(late.max())
 
 
-def check(rec: Record) -> None:
-    """Refuse data that would give a confident number from nothing."""
+def check(rec: Record, cfg: Config | None = None) -> None:
+    """Refuse data that would give a confident number from nothing, or from a servo mounted the
+    other way round: a model that turns with the command fitted to a platform that turns against it
+    ends at the fit's bounds (ωn 0.5 Hz, ζ 5, 100 ms of delay), and its fragment's uncertainty set
+    would be nonsense."""
     a = AXES[rec.axis]
     others = [i for i in range(3) if i != rec.axis]
     drift = np.degrees(np.ptp(rec.y[:, others], axis=0)).max()
@@ -252,6 +255,15 @@ def check(rec: Record) -> None:
     if resp < 0.2 * np.degrees(np.ptp(rec.u)):
         raise IdentifyError(f"{a}: the attitude moved {resp:.2f}° for {np.degrees(np.ptp(rec.u)):.1f}° of command: the "
                             "axis does not respond (servo unplugged, unpowered, or on another channel?)")
+    held = rec.u[np.clip(np.searchsorted(rec.t_cmd, rec.t_meas, side="right") - 1, 0, None)]  # the command each frame saw
+    du, dy = held - held.mean(), rec.y[:, rec.axis] - rec.y[:, rec.axis].mean()
+    gain = float(du @ dy / (du @ du))
+    if gain < 0:
+        d = cfg["servos"][a]["direction"] if cfg is not None else None
+        to = f"set servos.{a}.direction = {-d}" if d is not None else f"flip servos.{a}.direction"
+        raise IdentifyError(f"{a}: the platform turned against the command ({gain:+.2f}° per commanded °): the servo turns "
+                            f"the other way from its config: {to} (a servo mounted mirrored, or its linkage reversed), then "
+                            "identify again. The daemon would run such an axis away to its travel stop")
 
 
 def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, phase_s: float, serial_s: float,
@@ -389,13 +401,13 @@ def identify_axis(cfg: Config, scenario, axis: int, progress=lambda frac: None) 
         return run(cfg, scenario, axis, progress, step_rad=step_rad)
 
     rec = run_()
-    check(rec)
+    check(rec, cfg)
     f = fit(rec, cfg)
     if not f.slew_reached:
         s = cfg["servos"][AXES[axis]]
         step = 3.0 * 1.5 * math.radians(s["slew_deg_s"]) / (2 * math.pi * f.natural_freq_hz)
         rec2 = run_(step)
-        check(rec2)
+        check(rec2, cfg)
         f2 = fit(rec2, cfg)
         if f2.slew_reached or f2.slew_deg_s > f.slew_deg_s:
             rec, f = rec2, f2
@@ -696,7 +708,7 @@ def main(args) -> int:
             recs.append(rec)
     fits = []
     for rec in recs:
-        check(rec)
+        check(rec, cfg)
         f = fit(rec, cfg)
         fits.append(f)
         share, worst = late_share(rec)

@@ -11,7 +11,7 @@ import pytest
 
 from firmware_protocol import ssc32
 from gspd import identify as idn
-from gspd.config import AXES, load_config
+from gspd.config import AXES, config_from_dict, load_config
 from sim.scenario import scenario_from_dict
 
 pytestmark = pytest.mark.design  # simulated rig time and least-squares fits: seconds each
@@ -87,6 +87,18 @@ def test_a_servo_that_does_not_respond_is_refused():
     rec = idn.run(cfg, sc, 1)
     with pytest.raises(idn.IdentifyError, match="does not respond"):
         idn.check(rec)
+
+
+def test_a_servo_that_turns_the_other_way_is_refused_naming_the_key():
+    """A servo mounted mirrored (the rig's direction is not the config's): fitted as it was, the model
+    ended at the fit's bounds (0.5 Hz, ζ 5, 100 ms) and its fragment's set was [-26, 28]; under the
+    daemon every controller ran the axis to its travel stop (32-33° RMS on the compare scenario)."""
+    cfg = load_config()
+    rec = idn.run(cfg, scenario(servos={"roll": {"direction": -1}}), 2)
+    with pytest.raises(idn.IdentifyError, match=r"roll: the platform turned against the command \(-0\.9.*set servos\.roll\.direction = -1"):
+        idn.check(rec, cfg)
+    flipped = config_from_dict({"servos": {"roll": {"direction": -1}}})  # the config that says so: the same rig passes
+    idn.check(idn.run(flipped, scenario(servos={"roll": {"direction": -1}}), 2), flipped)
 
 
 def test_a_moving_base_is_refused():
