@@ -385,6 +385,11 @@ def fit(rec: Record, cfg: Config) -> Fit:
     reached = int(np.sum(runs >= 0.010)) >= 2
     if not reached:
         h[2] = math.inf
+    for i, (name, unit) in enumerate((("natural frequency", "Hz"), ("damping", ""))):
+        if min(x[i] - lo[i], hi[i] - x[i]) <= 1e-3 * (hi[i] - lo[i]):  # the search stopped at its bound, not a minimum
+            raise IdentifyError(f"{a}: the fit ended at the bound of its {name} ({x[i]:g}{' ' + unit if unit else ''}; "
+                                f"residual {np.degrees(np.sqrt(np.mean(r ** 2))):.2f}° RMS): a second-order servo does not "
+                                "describe this axis's response; check the servo, its linkage and its supply")
     return Fit(a, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
                {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3])},
                float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total, reached, db,

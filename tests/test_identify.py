@@ -97,6 +97,8 @@ def test_a_servo_that_turns_the_other_way_is_refused_naming_the_key():
     rec = idn.run(cfg, scenario(servos={"roll": {"direction": -1}}), 2)
     with pytest.raises(idn.IdentifyError, match=r"roll: the platform turned against the command \(-0\.9.*set servos\.roll\.direction = -1"):
         idn.check(rec, cfg)
+    with pytest.raises(idn.IdentifyError, match="the fit ended at the bound of its natural frequency"):
+        idn.fit(rec, cfg)  # and a fit that stops at its bounds is no number either, whatever the cause
     flipped = config_from_dict({"servos": {"roll": {"direction": -1}}})  # the config that says so: the same rig passes
     idn.check(idn.run(flipped, scenario(servos={"roll": {"direction": -1}}), 2), flipped)
 
