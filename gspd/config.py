@@ -139,6 +139,7 @@ CONFIG = Table(
                 "solver_fail_streak": Field(int, 25, 1, 100000, doc="consecutive MPC fallbacks that count as a fault"),
                 "overrun_streak": Field(int, 20, 1, 100000, doc="consecutive overrun ticks that count as a fault"),
                 "unresponsive_resyncs": Field(int, 2, 1, 1000, doc="estimator resyncs within 5 s that count as the servos not moving as commanded (servo_unresponsive: their supply VS off, a servo jammed, unplugged or on another channel); a resync is the attitude staying more than estimator.max_jump_deg from the estimate for 0.1 s, where the frames themselves are sound"),
+                "unheld_s": Field(float, 2.0, 0.1, 600.0, doc="an axis beyond guard.max_error_deg from where it was commanded (the controller's error, or on a locked axis the part of its target the servo's reach from the base takes away) this long, whichever controller has the gimbal (the fallback in DEGRADED, or a PID configuration, which no guard hands over), counts as the servos not moving as commanded (servo_unresponsive: a servo turning the other way from its servos.<axis>.direction, jammed, unpowered or on another channel, or a base beyond the servo's reach)"),
                 "reopen_backoff_s": Field(float, 0.2, 0.01, 60.0, doc="first retry delay when a port is lost (doubles to 5 s)"),
             }
         ),

@@ -71,6 +71,10 @@ RULES = [
      ["servo_unresponsive"]),
     (Observations(ahrs_ready=True, servo_ready=True, running=True, resyncs_recent=SAFE["unresponsive_resyncs"] - 1), []),
     (Observations(ahrs_ready=True, servo_ready=True, resyncs_recent=99), []),  # not running: nothing commanded
+    # far from where it was commanded for safe.unheld_s, whichever controller has it: the same fault
+    (Observations(ahrs_ready=True, servo_ready=True, running=True, unheld_s=SAFE["unheld_s"]), ["servo_unresponsive"]),
+    (Observations(ahrs_ready=True, servo_ready=True, running=True, unheld_s=0.99 * SAFE["unheld_s"]), []),
+    (Observations(ahrs_ready=True, servo_ready=True, unheld_s=99.0), []),
 ]
 
 

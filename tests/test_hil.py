@@ -397,6 +397,32 @@ def test_after_the_servos_supply_was_off_the_loop_comes_back(rig, artifact):
     assert r.daemon.wait(5) == 0
 
 
+def test_a_servo_that_turns_the_other_way_goes_safe_and_says_which_key(rig, artifact):
+    """The roll servo turns the other way from servos.roll.direction (mounted mirrored): the double
+    loop runs it off, the guard hands it to the PID, which runs it to its travel stop. The estimator
+    then reads a base 100° off and the reference generator holds the level target at the servo's
+    edge, a reference the platform does follow: before, DEGRADED at the stop for good (-54° roll,
+    nothing said of why). Now safe.unheld_s (2 s) far from the commanded target is servo_unresponsive:
+    SAFE at the safe pose, retried with a doubling wait, and an `unheld` event that names the key."""
+    cfg = load_config()
+    r = rig(scenario="[servos.roll]\ndirection = -1\n", configuration="idmpc/mixed", artifact=artifact)
+    r.start()
+    running = r.wait_mode("RUNNING", 45)
+    safe = r.wait_mode("SAFE", 15)
+    assert safe["reason"] == "servo_unresponsive" and safe["t"] - running["t"] < 4.0, (running, safe)
+    unheld = [e for e in r.sub.decoded("event") if e["kind"] == "unheld"]
+    assert unheld and unheld[0]["axis"] == "roll" and "servos.roll.direction" in unheld[0]["reason"], unheld
+    assert unheld[0]["off_deg"] > cfg["guard"]["max_error_deg"]
+    time.sleep(1.0)
+    tel = r.sub.decoded("telemetry")
+    held = [m for m in tel if m["mode"] == "SAFE" and m["t"] > safe["t"] + cfg["safe"]["hold_s"] + 0.3]
+    centre = round(cfg["servos"]["roll"]["center_us"])
+    assert held and all(abs(m["pulse_us"][2] - centre) <= 1 for m in held)  # parked, not pushed against the stop
+    assert pulses_ok(tel)
+    r.daemon.send_signal(signal.SIGTERM)
+    assert r.daemon.wait(5) == 0
+
+
 class FakeSystemd:
     """A NOTIFY_SOCKET that enforces WatchdogSec as systemd does: a gap between WATCHDOG=1 pings
     longer than `watchdog_s` kills the service (SIGABRT) and is recorded. As systemd, it arms the

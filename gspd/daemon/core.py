@@ -30,7 +30,7 @@ from ..config import AXES, Config, credentials, tls_files
 from ..control.estimator import RESYNC_S, sway_hz
 from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
-from ..control.reference import Limits, ReferenceGenerator
+from ..control.reference import LOCK, Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
 from ..io.devices import AhrsLink, ServoLink
 from ..io.ports import Port, PortLost
@@ -144,6 +144,11 @@ class Daemon:
         self._obs = Observations()
         self._overrun_streak = 0
         self._resyncs: collections.deque[float] = collections.deque()  # when the running estimator resynced
+        self._max_error = math.radians(cfg["guard"]["max_error_deg"])
+        self._unheld_since: float | None = None  # since when the attitude error has been beyond guard.max_error_deg
+        self._unheld_said = False
+        self._unheld_far = np.zeros(3)
+        self._unheld_axis, self._unheld_off = 0, 0.0
         self._next_overrun_event = 0.0
         self._tick_compute_us = self._tick_jitter_us = 0.0  # the previous tick's, for the telemetry record
         self._sent_at = 0.0
@@ -332,7 +337,41 @@ class Daemon:
         while self._resyncs and self._resyncs[0] < self.t - UNRESPONSIVE_WINDOW_S:
             self._resyncs.popleft()
         o.resyncs_recent = len(self._resyncs)
+        o.unheld_s = 0.0 if self._unheld_since is None else self.t - self._unheld_since
         return o
+
+    def _watch_unheld(self) -> None:
+        """Time how far the gimbal is from where it was commanded, on any axis: the controller's error
+        against the reference, and on a locked axis the reach the goal lost against the target (the
+        reference generator holds a goal the servo cannot reach from the base at the edge, so a base
+        estimate run off with a servo that turns the other way gives a reference the platform does
+        follow). Beyond guard.max_error_deg for safe.unheld_s is servo_unresponsive; said once."""
+        ref, far = self.reference, self._unheld_far
+        np.abs(self.pipeline.error, out=far)
+        for i in range(3):
+            if ref.mode[i] == LOCK:
+                travel = ref.lim.travel[i]
+                far[i] = max(far[i], abs(min(max(ref.target[i], -travel), travel) - ref.goal[i]))
+        worst = int(np.argmax(far))
+        if far[worst] <= self._max_error:
+            self._unheld_since, self._unheld_said = None, False
+            return
+        self._unheld_axis, self._unheld_off = worst, float(far[worst])
+        if self._unheld_since is None:
+            self._unheld_since = self.t
+
+    def _say_unheld(self) -> None:
+        """The event that explains a servo_unresponsive from safe.unheld_s, once, before its transition."""
+        if self._unheld_said or self._obs.unheld_s < self.cfg["safe"]["unheld_s"]:
+            return
+        self._unheld_said = True
+        a, off = AXES[self._unheld_axis], math.degrees(self._unheld_off)
+        self.event("unheld", axis=a, off_deg=round(off, 1), seconds=self.cfg["safe"]["unheld_s"],
+                   controller=self.pipeline.configuration,
+                   reason=f"{a} stayed {off:.1f}° from where it was commanded for {self.cfg['safe']['unheld_s']:g} s "
+                          f"(safe.unheld_s; beyond guard.max_error_deg) under {self.pipeline.configuration}: the servos do "
+                          f"not move as commanded: the {a} servo turning the other way from servos.{a}.direction (gspd "
+                          "identify checks it), jammed, unpowered or on another channel, or a base beyond the servo's reach")
 
     def _count_resyncs(self) -> None:
         """A resync of the running pipeline's estimator (gspd.control.estimator.RESYNC_S): an event
@@ -361,6 +400,7 @@ class Daemon:
         self._poll_links(now)
         fresh = self._read_ahrs(now)
         bits = detect(self._observe(fresh), self.cfg["safe"])
+        self._say_unheld()
         was = self.mode
         for e in self.supervisor.step(now, bits, fresh):
             self.event(e.kind, **e.fields)
@@ -376,6 +416,7 @@ class Daemon:
                 self.injector.apply(self.pipeline, self.t)
             self._pulses[:] = self.pipeline.tick(g.angles, g.rates, fresh)
             self._count_resyncs()
+            self._watch_unheld()
             if self.pipeline is self.primary and self.primary.double and self.loopguard is not None:
                 why = self.loopguard.update(self.pipeline.error, self.pipeline.correction, self.pipeline.ref_rate)
                 if why is not None:
@@ -406,6 +447,7 @@ class Daemon:
             self.loopguard.reset()
         self._overrun_streak = 0
         self._resyncs.clear()  # a new episode: resyncs before the SAFE spell do not count in it
+        self._unheld_since, self._unheld_said = None, False
 
     def _degrade(self, why: str) -> None:
         """The guard tripped: the fallback baseline takes the gimbal from the pulses just computed

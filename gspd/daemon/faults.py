@@ -43,6 +43,7 @@ class Observations:
     solver_fail_streak: int = 0
     overrun_streak: int = 0
     resyncs_recent: int = 0  # the running pipeline's estimator resyncs in the last UNRESPONSIVE_WINDOW_S
+    unheld_s: float = 0.0  # how long the attitude error has been beyond guard.max_error_deg (safe.unheld_s)
 
 
 def detect(o: Observations, safe: dict) -> int:
@@ -64,6 +65,6 @@ def detect(o: Observations, safe: dict) -> int:
             bits |= FAULTS["solver"]
         if o.overrun_streak >= safe["overrun_streak"]:
             bits |= FAULTS["overrun"]
-        if o.resyncs_recent >= safe["unresponsive_resyncs"]:
+        if o.resyncs_recent >= safe["unresponsive_resyncs"] or o.unheld_s >= safe["unheld_s"]:
             bits |= FAULTS["servo_unresponsive"]
     return bits
