@@ -363,3 +363,38 @@ def test_servo_unresponsive_back_to_back_waits_twice_as_long_each_time():
     assert ev[0].kind == "recovered" and ev[0].fields["waited_s"] == pytest.approx(r, abs=0.002)
     sup.step(t, STALE, False)  # another fault is not backed off
     assert sup.recover_wait() == r
+
+
+def test_unheld_counts_a_base_beyond_the_reach_not_a_target_an_operator_put_beyond_it():
+    """What safe.unheld_s times, per tick: the controller's error, and on a locked axis whose base is
+    itself beyond the servo's reach what the reach took from the target (a reversed servo's run-off
+    estimate: a base 108° off, level held at the edge, no error against the reference). A target out
+    of reach of a base within it (pitch -50° on a base pitched 20°) is held at the edge, not timed."""
+    import math
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from gspd.control.reference import LOCK, Limits, ReferenceGenerator
+    from gspd.daemon.core import Daemon
+
+    reach = math.radians(54.0)
+    d = Daemon.__new__(Daemon)  # only what the rule reads
+    d.reference = ReferenceGenerator(Limits(travel=(reach,) * 3, vmax=1.0, amax=5.0, rate_timeout_s=1.0, reach=(reach,) * 3))
+    d.pipeline = SimpleNamespace(error=np.zeros(3))
+    d._max_error, d._unheld_far, d._unheld_since, d._unheld_said, d.t = math.radians(10.0), np.zeros(3), None, False, 0.0
+
+    def far_after(base_deg, target_deg=(0.0, 0.0, 0.0)):
+        for i, a in enumerate(target_deg):
+            d.reference.set_axis(i, LOCK, math.radians(a))
+        d._unheld_since = None
+        d.reference.update(0.0, np.radians(base_deg))
+        d.t = 0.0
+        d._watch_unheld()
+        return None if d._unheld_since is None else round(math.degrees(d._unheld_off), 1)
+
+    assert far_after([0.0, 0.0, -108.0]) == 54.0  # the reversed roll servo's estimate: timed
+    assert far_after([20.0, 0.0, 0.0], [-50.0, 0.0, 0.0]) is None  # the operator's target beyond the reach
+    assert far_after([0.0, 0.0, 60.0]) is None  # a base 6° beyond the reach: within guard.max_error_deg
+    d.pipeline.error[1] = math.radians(-12.0)
+    assert far_after([0.0, 0.0, 0.0]) == 12.0  # the controller's own error, whatever the base

@@ -342,14 +342,16 @@ class Daemon:
 
     def _watch_unheld(self) -> None:
         """Time how far the gimbal is from where it was commanded, on any axis: the controller's error
-        against the reference, and on a locked axis the reach the goal lost against the target (the
-        reference generator holds a goal the servo cannot reach from the base at the edge, so a base
-        estimate run off with a servo that turns the other way gives a reference the platform does
-        follow). Beyond guard.max_error_deg for safe.unheld_s is servo_unresponsive; said once."""
+        against the reference, and on a locked axis whose base (as the estimator sees it) is itself
+        beyond the servo's reach, what that reach took from the target. The reference generator holds
+        such a goal at the edge of the reach, so a base estimate run off with a servo that turns the
+        other way gives a reference the platform does follow; a target out of reach of a base within
+        it (pitch -50° on a base pitched 20°) is an operator's, held at the edge as before. Beyond
+        guard.max_error_deg for safe.unheld_s is servo_unresponsive (`_say_unheld` says why, once)."""
         ref, far = self.reference, self._unheld_far
         np.abs(self.pipeline.error, out=far)
         for i in range(3):
-            if ref.mode[i] == LOCK:
+            if ref.mode[i] == LOCK and abs(ref.base[i]) > ref.lim.reach[i]:
                 travel = ref.lim.travel[i]
                 far[i] = max(far[i], abs(min(max(ref.target[i], -travel), travel) - ref.goal[i]))
         worst = int(np.argmax(far))
@@ -384,8 +386,9 @@ class Daemon:
         self.event("resync", axes=far, gap_deg=[round(math.degrees(g), 1) for g in est.resync_gap],
                    reason=f"the attitude stayed more than {math.degrees(est.max_jump):g}° from where the estimator had the "
                           f"platform for {RESYNC_S:g} s ({', '.join(far) or 'all axes'}); the estimate restarts from the "
-                          "sample. The servos did not move as commanded (their supply VS off? a servo jammed, unplugged or "
-                          "on another channel?), or the base turned faster than the estimator models")
+                          "sample. The servos did not move as commanded (their supply VS off? a servo jammed, unplugged, "
+                          "on another channel, or turning the other way from its servos.<axis>.direction?), or the base "
+                          "turned faster than the estimator models")
 
     def _tick(self, now: float) -> None:
         if self.commands is not None and self.commands.inbox:
