@@ -160,7 +160,6 @@ class Session:
 # not share either.
 EULER_ORDER_YXZ = 5
 NATURAL_AXES = 0
-NO_OFFSET = (0.0, 0.0, 0.0, 1.0)
 
 
 @dataclass

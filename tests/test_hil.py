@@ -501,6 +501,8 @@ def test_watchdog_is_pinged_through_an_8_s_ahrs_unplug(rig, tmp_path):
         trans = [(e["to"], e.get("reason", "")) for e in r.sub.decoded("event") if e["kind"] == "transition"]
         assert any(to == "SAFE" and "ahrs_lost" in why for to, why in trans), trans
         assert trans[-1][0] == "RUNNING", trans
+        ups = [e for e in r.sub.decoded("event") if e["kind"] == "link" and e["device"] == "ahrs" and e["state"] == "up"]
+        assert len(ups) >= 2 and all(e["replaced"] and "axis directions 0x20" in e["replaced"][0] for e in ups), ups
         assert sd.max_gap < sd.watchdog_s, sd.max_gap  # pinged every WATCHDOG_USEC/4 = 0.5 s, in SAFE too
         statuses = [m for _, m in sd.messages if m.startswith("STATUS=SAFE")]
         assert statuses, "health goes in STATUS="

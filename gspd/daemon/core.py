@@ -301,7 +301,8 @@ class Daemon:
         if self.ahrs.poll(now):
             self.guard.new_link(self.ahrs.decoder.stats)
             i = self.ahrs.info
-            self.event("link", device="ahrs", state="up", firmware=i.firmware, hardware=i.hardware.strip(), serial=i.serial)
+            self.event("link", device="ahrs", state="up", firmware=i.firmware, hardware=i.hardware.strip(), serial=i.serial,
+                       replaced=i.overridden())
 
     def _wait_frame(self, timeout: float) -> None:
         """Wait up to `timeout` for AHRS bytes; decode them; note when a frame completed."""
