@@ -13,7 +13,7 @@ read the header back (committed settings can refuse it), then start the stream w
 The settings that decide what the output means (the Euler decomposition, the axis directions, the
 offset orientation) are read first, set to gspd's and read back: a sensor a lab once set up with
 the vendor's suite and committed would otherwise be read in another frame (the double loops swung
-by 30-44 deg RMS on a virtual sensor with one axis negated).
+by 36-44 deg RMS on a virtual sensor with one axis negated).
 SSC-32: `VER` must answer with a CR-terminated line (an unpowered logic side does not: Lynxmotion
 SSC-32U User Guide, "VER").
 """

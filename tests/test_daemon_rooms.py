@@ -227,7 +227,7 @@ def test_the_ahrs_start_up_session_reads_the_identity_and_starts_the_stream():
 def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_says_what_it_replaced():
     """A sensor a lab set up with the vendor's suite keeps what was committed: another Euler order,
     negated or swapped axes, an offset orientation. Read as gspd reads it, the double loops swung by
-    30-44 deg RMS (one axis negated, the compare scenario); the session sets gspd's and reads them back."""
+    36-44 deg RMS (one axis negated, the compare scenario); the session sets gspd's and reads them back."""
     device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239)})
     session, ident = ahrs_startup(5000, tare=False, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "done", session.error

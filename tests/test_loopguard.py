@@ -270,7 +270,7 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
 def test_a_sensor_set_up_in_another_frame_is_read_in_gspds(artifacts, committed):
     """A YEI whose committed settings are not the factory's (another Euler order, negated or swapped
     axes: a lab's earlier use of the vendor's suite): the start-up sets gspd's, and the loop is the
-    one it is on a factory-set sensor, to the last bit. Read as it was, the double loops swung by 30-44°
+    one it is on a factory-set sensor, to the last bit. Read as it was, the double loops swung by 36-44°
     RMS (up to 122°) on the compare scenario with the X axis negated."""
     def peak(scenario):
         ref = reference_of(scenario)
