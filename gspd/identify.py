@@ -240,7 +240,7 @@ def late_share(rec: Record) -> tuple[float, float]:
     return float(np.mean(late > LATE_WARN_S)), float(late.max())
 
 
-def check(rec: Record, cfg: Config | None = None) -> None:
+def check(rec: Record, cfg: Config) -> None:
     """Refuse data that would give a confident number from nothing, or from a servo mounted the
     other way round: a model that turns with the command fitted to a platform that turns against it
     ends at the fit's bounds (ωn 0.5 Hz, ζ 5, 100 ms of delay), and its fragment's uncertainty set
@@ -259,10 +259,9 @@ def check(rec: Record, cfg: Config | None = None) -> None:
     du, dy = held - held.mean(), rec.y[:, rec.axis] - rec.y[:, rec.axis].mean()
     gain = float(du @ dy / (du @ du))
     if gain < 0:
-        d = cfg["servos"][a]["direction"] if cfg is not None else None
-        to = f"set servos.{a}.direction = {-d}" if d is not None else f"flip servos.{a}.direction"
         raise IdentifyError(f"{a}: the platform turned against the command ({gain:+.2f}° per commanded °): the servo turns "
-                            f"the other way from its config: {to} (a servo mounted mirrored, or its linkage reversed), then "
+                            f"the other way from its config: set servos.{a}.direction = {-cfg['servos'][a]['direction']} (a "
+                            "servo mounted mirrored, or its linkage reversed), then "
                             "identify again. The daemon would run such an axis away to its travel stop")
 
 
@@ -386,7 +385,7 @@ def fit(rec: Record, cfg: Config) -> Fit:
     if not reached:
         h[2] = math.inf
     for i, (name, unit) in enumerate((("natural frequency", "Hz"), ("damping", ""))):
-        if min(x[i] - lo[i], hi[i] - x[i]) <= 1e-3 * (hi[i] - lo[i]):  # the search stopped at its bound, not a minimum
+        if min(res.x[i] - lo[i], hi[i] - res.x[i]) <= 1e-3 * (hi[i] - lo[i]):  # the search stopped at its bound, not a minimum
             raise IdentifyError(f"{a}: the fit ended at the bound of its {name} ({x[i]:g}{' ' + unit if unit else ''}; "
                                 f"residual {np.degrees(np.sqrt(np.mean(r ** 2))):.2f}° RMS): a second-order servo does not "
                                 "describe this axis's response; check the servo, its linkage and its supply")

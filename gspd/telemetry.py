@@ -250,7 +250,8 @@ class Telemetry:
 
     def _yield(self, session) -> None:
         self._set_state("down", f"rig name {self.prefix.split('/', 1)[1]!r} is held by another daemon on this zenoh "
-                        f"network (its {self.prefix}/alive token): give each rig its own rig.name; nothing is "
+                        f"network (its {self.prefix}/alive token, or its earlier claim of the name): give each rig its "
+                        "own rig.name; nothing is "
                         "published or commanded meanwhile")
         self._close_quietly(session)
 

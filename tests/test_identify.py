@@ -86,7 +86,7 @@ def test_a_servo_that_does_not_respond_is_refused():
     sc = scenario(**{"servos": {"yaw": {"channel": 7}}})  # the yaw servo is not where the config says
     rec = idn.run(cfg, sc, 1)
     with pytest.raises(idn.IdentifyError, match="does not respond"):
-        idn.check(rec)
+        idn.check(rec, cfg)
 
 
 def test_a_servo_that_turns_the_other_way_is_refused_naming_the_key():
@@ -108,7 +108,7 @@ def test_a_moving_base_is_refused():
     sc = scenario(base={"sinusoid": [{"axis": "roll", "amplitude_deg": 2.0, "frequency_hz": 0.5}]})
     rec = idn.run(cfg, sc, 0)
     with pytest.raises(idn.IdentifyError, match="base moved"):
-        idn.check(rec)
+        idn.check(rec, cfg)
 
 
 @pytest.mark.cli

@@ -140,6 +140,15 @@ class ReferenceGenerator:
         """The vehicle's attitude as of the last `update` (rad)."""
         return self._base
 
+    def reach_taken(self, i: int) -> float:
+        """On a locked axis whose base is itself beyond the servo's reach, how far the goal held at the
+        reach's edge is from the (travel-clamped) target, rad; 0 otherwise. A target an operator put out
+        of reach of a base within it is not counted: that is the edge doing its job."""
+        if self.mode[i] != LOCK or abs(self._base[i]) <= self.lim.reach[i]:
+            return 0.0
+        lim = self.lim.travel[i]
+        return abs(min(max(self.target[i], -lim), lim) - self.goal[i])
+
     def reachable(self, i: int, angle: float) -> bool:
         """Whether an earth-frame goal of `angle` is within the servo's reach from the base now."""
         return abs(angle - self._base[i]) <= self.lim.reach[i]

@@ -30,7 +30,7 @@ from ..config import AXES, Config, credentials, tls_files
 from ..control.estimator import RESYNC_S, sway_hz
 from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
-from ..control.reference import LOCK, Limits, ReferenceGenerator
+from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
 from ..io.devices import AhrsLink, ServoLink
 from ..io.ports import Port, PortLost
@@ -349,12 +349,10 @@ class Daemon:
         other way gives a reference the platform does follow; a target out of reach of a base within
         it (pitch -50° on a base pitched 20°) is an operator's, held at the edge as before. Beyond
         guard.max_error_deg for safe.unheld_s is servo_unresponsive (`_say_unheld` says why, once)."""
-        ref, far = self.reference, self._unheld_far
+        far = self._unheld_far
         np.abs(self.pipeline.error, out=far)
         for i in range(3):
-            if ref.mode[i] == LOCK and abs(ref.base[i]) > ref.lim.reach[i]:
-                travel = ref.lim.travel[i]
-                far[i] = max(far[i], abs(min(max(ref.target[i], -travel), travel) - ref.goal[i]))
+            far[i] = max(far[i], self.reference.reach_taken(i))
         worst = int(np.argmax(far))
         if far[worst] <= self._max_error:
             self._unheld_since, self._unheld_said = None, False
