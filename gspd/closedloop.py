@@ -23,6 +23,7 @@ from . import effort
 from .config import AXES, Config
 from .control.pipeline import Pipeline
 from .io.devices import SLOTS, SessionRunner
+from .io.mount import MountedDecoder, platform_decoder
 
 SERVO_CENTRE_S = 0.05  # rig time of the centring move
 LOOP_START_S = 0.11  # rig time of the first tick (flush 0.061 s: the stream starts at 0.10 s, as it did)
@@ -81,7 +82,7 @@ class Run:
     load: dict | None = None  # what the servos turn (gspd.effort): with the rates, the moment figures
 
 
-def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
+def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder | MountedDecoder:
     """The daemon's hand-shake in simulated time: centre the servos, then the very AHRS start-up
     session the daemon drives (no tare: the virtual sensor's frame is the world's, its base moves)."""
     centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
@@ -100,7 +101,7 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder:
         rig.advance(0.001)
     if session.state != "done":
         raise RuntimeError(f"AHRS start-up failed: {session.error}")
-    dec = yei.StreamDecoder(SLOTS, yei.HEADER_GSPD)
+    dec = platform_decoder(yei.StreamDecoder(SLOTS, yei.HEADER_GSPD), cfg["ahrs"]["mount"], False)
     dec.feed(session.leftover)
     # The first tick at the same rig time as before the session existed: the base motion's phase
     # against the reference, and the frames' against the ticks, are part of a lockstep run's figures.

@@ -43,6 +43,18 @@ def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
 
 
 # Seed 003 Table 2: pitch Hitec 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (4.8 V).
+# How the AHRS sits on the platform (gspd.io.mount): shared with the virtual rig's scenarios, where
+# it is how the virtual sensor is mounted, so a config and a rig agree in the same words.
+MOUNT = Table(
+    {
+        "yaw_deg": Field(float, 0.0, -180.0, 180.0, doc="the sensor turned about the platform's up axis (Y), first"),
+        "pitch_deg": Field(float, 0.0, -180.0, 180.0, doc="then about its right axis (X)"),
+        "roll_deg": Field(float, 0.0, -180.0, 180.0, doc="then about its forward axis (Z)"),
+    },
+    doc="the AHRS's orientation on the platform, as YXZ Euler angles of the sensor's axes in the platform's "
+        "(the attitude's own convention); 0, 0, 0 = its axes are the platform's (X right, Y up, Z forward)",
+)
+
 SERVOS = Table(
     {
         "pitch": servo_table(0, 857.0, "slew limit (seed 003 Table 2: 857°/s)"),
@@ -63,6 +75,7 @@ CONFIG = Table(
                 "baud": Field(int, 115200, choices=(9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600), doc="AHRS baud rate"),
                 "filter_rate_hz": Field(float, 250.0, 10.0, 1300.0, doc="AHRS filter rate (≤ 250 Hz Kalman)"),
                 "latency_s": Field(float, 0.004, 0.0, 0.1, doc="AHRS sample-to-output latency, for the design model"),
+                "mount": MOUNT,
             }
         ),
         "servo": Table(
@@ -310,7 +323,8 @@ class Config:
     def design_fingerprint(self) -> str:
         """Hash of every parameter the design model and synthesis are built from."""
         keys = ("servos", "ahrs", "servo", "loop", "model", "design")
-        blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk != "port"} for k in keys}  # paths do not shape K
+        # paths do not shape K, nor does how the AHRS sits (the host reads the platform through it)
+        blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk not in ("port", "mount")} for k in keys}
         blob["decouple"] = self.raw["controller"]["decouple"]  # the coupling the design sees (gspd.model.design_coupling)
         return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 

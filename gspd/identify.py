@@ -133,7 +133,7 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
     ts_start = rig.ahrs.timestamp_us(t0)
     truth = {"frame_phase_s": (-t0) % (cfg["servo"]["frame_ms"] * 1e-3),
              "sample_t": np.array([((x - ts_start + 2 ** 31) % 2 ** 32 - 2 ** 31) * 1e-6 for x in ts])}
-    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor, truth)
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor, truth)
 
 
 def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: float | None = None,
@@ -149,7 +149,8 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
 
     rate = cfg["loop"]["rate_hz"]
     back = cfg["safe"]["reopen_backoff_s"]
-    ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], back), int(round(1e6 / rate)), False, log)
+    ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], back), int(round(1e6 / rate)), False, log,
+                    cfg["ahrs"]["mount"])
     servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], back),
                       [cfg["servos"][a]["channel"] for a in AXES], log)
     lim = Limits(cfg)
@@ -206,7 +207,7 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
     if not ts or any(x is None for x in ts):
         raise IdentifyError("the AHRS frames carry no timestamp: the start-up session must program the timestamp header")
     sensor = np.unwrap(np.array(ts, dtype=float), period=2.0 ** 32) * 1e-6
-    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.array(ys, dtype=float), sensor)
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor)
 
 
 def deadband_from_stairs(rec: Record, us_per_rad: float) -> tuple[float, float]:
@@ -241,13 +242,16 @@ def late_share(rec: Record) -> tuple[float, float]:
 
 
 def check(rec: Record, cfg: Config) -> None:
-    """Refuse data that would give a confident number from nothing, or from a servo mounted the
-    other way round: a model that turns with the command fitted to a platform that turns against it
-    ends at the fit's bounds (ωn 0.5 Hz, ζ 5, 100 ms of delay), and its fragment's uncertainty set
-    would be nonsense."""
+    """Refuse data that would give a confident number from nothing, from a sensor that reads another
+    axis, or from a servo mounted the other way round: a model that turns with the command fitted to a
+    platform that turns against it ends at the fit's bounds (ωn 0.5 Hz, ζ 5, 100 ms of delay), and its
+    fragment's uncertainty set would be nonsense."""
     a = AXES[rec.axis]
+    turn = Turn.of(rec)
+    check_mount(rec, turn, cfg)
     others = [i for i in range(3) if i != rec.axis]
-    drift = np.degrees(np.ptp(rec.y[:, others], axis=0)).max()
+    # what the command does not explain (a sensor a few degrees off its mount turns the others with it)
+    drift = np.degrees(np.ptp(turn.residual[:, others], axis=0)).max()
     if drift > 1.0:
         raise IdentifyError(f"{a}: the base moved during the run (the other axes' attitude moved {drift:.1f}°; "
                             "identification needs the base still)")
@@ -255,14 +259,109 @@ def check(rec: Record, cfg: Config) -> None:
     if resp < 0.2 * np.degrees(np.ptp(rec.u)):
         raise IdentifyError(f"{a}: the attitude moved {resp:.2f}° for {np.degrees(np.ptp(rec.u)):.1f}° of command: the "
                             "axis does not respond (servo unplugged, unpowered, or on another channel?)")
-    held = rec.u[np.clip(np.searchsorted(rec.t_cmd, rec.t_meas, side="right") - 1, 0, None)]  # the command each frame saw
-    du, dy = held - held.mean(), rec.y[:, rec.axis] - rec.y[:, rec.axis].mean()
+    du, dy = turn.du, rec.y[:, rec.axis] - rec.y[:, rec.axis].mean()
     gain = float(du @ dy / (du @ du))
     if gain < 0:
         raise IdentifyError(f"{a}: the platform turned against the command ({gain:+.2f}° per commanded °): the servo turns "
                             f"the other way from its config: set servos.{a}.direction = {-cfg['servos'][a]['direction']} (a "
-                            "servo mounted mirrored, or its linkage reversed), then "
-                            "identify again. The daemon would run such an axis away to its travel stop")
+                            "servo mounted mirrored, or its linkage reversed), then identify again; if the "
+                            f"{'roll' if a == 'pitch' else 'pitch'} axis turns the other way too, it is the AHRS that sits "
+                            "turned half round about the up axis (ahrs.mount.yaw_deg 180 from what the config says). "
+                            "The daemon would run such an axis away to its travel stop")
+
+
+MOUNT_TILT_DEG = 30.0  # the platform read as tilted by more, at the servos' centres, on a base that must be still
+MOUNT_AXIS_DEG = 8.0  # a servo's turn read about an axis further from its own: at the centres the gimbal's joint
+#                       axes are the platform's own, so a sensor on its mount reads them within a degree or two
+
+
+def _held(rec: Record) -> np.ndarray:
+    """The command each frame saw, rad."""
+    return rec.u[np.clip(np.searchsorted(rec.t_cmd, rec.t_meas, side="right") - 1, 0, None)]
+
+
+@dataclass
+class Turn:
+    """How the platform turned in a run, as the config reads the AHRS: from its rest at the servos'
+    centres (the 0.5 s hold), about the platform's own axes, wrap-free."""
+
+    up: np.ndarray  # the platform's "up" at rest, in the frame the config reads (the mount error's Dᵀ·ŷ)
+    tilt_deg: float  # how far that is from the reading's own up
+    du: np.ndarray  # the command each frame saw, less its mean, rad
+    gain: np.ndarray  # the turn per commanded rad, about (x, y, z): ∝ Dᵀ·e_axis
+    residual: np.ndarray  # (n, 3) what the command does not explain, rad
+
+    @classmethod
+    def of(cls, rec: Record) -> "Turn":
+        from scipy.spatial.transform import Rotation
+
+        att = Rotation.from_euler("YXZ", rec.y[:, [1, 0, 2]])
+        rest = rec.t_meas < min(0.45, float(rec.t_meas[-1]))
+        r0 = att[rest].mean() if rest.any() else att[0]
+        up = r0.inv().apply([0.0, 1.0, 0.0])
+        turn = (r0.inv() * att).as_rotvec()
+        turn -= turn.mean(axis=0)
+        held = _held(rec)
+        du = held - held.mean()
+        gain = du @ turn / (du @ du)
+        return cls(up, math.degrees(math.acos(min(1.0, max(-1.0, float(up[1]))))), du, gain, turn - np.outer(du, gain))
+
+
+def check_mount(rec: Record, turn: Turn, cfg: Config) -> None:
+    """Refuse a run whose AHRS sits on the platform otherwise than `ahrs.mount` says: the servo's turn
+    then reads about another axis (a roll read as pitch), or the platform reads tilted at the servos'
+    centres (a sensor on its side or upside down). Read as they are, the loop turns the wrong servo:
+    every controller swung by 22-71° RMS on the compare scenario. The message gives the mount that
+    reads the run right, from the turn's axis and the rest's up (the base taken as level)."""
+    g = turn.gain
+    responds = float(np.linalg.norm(g)) > 0.2
+    off_axis = math.degrees(math.acos(min(1.0, abs(float(g[rec.axis])) / float(np.linalg.norm(g))))) if responds else 0.0
+    if turn.tilt_deg <= MOUNT_TILT_DEG and off_axis <= MOUNT_AXIS_DEG:
+        return
+    a = AXES[rec.axis]
+    m = cfg["ahrs"]["mount"]
+    now = f"yaw {m['yaw_deg']:g}°, pitch {m['pitch_deg']:g}°, roll {m['roll_deg']:g}°"
+    if off_axis > MOUNT_AXIS_DEG:
+        names = ("right (pitch)", "up (yaw)", "forward (roll)")
+        seen = (f"commanding {a} turned the platform about what the AHRS reads as its {names[int(np.argmax(np.abs(g)))]} "
+                f"axis ({off_axis:.0f}° from its {a} axis; " + ", ".join(f"{AXES[j]} {g[j]:+.2f}" for j in range(3))
+                + " per commanded °)")
+    else:
+        seen = f"the AHRS reads the platform tilted by {turn.tilt_deg:.0f}° with the servos at their centres"
+    hint = _mount_hint(rec.axis, g, turn.up, cfg) if responds else None
+    raise IdentifyError(f"{a}: {seen}: the AHRS sits on the platform otherwise than ahrs.mount says ({now}), or the base "
+                        "is not level and still; set [ahrs.mount] "
+                        + (f"{hint} (the mount that reads this run right, the base taken as level)" if hint else
+                           "to how it sits (docs/config.md; a pitch or roll run computes it)")
+                        + ", then identify again. The daemon would turn the wrong servo")
+
+
+def _mount_hint(axis: int, turn_axis: np.ndarray, up: np.ndarray, cfg: Config) -> str | None:
+    """The `ahrs.mount` that reads this run right: the mount error D maps the platform's up and the
+    stepped axis to where the run saw them (Dᵀ·ŷ = up, Dᵀ·e_axis ∝ the turn), so M = D·M_config.
+    None for the yaw axis (its turn is the up axis: nothing fixes the turn about it) or a base that is
+    not level enough to tell."""
+    from scipy.spatial.transform import Rotation
+
+    from .io.mount import mount_matrix
+
+    if axis == 1:
+        return None
+    u = np.asarray(up, dtype=float)
+    a = turn_axis / np.linalg.norm(turn_axis)
+    a = a - (a @ u) * u
+    if np.linalg.norm(a) < 0.5:
+        return None
+    a /= np.linalg.norm(a)
+    e, y = np.eye(3)[axis], np.array([0.0, 1.0, 0.0])
+    dt = np.column_stack([a, u, np.cross(a, u)]) @ np.column_stack([e, y, np.cross(e, y)]).T  # Dᵀ
+    m = dt.T @ np.array(mount_matrix(cfg["ahrs"]["mount"]))
+    if math.hypot(m[0, 2], m[2, 2]) < 1e-3:  # pitched ±90° (a sensor on its back): yaw alone, as euler_yxz does at lock
+        angles = (math.atan2(-m[2, 0], m[0, 0]), math.copysign(math.pi / 2, -m[1, 2]), 0.0)
+    else:
+        angles = Rotation.from_matrix(m).as_euler("YXZ")
+    yaw, pitch, roll = (round(math.degrees(float(v))) + 0.0 for v in angles)
+    return f"yaw_deg = {yaw:g}, pitch_deg = {pitch:g}, roll_deg = {roll:g}"
 
 
 def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, phase_s: float, serial_s: float,
@@ -586,7 +685,7 @@ def load(path) -> Record:
     if len(axes) != 1 or next(iter(axes)) not in AXES:
         raise IdentifyError(f"{path}: the commands name {sorted(axes)}: one axis per recording")
     return Record(AXES.index(axes.pop()), np.array([c["t"] for c in cmds]), np.array([c["angle"] for c in cmds]),
-                  np.array([f["t"] for f in frames]), np.array([f["attitude"] for f in frames], dtype=float),
+                  np.array([f["t"] for f in frames]), np.unwrap(np.array([f["attitude"] for f in frames], dtype=float), axis=0),
                   np.array([f["t_sensor"] for f in frames]))
 
 

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.yei3space import Request
+from gspd.io.mount import is_aligned, mount_matrix
 
 from .plant import euler_yxz
 
@@ -98,6 +99,9 @@ class VirtualYEI3Space:
         committed["euler_order"] = cfg["committed_euler_order"]
         committed["axis_directions"] = cfg["committed_axis_directions"]
         self.committed = committed
+        mount = cfg["mount"]
+        # how the sensor sits on the platform (gspd.io.mount): R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform
+        self._mount = None if is_aligned(mount) else np.array(mount_matrix(mount))
         self.out: list[tuple[float, bytes]] = []
         self.ignored = 0  # commands the device accepts and does nothing for (bootloader, calibration)
         self.overflow_stops = 0
@@ -156,6 +160,8 @@ class VirtualYEI3Space:
 
     def _filter_step(self, t: float) -> None:
         m, gyro = self._sample_plant()
+        if self._mount is not None:
+            m, gyro = m @ self._mount, self._mount.T @ gyro
         n = self._rng.standard_normal(6)
         e = self._euler_sigma
         noise = _small_rotation(n[0] * e, n[1] * e, n[2] * e)

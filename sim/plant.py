@@ -14,24 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from gspd.control.euler import euler_yxz, matrix_yxz
+
 from .scenario import AXES, Scenario
 
 AXIS_LETTER = {"pitch": "X", "yaw": "Y", "roll": "Z"}
 BASE_SEQ = "YXZ"  # base angles (yaw, pitch, roll)
 GIMBAL_SEQ = "YZX"  # gimbal joints (yaw, roll, pitch)
-
-
-def euler_yxz(m) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) of R = Ry(yaw)·Rx(pitch)·Rz(roll): scipy's as_euler("YXZ") in closed form,
-    for the lockstep loop, where Rotation's per-call cost (≈ 50 µs) was 15 % of a run. From
-    R[1, 2] = −sin p, (R[0, 2], R[2, 2]) = cos p·(sin y, cos y), (R[1, 0], R[1, 1]) = cos p·(sin r,
-    cos r); pitch by atan2, accurate up to ±90°; at gimbal lock (cos p < 1e-8) yaw takes the whole
-    rotation about the vertical and roll is 0, scipy's convention (within 1e-7 of the rotation there)."""
-    sp, cp = -m[1][2], math.hypot(m[0][2], m[2][2])
-    pitch = math.atan2(sp, cp)
-    if cp > 1e-8:  # below, yaw and roll from entries of size cos p would carry rounding of 1e-16 / cos p
-        return math.atan2(m[0][2], m[2][2]), pitch, math.atan2(m[1][0], m[1][1])
-    return math.atan2(-m[2][0], m[0][0]), pitch, 0.0
 
 
 def _rt(axis: str, angle: float, v) -> tuple[float, float, float]:
@@ -60,14 +49,6 @@ def euler_body_rates(seq: str, angles: tuple[float, float, float], rates: tuple[
     """Body angular velocity of R = R_a(α)·R_b(β)·R_c(γ) (intrinsic `seq`) from the angle rates:
     R_cᵀ·R_bᵀ·e_a·α̇ + R_cᵀ·e_b·β̇ + e_c·γ̇."""
     return np.array(_body_rates(seq, angles, rates))
-
-
-def _matrix_yxz(y: float, x: float, z: float) -> list[list[float]]:
-    """Ry(y)·Rx(x)·Rz(z) in closed form (the base's sequence)."""
-    cy, sy, cx, sx, cz, sz = math.cos(y), math.sin(y), math.cos(x), math.sin(x), math.cos(z), math.sin(z)
-    return [[cy * cz + sy * sx * sz, sy * sx * cz - cy * sz, sy * cx],
-            [cx * sz, cx * cz, -sx],
-            [cy * sx * sz - sy * cz, sy * sz + cy * sx * cz, cy * cx]]
 
 
 def _matrix_yzx(y: float, z: float, x: float) -> list[list[float]]:
@@ -218,7 +199,7 @@ class Plant:
         """
         (bp, by, br), (dbp, dby, dbr) = self.base_state()
         (gp, gy, gr), (dgp, dgy, dgr) = self.angle, self.rate
-        base = _matrix_yxz(by, bp, br)
+        base = matrix_yxz(by, bp, br)
         gimbal = _matrix_yzx(gy, gr, gp)
         w_base = _body_rates(BASE_SEQ, (by, bp, br), (dby, dbp, dbr))
         w_gimbal = _body_rates(GIMBAL_SEQ, (gy, gr, gp), (dgy, dgr, dgp))

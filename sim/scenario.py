@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gspd.config import AXES, SERVOS
+from gspd.config import AXES, MOUNT, SERVOS
 from gspd.effort import LOAD
 from gspd.tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 FAULT_KINDS = ("unplug", "stall", "garbage", "bitflip", "drop", "reset", "implausible", "nonfinite", "unpowered")
@@ -82,6 +82,7 @@ SCENARIO = Table(
                 "committed_interval_us": Field(int, 10000, 0, 2**32 - 1, doc="committed streaming interval (default 10 ms)"),
                 "committed_euler_order": Field(int, 5, 0, 5, doc="Euler decomposition order committed earlier (command 16: 0 XYZ … 5 YXZ, the default)"),
                 "committed_axis_directions": Field(int, 0, 0, 0x3F, doc="axis directions committed earlier (command 116: axis order, bits 0x08/0x10/0x20 negate Z/Y/X)"),
+                "mount": MOUNT,  # how the virtual sensor sits on the platform: the config's ahrs.mount must say the same
                 "streaming_at_connect": Field(bool, False, doc="a previous session left it streaming (§1.11)"),
                 "stream_with_header_at_connect": Field(bool, True, doc="that leftover stream was started with 0xF9"),
                 "timestamp_start_us": Field(int, 0, 0, 2**32 - 1, doc="initial µs timestamp; near 2**32 tests the wrap"),

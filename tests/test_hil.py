@@ -134,8 +134,10 @@ def pulses_ok(samples) -> bool:
 
 
 def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
-    r = rig(scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n",
-            config="decimation = 2\n", configuration="idmpc/mixed", artifact=artifact)
+    # the virtual AHRS turned a quarter on the platform, and the config saying so (ahrs.mount)
+    mount = "[ahrs.mount]\nyaw_deg = 90.0\n"
+    r = rig(scenario="[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n" + mount,
+            config="decimation = 2\n" + mount, configuration="idmpc/mixed", artifact=artifact)
     r.start()
     r.wait_mode("RUNNING", 45)
     time.sleep(0.5)
@@ -158,6 +160,7 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     assert {"jitter_us", "compute_us", "overruns"} <= set(s["timing"])
     assert 0.0 < s["guard"]["level"] <= s["guard"]["peak"] < 1.0 and s["guard"]["bounds"]["source"].startswith("design")
     assert pulses_ok(tel)
+    assert max(abs(math.degrees(e)) for w in win for e in w["error"]) < 3.0  # the base's roll held as roll
     r.daemon.send_signal(signal.SIGTERM)
     t0 = time.monotonic()
     assert r.daemon.wait(5) == 0 and time.monotonic() - t0 < 5.0

@@ -2,6 +2,7 @@
 devices' bytes; refusals for data that cannot be fitted; the fragment, --from and --apply."""
 
 import math
+import re
 import subprocess
 import sys
 import tomllib
@@ -12,6 +13,7 @@ import pytest
 from firmware_protocol import ssc32
 from gspd import identify as idn
 from gspd.config import AXES, config_from_dict, load_config
+from gspd.io.mount import mount_matrix
 from sim.scenario import scenario_from_dict
 
 pytestmark = pytest.mark.design  # simulated rig time and least-squares fits: seconds each
@@ -101,6 +103,41 @@ def test_a_servo_that_turns_the_other_way_is_refused_naming_the_key():
         idn.fit(rec, cfg)  # and a fit that stops at its bounds is no number either, whatever the cause
     flipped = config_from_dict({"servos": {"roll": {"direction": -1}}})  # the config that says so: the same rig passes
     idn.check(idn.run(flipped, scenario(servos={"roll": {"direction": -1}}), 2), flipped)
+
+
+@pytest.mark.parametrize("true, told, axis, seen", [
+    ((90.0, 0.0, 0.0), (0.0, 0.0, 0.0), 2, r"commanding roll turned the platform about what the AHRS reads as its right \(pitch\) axis"),
+    ((0.0, 0.0, 180.0), (0.0, 0.0, 0.0), 0, r"the AHRS reads the platform tilted by 180°"),
+    ((10.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, r"\(10° from its pitch axis"),
+    ((0.0, 90.0, 0.0), (90.0, 0.0, 0.0), 2, r"about what the AHRS reads as its up \(yaw\) axis.*says \(yaw 90°"),
+])
+def test_a_sensor_mounted_turned_is_refused_naming_the_mount_that_reads_it(true, told, axis, seen):
+    """A YEI mounted turned on the platform (where its cable fits) reads a roll as its pitch: read as it
+    is, every controller swung by 22-71° RMS on the compare scenario, and identify said the base moved.
+    The refusal names the mount that reads the run right, and that config passes on every axis."""
+    keys = ("yaw_deg", "pitch_deg", "roll_deg")
+    sc = scenario(ahrs={"latency_s": LATENCY, "mount": dict(zip(keys, true))})
+    cfg = config_from_dict({"ahrs": {"mount": dict(zip(keys, told))}})
+    with pytest.raises(idn.IdentifyError, match=seen) as exc:
+        idn.check(idn.run(cfg, sc, axis), cfg)
+    hint = re.search(r"set \[ahrs\.mount\] yaw_deg = (\S+), pitch_deg = (\S+), roll_deg = (-?\d+)", str(exc.value))
+    assert hint, str(exc.value)
+    mount = dict(zip(keys, map(float, hint.groups())))
+    assert np.allclose(mount_matrix(mount), mount_matrix(dict(zip(keys, true))), atol=1e-9), mount
+    right = config_from_dict({"ahrs": {"mount": mount}})
+    idn.check(idn.run(right, sc, 1), right)
+    idn.check(idn.run(right, sc, axis), right)
+
+
+def test_a_heading_across_180_is_one_turn():
+    """The AHRS's yaw is the sensor's heading (magnetic north, unless tared): a rig facing south reads
+    ±180°, and a yaw run crosses it. The record is unwrapped: the turn is the servo's, not 360°."""
+    cfg = load_config()
+    sc = scenario(base={"step": [{"axis": "yaw", "at": 0.0, "amplitude_deg": 90.0, "rise_s": 0.001}] * 2})
+    rec, level = idn.run(cfg, sc, 1), idn.run(cfg, scenario(), 1)
+    assert abs(np.degrees(rec.y[0, 1])) > 179.0
+    assert abs(np.degrees(np.ptp(rec.y[:, 1]) - np.ptp(level.y[:, 1]))) < 1.0  # 360° more, wrapped
+    idn.check(rec, cfg)
 
 
 def test_a_moving_base_is_refused():

@@ -278,3 +278,22 @@ def test_a_sensor_set_up_in_another_frame_is_read_in_gspds(artifacts, committed)
         return float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
 
     assert peak(BASE.with_overrides(ahrs=committed)) == peak(BASE) < 5.0
+
+
+@pytest.mark.parametrize("mount", [{"yaw_deg": 90.0}, {"roll_deg": 180.0}, {"yaw_deg": 30.0, "pitch_deg": -20.0, "roll_deg": 10.0}])
+def test_a_sensor_mounted_turned_is_read_through_ahrs_mount(artifacts, mount):
+    """A YEI turned on the platform (a quarter about the up axis, upside down, askew): with
+    `ahrs.mount` saying so, the loop is the one it is on a sensor with the platform's axes (the noise
+    differs: it is the sensor's); without, it turns the wrong servo (22-71° RMS on the compare
+    scenario, every controller)."""
+    def peak(cfg, scenario):
+        ref = reference_of(scenario)
+        r = run(cfg, scenario, Pipeline(cfg, "idmpc/mixed", artifacts["mixed"], reference=ref), 4.0)
+        return float(np.degrees(np.abs(r.attitude - r.reference)[r.t >= 0.05].max()))
+
+    mounted = BASE.with_overrides(ahrs={"mount": mount})
+    told = config_from_dict({"ahrs": {"mount": mount}})
+    assert told.design_fingerprint() == CFG.design_fingerprint()  # the same controller: the mount does not shape K
+    aligned = peak(CFG, BASE)
+    assert abs(peak(told, mounted) - aligned) < 0.3 and aligned < 5.0
+    assert peak(CFG, mounted) > 20.0

@@ -29,3 +29,25 @@ def rates_from_gyro(angles, gyro, out) -> None:
     wy = sr * gyro[0] + cr * gyro[1]
     yaw_rate = wy / cp
     out[0], out[1], out[2] = wx, yaw_rate, gyro[2] + yaw_rate * sp
+
+
+def matrix_yxz(y: float, x: float, z: float) -> list[list[float]]:
+    """Ry(y)·Rx(x)·Rz(z) in closed form: the AHRS's YXZ decomposition (and the virtual base's), as rows."""
+    cy, sy, cx, sx, cz, sz = math.cos(y), math.sin(y), math.cos(x), math.sin(x), math.cos(z), math.sin(z)
+    return [[cy * cz + sy * sx * sz, sy * sx * cz - cy * sz, sy * cx],
+            [cx * sz, cx * cz, -sx],
+            [cy * sx * sz - sy * cz, sy * sz + cy * sx * cz, cy * cx]]
+
+
+def euler_yxz(m) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) of R = Ry(yaw)·Rx(pitch)·Rz(roll): scipy's as_euler("YXZ") in closed form,
+    for the lockstep loop and the AHRS mount's per-frame turn, where Rotation's per-call cost (≈ 50 µs)
+    was 15 % of a run. From
+    R[1, 2] = −sin p, (R[0, 2], R[2, 2]) = cos p·(sin y, cos y), (R[1, 0], R[1, 1]) = cos p·(sin r,
+    cos r); pitch by atan2, accurate up to ±90°; at gimbal lock (cos p < 1e-8) yaw takes the whole
+    rotation about the vertical and roll is 0, scipy's convention (within 1e-7 of the rotation there)."""
+    sp, cp = -m[1][2], math.hypot(m[0][2], m[2][2])
+    pitch = math.atan2(sp, cp)
+    if cp > 1e-8:  # below, yaw and roll from entries of size cos p would carry rounding of 1e-16 / cos p
+        return math.atan2(m[0][2], m[2][2]), pitch, math.atan2(m[1][0], m[1][1])
+    return math.atan2(-m[2][0], m[0][0]), pitch, 0.0

@@ -93,7 +93,7 @@ class Daemon:
                 raise ListenInUse(f"telemetry.listen: {taken[0]} is already in use (is another gspd running?)")
         backoff = cfg["safe"]["reopen_backoff_s"]
         self.ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], backoff),
-                             int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
+                             int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log, cfg["ahrs"]["mount"])
         self.servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff),
                                [cfg["servos"][a]["channel"] for a in AXES], self.log)
         c = cfg["commands"]
@@ -372,7 +372,8 @@ class Daemon:
                    reason=f"{a} stayed {off:.1f}° from where it was commanded for {self.cfg['safe']['unheld_s']:g} s "
                           f"(safe.unheld_s; beyond guard.max_error_deg) under {self.pipeline.configuration}: the servos do "
                           f"not move as commanded: the {a} servo turning the other way from servos.{a}.direction (gspd "
-                          "identify checks it), jammed, unpowered or on another channel, or a base beyond the servo's reach")
+                          "identify checks it), jammed, unpowered or on another channel; the AHRS sitting otherwise than "
+                          "ahrs.mount says (identify checks that too); or a base beyond the servo's reach")
 
     def _count_resyncs(self) -> None:
         """A resync of the running pipeline's estimator (gspd.control.estimator.RESYNC_S): an event
@@ -386,8 +387,8 @@ class Daemon:
                    reason=f"the attitude stayed more than {math.degrees(est.max_jump):g}° from where the estimator had the "
                           f"platform for {RESYNC_S:g} s ({', '.join(far) or 'all axes'}); the estimate restarts from the "
                           "sample. The servos did not move as commanded (their supply VS off? a servo jammed, unplugged, "
-                          "on another channel, or turning the other way from its servos.<axis>.direction?), or the base "
-                          "turned faster than the estimator models")
+                          "on another channel, or turning the other way from its servos.<axis>.direction? the AHRS sitting "
+                          "otherwise than ahrs.mount says?), or the base turned faster than the estimator models")
 
     def _tick(self, now: float) -> None:
         if self.commands is not None and self.commands.inbox:

@@ -13,6 +13,7 @@ from typing import Callable
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.sessions import AhrsIdentity, ServoIdentity, Session, ahrs_startup, identity_problems, ssc32_startup
 
+from .mount import MountedDecoder, platform_decoder
 from .ports import Port, PortLost
 
 SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
@@ -146,10 +147,11 @@ class Link:
 class AhrsLink(Link):
     name = "ahrs"
 
-    def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None]):
+    def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None):
         super().__init__(port, log)
         self.interval_us, self.tare = interval_us, tare
-        self.decoder: yei.StreamDecoder | None = None
+        self.mount = mount or {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}  # ahrs.mount
+        self.decoder: yei.StreamDecoder | MountedDecoder | None = None
         self.pending: list[yei.Frame] = []
         self.info = AhrsIdentity()
         self._ident = AhrsIdentity()
@@ -160,7 +162,7 @@ class AhrsLink(Link):
 
     def _on_ready(self, session: Session) -> None:
         self.info = self._ident
-        self.decoder = yei.StreamDecoder(SLOTS, HEADER)
+        self.decoder = platform_decoder(yei.StreamDecoder(SLOTS, HEADER), self.mount, self.tare)
         self.pending = self.decoder.feed(session.leftover)
         for problem in identity_problems(self.info.firmware, self.info.hardware):
             self.log(f"gspd: WARNING: ahrs identity: {problem}")

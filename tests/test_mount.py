@@ -1,0 +1,61 @@
+"""`ahrs.mount`: the platform's attitude and rates from a sensor mounted turned on it, against scipy,
+untared and tared; an aligned sensor's frames are the decoder's own."""
+
+import math
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from firmware_protocol import yei3space as yei
+from gspd.control.euler import euler_yxz
+from gspd.io.mount import Mount, MountedDecoder, mount_matrix, platform_decoder
+
+ALIGNED = {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}
+angle = st.floats(-180.0, 180.0)
+mounts = st.builds(lambda y, p, r: {"yaw_deg": y, "pitch_deg": p, "roll_deg": r}, angle, angle, angle)
+quats = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
+
+
+def euler(m) -> tuple[float, float, float]:
+    """(pitch, yaw, roll) as the AHRS reports them (at gimbal lock too, within 1e-7)."""
+    yaw, pitch, roll = euler_yxz(m)
+    return pitch, yaw, roll
+
+
+@settings(max_examples=300, deadline=None)
+@given(mounts, quats, quats, st.lists(st.floats(-10.0, 10.0), min_size=3, max_size=3), st.booleans())
+def test_the_platform_is_read_through_the_mount(mount, q_platform, q_rest, w, tared):
+    """R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform; the tare (taken at start-up) is R_rest·M.
+    Away from pitch ±89°, where Euler angles lose a degree of freedom."""
+    M = np.array(mount_matrix(mount))
+    rp = Rotation.from_quat(q_platform).as_matrix()
+    rs = rp @ M
+    if tared:
+        r0 = Rotation.from_quat(q_rest).as_matrix()
+        reading, want = (r0 @ M).T @ rs, r0.T @ rp
+    else:
+        reading, want = rs, rp
+    got_angles = Mount(mount, tared).angles(*euler(reading))
+    if abs(euler(want)[0]) < math.radians(89.0):
+        got = Rotation.from_euler("YXZ", [got_angles[1], got_angles[0], got_angles[2]]).as_matrix()
+        assert np.allclose(got, want, atol=1e-6)
+    assert np.allclose(Mount(mount, tared).rates(*(M.T @ np.array(w))), w, atol=1e-9)
+
+
+def test_an_aligned_sensor_is_read_as_it_reports():
+    dec = yei.StreamDecoder((0x01, 0x26), yei.HEADER_GSPD)
+    assert platform_decoder(dec, ALIGNED, False) is dec  # no wrapper, no per-frame cost
+    wrapped = platform_decoder(dec, {**ALIGNED, "yaw_deg": 90.0}, False)
+    assert isinstance(wrapped, MountedDecoder) and wrapped.stats is dec.stats
+
+
+def test_a_sensor_turned_a_quarter_reads_roll_as_roll():
+    """Turned 90° about the up axis, the sensor's X is the platform's forward: a platform roll is
+    the sensor's pitch, and the mount gives it back as roll."""
+    mount = {**ALIGNED, "yaw_deg": 90.0}
+    rs = Rotation.from_euler("Z", 10.0, degrees=True).as_matrix() @ np.array(mount_matrix(mount))
+    raw = euler(rs)
+    assert abs(math.degrees(raw[2])) < 1e-9 and abs(abs(math.degrees(raw[0])) - 10.0) < 1e-9  # read as it is: pitch
+    pitch, yaw, roll = Mount(mount, False).angles(*raw)
+    assert np.allclose(np.degrees([pitch, yaw, roll]), [0.0, 0.0, 10.0], atol=1e-9)
