@@ -21,6 +21,7 @@ from sim.scenario import Scenario
 
 from . import effort
 from .config import AXES, Config
+from .control.euler import ContinuousYaw
 from .control.pipeline import Pipeline
 from .io.devices import SLOTS, SessionRunner
 from .io.mount import MountedDecoder, platform_decoder
@@ -131,6 +132,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
                                          "platform_rate", "joint_rate")}
     t = np.zeros(n)
     angles, rates = np.zeros(3), np.zeros(3)
+    yaw = ContinuousYaw()  # as the daemon's frame guard reads the heading
     t_start = rig.t
     trip = None
     for k in range(n):
@@ -140,6 +142,7 @@ def run(cfg: Config, scenario: Scenario, pipeline: Pipeline, duration: float, se
         if fresh:
             f = frames[-1]
             angles[:], rates[:] = f.slots[0], f.slots[1]
+            angles[1] = yaw(angles[1])
         if switch is not None and rig.t - t_start >= switch[0]:
             switch[1].take_over(pipeline, list(pipeline.limits.last), angles, rates)
             pipeline, switch = switch[1], None

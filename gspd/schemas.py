@@ -13,7 +13,7 @@ TELEMETRY = {
     "properties": {
         **_COMMON,
         "seq": {"type": "integer"}, "fresh": {"type": "boolean"},
-        "attitude": {**_VEC3, "description": "measured [pitch, yaw, roll], rad"},
+        "attitude": {**_VEC3, "description": "measured [pitch, yaw, roll], rad; the yaw continuous (the heading on the turn nearest the last)"},
         "rate": {**_VEC3, "description": "gyro [x, y, z], rad/s"},
         "reference": {**_VEC3, "description": "reference [pitch, yaw, roll], rad"},
         "error": {**_VEC3, "description": "attitude - reference, rad"},

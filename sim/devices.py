@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.yei3space import Request
+from gspd.control.euler import matrix_yxz
 from gspd.io.mount import is_aligned, mount_matrix
 
 from .plant import euler_yxz
@@ -102,6 +103,8 @@ class VirtualYEI3Space:
         mount = cfg["mount"]
         # how the sensor sits on the platform (gspd.io.mount): R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform
         self._mount = None if is_aligned(mount) else np.array(mount_matrix(mount))
+        h = math.radians(cfg["heading_deg"])  # the world the sensor references its yaw to, turned by the heading
+        self._heading = None if h == 0.0 else np.array(matrix_yxz(h, 0.0, 0.0))
         self.out: list[tuple[float, bytes]] = []
         self.ignored = 0  # commands the device accepts and does nothing for (bootloader, calibration)
         self.overflow_stops = 0
@@ -162,6 +165,8 @@ class VirtualYEI3Space:
         m, gyro = self._sample_plant()
         if self._mount is not None:
             m, gyro = m @ self._mount, self._mount.T @ gyro
+        if self._heading is not None:
+            m = self._heading @ m
         n = self._rng.standard_normal(6)
         e = self._euler_sigma
         noise = _small_rotation(n[0] * e, n[1] * e, n[2] * e)

@@ -83,6 +83,7 @@ SCENARIO = Table(
                 "committed_euler_order": Field(int, 5, 0, 5, doc="Euler decomposition order committed earlier (command 16: 0 XYZ … 5 YXZ, the default)"),
                 "committed_axis_directions": Field(int, 0, 0, 0x3F, doc="axis directions committed earlier (command 116: axis order, bits 0x08/0x10/0x20 negate Z/Y/X)"),
                 "mount": MOUNT,  # how the virtual sensor sits on the platform: the config's ahrs.mount must say the same
+                "heading_deg": Field(float, 0.0, -180.0, 180.0, doc="where the rig faces from the sensor's yaw reference (magnetic north, Manual §3.1.7): its yaw reads this at rest; ±180 = south, where the reading wraps"),
                 "streaming_at_connect": Field(bool, False, doc="a previous session left it streaming (§1.11)"),
                 "stream_with_header_at_connect": Field(bool, True, doc="that leftover stream was started with 0xF9"),
                 "timestamp_start_us": Field(int, 0, 0, 2**32 - 1, doc="initial µs timestamp; near 2**32 tests the wrap"),

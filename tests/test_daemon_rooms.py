@@ -10,6 +10,7 @@ from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.sessions import ahrs_startup, identity_problems, ssc32_startup
 from gspd.config import load_config
 from gspd.daemon.faults import FAULTS, Observations, detect, fault_names
+from gspd.control.euler import ContinuousYaw
 from gspd.daemon.guard import FrameGuard
 from gspd.daemon.scheduler import TickScheduler
 from gspd.daemon.supervisor import Supervisor
@@ -134,6 +135,31 @@ def test_frame_guard_wraps_yaw_at_180_degrees():
     stats = yei.StreamStats()
     g.update([frame(0, (0.0, math.radians(179.5), 0.0))], stats, 0.0)
     assert g.update([frame(5000, (0.0, math.radians(-179.5), 0.0))], stats, 0.005) and g.frame_ok
+    # the loop reads it continuous: a 2π step here resynced the estimator, and a rig facing south
+    # (its heading at ±180°) cycled SAFE <-> RUNNING as a servo that did not move
+    assert g.angles[1] == pytest.approx(math.radians(180.5), abs=1e-6)
+    assert g.update([frame(10000, (0.0, math.radians(10.0), 0.0))], stats, 0.010) and not g.frame_ok  # a glitch
+    assert g.angles[1] == pytest.approx(math.radians(370.0) - 2 * math.pi, abs=1e-6)  # on the nearest turn, untrusted
+    g.new_link(stats)  # a reconnected sensor: the loop's yaw goes on where it was
+    assert g.update([frame(0, (0.0, math.radians(-178.0), 0.0))], stats, 0.015) and g.frame_ok
+    assert g.angles[1] == pytest.approx(math.radians(182.0), abs=1e-6)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.lists(st.tuples(st.floats(-3.0, 3.0), st.booleans()), min_size=1, max_size=300))
+def test_continuous_yaw_follows_the_turns_and_a_glitch_does_not_move_it(y0, moves):
+    """Steps under π between trusted readings (the AHRS streams at 200 Hz): the output is the angle
+    itself (from the first reading's turn), however often the heading wraps; a glitch (untrusted,
+    anywhere on the circle) is read on the nearest turn and leaves the turn where it was."""
+    cy = ContinuousYaw()
+    assert cy(y0) == y0
+    true = y0
+    for step, glitch in moves:
+        if glitch:
+            cy(math.remainder(true + 3.1 * step, 2 * math.pi), trusted=False)
+        true += step
+        got = cy(math.remainder(true, 2 * math.pi))
+        assert got == pytest.approx(true, abs=1e-6)
 
 
 @settings(max_examples=200, deadline=None)

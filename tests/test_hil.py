@@ -171,6 +171,28 @@ def test_telemetry_rate_schema_status_and_liveliness(rig, artifact):
     assert [l for l in out.splitlines() if l.startswith("t=")][-1].split("pulse_us[")[1].startswith("1500 1500 1500]")
 
 
+def test_a_rig_facing_south_holds_its_yaw_across_the_heading_wrap(rig, artifact):
+    """The AHRS's yaw is its heading: a rig facing south reads ±180°, and a base that sways in yaw
+    crosses it. Each crossing was a 2π step to the estimator: it resynced, and the daemon went SAFE as
+    a servo that did not move, again and again. The loop now reads the yaw continuous."""
+    sc = ("[ahrs]\nheading_deg = 180.0\n[[base.sinusoid]]\naxis = 'yaw'\namplitude_deg = 3.0\nfrequency_hz = 0.3\n"
+          "[[base.sinusoid]]\naxis = 'roll'\namplitude_deg = 3.0\nfrequency_hz = 0.5\n")
+    r = rig(scenario=sc, configuration="idmpc/mixed", artifact=artifact)
+    r.start()
+    r.wait_mode("RUNNING", 45)
+    n0 = len(r.sub.decoded("telemetry"))
+    time.sleep(5.0)
+    tel = r.sub.decoded("telemetry")[n0:]
+    with unless_starved(r.sub):
+        assert len(tel) > 100 and {t["mode"] for t in tel} == {"RUNNING"}
+        yaw = [math.degrees(t["attitude"][1]) for t in tel]
+        assert min(abs(y) for y in yaw) > 170.0 and max(yaw) - min(yaw) < 20.0  # across ±180°, read as one turn
+        assert max(abs(math.degrees(e)) for t in tel for e in t["error"]) < 3.0
+        assert not [e for e in r.sub.decoded("event") if e["kind"] in ("resync", "unheld", "fault")
+                    and e["mode"] != "STARTING"], r.sub.decoded("event")
+        assert pulses_ok(tel)
+
+
 FAULTS = """
 [[faults]]
 at = {a}

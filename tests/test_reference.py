@@ -49,6 +49,18 @@ def run(g: ReferenceGenerator, base_of_t, t_end: float, dt: float = 0.005):
     return np.array(out)
 
 
+def test_a_yaw_lock_is_a_heading_on_the_vehicles_turn():
+    """The loop's yaw is continuous (gspd.control.euler.ContinuousYaw): after the vehicle turned once,
+    its yaw reads 370°, and a lock at 20° is the heading 20°, at 380°, not 350° away at the reach's edge."""
+    g = gen(reach=(math.radians(54), math.radians(54), math.radians(54)))
+    base = np.array([0.0, math.radians(370.0), 0.0])
+    g.update(0.0, base)
+    assert g.reachable(1, math.radians(20.0)) and not g.reachable(1, math.radians(-80.0))
+    g.set_axis(1, LOCK, math.radians(20.0))
+    r = run(g, lambda t: base, 3.0)
+    assert math.degrees(r[-1, 1]) == pytest.approx(380.0, abs=1e-6) and g.reach_taken(1) == 0.0
+
+
 def test_a_goal_past_the_servo_reach_is_held_at_the_edge_as_the_base_moves():
     """Pitch's travel is 60°, its servo turns ±54°: a 60° lock is held at base + 54°, following the base."""
     g = gen(reach=(math.radians(54), math.radians(54), math.radians(54)))

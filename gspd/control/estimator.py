@@ -30,10 +30,11 @@ MAX_RATE = math.radians(2000.0) * 1.25  # beyond the widest gyro range (±2000 �
 
 
 def in_range(angles, rates) -> bool:
-    """Finite Euler angles within ±π and rates within the widest gyro range."""
+    """Finite Euler angles, pitch and roll within ±π (yaw is continuous: gspd.control.euler.ContinuousYaw),
+    and rates within the widest gyro range."""
     for i in range(3):
         a, r = angles[i], rates[i]
-        if not (math.isfinite(a) and math.isfinite(r)) or abs(a) > math.pi * 1.0001 or abs(r) > MAX_RATE:
+        if not (math.isfinite(a) and math.isfinite(r)) or (i != 1 and abs(a) > math.pi * 1.0001) or abs(r) > MAX_RATE:
             return False
     return True
 

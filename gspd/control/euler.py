@@ -51,3 +51,26 @@ def euler_yxz(m) -> tuple[float, float, float]:
     if cp > 1e-8:  # below, yaw and roll from entries of size cos p would carry rounding of 1e-16 / cos p
         return math.atan2(m[0][2], m[2][2]), pitch, math.atan2(m[1][0], m[1][1])
     return math.atan2(-m[2][0], m[0][0]), pitch, 0.0
+
+
+class ContinuousYaw:
+    """The AHRS's yaw made continuous. Its yaw is the sensor's heading in (−π, π] (magnetic north,
+    unless tared): a rig facing south reads ±π, and every crossing was a 2π jump to the estimator,
+    which resynced and took the loop to SAFE as a servo that did not move. Each reading is taken on
+    the turn nearest the last one, for the daemon's whole life (a reconnected sensor too), so a
+    vehicle that turns twice reads 4π: what the loop follows is the angle, not the heading."""
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+
+    def __call__(self, yaw: float, trusted: bool = True) -> float:
+        """`yaw` on the turn nearest the last trusted reading; an untrusted one (a glitch the frame
+        guard refused) is mapped the same way but does not move the turn."""
+        if self.last is None or not math.isfinite(yaw):
+            if math.isfinite(yaw) and trusted:
+                self.last = yaw
+            return yaw
+        near = self.last + (yaw - self.last + math.pi) % (2.0 * math.pi) - math.pi
+        if trusted:
+            self.last = near
+        return near

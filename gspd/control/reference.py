@@ -126,6 +126,8 @@ class ReferenceGenerator:
         lim, reach, base = self.lim.travel[i], self.lim.reach[i], self._base[i]
         if earth:
             angle = min(max(angle, -lim), lim)
+            if i == 1:  # a yaw is a heading: on the vehicle's turn (its yaw is continuous, ContinuousYaw)
+                angle += 2.0 * math.pi * round((base - angle) / (2.0 * math.pi))
         return min(max(angle, base - reach), base + reach)
 
     def follow_goal(self, i: int, offset: float, center: float | None = None) -> float:
@@ -143,15 +145,20 @@ class ReferenceGenerator:
     def reach_taken(self, i: int) -> float:
         """On a locked axis whose base is itself beyond the servo's reach, how far the goal held at the
         reach's edge is from the (travel-clamped) target, rad; 0 otherwise. A target an operator put out
-        of reach of a base within it is not counted: that is the edge doing its job."""
-        if self.mode[i] != LOCK or abs(self._base[i]) <= self.lim.reach[i]:
+        of reach of a base within it is not counted: that is the edge doing its job; nor is yaw, which
+        has no level (a heading out of reach is the operator's)."""
+        if i == 1 or self.mode[i] != LOCK or abs(self._base[i]) <= self.lim.reach[i]:
             return 0.0
         lim = self.lim.travel[i]
         return abs(min(max(self.target[i], -lim), lim) - self.goal[i])
 
     def reachable(self, i: int, angle: float) -> bool:
-        """Whether an earth-frame goal of `angle` is within the servo's reach from the base now."""
-        return abs(angle - self._base[i]) <= self.lim.reach[i]
+        """Whether an earth-frame goal of `angle` is within the servo's reach from the base now (a yaw:
+        on the vehicle's turn)."""
+        gap = angle - self._base[i]
+        if i == 1:
+            gap = (gap + math.pi) % (2.0 * math.pi) - math.pi
+        return abs(gap) <= self.lim.reach[i]
 
     def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf,
                  lpf_hz: float | None = None) -> None:

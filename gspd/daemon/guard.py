@@ -20,6 +20,7 @@ import numpy as np
 from firmware_protocol import yei3space as yei
 
 from ..control.estimator import angle_gap, in_range
+from ..control.euler import ContinuousYaw
 
 MAX_TIMESTAMP_GAP_S = 2.0
 
@@ -69,6 +70,7 @@ class FrameGuard:
         self._trusted = np.zeros(3)
         self._trusted_valid = False
         self._last_trusted = False  # the previous fresh frame was trusted
+        self._yaw = ContinuousYaw()  # not reset with a link: the loop's yaw goes on where it was
 
     def new_link(self, stats: yei.StreamStats) -> None:
         """A (re)made link: a new decoder, and the sensor may come back tared differently."""
@@ -104,11 +106,12 @@ class FrameGuard:
             self.angles[:] = f.slots[0]
             self.rates[:] = f.slots[1]
             self.frame_ok = self._plausible(gap)
+            self.angles[1] = self._yaw(self.angles[1], trusted=self.frame_ok)
             fresh = True
         return fresh
 
     def _plausible(self, gap: float) -> bool:
-        if not in_range(self.angles, self.rates):
+        if not in_range(self.angles, self.rates) or abs(self.angles[1]) > math.pi * 1.0001:  # the AHRS's yaw: ±π
             return False
         if self._trusted_valid:
             # after a gap the platform may have moved: but only a gap right after a trusted frame
