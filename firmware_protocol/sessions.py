@@ -160,6 +160,11 @@ class Session:
 # not share either.
 EULER_ORDER_YXZ = 5
 NATURAL_AXES = 0
+# The orientation filter (command 123): Kalman, the factory's, whose accuracy, noise and latency the
+# design model takes (seed 003 Table 3); IMU mode outputs no orientation at all, and read as it is the
+# loop held a still attitude while the base swung the camera. Set only when it is not Kalman already:
+# setting it restarts the filter, which must settle before a tare.
+KALMAN = 1
 
 
 @dataclass
@@ -171,6 +176,7 @@ class AhrsIdentity:
     euler_order: int | None = None
     axis_directions: int | None = None
     offset: tuple | None = None
+    filter_mode: int | None = None
 
     def overridden(self) -> list[str]:
         """The committed settings this session replaced, in words ([] when they were gspd's already)."""
@@ -180,6 +186,9 @@ class AhrsIdentity:
             out.append(f"Euler decomposition {order} (command 16 code {self.euler_order}) -> YXZ")
         if self.axis_directions not in (None, NATURAL_AXES):
             out.append(f"axis directions 0x{self.axis_directions:02X} (command 116) -> the natural axes (0)")
+        if self.filter_mode not in (None, KALMAN):
+            mode = yei.FILTER_MODES.get(self.filter_mode, f"code {self.filter_mode}")
+            out.append(f"filter mode {mode} (command 123 code {self.filter_mode}) -> Kalman (1)")
         if self.offset is not None and not _identity_quat(self.offset):
             out.append("an offset orientation (x, y, z, w) = (" + ", ".join(f"{v:.3f}" for v in self.offset)
                        + ") (commands 19-22) -> none")
@@ -227,6 +236,13 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
                  + enc(0x10, EULER_ORDER_YXZ) + enc(0x74, NATURAL_AXES) + enc(0x14))
     if tare:
         configure += enc(0x60)
+    configure_step = Step("response header read-back (0xDE)", configure + enc(0xDE), reply=lambda: _YeiReply(0xDE, 0, check_header))
+
+    def set_filter(r):
+        ident.filter_mode = int(r.values[0])
+        if ident.filter_mode != KALMAN:  # first in the batch: the filter restarts before the tare
+            configure_step.send = enc(0x7B, KALMAN) + configure_step.send
+
     steps = [
         Step("stream stop (0x56)", enc(0x56), settle_s=flush_s),
         Step("firmware version (0xDF)", enc(0xDF), reply=lambda: _YeiReply(0xDF, 0, set_fw)),
@@ -235,13 +251,16 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         Step("Euler decomposition order (0x9C)", enc(0x9C), reply=lambda: _YeiReply(0x9C, 0, set_attr("euler_order"))),
         Step("axis directions (0x8F)", enc(0x8F), reply=lambda: _YeiReply(0x8F, 0, set_attr("axis_directions"))),
         Step("offset orientation (0x9F)", enc(0x9F), reply=lambda: _YeiReply(0x9F, 0, set_attr("offset"))),
-        Step("response header read-back (0xDE)", configure + enc(0xDE), reply=lambda: _YeiReply(0xDE, 0, check_header)),
+        Step("filter mode (0x98)", enc(0x98), reply=lambda: _YeiReply(0x98, 0, set_filter)),
+        configure_step,
         Step("Euler decomposition order read-back (0x9C)", enc(0x9C),
              reply=lambda: _YeiReply(0x9C, 0, check("Euler decomposition order YXZ", lambda v: int(v[0]) == EULER_ORDER_YXZ))),
         Step("axis directions read-back (0x8F)", enc(0x8F),
              reply=lambda: _YeiReply(0x8F, 0, check("natural axis directions", lambda v: int(v[0]) == NATURAL_AXES))),
         Step("offset orientation read-back (0x9F)", enc(0x9F),
              reply=lambda: _YeiReply(0x9F, 0, check("offset orientation reset", _identity_quat))),
+        Step("filter mode read-back (0x98)", enc(0x98),
+             reply=lambda: _YeiReply(0x98, 0, check("Kalman filter mode", lambda v: int(v[0]) == KALMAN))),
         Step("stream start (0x55)", enc(0x55, header=True), reply=lambda: _YeiReply(0x55, header, started)),
     ]
     return Session(steps), ident

@@ -181,6 +181,7 @@ STREAMABLE: frozenset[int] = frozenset(
 
 # Euler decomposition orders of command 16 (Manual §4.5.7).
 EULER_ORDERS: dict[int, str] = {0: "XYZ", 1: "YZX", 2: "ZXY", 3: "ZYX", 4: "XZY", 5: "YXZ"}
+FILTER_MODES: dict[int, str] = {0: "IMU (no orientation)", 1: "Kalman", 2: "Q-COMP", 3: "Q-GRAD"}  # command 123, §4.5.6
 
 
 def command(ref: int | str | Command) -> Command:

@@ -87,7 +87,7 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder | MountedDecoder
     """The daemon's hand-shake in simulated time: centre the servos, then the very AHRS start-up
     session the daemon drives (no tare: the virtual sensor's frame is the world's, its base moves)."""
     centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
-    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.061)
+    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.055)
 
     def write(data: bytes) -> int:
         rig.write("ahrs", data)

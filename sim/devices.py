@@ -99,6 +99,7 @@ class VirtualYEI3Space:
         committed["timing"] = (cfg["committed_interval_us"], 0xFFFFFFFF, 0)
         committed["euler_order"] = cfg["committed_euler_order"]
         committed["axis_directions"] = cfg["committed_axis_directions"]
+        committed["filter_mode"] = cfg["committed_filter_mode"]
         self.committed = committed
         mount = cfg["mount"]
         # how the sensor sits on the platform (gspd.io.mount): R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform
@@ -171,6 +172,8 @@ class VirtualYEI3Space:
         e = self._euler_sigma
         noise = _small_rotation(n[0] * e, n[1] * e, n[2] * e)
         gyro_meas = gyro + self._bias + n[3:] * self._gyro_sigma
+        if self.settings["filter_mode"] == 0:  # IMU mode: the sensors, no orientation filter [UNCONFIRMED: held at identity]
+            m, noise = np.eye(3), np.eye(3)
         self._samples.append((t + self.latency, self.timestamp_us(t), m @ noise, gyro_meas))
 
     def _sample(self) -> tuple:

@@ -201,16 +201,19 @@ class FakeLine:
 
 def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD), committed=None, refuses=()):
     """A YEI that answers the start-up's reads; `committed`: its settings at power-on (euler_order,
-    axis_directions, offset); `refuses`: the settings whose set commands it ignores."""
-    settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), **(committed or {})}
-    sets = {0x10: "euler_order", 0x74: "axis_directions"}
-    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset"}
+    axis_directions, offset, filter_mode); `refuses`: the settings whose set commands it ignores;
+    `answer.commands`: the numbers of the commands it received, in order."""
+    settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, **(committed or {})}
+    sets = {0x10: "euler_order", 0x74: "axis_directions", 0x7B: "filter_mode"}
+    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset", 0x98: "filter_mode"}
+    commands = []
 
     def answer(data: bytes) -> bytes:
         parser, out = yei.DeviceParser(), b""
         parser.receive_data(data)
         while (req := parser.next_event()) is not yei.NEED_DATA:
             n = req.command.number
+            commands.append(n)
             if n in sets and sets[n] not in refuses:
                 settings[sets[n]] = int(req.args[0])
             elif n == 0x14 and "offset" not in refuses:
@@ -229,7 +232,7 @@ def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD),
             elif n == 0x55 and req.header:
                 out += yei.encode_reply(req, (), yei.HEADER_GSPD)
         return out
-    answer.settings = settings
+    answer.settings, answer.commands = settings, commands
     return answer
 
 
@@ -246,31 +249,36 @@ def test_the_ahrs_start_up_session_reads_the_identity_and_starts_the_stream():
     assert drive(session, line).state == "done", session.error
     assert (ident.firmware, ident.hardware.split()[0], ident.serial) == ("21Aug2014A00", "TSS-USB", 0x12345678)
     assert line.written[0] == yei.encode_command(0x56) and line.written[-1] == yei.encode_command(0x55, header=True)
-    assert 0.1 <= line.t < 0.2  # the flush, then eleven round trips of a few ms
+    assert 0.1 <= line.t < 0.2  # the flush, then thirteen round trips of a few ms
     assert ident.overridden() == []  # its settings were gspd's already: nothing to say
+    assert 0x7B not in line.answer.commands  # a Kalman filter is not restarted (a restarted one must settle)
 
 
 def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_says_what_it_replaced():
     """A sensor a lab set up with the vendor's suite keeps what was committed: another Euler order,
     negated or swapped axes, an offset orientation. Read as gspd reads it, the double loops swung by
-    36-44 deg RMS (one axis negated, the compare scenario); the session sets gspd's and reads them back."""
-    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239)})
-    session, ident = ahrs_startup(5000, tare=False, slots=SLOTS)
+    36-44 deg RMS (one axis negated, the compare scenario), and one left in IMU mode (no orientation
+    filter) by 12-27 deg; the session sets gspd's and reads them back."""
+    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239), "filter_mode": 0})
+    session, ident = ahrs_startup(5000, tare=True, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "done", session.error
-    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0)}
+    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1}
+    assert device.commands.index(0x7B) < device.commands.index(0x60)  # the filter restarts before the tare
     said = ident.overridden()
-    assert len(said) == 3 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
-    assert "axis directions 0x20" in said[1] and "0.383" in said[2]
+    assert len(said) == 4 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
+    assert "axis directions 0x20" in said[1] and "filter mode IMU (no orientation) (command 123 code 0) -> Kalman (1)" in said[2]
+    assert "0.383" in said[3]
 
 
 @pytest.mark.parametrize("setting,why", [
     ("euler_order", "the Euler decomposition order YXZ did not take (reads back 3"),
     ("axis_directions", "the natural axis directions did not take (reads back 32"),
     ("offset", "the offset orientation reset did not take"),
+    ("filter_mode", "the Kalman filter mode did not take (reads back 0"),
 ])
 def test_an_ahrs_that_will_not_take_gspds_frame_fails_the_start_up_naming_it(setting, why):
-    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239)},
-                        refuses=(setting,))
+    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239),
+                                   "filter_mode": 0}, refuses=(setting,))
     session, _ = ahrs_startup(5000, tare=False, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "failed" and why in session.error, session.error
 

@@ -266,12 +266,13 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
 
 
 @pytest.mark.parametrize("committed", [{"committed_axis_directions": 0x20}, {"committed_euler_order": 3},
-                                       {"committed_axis_directions": 0x01}])
+                                       {"committed_axis_directions": 0x01}, {"committed_filter_mode": 0}])
 def test_a_sensor_set_up_in_another_frame_is_read_in_gspds(artifacts, committed):
     """A YEI whose committed settings are not the factory's (another Euler order, negated or swapped
     axes: a lab's earlier use of the vendor's suite): the start-up sets gspd's, and the loop is the
     one it is on a factory-set sensor, to the last bit. Read as it was, the double loops swung by 36-44°
-    RMS (up to 122°) on the compare scenario with the X axis negated."""
+    RMS (up to 122°) on the compare scenario with the X axis negated; left in IMU mode (no orientation
+    filter), ID-MPC/H2-H∞ by 11.5° RMS and the PID by 26.5° (4 s)."""
     def peak(scenario):
         ref = reference_of(scenario)
         r = run(CFG, scenario, Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=ref), 4.0)
