@@ -27,7 +27,7 @@ from .io.devices import SLOTS, SessionRunner
 from .io.mount import MountedDecoder, platform_decoder
 
 SERVO_CENTRE_S = 0.05  # rig time of the centring move
-LOOP_START_S = 0.11  # rig time of the first tick (flush 0.061 s: the stream starts at 0.10 s, as it did)
+LOOP_START_S = 0.11  # rig time of the first tick (flush 0.055 s: the stream starts at 0.10 s, as it did)
 
 
 class ScenarioReference:

@@ -341,8 +341,7 @@ def _mount_hint(axis: int, turn_axis: np.ndarray, up: np.ndarray, cfg: Config) -
     stepped axis to where the run saw them (Dᵀ·ŷ = up, Dᵀ·e_axis ∝ the turn), so M = D·M_config.
     None for the yaw axis (its turn is the up axis: nothing fixes the turn about it) or a base that is
     not level enough to tell."""
-    from scipy.spatial.transform import Rotation
-
+    from .control.euler import euler_yxz
     from .io.mount import mount_matrix
 
     if axis == 1:
@@ -355,12 +354,10 @@ def _mount_hint(axis: int, turn_axis: np.ndarray, up: np.ndarray, cfg: Config) -
     a /= np.linalg.norm(a)
     e, y = np.eye(3)[axis], np.array([0.0, 1.0, 0.0])
     dt = np.column_stack([a, u, np.cross(a, u)]) @ np.column_stack([e, y, np.cross(e, y)]).T  # Dᵀ
-    m = dt.T @ np.array(mount_matrix(cfg["ahrs"]["mount"]))
-    if math.hypot(m[0, 2], m[2, 2]) < 1e-3:  # pitched ±90° (a sensor on its back): yaw alone, as euler_yxz does at lock
-        angles = (math.atan2(-m[2, 0], m[0, 0]), math.copysign(math.pi / 2, -m[1, 2]), 0.0)
-    else:
-        angles = Rotation.from_matrix(m).as_euler("YXZ")
-    yaw, pitch, roll = (round(math.degrees(float(v))) + 0.0 for v in angles)
+    yaw, pitch, roll = (math.degrees(v) for v in euler_yxz((dt.T @ np.array(mount_matrix(cfg["ahrs"]["mount"]))).tolist()))
+    if abs(pitch) > 89.5:  # on its back or face: Ry(y)·Rx(±90°)·Rz(r) = Ry(y ∓ r)·Rx(±90°), in one number
+        yaw, pitch, roll = math.remainder(yaw - roll if pitch > 0 else yaw + roll, 360.0), math.copysign(90.0, pitch), 0.0
+    yaw, pitch, roll = (round(v) + 0.0 for v in (yaw, pitch, roll))
     return f"yaw_deg = {yaw:g}, pitch_deg = {pitch:g}, roll_deg = {roll:g}"
 
 

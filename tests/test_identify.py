@@ -109,6 +109,7 @@ def test_a_servo_that_turns_the_other_way_is_refused_naming_the_key():
     ((90.0, 0.0, 0.0), (0.0, 0.0, 0.0), 2, r"commanding roll turned the platform about what the AHRS reads as its right \(pitch\) axis"),
     ((0.0, 0.0, 180.0), (0.0, 0.0, 0.0), 0, r"the AHRS reads the platform tilted by 180°"),
     ((10.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, r"\(10° from its pitch axis"),
+    ((20.0, -90.0, 0.0), (0.0, 0.0, 0.0), 0, r"\(20° from its pitch axis"),
     ((0.0, 90.0, 0.0), (90.0, 0.0, 0.0), 2, r"about what the AHRS reads as its up \(yaw\) axis.*says \(yaw 90°"),
 ])
 def test_a_sensor_mounted_turned_is_refused_naming_the_mount_that_reads_it(true, told, axis, seen):

@@ -9,9 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from firmware_protocol import yei3space as yei
 from gspd.control.euler import euler_yxz
-from gspd.io.mount import Mount, MountedDecoder, mount_matrix, platform_decoder
+from gspd.io.mount import ALIGNED, Mount, MountedDecoder, mount_matrix, platform_decoder
 
-ALIGNED = {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}
 angle = st.floats(-180.0, 180.0)
 mounts = st.builds(lambda y, p, r: {"yaw_deg": y, "pitch_deg": p, "roll_deg": r}, angle, angle, angle)
 quats = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)

@@ -13,7 +13,7 @@ from typing import Callable
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.sessions import AhrsIdentity, ServoIdentity, Session, ahrs_startup, identity_problems, ssc32_startup
 
-from .mount import MountedDecoder, platform_decoder
+from .mount import ALIGNED, MountedDecoder, platform_decoder
 from .ports import Port, PortLost
 
 SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
@@ -150,7 +150,7 @@ class AhrsLink(Link):
     def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None):
         super().__init__(port, log)
         self.interval_us, self.tare = interval_us, tare
-        self.mount = mount or {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}  # ahrs.mount
+        self.mount = mount or ALIGNED  # ahrs.mount
         self.decoder: yei.StreamDecoder | MountedDecoder | None = None
         self.pending: list[yei.Frame] = []
         self.info = AhrsIdentity()

@@ -24,6 +24,9 @@ from firmware_protocol import yei3space as yei
 from ..control.euler import euler_yxz, matrix_yxz
 
 
+ALIGNED = {"yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0}  # the sensor's axes are the platform's
+
+
 def mount_matrix(mount: dict) -> list[list[float]]:
     """M, sensor-frame vectors to platform-frame ones, from an `ahrs.mount` table (degrees)."""
     return matrix_yxz(math.radians(mount["yaw_deg"]), math.radians(mount["pitch_deg"]), math.radians(mount["roll_deg"]))
