@@ -247,7 +247,13 @@ def _solve(objective, constraints, stage: str, info: SolveInfo, solver_opts: dic
     estimate; every bound reported rests on a later Clarabel solve with status optimal.
     """
     prob = cp.Problem(objective, constraints)
-    attempts = [("CLARABEL", solver_opts)] + ([("SCS", {"eps": 1e-7, "max_iters": 20000})] if guess else [])
+    attempts = [("CLARABEL", solver_opts)]
+    if solver_opts.get("chordal_decomposition_enable", True):
+        # Clarabel splits the LMIs' blocks along their zeros (chordal decomposition); Clarabel 0.11
+        # then failed the discrete mixed H2/H∞ design at every stage (solver_error,
+        # tests/test_design.py) that it solves on the blocks whole. Each attempt is in info.stages.
+        attempts.append(("CLARABEL", {**solver_opts, "chordal_decomposition_enable": False}))
+    attempts += [("SCS", {"eps": 1e-7, "max_iters": 20000})] if guess else []
     for name, opts in attempts:
         t0 = time.perf_counter()
         try:
@@ -258,7 +264,8 @@ def _solve(objective, constraints, stage: str, info: SolveInfo, solver_opts: dic
         except cp.SolverError:
             status = "solver_error"
         info.solve_time_s += time.perf_counter() - t0
-        info.stages.append(f"{stage} [{name.lower()}]: {status}")
+        whole = " whole" if name == "CLARABEL" and opts.get("chordal_decomposition_enable") is False else ""
+        info.stages.append(f"{stage} [{name.lower()}{whole}]: {status}")
         info.status = status
         if status == cp.OPTIMAL:
             return float(prob.value)
@@ -273,8 +280,22 @@ def _solve(objective, constraints, stage: str, info: SolveInfo, solver_opts: dic
 DEFAULT_SOLVER_OPTS = {"max_iter": 500}  # Clarabel's own tolerances (1e-8) sit well below eps·scale
 
 
-def _reconstruct(p: Plant, v: _Vars) -> tuple[control.StateSpace, float]:
-    """K from the LMI variables: U Vᵀ = I − XY by SVD, then invert the change of variables."""
+def _exact_feedthrough(p: Plant, N: np.ndarray, zi: Sequence[int], wi: Sequence[int]) -> np.ndarray:
+    """N (the controller's D) moved by the least-squares correction that makes the continuous H2
+    channel's feedthrough D11 + D12·N·D21 exactly 0: the solver meets the equality only to its
+    tolerance, and a D of 2.5e-12 was read as an infinite H2 norm (verify.h2_norm). A residual beyond
+    solver precision is left for the verification to refuse."""
+    D11, D12, D21 = p.D11[np.ix_(list(zi), list(wi))], p.D12[list(zi), :], p.D21[:, list(wi)]
+    op = np.kron(D21.T, D12)  # vec(D12·N·D21) = (D21ᵀ ⊗ D12)·vec(N), column-major vec
+    r = op @ N.ravel(order="F") + D11.ravel(order="F")
+    if not np.any(r) or np.abs(r).max() > 1e-6:
+        return N
+    return N - np.linalg.lstsq(op, r, rcond=None)[0].reshape(N.shape, order="F")
+
+
+def _reconstruct(p: Plant, v: _Vars, h2_channel: tuple | None = None) -> tuple[control.StateSpace, float]:
+    """K from the LMI variables: U Vᵀ = I − XY by SVD, then invert the change of variables (`h2_channel`:
+    a continuous H2 channel's (z, w), whose feedthrough is made exactly 0)."""
     X, Y, Kh, Lh, Mh, Nh = (np.asarray(x.value) for x in (v.X, v.Y, v.K, v.L, v.M, v.N))
     n = p.n
     S = np.eye(n) - X @ Y
@@ -284,7 +305,7 @@ def _reconstruct(p: Plant, v: _Vars) -> tuple[control.StateSpace, float]:
     U = Us * np.sqrt(s)
     V = Vt.T * np.sqrt(s)
     A, B2, C2 = p.A, p.B2, p.C2
-    Dk = Nh
+    Dk = Nh if h2_channel is None else _exact_feedthrough(p, Nh, *h2_channel)
     Ck = np.linalg.solve(V, (Mh - Dk @ C2 @ Y).T).T
     Bk = np.linalg.solve(U, Lh - X @ B2 @ Dk)
     rest = Kh - X @ A @ Y - U @ Bk @ C2 @ Y - X @ B2 @ Ck @ V.T - X @ B2 @ Dk @ C2 @ Y
@@ -483,7 +504,7 @@ def _run(
     if want_2:
         # trace(Q) at the certified point bounds ‖T‖₂² and is often far below the cap it had to meet.
         h2_bound = float(np.sqrt(max(min(h2_cap, float(b.trace.value)), 0.0)))
-    K, cond = _reconstruct(p, b.v)
+    K, cond = _reconstruct(p, b.v, (z_2, w_2) if want_2 and not p.discrete else None)
     channels = {"z_inf": list(z_inf) if want_inf else None, "w_inf": list(w_inf) if want_inf else None,
                 "z_2": list(z_2) if want_2 else None, "w_2": list(w_2) if want_2 else None}
     ver = verify_closed_loop(P, K, nmeas, ncon, z_inf=z_inf, w_inf=w_inf, z_2=z_2, w_2=w_2)
