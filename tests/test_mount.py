@@ -50,7 +50,7 @@ def test_an_aligned_sensor_is_read_as_it_reports():
 
 
 def test_a_sensor_turned_a_quarter_reads_roll_as_roll():
-    """Turned 90° about the up axis, the sensor's X is the platform's forward: a platform roll is
+    """Turned 90° about the up axis, the sensor's X points backward: a platform roll is
     the sensor's pitch, and the mount gives it back as roll."""
     mount = {**ALIGNED, "yaw_deg": 90.0}
     rs = Rotation.from_euler("Z", 10.0, degrees=True).as_matrix() @ np.array(mount_matrix(mount))
