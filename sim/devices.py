@@ -16,10 +16,8 @@ from scipy.spatial.transform import Rotation
 
 from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.yei3space import Request
-from gspd.control.euler import matrix_yxz
+from gspd.control.euler import euler_yxz, matrix_yxz
 from gspd.io.mount import is_aligned, mount_matrix
-
-from .plant import euler_yxz
 
 SampleFn = Callable[[], tuple[np.ndarray, np.ndarray]]  # (attitude matrix world<-body, body rate rad/s)
 
