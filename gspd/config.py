@@ -42,7 +42,6 @@ def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
     )
 
 
-# Seed 003 Table 2: pitch Hitec 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (4.8 V).
 # How the AHRS sits on the platform (gspd.io.mount): shared with the virtual rig's scenarios, where
 # it is how the virtual sensor is mounted, so a config and a rig agree in the same words.
 MOUNT = Table(
@@ -55,6 +54,7 @@ MOUNT = Table(
         "(the attitude's own convention); 0, 0, 0 = its axes are the platform's (X right, Y up, Z forward)",
 )
 
+# Seed 003 Table 2: pitch Hitec 60°/0.07 s ≈ 857°/s; yaw and roll 60°/0.16 s ≈ 375°/s (4.8 V).
 SERVOS = Table(
     {
         "pitch": servo_table(0, 857.0, "slew limit (seed 003 Table 2: 857°/s)"),
