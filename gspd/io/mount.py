@@ -11,7 +11,7 @@ R_s = R_p·M and its gyro ω_s = Mᵀ·ω_p, so the platform's is
 
 (the tare, taken at start-up, is R_s0 = R_p0·M, 3-Space Manual §3.1.8). Done here on the host,
 not with the sensor's offset orientation (commands 19-22): that turns the attitude but not the
-gyro, so the two would disagree (gspd.sessions resets it), and the same code serves the daemon, the
+gyro, so the two would disagree (firmware_protocol.sessions resets it), and the same code serves the daemon, the
 lockstep rig and `gspd identify`. A mount of 0, 0, 0 is no wrapper at all.
 """
 
