@@ -295,6 +295,8 @@ class DeviceStats:
     overflows: int = 0  # lines longer than max_line
 
 
+_END_RE = re.compile(rb"[\r\x1b]")  # what ends a line: CR runs it, ESC discards it
+_IGNORED = b" \t\n"  # skipped wherever they are (Guide p.24)
 _MOVE_RE = re.compile(r"#(\d+)(?:P(?!O)(\d+)(?:S(\d+))?|PO(-?\d+)|(H)|(L)|:(\d+))")
 _T_RE = re.compile(r"T(\d+)")
 _TOKEN_RE = re.compile(r"VER|STOP(\d+)|RDFLT|QP(\d+)|Q|V([A-H])|([A-F])(L?)|R(\d+)(?:=(-?\d+))?")
@@ -310,9 +312,19 @@ class DeviceParser:
         self._events: list[DeviceCommand] = []
 
     def receive_data(self, data: bytes) -> None:
-        opts = self.options
-        for b in data:
-            if b == 0x0D:
+        """Byte by byte as the firmware reads them: CR ends a line, ESC discards it, spaces, tabs and
+        line feeds are ignored (Guide p.24), and a byte past `max_line` discards the line (itself
+        with it). Taken a run of bytes at a time: one string per tick at 200 Hz in the lockstep rig."""
+        data = bytes(data)
+        pos, n = 0, len(data)
+        while pos < n:
+            m = _END_RE.search(data, pos)
+            end = n if m is None else m.start()
+            if end > pos:
+                self._append(data[pos:end].translate(None, _IGNORED))
+            if m is None:
+                break
+            if data[end] == 0x0D:
                 self.stats.lines += 1
                 line = self._line.decode("ascii", "replace").upper()
                 self._line.clear()
@@ -320,16 +332,23 @@ class DeviceParser:
                 if ev is not None:
                     self.stats.commands += 1
                     self._events.append(ev)
-            elif b == ESC:
+            else:
                 self.stats.cancelled += 1
                 self._line.clear()
-            elif b in (0x20, 0x09, 0x0A):  # spaces, tabs and line feeds are ignored (Guide p.24)
-                continue
-            elif len(self._line) >= opts.max_line:
-                self.stats.overflows += 1
-                self._line.clear()
-            else:
-                self._line.append(b)
+            pos = end + 1
+
+    def _append(self, run: bytes) -> None:
+        """Bytes of a line (no CR, ESC or ignored byte among them), with the overflow rule."""
+        limit = self.options.max_line
+        while run:
+            room = limit - len(self._line)
+            if len(run) <= room:
+                self._line += run
+                return
+            self._line += run[:max(room, 0)]
+            self.stats.overflows += 1  # the byte that found the line full: line and byte are gone
+            self._line.clear()
+            run = run[max(room, 0) + 1:]
 
     def next_event(self) -> DeviceCommand | None:
         return self._events.pop(0) if self._events else None

@@ -90,6 +90,7 @@ class VirtualYEI3Space:
         # White gyro noise sampled at the filter rate: σ = density·√(fs/2) (Table 3 density in °/s/√Hz).
         self._gyro_sigma = math.radians(cfg["gyro_noise_dps_rthz"]) * math.sqrt(cfg["filter_rate_hz"] / 2.0)
         self._bias = rng.standard_normal(3) * math.radians(cfg["gyro_bias_dph"] / 3600.0)
+        self._draws, self._k = np.empty((0, 6)), 0  # the filter's noise, drawn 1024 steps at a time (the same stream)
         committed = factory_settings()
         committed["header"] = cfg["committed_header"]
         if cfg["committed_slots"]:
@@ -166,7 +167,10 @@ class VirtualYEI3Space:
             m, gyro = m @ self._mount, self._mount.T @ gyro
         if self._heading is not None:
             m = self._heading @ m
-        n = self._rng.standard_normal(6)
+        if self._k >= len(self._draws):
+            self._draws, self._k = self._rng.standard_normal((1024, 6)), 0
+        n = self._draws[self._k]
+        self._k += 1
         e = self._euler_sigma
         noise = _small_rotation(n[0] * e, n[1] * e, n[2] * e)
         gyro_meas = gyro + self._bias + n[3:] * self._gyro_sigma

@@ -33,6 +33,7 @@ class Lockstep:
         self.ahrs = VirtualYEI3Space(self.scenario["ahrs"], self.plant.platform_matrix, r_ahrs, self.links["ahrs"].backlog)
         self.ssc = VirtualSSC32(self.scenario["servo"], on_frame=self._on_frame)
         self.devices = {"ahrs": self.ahrs, "servo": self.ssc}
+        self._pairs = tuple((self.links[d], self.devices[d]) for d in DEVICES)  # `step`'s loop, in the links' order
         self._axis_of_channel = {p.channel: i for i, p in enumerate(self.plant.params)}
         self.dt = self.plant.dt
         self.t = 0.0
@@ -74,8 +75,8 @@ class Lockstep:
             _, _, i, start = self._transitions[self._next_transition]
             self._next_transition += 1
             self._fault(self.scenario.faults[i], start, t)
-        for name, link in self.links.items():
-            dev = self.devices[name]
+        pairs = self._pairs
+        for link, dev in pairs:
             if link.to_device._chunks:
                 data = link.to_device.pop_due(t)
                 if data and not link.stalled:
@@ -83,8 +84,7 @@ class Lockstep:
         self.ssc.tick(t)
         self.plant.step()
         self.ahrs.tick(t)
-        for name, link in self.links.items():
-            dev = self.devices[name]
+        for link, dev in pairs:
             if dev.out:
                 keep = []
                 for ready, data in dev.out:

@@ -75,10 +75,12 @@ class BaseMotion:
         self._coef_dt = 0.0
         self._coef: list[tuple[float, float]] = []
         self._k = 0
+        self._at: tuple | None = None  # (t, angles, rates): the last `state`, until the noise steps
 
     def step(self, dt: float) -> None:
         if not self._noise:
             return
+        self._at = None
         if self._k >= len(self._draws):  # draw noise in blocks: one rng call per 1024 steps
             self._draws, self._k = self._rng.standard_normal((1024, len(self._noise))).tolist(), 0
         w = self._draws[self._k]
@@ -92,7 +94,12 @@ class BaseMotion:
             x2[i] += (1.0 - a) * (x1[i] - x2[i])
 
     def state(self, t: float) -> tuple[list[float], list[float]]:
-        """(angles, angle rates) in AXES order (pitch, yaw, roll), rad and rad/s."""
+        """(angles, angle rates) in AXES order (pitch, yaw, roll), rad and rad/s. Asked again at the
+        same time (the AHRS filter, the rig's true attitude and its base, each step), the same
+        lists: callers read them, never write."""
+        at = self._at
+        if at is not None and at[0] == t:
+            return at[1], at[2]
         ang = [0.0, 0.0, 0.0]
         rate = [0.0, 0.0, 0.0]
         for k, amp, w, ph in self._sin:
@@ -108,6 +115,7 @@ class BaseMotion:
         for i, (k, _, wc) in enumerate(self._noise):
             ang[k] += self._x2[i]
             rate[k] += wc * (self._x1[i] - self._x2[i])
+        self._at = (t, ang, rate)
         return ang, rate
 
 
@@ -150,6 +158,8 @@ class Plant:
     def __init__(self, scenario: Scenario, rng: np.random.Generator):
         self.dt = 1.0 / scenario["plant"]["rate_hz"]
         self.params = [ServoParams.from_table(scenario["servos"][a]) for a in AXES]
+        # per servo (ωn², 2ζωn, slew, travel): `step`'s constants, grouped as it evaluates them
+        self._coef = [(p.wn * p.wn, 2.0 * p.zeta * p.wn, p.slew, p.travel) for p in self.params]
         self.base = BaseMotion(scenario["base"], rng)
         self.t = 0.0
         self.angle = [0.0, 0.0, 0.0]  # servo angles in AXES order, rad
@@ -174,17 +184,20 @@ class Plant:
     def step(self) -> None:
         """One integration step: θ̈ = ωn²(u − θ) − 2ζωn θ̇, |θ̇| ≤ slew (semi-implicit Euler)."""
         dt = self.dt
-        for i, p in enumerate(self.params):
-            if not self.powered[i] or self.vs_off:  # a limp servo's gear train holds where it is
-                self.rate[i] = 0.0
+        angle, rate, target, powered = self.angle, self.rate, self.target, self.powered
+        for i, (wn2, damp, slew, travel) in enumerate(self._coef):
+            if not powered[i] or self.vs_off:  # a limp servo's gear train holds where it is
+                rate[i] = 0.0
                 continue
-            acc = p.wn * p.wn * (self.target[i] - self.angle[i]) - 2.0 * p.zeta * p.wn * self.rate[i]
-            r = self.rate[i] + acc * dt
-            r = max(-p.slew, min(p.slew, r))
-            a = self.angle[i] + r * dt
-            if a > p.travel or a < -p.travel:
-                a, r = max(-p.travel, min(p.travel, a)), 0.0
-            self.angle[i], self.rate[i] = a, r
+            r = rate[i] + (wn2 * (target[i] - angle[i]) - damp * rate[i]) * dt
+            if r > slew:
+                r = slew
+            elif r < -slew:
+                r = -slew
+            a = angle[i] + r * dt
+            if a > travel or a < -travel:
+                a, r = max(-travel, min(travel, a)), 0.0
+            angle[i], rate[i] = a, r
         self.base.step(dt)
         self.t += dt
 

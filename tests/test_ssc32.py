@@ -148,6 +148,51 @@ def test_device_parser_never_crashes(data):
             assert all(0 <= m.channel < 32 and (m.pulse_us == 0 or 500 <= m.pulse_us <= 2500) for m in ev.moves)
 
 
+def _bytewise(data: bytes, max_line: int):
+    """The firmware's reading, one byte at a time (Guide p.24): the lines it runs, the ones ESC and
+    overflow discard."""
+    lines, line, cancelled, overflows = [], bytearray(), 0, 0
+    for b in data:
+        if b == 0x0D:
+            lines.append(bytes(line))
+            line.clear()
+        elif b == s.ESC:
+            cancelled += 1
+            line.clear()
+        elif b in b" \t\n":
+            continue
+        elif len(line) >= max_line:
+            overflows += 1
+            line.clear()
+        else:
+            line.append(b)
+    return lines, cancelled, overflows, bytes(line)
+
+
+_line_bytes = st.lists(st.sampled_from(b"#0123P5S7T\r\x1b \t\nQVERx\xff"), max_size=300).map(bytes)
+
+
+@given(_line_bytes | st.binary(max_size=300), st.integers(0, 40), st.lists(st.integers(1, 50), max_size=20))
+def test_device_parser_reads_byte_by_byte_however_the_bytes_arrive(data, max_line, cuts):
+    """The parser takes runs of bytes at once; what it runs, cancels and drops is the byte-at-a-time
+    reading's, wherever the line's chunks split it."""
+    lines, cancelled, overflows, pending = _bytewise(data, max_line)
+    p = s.DeviceParser(s.DeviceParserOptions(max_line=max_line))
+    pos = 0
+    for c in cuts + [len(data)]:
+        p.receive_data(data[pos:pos + c])
+        pos += c
+    ref = s.DeviceParser(s.DeviceParserOptions(max_line=max_line))
+    assert (p.stats.lines, p.stats.cancelled, p.stats.overflows) == (len(lines), cancelled, overflows)
+    assert bytes(p._line) == pending
+    expected = []
+    for line in lines:
+        ev = ref._parse(line.decode("ascii", "replace").upper())
+        if ev is not None:
+            expected.append(ev)
+    assert p.events() == expected
+
+
 @given(st.lists(st.integers(0, 2550), min_size=1, max_size=32))
 def test_pulse_reply_round_trip_to_10us(pulses):
     assert s.decode_pulses(s.encode_pulse_reply(pulses)) == [p // 10 * 10 if p < 2560 else 2550 for p in pulses]
