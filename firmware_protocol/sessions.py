@@ -14,8 +14,12 @@ The settings that decide what the output means (the Euler decomposition, the axi
 offset orientation) are read first, set to gspd's and read back: a sensor a lab once set up with
 the vendor's suite and committed would otherwise be read in another frame (the double loops swung
 by 36-44 deg RMS on a virtual sensor with one axis negated).
-SSC-32: `VER` must answer with a CR-terminated line (an unpowered logic side does not: Lynxmotion
-SSC-32U User Guide, "VER").
+SSC-32: ESC discards a partly sent line (what the ROS driver sends first), then `VER` must answer
+with a CR-terminated line of text (an unpowered logic side does not answer: Lynxmotion SSC-32U User
+Guide, "VER"; a YEI's binary stream has CR bytes too, and is not text).
+
+A port that answers nothing its device would is probed for the other device (`ahrs_probe`,
+`ssc32_probe`): two USB serial adapters swap their names when plugged in the other order.
 """
 
 from __future__ import annotations
@@ -266,20 +270,58 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
     return Session(steps), ident
 
 
+def ahrs_probe(flush_s: float = 0.1) -> tuple[Session, AhrsIdentity]:
+    """Is a YEI 3-Space on this port? Stop a stream, then the firmware version (0xDF) must be the
+    vendor's `%d%b%Y` date and three characters (3-Space Manual §4.3.7, e.g. `08Jan2013K25`)."""
+    ident = AhrsIdentity()
+
+    def set_fw(r):
+        text = r.values[0].decode("ascii", "replace").strip("\x00 ")
+        try:
+            datetime.strptime(text[:9], "%d%b%Y")
+        except ValueError:
+            raise HandshakeFailed(f"the reply to 0xDF is not a YEI firmware string: {text!r}") from None
+        ident.firmware = text
+
+    steps = [
+        Step("stream stop (0x56)", yei.encode_command(0x56), settle_s=flush_s),
+        Step("firmware version (0xDF)", yei.encode_command(0xDF), reply=lambda: _YeiReply(0xDF, 0, set_fw)),
+    ]
+    return Session(steps), ident
+
+
 @dataclass
 class ServoIdentity:
     version: str = ""
 
 
-def ssc32_startup() -> tuple[Session, ServoIdentity]:
-    """Flush, then `VER` must answer a CR-terminated line."""
+VERSION_MAX = 64  # characters of a VER reply: the known ones are 12-14 (protocols.md §2.11 lists them)
+
+
+def _version_text(line: bytes) -> str:
+    """The VER reply's text; HandshakeFailed when it is not printable ASCII (a binary stream's CR)."""
+    text = ssc32.decode_version(line)
+    if not text or len(text) > VERSION_MAX or not all(" " <= c <= "~" for c in text):
+        shown = line[:16].hex(" ") + (" …" if len(line) > 16 else "")
+        raise HandshakeFailed(f"the reply to VER is not an SSC-32's version text ({len(line)} bytes: {shown})")
+    return text
+
+
+def ssc32_startup(flush_s: float = 0.02) -> tuple[Session, ServoIdentity]:
+    """Flush; ESC (a partly sent line is discarded), then `VER` must answer a line of text."""
     ident = ServoIdentity()
 
     def set_version(line: bytes) -> None:
-        ident.version = ssc32.decode_version(line)
+        ident.version = _version_text(line)
 
     steps = [
-        Step("flush", b"", settle_s=0.02),
-        Step("VER (is the SSC-32's logic powered?)", ssc32.encode_version(), reply=lambda: _LineReply(ssc32.CR, set_version)),
+        Step("flush", b"", settle_s=flush_s),
+        Step("VER (is the SSC-32's logic powered?)", ssc32.encode_cancel() + ssc32.encode_version(),
+             reply=lambda: _LineReply(ssc32.CR, set_version)),
     ]
     return Session(steps), ident
+
+
+def ssc32_probe() -> tuple[Session, ServoIdentity]:
+    """Is an SSC-32 on this port? The start-up's own `VER`."""
+    return ssc32_startup()

@@ -144,22 +144,18 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
     import time
 
     from .control.limits import Limits
-    from .io.devices import AhrsLink, ServoLink
-    from .io.ports import Port, PortLost
+    from .io.devices import rig_links
+    from .io.ports import PortLost
 
     rate = cfg["loop"]["rate_hz"]
-    back = cfg["safe"]["reopen_backoff_s"]
-    ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], back), int(round(1e6 / rate)), False, log,
-                    cfg["ahrs"]["mount"])
-    servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], back),
-                      [cfg["servos"][a]["channel"] for a in AXES], log)
+    ahrs, servo = rig_links(cfg, int(round(1e6 / rate)), False, log)
     lim = Limits(cfg)
     safe = [int(round(lim.pulse_of(i, math.radians(cfg["safe"][f"{a}_deg"])))) for i, a in enumerate(AXES)]
     end = time.monotonic() + connect_s
     while not (ahrs.ready and servo.ready):
         now = time.monotonic()
         if now > end:
-            why = ", ".join(f"{link.name}: {link.port.path} ({link.port.last_error or 'no hand-shake'})"
+            why = ", ".join(f"{link.name}: {link.port.path} ({link.port.last_error or link.last_failure or 'no hand-shake'})"
                             for link in (ahrs, servo) if not link.ready)
             raise IdentifyError(f"the rig's devices are not ready after {connect_s:g} s: {why}")
         ahrs.poll(now)

@@ -50,6 +50,9 @@ def render(tel: dict | None, status: dict | None, events: list[dict], rig: str, 
         j, c = tm.get("jitter_us", {}), tm.get("compute_us", {})
         lines.append(f"mode {status['mode']:8s} faults {','.join(status.get('fault_names', [])) or '-':20s} "
                      f"links ahrs {status['links']['ahrs']} servo {status['links']['servo']}  {status.get('configuration', '')}")
+        for dev, why in (status.get("link_problems") or {}).items():
+            if why:
+                lines.append(f"!! {dev} link down: {why}")
         if j:
             lines.append(f"loop: jitter p50 {j['p50']:.0f} p99 {j['p99']:.0f} µs, compute p50 {c['p50']:.0f} p99 {c['p99']:.0f} µs, "
                          f"overruns {tm.get('overruns', 0)}, missed {tm.get('missed_deadlines', 0)}")

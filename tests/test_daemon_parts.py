@@ -392,8 +392,8 @@ def test_a_serial_port_that_will_not_open_says_what_to_do_about_it(tmp_path):
 
 
 def test_a_device_that_answers_nothing_is_named_with_its_port_and_baud():
-    """A wrong port (the AHRS's path given as the servo's) or a wrong baud answers nothing the
-    decoder reads: the journal line asks about both, naming the config key."""
+    """A wrong port or a wrong baud answers nothing the decoder reads, nor the other device's probe:
+    the journal line asks about both, naming the config key."""
     import os
     import pty
 
@@ -409,7 +409,7 @@ def test_a_device_that_answers_nothing_is_named_with_its_port_and_baud():
             link.poll(now)
             now += 0.01
         assert lines and "hand-shake failed" in lines[0] and "no reply to" in lines[0], lines
-        assert "(is this the ahrs's port, at ahrs.baud = 57600?)" in lines[0], lines
+        assert "(is this the ahrs's port, at ahrs.baud = 57600? it does not answer as an SSC-32 either)" in lines[0], lines
     finally:
         link.port.lose(0.0)
         os.close(slave)

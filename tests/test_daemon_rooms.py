@@ -7,14 +7,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from firmware_protocol import ssc32, yei3space as yei
-from firmware_protocol.sessions import ahrs_startup, identity_problems, ssc32_startup
+from firmware_protocol.sessions import ahrs_probe, ahrs_startup, identity_problems, ssc32_startup
 from gspd.config import load_config
 from gspd.daemon.faults import FAULTS, Observations, detect, fault_names
 from gspd.control.euler import ContinuousYaw
 from gspd.daemon.guard import FrameGuard
 from gspd.daemon.scheduler import TickScheduler
 from gspd.daemon.supervisor import Supervisor
-from gspd.io.devices import SLOTS, ServoLink, SessionRunner
+from gspd.io.devices import SLOTS, AhrsLink, ServoLink, SessionRunner
 from sim.scenario import load_scenario
 
 SAFE = {**load_config()["safe"], "hold_s": 0.2, "recover_s": 0.5}
@@ -292,12 +292,104 @@ def test_the_ahrs_start_up_session_fails_naming_the_step(device, why):
     assert drive(session, FakeLine(device)).state == "failed" and why in session.error
 
 
-def test_the_ssc32_session_needs_a_ver_line():
+def ssc_device(version=b"SSC32-V2.50USB"):
+    """An SSC-32 that answers VER (its own line parser: ESC and CR as the firmware takes them)."""
+    parser = ssc32.DeviceParser()
+
+    def answer(data: bytes) -> bytes:
+        parser.receive_data(data)
+        return b"".join(version + b"\r" for ev in parser.events() if isinstance(ev, ssc32.QueryVersion))
+    return answer
+
+
+def test_the_ssc32_session_needs_a_ver_line_of_text():
     session, ident = ssc32_startup()
-    assert drive(session, FakeLine(lambda d: b"SSC32-V2.50USB\r" if d == ssc32.encode_version() else b"")).state == "done"
-    assert ident.version == "SSC32-V2.50USB"
+    line = FakeLine(ssc_device())
+    assert drive(session, line).state == "done" and ident.version == "SSC32-V2.50USB"
+    # ESC first: a line a killed daemon (or another device's start-up) left half sent is discarded
+    assert line.written == [ssc32.encode_cancel() + ssc32.encode_version()]
+    half = FakeLine(ssc_device())
+    half.write(b"#0P15")
+    assert drive(ssc32_startup()[0], half).state == "done"
     session, _ = ssc32_startup()
     assert drive(session, FakeLine(lambda d: b"")).state == "failed" and "VER" in session.error
+    # a YEI streaming binary frames has CR bytes in them: a "line", not an SSC-32's version
+    session, ident = ssc32_startup()
+    assert drive(session, FakeLine(lambda d: bytes([0x3A, 0x40, 0xB3, 0x3E, 0x0D]))).state == "failed"
+    assert "is not an SSC-32's version text (5 bytes: 3a 40 b3 3e 0d)" in session.error and ident.version == ""
+
+
+def test_the_ahrs_probe_knows_a_yei_by_its_firmware_date():
+    session, ident = ahrs_probe()
+    assert drive(session, FakeLine(yei_device())).state == "done" and ident.firmware == "21Aug2014A00"
+    session, ident = ahrs_probe()
+    assert drive(session, FakeLine(yei_device(firmware=b"SSC32-V2.50U"))).state == "failed"
+    assert "not a YEI firmware string" in session.error and ident.firmware == ""
+    assert drive(ahrs_probe()[0], FakeLine(ssc_device())).state == "failed"
+
+
+class LinePort:
+    """A Port on a FakeLine's clock (opens at once; `lose` closes it)."""
+
+    def __init__(self, path, answer):
+        self.path, self.baud, self.answer = path, 115200, answer
+        self.line, self.opens, self.failed_opens, self.last_error = None, 0, 0, ""
+
+    @property
+    def is_open(self):
+        return self.line is not None
+
+    def try_open(self, now):
+        if self.line is None:
+            self.line, self.opens = FakeLine(self.answer), self.opens + 1
+            self.line.t = now
+        return True
+
+    def write(self, data):
+        return self.line.write(data)
+
+    def read(self, readable=False):
+        return self.line.read()
+
+    def lose(self, now):
+        self.line = None
+
+
+def run_link(link, seconds):
+    now = 0.0
+    while now < seconds and not link.ready:
+        if link.port.line is not None:
+            link.port.line.t = now
+        link.poll(now)
+        now += 0.001
+    return link
+
+
+@pytest.mark.parametrize("which", ["ahrs", "servo"])
+def test_ports_swapped_are_named_as_swapped_and_said_calmly(which):
+    """ahrs.port and servo.port given the other device's path (two USB serial adapters plugged in the
+    other order): each link's hand-shake fails, the port is asked whether the other device is on it,
+    and the journal names the swap with both keys, once; the same failure again is a count every
+    5 s. A port that answers as neither keeps the question about the port and the baud."""
+    lines = []
+    if which == "ahrs":
+        link = AhrsLink(LinePort("/dev/ttyUSB0", ssc_device()), 5000, False, lines.append, sibling=("servo.port", "/dev/ttyUSB1"))
+        found = "it answers as an SSC-32 does (VER: 'SSC32-V2.50USB'): ahrs.port and servo.port look swapped (servo.port = /dev/ttyUSB1)"
+    else:
+        link = ServoLink(LinePort("/dev/ttyUSB0", yei_device()), [0, 1, 2], lines.append, sibling=("ahrs.port", "/dev/ttyUSB1"))
+        found = "it answers as a YEI 3-Space does (firmware '21Aug2014A00'): servo.port and ahrs.port look swapped (ahrs.port = /dev/ttyUSB1)"
+    run_link(link, 12.0)
+    assert not link.ready and link.handshake_failures >= 8
+    assert lines[0].startswith(f"gspd: {which} hand-shake failed: /dev/ttyUSB0: no reply to") and found in lines[0], lines[0]
+    assert found in link.problem and link.last_failure in lines[0]
+    repeats = lines[1:]
+    assert 1 <= len(repeats) <= 2 and all("still fails the same way on /dev/ttyUSB0" in r for r in repeats), lines
+    silent = AhrsLink(LinePort("/dev/ttyUSB0", lambda d: b""), 5000, False, lines.append, sibling=("servo.port", "/dev/ttyUSB1"))
+    run_link(silent, 2.0)
+    assert "(is this the ahrs's port, at ahrs.baud = 115200? it does not answer as an SSC-32 either)" in silent.last_failure
+    # the right device on the port: up, and nothing is left to say
+    good = ServoLink(LinePort("/dev/ttyUSB1", ssc_device()), [0, 1, 2], lines.append, sibling=("ahrs.port", "/dev/ttyUSB0"))
+    assert run_link(good, 1.0).ready and good.problem is None and good.version == "SSC32-V2.50USB"
 
 
 def test_the_virtual_ahrs_reports_identity_strings_the_vendor_api_accepts():

@@ -264,6 +264,29 @@ def test_random_bytes_on_the_ahrs_link_never_crash_it(rig):
     assert pulses_ok(r.sub.decoded("telemetry"))
 
 
+def test_ports_swapped_are_said_to_be_swapped_and_nothing_moves(rig):
+    """ahrs.port and servo.port each name the other device (two USB serial adapters plugged in the
+    other order), the YEI still streaming from a session before. Before, the SSC-32's hand-shake took
+    a CR in the YEI's binary stream for a VER reply: the servo link came up on the AHRS (its version
+    binary bytes in the journal and the `link` event), and each device's failure was one more journal
+    line a second, asking only about the port and the baud. Now neither link comes up, the journal
+    names the swap with both keys and each device's identity, once, and the status says it."""
+    r = rig(scenario='[ahrs]\nstreaming_at_connect = true\ncommitted_slots = "1,38"\n', sim_s=40.0)
+    cfg = r.tmp / "rig.toml"
+    cfg.write_text(cfg.read_text().replace('"run/ahrs"', '"@"').replace('"run/servo"', '"run/ahrs"').replace('"@"', '"run/servo"'))
+    r.start(duration=8.0)
+    _, err = r.daemon.communicate(timeout=40)
+    assert r.daemon.returncode == 0, err
+    assert not [e for e in r.sub.decoded("event") if e["kind"] == "link" and e.get("state") == "up"]
+    swapped = {dev: [ln for ln in err.splitlines() if ln.startswith(f"gspd: {dev} hand-shake")] for dev in ("ahrs", "servo")}
+    assert "it answers as an SSC-32 does (VER: 'SSC32-V2.50USB'): ahrs.port and servo.port look swapped" in swapped["ahrs"][0]
+    assert "it answers as a YEI 3-Space does (firmware '" in swapped["servo"][0] and "servo.port and ahrs.port look swapped" in swapped["servo"][0]
+    assert all(len(v) <= 4 for v in swapped.values()), swapped  # 8 s of retries: the reason, then a count every 5 s
+    last = r.sub.latest("status")[-1]
+    assert last["links"] == {"ahrs": "down", "servo": "down"} and "look swapped" in last["link_problems"]["ahrs"]
+    assert "look swapped" in last["link_problems"]["servo"]
+
+
 def test_bad_config_exits_with_the_config_code(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop]\nrate_hz = 5000\n")

@@ -32,8 +32,8 @@ from ..control.limits import servo_reach
 from ..control.pipeline import CONFIGURATIONS, Pipeline, guard_fallback
 from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
-from ..io.devices import AhrsLink, ServoLink
-from ..io.ports import Port, PortLost
+from ..io.devices import rig_links
+from ..io.ports import PortLost
 from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts
 from .faults import UNRESPONSIVE_WINDOW_S, Observations, detect, fault_names
 from .guard import FrameGuard
@@ -91,11 +91,7 @@ class Daemon:
             taken = listen_conflicts(endpoint_list(tel["listen"]))
             if taken:
                 raise ListenInUse(f"telemetry.listen: {taken[0]} is already in use (is another gspd running?)")
-        backoff = cfg["safe"]["reopen_backoff_s"]
-        self.ahrs = AhrsLink(Port(str(cfg.path_of(cfg["ahrs"]["port"])), cfg["ahrs"]["baud"], backoff),
-                             int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log, cfg["ahrs"]["mount"])
-        self.servo = ServoLink(Port(str(cfg.path_of(cfg["servo"]["port"])), cfg["servo"]["baud"], backoff),
-                               [cfg["servos"][a]["channel"] for a in AXES], self.log)
+        self.ahrs, self.servo = rig_links(cfg, int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
         c = cfg["commands"]
         self.reference = ReferenceGenerator(Limits(
             travel=tuple(math.radians(c[f"{a}_limit_deg"]) for a in AXES), vmax=math.radians(c["max_rate_dps"]),
@@ -608,6 +604,7 @@ class Daemon:
             "configuration": self.pipeline.configuration, "artifact": self.artifact.fingerprint if self.artifact else None,
             "degraded_from": self.configuration if self.pipeline is not self.primary else None,
             "links": {"ahrs": "up" if self.ahrs.ready else "down", "servo": "up" if sv.ready else "down"},
+            "link_problems": {"ahrs": self.ahrs.problem, "servo": sv.problem},
             "telemetry": {"state": self.telemetry.state, "detail": self.telemetry.detail},
             "timing": self.timing.summary(), "solver": solver,
             "stabilization": self.stabilization.ratios(),

@@ -3,7 +3,10 @@
 The hand-shakes are the sans-I/O sessions of `firmware_protocol.sessions`, driven here one `poll`
 a tick (the loop never waits on a device: systemd's watchdog is pinged from that loop) and by the
 lockstep rig in simulated time (`gspd.closedloop`). A port that cannot be opened is named with the
-OS's reason once, and each retry's outcome is then reported at a calm rate.
+OS's reason once, and each retry's outcome is then reported at a calm rate; so is a hand-shake that
+fails the same way again. A port that answers nothing its device would is asked whether the other
+device is on it (two USB serial adapters swap their names when plugged in the other order), and the
+journal says so, naming both keys.
 """
 
 from __future__ import annotations
@@ -11,8 +14,10 @@ from __future__ import annotations
 from typing import Callable
 
 from firmware_protocol import ssc32, yei3space as yei
-from firmware_protocol.sessions import AhrsIdentity, ServoIdentity, Session, ahrs_startup, identity_problems, ssc32_startup
+from firmware_protocol.sessions import (AhrsIdentity, ServoIdentity, Session, ahrs_probe, ahrs_startup, identity_problems,
+                                        ssc32_probe, ssc32_startup)
 
+from ..config import AXES
 from .mount import ALIGNED, MountedDecoder, platform_decoder
 from .ports import Port, PortLost
 
@@ -61,25 +66,54 @@ class SessionRunner:
         return s.state
 
 
+WRONG_DEVICE = ("no reply to", "is not an SSC-32's")  # a hand-shake failure another device on the port explains
+
+
 class Link:
-    """One device: port lifecycle, hand-shake, and what the journal should hear about it."""
+    """One device: port lifecycle, hand-shake, and what the journal should hear about it.
+    `sibling`: the other device's config key and path, for the journal line of a swapped pair."""
 
     name = "device"
+    other = "device"  # what the probe looks for
 
-    def __init__(self, port: Port, log: Callable[[str], None]):
+    def __init__(self, port: Port, log: Callable[[str], None], sibling: tuple[str, str] | None = None):
         self.port = port
         self.log = log
+        self.sibling = sibling
         self.ready = False
         self.handshake_failures = 0
+        self.last_failure = ""  # why the last hand-shake failed (the journal's words; "" once ready)
         self._runner: SessionRunner | None = None
+        self._probing = ""  # the hand-shake's failure while the probe for the other device runs
+        self._probe_answer = None
         self._reported_error = ""
         self._next_report = 0.0
         self._failed_since_report = 0
+        self._reported_failure = ""
+        self._next_failure_report = 0.0
+        self._failures_since_report = 0
+
+    @property
+    def problem(self) -> str | None:
+        """Why the link is down, in the journal's words (None: up)."""
+        if self.ready:
+            return None
+        if not self.port.is_open and self.port.last_error:
+            return f"cannot open {self.port.path}: {self.port.last_error}"
+        return f"hand-shake failed: {self.last_failure}" if self.last_failure else "connecting"
 
     def _new_session(self) -> Session:
         raise NotImplementedError
 
     def _on_ready(self, session: Session) -> None:
+        raise NotImplementedError
+
+    def _new_probe(self) -> Session:
+        """The other device's identification, run on this port after a hand-shake it explains."""
+        raise NotImplementedError
+
+    def _found(self) -> str:
+        """What the probe read: the other device's identity, in words."""
         raise NotImplementedError
 
     def poll(self, now: float) -> bool:
@@ -100,25 +134,59 @@ class Link:
         try:
             state = self._runner.poll(now)
         except PortLost as exc:
-            self._fail(now, str(exc))
+            self._fail(now, self._probing or str(exc))
             return False
         if state == "busy":
             return False
         session, self._runner = self._runner.session, None
+        if self._probing:
+            why, self._probing = self._probing, ""
+            self._fail(now, why + (self._swapped() if state == "done" else self._asked()))
+            return False
         if state == "failed":
-            self._fail(now, f"{self.port.path}: {session.error}")
+            why = f"{self.port.path}: {session.error}"
+            if any(w in session.error for w in WRONG_DEVICE):  # is the other device on this port?
+                self._probing = why
+                self._runner = SessionRunner(self._new_probe(), self.port.write, self.port.read)
+                return False
+            self._fail(now, why)
             return False
         self._on_ready(session)
         self.ready = True
+        self.last_failure = ""
+        self._reported_failure, self._failures_since_report = "", 0
         return True
 
+    def _swapped(self) -> str:
+        key = f"{self.name}.port"
+        if self.sibling is None:
+            return f"; it answers as {self._found()}: {key} names the wrong device's port"
+        other_key, other_path = self.sibling
+        if other_path == self.port.path:
+            return f"; it answers as {self._found()}: {key} and {other_key} name the same port"
+        return (f"; it answers as {self._found()}: {key} and {other_key} look swapped ({other_key} = {other_path}): "
+                f"set each to its own device's path (a udev rule names them for good: README, Running on the real rig)")
+
+    def _asked(self) -> str:
+        return (f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}? it does not answer as "
+                f"{self.other} either)")
+
     def _fail(self, now: float, why: str) -> None:
-        self._runner = None
+        """Close the port (the next polls reopen it with backoff) and tell the journal: a new reason at
+        once, the same one again at most every RETRY_REPORT_S with how many more attempts it failed."""
+        self._runner, self._probing = None, ""
         self.handshake_failures += 1
+        self.last_failure = why
         self.port.lose(now)
-        if "no reply to" in why:  # a wrong port or baud answers nothing the decoder reads
-            why += f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}?)"
-        self.log(f"gspd: {self.name} hand-shake failed: {why}")
+        if why != self._reported_failure:
+            self.log(f"gspd: {self.name} hand-shake failed: {why}")
+            self._reported_failure, self._next_failure_report, self._failures_since_report = why, now + RETRY_REPORT_S, 0
+            return
+        self._failures_since_report += 1
+        if now >= self._next_failure_report:
+            self.log(f"gspd: {self.name} hand-shake still fails the same way on {self.port.path}: "
+                     f"{self._failures_since_report} more attempt(s) since the last report")
+            self._next_failure_report, self._failures_since_report = now + RETRY_REPORT_S, 0
 
     def _report_open_failure(self, now: float) -> None:
         err = self.port.last_error
@@ -147,8 +215,11 @@ class Link:
 class AhrsLink(Link):
     name = "ahrs"
 
-    def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None):
-        super().__init__(port, log)
+    other = "an SSC-32"
+
+    def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None,
+                 sibling: tuple[str, str] | None = None):
+        super().__init__(port, log, sibling)
         self.interval_us, self.tare = interval_us, tare
         self.mount = mount or ALIGNED  # ahrs.mount
         self.decoder: yei.StreamDecoder | MountedDecoder | None = None
@@ -159,6 +230,13 @@ class AhrsLink(Link):
     def _new_session(self) -> Session:
         session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER))
         return session
+
+    def _new_probe(self) -> Session:
+        session, self._probe_answer = ssc32_probe()
+        return session
+
+    def _found(self) -> str:
+        return f"an SSC-32 does (VER: {self._probe_answer.version!r})"
 
     def _on_ready(self, session: Session) -> None:
         self.info = self._ident
@@ -197,9 +275,10 @@ class ServoLink(Link):
     counted as a resync."""
 
     name = "servo"
+    other = "a YEI 3-Space"
 
-    def __init__(self, port: Port, channels: list[int], log: Callable[[str], None]):
-        super().__init__(port, log)
+    def __init__(self, port: Port, channels: list[int], log: Callable[[str], None], sibling: tuple[str, str] | None = None):
+        super().__init__(port, log, sibling)
         self.channels = channels
         self.version = ""
         self.writes = self.dropped = self.partial = self.resyncs = 0
@@ -209,6 +288,13 @@ class ServoLink(Link):
     def _new_session(self) -> Session:
         session, self._ident = ssc32_startup()
         return session
+
+    def _new_probe(self) -> Session:
+        session, self._probe_answer = ahrs_probe()
+        return session
+
+    def _found(self) -> str:
+        return f"a YEI 3-Space does (firmware {self._probe_answer.firmware!r})"
 
     def _on_ready(self, session: Session) -> None:
         self.version = self._ident.version
@@ -229,3 +315,15 @@ class ServoLink(Link):
         if self._fragment:
             self.partial += 1
         return True
+
+
+def rig_links(cfg, interval_us: int, tare: bool, log: Callable[[str], None]) -> tuple[AhrsLink, ServoLink]:
+    """The config's two links (`ahrs.port`, `servo.port`), each told the other's path: a hand-shake
+    that fails on a port the other device answers on names the swap."""
+    back = cfg["safe"]["reopen_backoff_s"]
+    paths = {d: str(cfg.path_of(cfg[d]["port"])) for d in ("ahrs", "servo")}
+    ahrs = AhrsLink(Port(paths["ahrs"], cfg["ahrs"]["baud"], back), interval_us, tare, log, cfg["ahrs"]["mount"],
+                    sibling=("servo.port", paths["servo"]))
+    servo = ServoLink(Port(paths["servo"], cfg["servo"]["baud"], back), [cfg["servos"][a]["channel"] for a in AXES], log,
+                      sibling=("ahrs.port", paths["ahrs"]))
+    return ahrs, servo
