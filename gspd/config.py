@@ -227,7 +227,7 @@ CONFIG = Table(
                 "rate_timeout_s": Field(float, 0.5, 0.02, 60.0, doc="a rate command holds this long; then the axis holds where it is"),
                 "follow_lpf_hz": Field(float, 2.0, 0.05, 20.0, doc="a follow's low-pass corner (SimpleBGC's follow LPF; a follow command's lpf_hz overrides it): the camera follows the vehicle's turns, not its vibration, and lags a turn at w deg/s by about 2w / (2π follow_lpf_hz) deg (5° at 30°/s); the follow speed and max_rate_dps bound its rate, max_accel_dps2 its acceleration (docs/telemetry.md § Commands)"),
                 "pitch_limit_deg": Field(float, 60.0, 0.0, 90.0, doc="targets are clamped to ± this on pitch (a lock's earth angle, a follow's offset from the vehicle); the goal also stays within the servo's reach of the base (its pulse range)"),
-                "yaw_limit_deg": Field(float, 90.0, 0.0, 180.0, doc="... on yaw"),
+                "yaw_limit_deg": Field(float, 90.0, 0.0, 180.0, doc="... on yaw, from the vehicle's heading for a lock too (a heading has no level: the camera's pan from the vehicle's nose)"),
                 "roll_limit_deg": Field(float, 30.0, 0.0, 90.0, doc="... on roll"),
             },
             doc="the command channel and the reference generator (docs/telemetry.md, gspd cmd)",

@@ -139,6 +139,25 @@ def test_a_target_past_the_servo_reach_is_held_at_its_edge_and_the_reply_says_wh
     assert pulses_ok(r.sub.decoded("telemetry"))
 
 
+def test_a_rig_facing_south_points_its_camera_by_heading(tmp_path):
+    """An untared YEI reads its heading: this rig faces south (180°). A yaw lock at heading 200° (20°
+    right of the nose) is taken as it is; before, yaw's 90° limit was an earth-frame one and the lock
+    went to ±90° and then to the servo's reach edge, 54° off the nose. North, behind the vehicle, is
+    past the 90° pan from the nose, and the reply says so."""
+    r = CmdRig(tmp_path, scenario="[ahrs]\nheading_deg = 180.0\n")
+    try:
+        r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+        rep = send(r, "attitude", {"yaw": -160, "yaw_frame": "earth"})
+        assert rep["result"] == "accepted" and "clamped" not in rep["reason"], rep
+        heading = lambda t: (deg(t, "attitude", 1) + 180.0) % 360.0 - 180.0  # noqa: E731
+        r.wait(lambda t: abs(heading(t) + 160.0) < 1.5, 6, "yaw at heading 200°")
+        rep = send(r, "attitude", {"yaw": 0, "yaw_frame": "earth"})
+        assert rep["result"] == "accepted" and "yaw to ±90.0° from the vehicle (commands.yaw_limit_deg)" in rep["reason"], rep
+        assert pulses_ok(r.sub.decoded("telemetry"))
+    finally:
+        r.close()
+
+
 def test_bad_commands_and_a_flood_are_denied_and_cost_the_loop_nothing(rig):
     r = rig
     r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")

@@ -61,6 +61,37 @@ def test_a_yaw_lock_is_a_heading_on_the_vehicles_turn():
     assert math.degrees(r[-1, 1]) == pytest.approx(380.0, abs=1e-6) and g.reach_taken(1) == 0.0
 
 
+@pytest.mark.parametrize("heading", [180.0, -150.0, 540.0])
+def test_a_rig_facing_south_points_ahead_and_pans_within_its_limit_from_the_nose(heading):
+    """An untared YEI reads its heading: a rig facing south reads yaw 180° (or -150°, or 540° after a
+    turn and a half). Yaw's limit (90°) is the camera's pan from the vehicle's nose, for a lock's
+    heading as for a follow's offset; before, it was an earth-frame ±90°, and a lock straight ahead
+    went to the servo's reach edge 54° off the nose, a rate command ran to it too."""
+    base = np.array([0.0, math.radians(heading), 0.0])
+    ahead = math.radians(heading)
+
+    def locked(target, **kw):
+        g = gen(**kw)
+        g.update(0.0, base)
+        g.set_axis(1, LOCK, target)
+        return math.degrees(run(g, lambda t: base, 4.0)[-1, 1])
+
+    reach = {"reach": (math.radians(54),) * 3}
+    assert locked(ahead, **reach) == pytest.approx(heading, abs=1e-6)
+    assert locked(ahead + math.radians(20), **reach) == pytest.approx(heading + 20.0, abs=1e-6)
+    # the same heading a turn away, 30° left of the nose: on the vehicle's turn
+    assert locked(ahead + 2 * math.pi - math.radians(30), **reach) == pytest.approx(heading - 30.0, abs=1e-6)
+    assert locked(ahead - math.radians(120)) == pytest.approx(heading - 90.0, abs=1e-6)  # no reach: the 90° alone
+    g = gen(**reach)
+    g.update(0.0, base)
+    assert not g.past_travel(1, ahead, earth=True) and g.past_travel(1, ahead + math.radians(95), earth=True)
+    g.set_rate(1, math.radians(40))  # a pan right runs to the edge from the nose (the reach's 54°, inside the 90°)
+    for k in range(200):
+        g.update(k * 0.005, base)
+        g._rate_until[1] = math.inf  # the rate renewed, as a stick held over
+    assert math.degrees(g.goal[1]) == pytest.approx(heading + 54.0, abs=1e-6)
+
+
 def test_a_goal_past_the_servo_reach_is_held_at_the_edge_as_the_base_moves():
     """Pitch's travel is 60°, its servo turns ±54°: a 60° lock is held at base + 54°, following the base."""
     g = gen(reach=(math.radians(54), math.radians(54), math.radians(54)))
@@ -189,5 +220,6 @@ def test_follow_is_continuous_bounded_and_switches_without_a_jump(steps, deadban
     assert np.all(np.abs(np.diff(rd)) <= 2 * amax * dt + 1e-6)  # no step in rate
     rest = slice(500, 1000)  # the 30° offset's profile and a lowered speed's braking are done 1 s after the switch
     assert np.all(np.abs(rd[rest]) <= min(speed, vmax) + 1e-6)
-    held = r[1700]  # locked where it was (within yaw's 90° travel: a follow may be past it, a lock not)
-    assert np.all(np.abs(r[1700:] - held) < 1e-9) and abs(held - np.clip(r[999], -90, 90)) < 2 * vmax * dt
+    held = r[1700]  # locked where it was (within yaw's 90° pan from the vehicle: an offset's limit, as a follow's)
+    b = math.degrees(base(5.0)[1])
+    assert np.all(np.abs(r[1700:] - held) < 1e-9) and abs(held - (b + np.clip(r[999] - b, -90, 90))) < 2 * vmax * dt

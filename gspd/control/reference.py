@@ -12,7 +12,8 @@ Per axis a mode and a target, with the semantics of the MAVLink gimbal protocol 
   commands stop for `rate_timeout_s`.
 
 Targets are clamped to the travel limits (a lock's earth angle, a follow's offset from the
-vehicle: a vehicle that turns past the limit is still followed), and the goal to within the servo's reach of the
+vehicle: a vehicle that turns past the limit is still followed; a yaw lock's heading, which has no
+level, its pan from the vehicle's nose), and the goal to within the servo's reach of the
 base (what the pulse range lets the servo turn: a goal past it is held at the edge as the base
 moves). The reference moves to them on a time-optimal profile
 with bounded rate and acceleration (an analytic trapezoid, re-planned when the target moves), so
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 LOCK, FOLLOW, RATE = "lock", "follow", "rate"
+YAW = 1  # the axes in AXES order (pitch, yaw, roll)
 
 
 @dataclass
@@ -122,13 +124,26 @@ class ReferenceGenerator:
     # ---- commands (control thread) ------------------------------------------------------------
     def clamp(self, i: int, angle: float, earth: bool = True) -> float:
         """A goal within the travel limit (`earth`: an earth-frame angle; a follow's goal has its
-        offset clamped instead) and within the servo's reach of the base."""
+        offset clamped instead) and within the servo's reach of the base. A yaw is a heading: taken
+        on the vehicle's turn (its yaw is continuous, ContinuousYaw), and its limit is the pan from
+        the vehicle's heading (an earth-frame ±limit would keep a rig facing south from pointing ahead)."""
         lim, reach, base = self.lim.travel[i], self.lim.reach[i], self._base[i]
         if earth:
-            angle = min(max(angle, -lim), lim)
-            if i == 1:  # a yaw is a heading: on the vehicle's turn (its yaw is continuous, ContinuousYaw)
-                angle += 2.0 * math.pi * round((base - angle) / (2.0 * math.pi))
+            angle = base + min(max(self.pan(angle), -lim), lim) if i == YAW else min(max(angle, -lim), lim)
         return min(max(angle, base - reach), base + reach)
+
+    def pan(self, heading: float) -> float:
+        """A heading's turn from the vehicle's, within ±π (rad)."""
+        return (heading - self._base[YAW] + math.pi) % (2.0 * math.pi) - math.pi
+
+    def past_travel(self, i: int, angle: float, earth: bool) -> bool:
+        """Whether `angle` (an earth-frame one, or an offset from the vehicle) is past the travel limit."""
+        return abs(self.pan(angle) if earth and i == YAW else angle) > self.lim.travel[i]
+
+    def _rate_edge(self, i: int) -> float:
+        """Where a rate command runs to: the travel limit its way (yaw's: from the vehicle's heading)."""
+        edge = math.copysign(self.lim.travel[i], self.rate[i])
+        return self._base[i] + edge if i == YAW else edge
 
     def follow_goal(self, i: int, offset: float, center: float | None = None) -> float:
         """Where a follow at `offset` from the vehicle settles (earth frame): the offset within the
@@ -147,7 +162,7 @@ class ReferenceGenerator:
         reach's edge is from the (travel-clamped) target, rad; 0 otherwise. A target an operator put out
         of reach of a base within it is not counted: that is the edge doing its job; nor is yaw, which
         has no level (a heading out of reach is the operator's)."""
-        if i == 1 or self.mode[i] != LOCK or abs(self._base[i]) <= self.lim.reach[i]:
+        if i == YAW or self.mode[i] != LOCK or abs(self._base[i]) <= self.lim.reach[i]:
             return 0.0
         lim = self.lim.travel[i]
         return abs(min(max(self.target[i], -lim), lim) - self.goal[i])
@@ -155,10 +170,7 @@ class ReferenceGenerator:
     def reachable(self, i: int, angle: float) -> bool:
         """Whether an earth-frame goal of `angle` is within the servo's reach from the base now (a yaw:
         on the vehicle's turn)."""
-        gap = angle - self._base[i]
-        if i == 1:
-            gap = (gap + math.pi) % (2.0 * math.pi) - math.pi
-        return abs(gap) <= self.lim.reach[i]
+        return abs(self.pan(angle) if i == YAW else angle - self._base[i]) <= self.lim.reach[i]
 
     def set_axis(self, i: int, mode: str, angle: float = 0.0, *, deadband: float = 0.0, speed: float = math.inf,
                  lpf_hz: float | None = None) -> None:
@@ -213,10 +225,9 @@ class ReferenceGenerator:
             elif self.mode[i] == RATE and self.rate[i] != 0.0 and t >= self._rate_until[i]:
                 self.rate[i] = 0.0  # the rate commands stopped: hold
                 self._replan(i)
-            elif self.lim.reach[i] < math.inf:  # a goal at the servo's edge moves with the base
-                want = self.target[i] if self.mode[i] == LOCK else (
-                    math.copysign(self.lim.travel[i], self.rate[i]) if self.rate[i] else self.goal[i])
-                goal = self.clamp(i, want)
+            elif self.lim.reach[i] < math.inf or i == YAW:  # a goal at the servo's (or the pan's) edge moves with the base
+                want = self.target[i] if self.mode[i] == LOCK else (self._rate_edge(i) if self.rate[i] else self.goal[i])
+                goal = self.clamp(i, want, earth=self.mode[i] == LOCK or not self.rate[i])
                 if abs(goal - self.goal[i]) > 1e-9:
                     self._replan(i, goal)
 
@@ -263,11 +274,11 @@ class ReferenceGenerator:
                 goal = p + v * abs(v) / (2 * self.lim.amax)  # brake and hold where that ends
                 self._vmax[i] = self.lim.vmax
             else:
-                goal = math.copysign(self.lim.travel[i], self.rate[i])
+                goal = self._rate_edge(i)
                 self._vmax[i] = abs(self.rate[i])
         elif goal is None:
             goal = self.target[i]
-        self.goal[i] = goal = self.clamp(i, goal)
+        self.goal[i] = goal = self.clamp(i, goal, earth=self.mode[i] != RATE or self.rate[i] == 0.0)
         self._prof[i] = Profile.plan(self._t, p, v, goal, self._vmax[i], self.lim.amax)
 
     # ---- the pipeline's Reference -------------------------------------------------------------

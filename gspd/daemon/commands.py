@@ -137,8 +137,8 @@ def _clamped(d, a: dict) -> str:
     for name, x in a["angles"].items():
         i = AXES.index(name)
         lock = a["lock"][name]
-        if abs(x) > ref.lim.travel[i]:
-            frame = "earth frame" if lock else "from the vehicle"
+        if ref.past_travel(i, x, lock):
+            frame = "earth frame" if lock and name != "yaw" else "from the vehicle"
             out.append(f"{name} to ±{math.degrees(ref.lim.travel[i]):.1f}° {frame} (commands.{name}_limit_deg)")
             continue
         goal = x if lock else ref.center[i] + x
