@@ -206,14 +206,33 @@ def timeline(rec: Recording) -> Timeline:
     return Timeline(t, starts, offsets)
 
 
+def _continuous_yaw(att, *others):
+    """The yaw (column 1) of the attitude and of the earth-frame `others` (reference, base), each
+    made continuous and on the attitude's turn at the start: the daemon's yaw is continuous
+    (gspd.control.euler.ContinuousYaw); a recording made before it wraps at ±180°, and on a rig facing south
+    its yaw error read 360° at each crossing."""
+    if att is None or len(att) == 0:
+        return (att, *others)
+    att = att.copy()
+    att[:, 1] = np.unwrap(att[:, 1])
+    out = [att]
+    for x in others:
+        if x is not None and len(x):
+            x = x.copy()
+            x[:, 1] = np.unwrap(x[:, 1])
+            x[:, 1] += 2.0 * np.pi * np.round((att[0, 1] - x[0, 1]) / (2.0 * np.pi))
+        out.append(x)
+    return tuple(out)
+
+
 def as_run(rec: Recording, load: dict | None = None) -> Run:
     """The recording as a Run; with `load` (a config's [load]) the moment figures come from the
     AHRS's gyro rates and the rate of the commanded servo angles (a real rig reports no joint angle)."""
     col = rec.telemetry.column
-    att = col("attitude")
+    att, ref, base = _continuous_yaw(col("attitude"), col("reference"), col("base"))
     t, command = timeline(rec).t, col("command")
     joint = np.gradient(command, t, axis=0) if len(t) > 1 else np.zeros_like(command)
-    return Run(t=t, attitude=att, reference=col("reference"), base=col("base"), command=command,
+    return Run(t=t, attitude=att, reference=ref, base=base, command=command,
                pulses=col("pulse_us"), measured=att, stats={}, platform_rate=col("rate"), joint_rate=joint, load=load)
 
 

@@ -135,6 +135,16 @@ def test_render_shows_how_close_the_loop_guard_is():
     assert "pitch, roll on the move bound" in render(None, moving, [], "x")
 
 
+def test_render_says_why_a_link_is_down():
+    why = ("hand-shake failed: /dev/ttyUSB0: no reply to firmware version (0xDF) within 0.5 s; it answers as an SSC-32 "
+           "does (VER: 'SSC32-V2.50USB'): ahrs.port and servo.port look swapped (servo.port = /dev/ttyUSB1)")
+    status = {"mode": "STARTING", "fault_names": ["ahrs_lost"], "links": {"ahrs": "down", "servo": "up"},
+              "link_problems": {"ahrs": why, "servo": None}}
+    shown = render(None, status, [], "x")
+    assert f"!! ahrs link down: {why}" in shown and "servo link down" not in shown
+    assert "link down" not in render(None, {**status, "link_problems": {"ahrs": None, "servo": None}}, [], "x")
+
+
 def test_render_shows_what_an_overrun_measured():
     e = {"t": 5.4, "kind": "overrun", "compute_us": 1209, "jitter_us": 9820, "frame_wait_us": 741, "cpu_us": 992, "missed": 2}
     assert "event t=5.4s overrun: compute_us=1209, jitter_us=9820, missed=2" in render(None, None, [e], "lab")

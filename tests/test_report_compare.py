@@ -259,3 +259,24 @@ def test_a_recording_in_which_the_loop_never_ran_says_its_figures_are_of_the_saf
     assert "## Metrics (over the whole recording: the loop never ran in it" in md and "while RUNNING" not in md
     f = write(tmp_path / "ran.mcap", [("pid", _stretch(0.0, 3.0, "RUNNING", 0.5, 2.0))])
     assert report(f, tmp_path / "out2", log=lambda *_: None)["loop_ran"] is True
+
+
+def test_a_recording_whose_yaw_wraps_reads_its_true_error():
+    """A recording made before the daemon's yaw was continuous, on a rig facing south: the attitude
+    and the reference cross ±180° at different samples. Read as they are, the yaw error was 360° at
+    each crossing; made continuous (and on the attitude's turn), it is the 0.5° it was."""
+    from gspd.closedloop import metrics
+    from gspd.report import Recording, Telemetry, as_run
+
+    tel = Telemetry()
+    for k in range(400):
+        t = k * 0.02
+        yaw = math.pi + math.radians(3.0) * math.sin(2 * math.pi * 0.3 * t)
+        wrap = lambda a: (a + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+        att, ref = wrap(yaw + math.radians(0.5)), wrap(yaw)
+        tel.append({"t": t, "mode": "RUNNING", "attitude": [0.0, att, 0.0], "rate": [0.0] * 3, "reference": [0.0, ref, 0.0],
+                    "base": [0.0, wrap(yaw + 0.1), 0.0], "command": [0.0] * 3, "pulse_us": [1500] * 3})
+    rec = Recording("lab", tel, [], [], ["gspd/lab/telemetry"], received=[k * 0.02 for k in range(400)])
+    run = as_run(rec)
+    assert metrics(run, settle_s=0.0)["per_axis_tracking_rms"]["yaw"] == pytest.approx(0.5, abs=1e-6)
+    assert abs(run.base[:, 1] - run.attitude[:, 1]).max() < 0.2
