@@ -44,6 +44,7 @@ def test_gspd_service_exposure(tmp_path):
     assert not {"BindsTo", "Requires", "Requisite", "PartOf"} & set(directives)
     rules = (ROOT / "systemd/99-gspd.rules").read_text()
     assert rules.count('ENV{SYSTEMD_WANTS}+="gspd.service"') == 2
+    assert rules.count('ENV{ID_MM_DEVICE_IGNORE}="1"') == 2  # ModemManager's probes would hold the ports
 
 
 def _exec_lines(unit: str, key: str) -> list[str]:
