@@ -19,6 +19,7 @@ from .effort import LOAD
 from .tomlschema import ArrayOf, ConfigError, Field, Table, load, validate
 
 AXES = ("pitch", "yaw", "roll")  # the YEI Euler output order (protocols.md §1.7)
+SERVO_BAUDS = (2400, 9600, 38400, 115200)  # the SSC-32's rates: its jumpers, the SSC-32U's button (protocols.md §2.1)
 INJECT_KINDS = ("solver", "overrun")
 ANTIWINDUP = ("observer", "conditional")  # gspd.control.inner
 
@@ -81,7 +82,7 @@ CONFIG = Table(
         "servo": Table(
             {
                 "port": Field(str, "/dev/gspd-ssc32", doc="SSC-32 serial device path (relative paths: to the config file)"),
-                "baud": Field(int, 115200, choices=(2400, 9600, 38400, 115200), doc="SSC-32 baud rate"),
+                "baud": Field(int, 115200, choices=SERVO_BAUDS, doc="SSC-32 baud rate: the board's own (the SSC-32U ships at 9600; its button cycles 9600, 38400 and 115200, protocols.md §2.1); one group move a tick must take at most 80 % of the loop period on the line (at loop.rate_hz 200: 115200 only), else the strings queue and the servos act on commands ever later"),
                 "frame_ms": Field(float, 20.0, 5.0, 50.0, doc="SSC-32 output frame (Guide p.5: 20 ms)"),
             }
         ),
@@ -364,6 +365,7 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
     chans = [raw["servos"][a]["channel"] for a in AXES]
     if len(set(chans)) != len(chans):
         raise ConfigError(source, "servos", f"each axis needs its own channel, got {dict(zip(AXES, chans))}")
+    _check_servo_line(raw, source, chans)
     for a in AXES:
         sv = raw["servos"][a]
         if not sv["pulse_min_us"] < sv["center_us"] < sv["pulse_max_us"]:
@@ -392,6 +394,32 @@ def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
         raise ConfigError(source, "guard.lowpass_hz", f"must lie above guard.highpass_hz = {g['highpass_hz']:g} Hz and below the loop's "
                           f"Nyquist frequency {nyquist:g} Hz, got {g['lowpass_hz']:g} Hz")
     return raw
+
+
+LINE_SHARE = 0.8  # of the loop period, at most, that one group move may take on the SSC-32's line
+
+
+def _check_servo_line(raw: dict, source: str, chans: list[int]) -> None:
+    """The servo line must carry a tick's group move in LINE_SHARE of the period: a string that
+    takes longer queues behind the last, and the servos act on commands ever later (a backlog of
+    seconds; servos moving after the daemon stopped: protocols.md §2.13). The SSC-32U ships at
+    9600 baud, where the daemon's 22-byte string takes 23 ms."""
+    from firmware_protocol import ssc32
+
+    n = len(ssc32.encode_pulses({c: ssc32.PULSE_MAX_US for c in chans}))
+    baud, rate = raw["servo"]["baud"], raw["loop"]["rate_hz"]
+    line_s = n * 10 / baud  # 10 bits a byte (start, 8 data, stop)
+    if line_s <= LINE_SHARE / rate:
+        return
+    fast = max(SERVO_BAUDS)
+    top = lambda b: math.floor(LINE_SHARE * b / (n * 10))  # noqa: E731 - the highest loop rate a baud carries
+    fixes = [f"loop.rate_hz at most {top(baud)}"]
+    if baud < fast:
+        fixes.insert(0, f"set the SSC-32 to {fast} baud (the SSC-32U's baud button: both LEDs lit) and servo.baud = {fast}"
+                     + ("" if n * 10 / fast <= LINE_SHARE / rate else f" with loop.rate_hz at most {top(fast)}"))
+    raise ConfigError(source, "servo.baud", f"{baud} carries the {n}-byte group move of each tick in {1e3 * line_s:.1f} ms, "
+                      f"more than {LINE_SHARE:.0%} of the loop's {1e3 / rate:.1f} ms period (loop.rate_hz = {rate:g}): the strings "
+                      f"would queue and the servos act on commands ever later; " + ", or ".join(fixes))
 
 
 def credentials(path: Path) -> dict[str, str]:

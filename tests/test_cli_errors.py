@@ -68,6 +68,15 @@ CASES = [
     (["cmd", "--rig", "lab/2", "neutral"], 64, "--rig: must be 1–64 letters"),
     (["monitor", "--rig", "lab*", "--duration", "1"], 64, "--rig: must be 1–64 letters"),
     (["run", "--config", "{tmp}/band.toml"], 78, "guard.lowpass_hz"),
+    # the SSC-32U ships at 9600 baud, where a tick's string takes 23 ms: the strings queued, the servos
+    # moved on commands seconds old (and seconds after the daemon stopped), and SAFE blamed the servos
+    (["run", "--config", "{tmp}/slowline.toml"], 78, "servo.baud: 9600 carries the 22-byte group move of each tick in 22.9 ms, "
+     "more than 80% of the loop's 5.0 ms period (loop.rate_hz = 200): the strings would queue and the servos act on commands "
+     "ever later; set the SSC-32 to 115200 baud (the SSC-32U's baud button: both LEDs lit) and servo.baud = 115200, or "
+     "loop.rate_hz at most 34"),
+    (["config", "check", "{tmp}/fastloop.toml"], 78, "servo.baud: 115200 carries the 22-byte group move of each tick in 1.9 ms, "
+     "more than 80% of the loop's 2.0 ms period (loop.rate_hz = 500): the strings would queue and the servos act on commands "
+     "ever later; loop.rate_hz at most 418"),
     # numbers are refused while parsing, before a design or a session: NaN, negative, zero, too few
     (["run", "--config", "{tmp}/band.toml", "--duration", "-1"], 64, "--duration: must be more than 0, got -1"),
     (["sim", "--duration", "nan"], 64, "--duration: must be at least 0, got nan"),
@@ -99,6 +108,8 @@ def test_bad_input_is_one_line_with_its_code(tmp_path, afile, args, code, words)
     (tmp_path / "tls.toml").write_text('[telemetry]\nlisten = "tls/localhost:7447"\n')  # TLS without its files
     (tmp_path / "motion.toml").write_text('[guard]\nmotion = "no-such-scenario.toml"\n')
     (tmp_path / "band.toml").write_text('[guard]\nhighpass_hz = 5.0\nlowpass_hz = 4.0\n')
+    (tmp_path / "slowline.toml").write_text('[servo]\nbaud = 9600\n')
+    (tmp_path / "fastloop.toml").write_text('[loop]\nrate_hz = 500.0\n')
     (tmp_path / "slash.toml").write_text('[rig]\nname = "lab/2"\n')
     (tmp_path / "binary.toml").write_bytes(b"\xb5!H<Y*\xb9\xa5 an MCAP's bytes")
     (tmp_path / "binart.toml").write_text(f'[controller]\nconfiguration = "idmpc/mixed"\nartifact = "{tmp_path / "binary.toml"}"\n')
