@@ -69,6 +69,30 @@ class SessionRunner:
 WRONG_DEVICE = ("no reply to", "is not an SSC-32's")  # a hand-shake failure another device on the port explains
 
 
+class CalmReport:
+    """What the journal hears of a failure that repeats: a new reason at once, the same one again at
+    most every RETRY_REPORT_S, as the count of attempts since the last line."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self.log = log
+        self.reason = ""  # the reason last said ("" when there is none to repeat)
+        self.since = 0  # attempts that failed for it since the last line
+        self._next = 0.0
+
+    def failed(self, now: float, reason: str, first: str, again: Callable[[int], str]) -> None:
+        if reason != self.reason:
+            self.log(first)
+            self.reason, self.since, self._next = reason, 0, now + RETRY_REPORT_S
+            return
+        self.since += 1
+        if now >= self._next:
+            self.log(again(self.since))
+            self.since, self._next = 0, now + RETRY_REPORT_S
+
+    def clear(self) -> None:
+        self.reason, self.since = "", 0
+
+
 class Link:
     """One device: port lifecycle, hand-shake, and what the journal should hear about it.
     `sibling`: the other device's config key and path, for the journal line of a swapped pair."""
@@ -86,12 +110,8 @@ class Link:
         self._runner: SessionRunner | None = None
         self._probing = ""  # the hand-shake's failure while the probe for the other device runs
         self._probe_answer = None
-        self._reported_error = ""
-        self._next_report = 0.0
-        self._failed_since_report = 0
-        self._reported_failure = ""
-        self._next_failure_report = 0.0
-        self._failures_since_report = 0
+        self._open_report = CalmReport(log)
+        self._handshake_report = CalmReport(log)
 
     @property
     def problem(self) -> str | None:
@@ -126,10 +146,10 @@ class Link:
                 if self.port.failed_opens != tries:
                     self._report_open_failure(now)
                 return False
-            if self._reported_error:
-                self.log(f"gspd: {self.name}: {self.port.path} opened after {self._failed_since_report} failed "
+            if self._open_report.reason:
+                self.log(f"gspd: {self.name}: {self.port.path} opened after {self._open_report.since} failed "
                          f"attempt(s) since the last report")
-                self._reported_error, self._failed_since_report = "", 0
+                self._open_report.clear()
             self._runner = SessionRunner(self._new_session(), self.port.write, self.port.read)
         try:
             state = self._runner.poll(now)
@@ -154,7 +174,7 @@ class Link:
         self._on_ready(session)
         self.ready = True
         self.last_failure = ""
-        self._reported_failure, self._failures_since_report = "", 0
+        self._handshake_report.clear()
         return True
 
     def _swapped(self) -> str:
@@ -178,27 +198,16 @@ class Link:
         self.handshake_failures += 1
         self.last_failure = why
         self.port.lose(now)
-        if why != self._reported_failure:
-            self.log(f"gspd: {self.name} hand-shake failed: {why}")
-            self._reported_failure, self._next_failure_report, self._failures_since_report = why, now + RETRY_REPORT_S, 0
-            return
-        self._failures_since_report += 1
-        if now >= self._next_failure_report:
-            self.log(f"gspd: {self.name} hand-shake still fails the same way on {self.port.path}: "
-                     f"{self._failures_since_report} more attempt(s) since the last report")
-            self._next_failure_report, self._failures_since_report = now + RETRY_REPORT_S, 0
+        self._handshake_report.failed(now, why, f"gspd: {self.name} hand-shake failed: {why}",
+                                      lambda n: f"gspd: {self.name} hand-shake still fails the same way on {self.port.path}: "
+                                                f"{n} more attempt(s) since the last report")
 
     def _report_open_failure(self, now: float) -> None:
         err = self.port.last_error
-        self._failed_since_report += 1
-        if err != self._reported_error:  # a new reason: say it once, with the path
-            self.log(f"gspd: {self.name}: cannot open {self.port.path}: {err}; retrying with backoff "
-                     f"(next in {self.port.retry_in:.1f} s, at most 5 s apart)")
-            self._reported_error, self._next_report, self._failed_since_report = err, now + RETRY_REPORT_S, 0
-        elif now >= self._next_report:
-            self.log(f"gspd: {self.name}: {self.port.path} still cannot be opened ({err}): "
-                     f"{self._failed_since_report} more attempt(s) failed")
-            self._next_report, self._failed_since_report = now + RETRY_REPORT_S, 0
+        self._open_report.failed(now, err, f"gspd: {self.name}: cannot open {self.port.path}: {err}; retrying with backoff "
+                                           f"(next in {self.port.retry_in:.1f} s, at most 5 s apart)",
+                                 lambda n: f"gspd: {self.name}: {self.port.path} still cannot be opened ({err}): "
+                                           f"{n} more attempt(s) failed")
 
     def lose(self, now: float) -> None:
         """The port failed in use: close it; the next polls reopen it with backoff."""
