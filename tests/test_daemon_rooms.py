@@ -365,6 +365,25 @@ def run_link(link, seconds):
     return link
 
 
+def test_a_port_that_cannot_be_opened_is_said_once_then_counted_then_its_opening():
+    class Unplugged(LinePort):
+        def try_open(self, now):
+            if now < 12.0:
+                self.failed_opens, self.last_error = self.failed_opens + 1, "[Errno 2] No such file or directory"
+                return False
+            self.last_error = ""
+            return super().try_open(now)
+
+    lines = []
+    link = ServoLink(Unplugged("/dev/gspd-ssc32", ssc_device()), [0, 1, 2], lines.append)
+    link.port.retry_in = 0.2
+    assert run_link(link, 13.0).ready
+    assert lines[0].startswith("gspd: servo: cannot open /dev/gspd-ssc32: [Errno 2] No such file or directory; retrying")
+    counts = [ln for ln in lines if "still cannot be opened" in ln]
+    assert len(counts) == 2 and all(ln.endswith("more attempt(s) failed") for ln in counts), lines
+    assert lines[-1].startswith("gspd: servo: /dev/gspd-ssc32 opened after ") and len(lines) == 4, lines
+
+
 @pytest.mark.parametrize("which", ["ahrs", "servo"])
 def test_ports_swapped_are_named_as_swapped_and_said_calmly(which):
     """ahrs.port and servo.port given the other device's path (two USB serial adapters plugged in the
