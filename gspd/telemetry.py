@@ -66,6 +66,52 @@ def listen_conflicts(endpoints: list[str]) -> list[str]:
     return taken
 
 
+def port_holder(endpoint: str, proc: Path = Path("/proc")) -> tuple[int, str] | None:
+    """(pid, command name) of the process that holds a tcp/tls/udp endpoint's port, from Linux's
+    /proc/net tables and the processes' sockets; None where that cannot be read (another user's
+    process, another OS) or nobody holds it."""
+    proto, _, addr = endpoint.partition("/")
+    port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")[2]
+    if proto not in ("tcp", "tls", "udp") or not port.isdigit():
+        return None
+    table = "udp" if proto == "udp" else "tcp"
+    inodes = set()
+    for name in (table, table + "6"):
+        try:
+            rows = (proc / "net" / name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            f = row.split()
+            # local address hex:PORT, state (0A: TCP LISTEN; UDP has no listen state), inode
+            if len(f) > 9 and int(f[1].rpartition(":")[2], 16) == int(port) and (table == "udp" or f[3] == "0A"):
+                inodes.add(f"socket:[{f[9]}]")
+    if not inodes:
+        return None
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit():
+            continue
+        try:
+            fds = list((pid_dir / "fd").iterdir())
+            if any(os.readlink(fd) in inodes for fd in fds):
+                return int(pid_dir.name), (pid_dir / "comm").read_text().strip()
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return None
+
+
+def who_holds(endpoint: str) -> str:
+    """What to say of a listen endpoint another process holds: who, and what to do."""
+    held = port_holder(endpoint)
+    if held is None:
+        return "is already in use (is another gspd running?)"
+    pid, comm = held
+    if comm.startswith("zenohd"):
+        return (f"is already in use by {comm} (pid {pid}), a zenoh router: publish through it (telemetry.mode = \"client\", "
+                f"telemetry.connect = \"{endpoint}\", telemetry.listen = \"\") or listen on another port")
+    return f"is already in use by {comm} (pid {pid}){' (another gspd?)' if 'gspd' in comm or comm.startswith('python') else ''}"
+
+
 def is_loopback(endpoint: str) -> bool:
     """An endpoint no other machine can reach: a Unix socket, or TCP/UDP/QUIC on a loopback address."""
     proto, _, addr = endpoint.partition("/")

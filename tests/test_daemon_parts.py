@@ -414,3 +414,34 @@ def test_a_device_that_answers_nothing_is_named_with_its_port_and_baud():
         link.port.lose(0.0)
         os.close(slave)
         os.close(master)
+
+
+def test_a_taken_listen_port_names_who_holds_it(tmp_path, monkeypatch):
+    """A zenoh router (zenohd) on the lab PC holds tcp/7447, where `make run`'s daemon listens: the
+    line names it and how to publish through it; another process is named with its pid. Read off
+    Linux's /proc (here a copy of its shape): the listening socket's inode, then the process that
+    holds it."""
+    import os
+
+    from gspd import telemetry
+
+    proc = tmp_path / "proc"
+    (proc / "net").mkdir(parents=True)
+    head = "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode\n"
+    (proc / "net" / "tcp").write_text(head + "   0: 0100007F:1D17 00000000:0000 0A 00000000:00000000 00:00000000 00000000"
+                                             "     0        0 424242 1 0000000000000000 100 0 0 10 0\n")
+    (proc / "net" / "tcp6").write_text(head)
+    fd = proc / "4321" / "fd"
+    fd.mkdir(parents=True)
+    os.symlink("socket:[424242]", fd / "7")
+    (proc / "4321" / "comm").write_text("zenohd\n")
+    (proc / "self").mkdir()
+    assert telemetry.port_holder("tcp/127.0.0.1:7447", proc) == (4321, "zenohd")
+    assert telemetry.port_holder("tcp/127.0.0.1:7448", proc) is None
+    assert telemetry.port_holder("unixsock-stream//tmp/z.sock", proc) is None
+    monkeypatch.setattr(telemetry, "port_holder", lambda ep: (4321, "zenohd"))
+    assert telemetry.who_holds("tcp/127.0.0.1:7447") == (
+        'is already in use by zenohd (pid 4321), a zenoh router: publish through it (telemetry.mode = "client", '
+        'telemetry.connect = "tcp/127.0.0.1:7447", telemetry.listen = "") or listen on another port')
+    monkeypatch.setattr(telemetry, "port_holder", lambda ep: None)
+    assert telemetry.who_holds("tcp/127.0.0.1:7447") == "is already in use (is another gspd running?)"

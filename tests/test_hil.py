@@ -625,6 +625,8 @@ def test_a_second_daemon_on_the_same_zenoh_port_is_refused_in_one_line(rig):
     holder.close()
     assert p.returncode == 69, p.stderr
     assert p.stderr.strip().count("\n") == 0 and "telemetry.listen" in p.stderr and "in use" in p.stderr
+    # who holds it, where /proc lets the daemon see the test's own socket (a hardened /proc may not)
+    assert f"in use by python (pid {os.getpid()})" in p.stderr or "is another gspd running?" in p.stderr, p.stderr
     assert "Traceback" not in p.stderr and "run summary" not in p.stderr
 
 

@@ -34,7 +34,7 @@ from ..control.reference import Limits, ReferenceGenerator
 from ..design.artifact import artifact_for
 from ..io.devices import rig_links
 from ..io.ports import PortLost
-from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts
+from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts, who_holds
 from .faults import UNRESPONSIVE_WINDOW_S, Observations, detect, fault_names
 from .guard import FrameGuard
 from .injector import Injector
@@ -90,7 +90,7 @@ class Daemon:
         if tel["mode"] != "off":
             taken = listen_conflicts(endpoint_list(tel["listen"]))
             if taken:
-                raise ListenInUse(f"telemetry.listen: {taken[0]} is already in use (is another gspd running?)")
+                raise ListenInUse(f"telemetry.listen: {taken[0]} {who_holds(taken[0])}")
         self.ahrs, self.servo = rig_links(cfg, int(round(self.dt * 1e6)), cfg["ahrs"]["tare"], self.log)
         c = cfg["commands"]
         self.reference = ReferenceGenerator(Limits(
