@@ -204,9 +204,11 @@ def _identity_quat(q) -> bool:
 
 
 def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: int = int(yei.HEADER_GSPD),
-                 flush_s: float = 0.1) -> tuple[Session, AhrsIdentity]:
+                 flush_s: float = 0.1, level: Callable[[tuple[float, ...]], str] | None = None) -> tuple[Session, AhrsIdentity]:
     """The YEI 3-Space start-up session and the identity it fills in; `flush_s`: how long a leftover
-    stream may take to stop (0.1 s on a real link)."""
+    stream may take to stop (0.1 s on a real link). With `tare`, `level` judges the untared
+    orientation (command 6: x, y, z, w, whatever the Euler order) before the tare: what it returns
+    ("" when level enough) fails the hand-shake, since a tare takes the attitude it sees as level."""
     ident = AhrsIdentity()
     enc = yei.encode_command
 
@@ -247,6 +249,12 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         if ident.filter_mode != KALMAN:  # first in the batch: the filter restarts before the tare
             configure_step.send = enc(0x7B, KALMAN) + configure_step.send
 
+    def check_level(r):
+        why = level(tuple(float(v) for v in r.values))
+        if why:
+            raise HandshakeFailed(why)
+
+    leveled = [Step("untared orientation (0x06)", enc(0x06), reply=lambda: _YeiReply(0x06, 0, check_level))] if tare and level else []
     steps = [
         Step("stream stop (0x56)", enc(0x56), settle_s=flush_s),
         Step("firmware version (0xDF)", enc(0xDF), reply=lambda: _YeiReply(0xDF, 0, set_fw)),
@@ -256,6 +264,7 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         Step("axis directions (0x8F)", enc(0x8F), reply=lambda: _YeiReply(0x8F, 0, set_attr("axis_directions"))),
         Step("offset orientation (0x9F)", enc(0x9F), reply=lambda: _YeiReply(0x9F, 0, set_attr("offset"))),
         Step("filter mode (0x98)", enc(0x98), reply=lambda: _YeiReply(0x98, 0, set_filter)),
+        *leveled,
         configure_step,
         Step("Euler decomposition order read-back (0x9C)", enc(0x9C),
              reply=lambda: _YeiReply(0x9C, 0, check("Euler decomposition order YXZ", lambda v: int(v[0]) == EULER_ORDER_YXZ))),

@@ -3,6 +3,7 @@
 import contextlib
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -285,6 +286,32 @@ def test_ports_swapped_are_said_to_be_swapped_and_nothing_moves(rig):
     last = r.sub.latest("status")[-1]
     assert last["links"] == {"ahrs": "down", "servo": "down"} and "look swapped" in last["link_problems"]["ahrs"]
     assert "look swapped" in last["link_problems"]["servo"]
+
+
+def test_a_tare_on_a_tilted_platform_is_refused_and_a_level_one_runs(rig):
+    """ahrs.tare takes the attitude at start-up for level. On a base tilted 8° in roll the loop would
+    have held the camera 8° off for the whole run (the tare had made it 0); now the start-up reads the
+    untared attitude first and refuses, naming the tilt and the keys. Once the base is level (here
+    at 12 s), the next attempt tares and the loop runs."""
+    r = rig(scenario="[[base.step]]\naxis = 'roll'\nat = 0.0\namplitude_deg = 8.0\nrise_s = 0.2\n"
+                     "[[base.step]]\naxis = 'roll'\nat = 12.0\namplitude_deg = -8.0\nrise_s = 0.5\n",
+            sim_s=40.0)
+    cfg = r.tmp / "rig.toml"
+    cfg.write_text(cfg.read_text().replace('port = "run/ahrs"', 'port = "run/ahrs"\ntare = true'))
+    r.start()
+    running = r.wait_mode("RUNNING", 45)
+    assert r.sim_time() > 12.0, "RUNNING before the base was level"
+    time.sleep(4.0)
+    r.daemon.terminate()
+    _, err = r.daemon.communicate(timeout=20)
+    refused = [ln for ln in err.splitlines() if "hand-shake failed" in ln and "from level" in ln]
+    assert len(refused) == 1, err  # then counted every 5 s: the sensor's noise in the figures is the same reason
+    tilt = re.search(r"the platform is ([0-9.]+)° from level \(pitch ([-+0-9.]+)°, roll ([-+0-9.]+)°\)", refused[0])
+    assert tilt and abs(float(tilt[1]) - 8.0) < 0.3 and abs(float(tilt[2])) < 0.3 and abs(float(tilt[3]) - 8.0) < 0.3, err
+    assert "ahrs.tare_max_tilt_deg = 5" in refused[0] and "set ahrs.tare = false" in refused[0]
+    assert "hand-shake still fails the same way" in err
+    tel = [m for m in r.sub.decoded("telemetry") if m["t"] > running["t"] + 2.0]
+    assert tel and max(abs(math.degrees(m["attitude"][2])) for m in tel) < 1.5  # level, as the tare took it
 
 
 def test_bad_config_exits_with_the_config_code(tmp_path):

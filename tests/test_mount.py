@@ -58,3 +58,27 @@ def test_a_sensor_turned_a_quarter_reads_roll_as_roll():
     assert abs(math.degrees(raw[2])) < 1e-9 and abs(abs(math.degrees(raw[0])) - 10.0) < 1e-9  # read as it is: pitch
     pitch, yaw, roll = Mount(mount, False).angles(*raw)
     assert np.allclose(np.degrees([pitch, yaw, roll]), [0.0, 0.0, 10.0], atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(mounts, st.floats(-60.0, 60.0), st.floats(-180.0, 180.0), st.floats(-60.0, 60.0))
+def test_the_tilt_before_a_tare_is_the_platforms_through_the_mount(mount, pitch, yaw, roll):
+    """The sensor reads R_s = R_p·M; the platform's tilt from level (+Y up) is what a tare would take
+    for level. Refused past ahrs.tare_max_tilt_deg, with the platform's pitch and roll named; a
+    heading is no tilt."""
+    from gspd.io.mount import tilt_problem
+
+    R_p = Rotation.from_euler("YXZ", [yaw, pitch, roll], degrees=True).as_matrix()
+    q = Rotation.from_matrix(R_p @ np.array(mount_matrix(mount))).as_quat()
+    tilt = math.degrees(math.acos(math.cos(math.radians(pitch)) * math.cos(math.radians(roll))))
+    if abs(tilt - 5.0) < 1e-6:
+        return
+    why = tilt_problem(tuple(q), mount, 5.0)
+    assert (why == "") == (tilt < 5.0)
+    if why:
+        import re
+
+        m = re.match(r"the platform is ([-+0-9.]+)° from level \(pitch ([-+0-9.]+)°, roll ([-+0-9.]+)°\)", why)
+        assert m and "ahrs.tare" in why, why
+        assert np.allclose([float(g) for g in m.groups()], [tilt, pitch, roll], atol=0.051), (why, tilt, pitch, roll)
+    assert tilt_problem((0.0, 0.0, 0.0, 0.0), mount, 5.0).startswith("the untared orientation read back is no rotation")

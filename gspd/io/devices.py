@@ -11,6 +11,7 @@ journal says so, naming both keys.
 
 from __future__ import annotations
 
+import re
 from typing import Callable
 
 from firmware_protocol import ssc32, yei3space as yei
@@ -18,7 +19,7 @@ from firmware_protocol.sessions import (AhrsIdentity, ServoIdentity, Session, ah
                                         ssc32_probe, ssc32_startup)
 
 from ..config import AXES
-from .mount import ALIGNED, MountedDecoder, platform_decoder
+from .mount import ALIGNED, MountedDecoder, platform_decoder, tilt_problem
 from .ports import Port, PortLost
 
 SLOTS = (0x01, 0x26)  # tared Euler (pitch, yaw, roll), corrected gyro (x, y, z)
@@ -69,6 +70,9 @@ class SessionRunner:
 WRONG_DEVICE = ("no reply to", "is not an SSC-32's")  # a hand-shake failure another device on the port explains
 
 
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
+
+
 class CalmReport:
     """What the journal hears of a failure that repeats: a new reason at once, the same one again at
     most every RETRY_REPORT_S, as the count of attempts since the last line."""
@@ -80,6 +84,8 @@ class CalmReport:
         self._next = 0.0
 
     def failed(self, now: float, reason: str, first: str, again: Callable[[int], str]) -> None:
+        """`reason` is compared without its numbers: a sensor's noise in a figure is the same reason."""
+        reason = _NUMBER.sub("#", reason)
         if reason != self.reason:
             self.log(first)
             self.reason, self.since, self._next = reason, 0, now + RETRY_REPORT_S
@@ -222,14 +228,16 @@ class Link:
 
 
 class AhrsLink(Link):
-    name = "ahrs"
+    """The YEI 3-Space; with `tare`, one tilted more than `max_tilt_deg` from level (through the
+    mount) is not tared (`gspd.io.mount.tilt_problem`): the hand-shake fails saying so."""
 
+    name = "ahrs"
     other = "an SSC-32"
 
     def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None,
-                 sibling: tuple[str, str] | None = None):
+                 sibling: tuple[str, str] | None = None, max_tilt_deg: float = 90.0):
         super().__init__(port, log, sibling)
-        self.interval_us, self.tare = interval_us, tare
+        self.interval_us, self.tare, self.max_tilt_deg = interval_us, tare, max_tilt_deg
         self.mount = mount or ALIGNED  # ahrs.mount
         self.decoder: yei.StreamDecoder | MountedDecoder | None = None
         self.pending: list[yei.Frame] = []
@@ -237,7 +245,8 @@ class AhrsLink(Link):
         self._ident = AhrsIdentity()
 
     def _new_session(self) -> Session:
-        session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER))
+        level = None if self.max_tilt_deg >= 90.0 else (lambda q: tilt_problem(q, self.mount, self.max_tilt_deg))
+        session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER), level=level)
         return session
 
     def _new_probe(self) -> Session:
@@ -332,7 +341,7 @@ def rig_links(cfg, interval_us: int, tare: bool, log: Callable[[str], None]) -> 
     back = cfg["safe"]["reopen_backoff_s"]
     paths = {d: str(cfg.path_of(cfg[d]["port"])) for d in ("ahrs", "servo")}
     ahrs = AhrsLink(Port(paths["ahrs"], cfg["ahrs"]["baud"], back), interval_us, tare, log, cfg["ahrs"]["mount"],
-                    sibling=("servo.port", paths["servo"]))
+                    sibling=("servo.port", paths["servo"]), max_tilt_deg=cfg["ahrs"]["tare_max_tilt_deg"])
     servo = ServoLink(Port(paths["servo"], cfg["servo"]["baud"], back), [cfg["servos"][a]["channel"] for a in AXES], log,
                       sibling=("ahrs.port", paths["ahrs"]))
     return ahrs, servo

@@ -75,6 +75,26 @@ class MountedDecoder:
         return [self.mount.frame(f) for f in self.decoder.feed(data)]
 
 
+def tilt_problem(quat: tuple[float, ...], mount: dict, max_tilt_deg: float) -> str:
+    """Why a tare now would be wrong ("" when it would not): the platform, its untared attitude
+    (the sensor's quaternion x, y, z, w read through `mount`), tilted more than `max_tilt_deg` from
+    level. Up is +Y (protocols.md §1.7); for R = Ry·Rx(pitch)·Rz(roll), cos(tilt) = cos(pitch)·cos(roll)."""
+    from scipy.spatial.transform import Rotation  # start-up only: never on the tick's path
+
+    if not all(math.isfinite(v) for v in quat) or not any(quat):
+        return f"the untared orientation read back is no rotation ({', '.join(f'{v:g}' for v in quat)})"
+    s, m = Rotation.from_quat(quat).as_matrix(), mount_matrix(mount)
+    p = [[s[i][0] * m[j][0] + s[i][1] * m[j][1] + s[i][2] * m[j][2] for j in range(3)] for i in range(3)]  # R_s·Mᵀ
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, p[1][1]))))
+    if tilt <= max_tilt_deg:
+        return ""
+    _, pitch, roll = euler_yxz(p)
+    return (f"the platform is {tilt:.1f}° from level (pitch {math.degrees(pitch):+.1f}°, roll {math.degrees(roll):+.1f}°) at "
+            f"start-up, more than ahrs.tare_max_tilt_deg = {max_tilt_deg:g}: ahrs.tare would take that for level and the loop "
+            f"hold it for the whole run; level the platform (the servos hold safe.pitch_deg / roll_deg while the daemon "
+            f"starts), or set ahrs.tare = false")
+
+
 def platform_decoder(decoder: yei.StreamDecoder, mount: dict, tared: bool) -> yei.StreamDecoder | MountedDecoder:
     """The decoder the loop reads: `decoder` itself for a sensor whose axes are the platform's."""
     return decoder if is_aligned(mount) else MountedDecoder(decoder, Mount(mount, tared))
