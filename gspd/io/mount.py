@@ -79,12 +79,12 @@ def tilt_problem(quat: tuple[float, ...], mount: dict, max_tilt_deg: float) -> s
     """Why a tare now would be wrong ("" when it would not): the platform, its untared attitude
     (the sensor's quaternion x, y, z, w read through `mount`), tilted more than `max_tilt_deg` from
     level. Up is +Y (protocols.md §1.7); for R = Ry·Rx(pitch)·Rz(roll), cos(tilt) = cos(pitch)·cos(roll)."""
-    from scipy.spatial.transform import Rotation  # start-up only: never on the tick's path
+    import numpy as np  # start-up only: never on the tick's path
+    from scipy.spatial.transform import Rotation
 
     if not all(math.isfinite(v) for v in quat) or not any(quat):
         return f"the untared orientation read back is no rotation ({', '.join(f'{v:g}' for v in quat)})"
-    s, m = Rotation.from_quat(quat).as_matrix(), mount_matrix(mount)
-    p = [[s[i][0] * m[j][0] + s[i][1] * m[j][1] + s[i][2] * m[j][2] for j in range(3)] for i in range(3)]  # R_s·Mᵀ
+    p = Rotation.from_quat(quat).as_matrix() @ np.array(mount_matrix(mount)).T  # R_p = R_s·Mᵀ
     tilt = math.degrees(math.acos(max(-1.0, min(1.0, p[1][1]))))
     if tilt <= max_tilt_deg:
         return ""
