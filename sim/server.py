@@ -27,14 +27,34 @@ LAG_S = 0.005  # a gap a quarter of the SSC-32's 20 ms frame: a command that lat
 LAG_EVERY_S = 10.0  # `gspd sim` says it lagged at most this often (a loaded host would fill a journal)
 
 
-class PtyPort:
-    """One pty pair; the symlink points at the slave, the rig holds the master."""
+_SPEEDS = {getattr(termios, f"B{b}"): b for b in (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+           if hasattr(termios, f"B{b}")}
 
-    def __init__(self, path: Path):
+
+def misread(data: bytes) -> bytes:
+    """What a UART at another rate makes of `data`: framing garbage, never a CR or an ESC (modelled:
+    the bit pattern at a wrong rate is no byte that was sent, so no line ends and none is cancelled)."""
+    return bytes(((b ^ 0x5A) | 0x80) for b in data)
+
+
+class PtyPort:
+    """One pty pair; the symlink points at the slave, the rig holds the master. `uart_baud`: the
+    device's own line rate behind a USB serial adapter (the SSC-32's FTDI): a host that opens the
+    port at another rate reads and writes framing garbage (None: a CDC-ACM device, the YEI over
+    USB, which has no line rate)."""
+
+    def __init__(self, path: Path, uart_baud: int | None = None):
         self.path = path
+        self.uart_baud = uart_baud
         self.master: int | None = None
         self.slave: int | None = None
         self.pending = bytearray()  # rig output the pty could not take yet
+
+    def mismatched(self) -> bool:
+        """The host set the port to another rate than the device's (the pty shares its termios)."""
+        if self.uart_baud is None or self.master is None:
+            return False
+        return _SPEEDS.get(termios.tcgetattr(self.master)[4]) != self.uart_baud
 
     def open(self) -> None:
         master, slave = os.openpty()
@@ -91,7 +111,8 @@ class RigServer:
         self.rig = rig
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.ports = {name: PtyPort(self.run_dir / name) for name in DEVICES}
+        self.ports = {name: PtyPort(self.run_dir / name, rig.scenario["servo"]["baud"] if name == "servo" else None)
+                      for name in DEVICES}
         self._stop = False
         self.lag_s = 0.0  # the longest gap between two passes since the caller last set it to 0 (s)
         # The pty's own buffer is part of the host's unread backlog (the firmware's overflow rule).
@@ -139,10 +160,11 @@ class RigServer:
                     if port.is_open:
                         data = port.read()
                         if data and self.rig.connected(name):
-                            self.rig.write(name, data)
+                            self.rig.write(name, misread(data) if port.mismatched() else data)
                 for name, port in self.ports.items():
                     if port.is_open and self.rig.connected(name):
-                        port.pending += self.rig.read(name)
+                        out = self.rig.read(name)
+                        port.pending += misread(out) if out and port.mismatched() else out
                         port.flush()
                 if every_second is not None and self.rig.t >= next_print:
                     every_second(self.rig)

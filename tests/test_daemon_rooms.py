@@ -341,9 +341,12 @@ class LinePort:
 
     def try_open(self, now):
         if self.line is None:
-            self.line, self.opens = FakeLine(self.answer), self.opens + 1
+            self.line, self.opens, self.rate = FakeLine(self.answer), self.opens + 1, self.baud
             self.line.t = now
         return True
+
+    def set_line_rate(self, baud):
+        self.rate = baud
 
     def write(self, data):
         return self.line.write(data)
@@ -363,6 +366,23 @@ def run_link(link, seconds):
         link.poll(now)
         now += 0.001
     return link
+
+
+def test_an_ssc32_at_another_rate_is_found_at_it_and_named():
+    """An SSC-32 that answers only at 38400 (its rate; the config's servo.baud is 115200): the link
+    asks VER at the board's other rates, the likeliest first, and names the one that answers; the
+    next attempt opens at the config's rate again. One that answers at none keeps the question."""
+    ssc = ssc_device()
+    port = LinePort("/dev/gspd-ssc32", lambda d: ssc(d) if port.rate == 38400 else b"")
+    lines = []
+    link = ServoLink(port, [0, 1, 2], lines.append)
+    run_link(link, 4.0)
+    assert not link.ready
+    assert ("it answers VER at 38400 baud ('SSC32-V2.50USB'): the SSC-32 is set to 38400 and servo.baud to 115200: "
+            "set the board to 115200") in lines[0], lines
+    mute = ServoLink(LinePort("/dev/gspd-ssc32", lambda d: b""), [0, 1, 2], lines.append)
+    run_link(mute, 4.0)
+    assert mute.last_failure.endswith("it does not answer as a YEI 3-Space either, nor as an SSC-32 at another baud)")
 
 
 def test_a_port_that_cannot_be_opened_is_said_once_then_counted_then_its_opening():

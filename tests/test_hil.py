@@ -288,6 +288,21 @@ def test_ports_swapped_are_said_to_be_swapped_and_nothing_moves(rig):
     assert "look swapped" in last["link_problems"]["servo"]
 
 
+def test_an_ssc32_at_its_factory_9600_baud_is_named_with_the_fix(rig):
+    """The SSC-32U ships at 9600 baud; the config says 115200. VER goes unanswered at 115200, and the
+    journal said only "is this the servo's port, at servo.baud = 115200?". Now the link asks VER at
+    the board's other rates and names the one that answers, and what to set."""
+    r = rig(scenario="[servo]\nbaud = 9600\n", sim_s=40.0)
+    r.start(duration=8.0)
+    _, err = r.daemon.communicate(timeout=40)
+    assert r.daemon.returncode == 0, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("gspd: servo hand-shake")]
+    assert lines and ("it answers VER at 9600 baud ('SSC32-V2.50USB'): the SSC-32 is set to 9600 and servo.baud to 115200: "
+                      "set the board to 115200") in lines[0], err
+    assert len(lines) <= 3 and not [e for e in r.sub.decoded("event") if e["kind"] == "link" and e.get("device") == "servo"
+                                    and e.get("state") == "up"]
+
+
 def test_a_tare_on_a_tilted_platform_is_refused_and_a_level_one_runs(rig):
     """ahrs.tare takes the attitude at start-up for level. On a base tilted 8° in roll the loop would
     have held the camera 8° off for the whole run (the tare had made it 0); now the start-up reads the

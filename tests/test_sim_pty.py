@@ -140,6 +140,23 @@ def _round_trip(b: serial.Serial, line: bytes, n: int) -> float:
     return time.monotonic() - t
 
 
+def test_an_ssc32_at_another_baud_than_the_host_reads_garbage(sim):
+    """The SSC-32 is a UART behind its FTDI: a host that opens the port at another rate than the
+    board's writes and reads framing garbage (the pty shares the host's termios with the rig). The
+    SSC-32U ships at 9600; at 115200 its VER goes unanswered, at 9600 it answers. The YEI's CDC-ACM
+    port has no rate: any baud reads it."""
+    s = sim("[servo]\nbaud = 9600\n")
+    wrong = port(s.paths["servo"], 115200, timeout=0.3)
+    wrong.write(ssc32.encode_version())
+    assert wrong.read_until(b"\r") == b""
+    wrong.baudrate = 9600
+    wrong.write(ssc32.encode_cancel() + ssc32.encode_version())
+    assert ssc32.decode_version(wrong.read_until(b"\r")) == "SSC32-V2.50USB"
+    a = port(s.paths["ahrs"], 9600, timeout=0.5)
+    a.write(y.encode_command(0xDF))
+    assert len(a.read(12)) == 12
+
+
 def test_baud_pacing_measured(sim):
     slow = sim("[servo]\nbaud = 9600\n")
     b = port(slow.paths["servo"], 9600, timeout=1.0)

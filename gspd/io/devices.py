@@ -114,8 +114,10 @@ class Link:
         self.handshake_failures = 0
         self.last_failure = ""  # why the last hand-shake failed (the journal's words; "" once ready)
         self._runner: SessionRunner | None = None
-        self._probing = ""  # the hand-shake's failure while the probe for the other device runs
+        self._probing = ""  # the hand-shake's failure while the probes (`_probes`) run
+        self._queue: list = []  # the probes still to run after this one
         self._probe_answer = None
+        self._probe_words: Callable[[object], str] | None = None
         self._open_report = CalmReport(log)
         self._handshake_report = CalmReport(log)
 
@@ -134,13 +136,25 @@ class Link:
     def _on_ready(self, session: Session) -> None:
         raise NotImplementedError
 
-    def _new_probe(self) -> Session:
-        """The other device's identification, run on this port after a hand-shake it explains."""
+    def _probes(self) -> list[tuple[int | None, Callable[[], tuple[Session, object]], Callable[[object], str]]]:
+        """What else may be on this port, tried in order after a hand-shake it would explain: (the
+        line rate to ask at, None: the config's; the session and the identity it fills; the words
+        for what it found)."""
         raise NotImplementedError
 
-    def _found(self) -> str:
-        """What the probe read: the other device's identity, in words."""
-        raise NotImplementedError
+    def _start_probe(self) -> bool:
+        """Run the next probe on the open port; False when none is left."""
+        while self._queue:
+            baud, make, self._probe_words = self._queue.pop(0)
+            session, self._probe_answer = make()
+            try:
+                if baud is not None:
+                    self.port.set_line_rate(baud)
+            except PortLost:
+                return False
+            self._runner = SessionRunner(session, self.port.write, self.port.read)
+            return True
+        return False
 
     def poll(self, now: float) -> bool:
         """Open, hand-shake; True on the poll that makes the link ready."""
@@ -166,15 +180,17 @@ class Link:
             return False
         session, self._runner = self._runner.session, None
         if self._probing:
-            why, self._probing = self._probing, ""
-            self._fail(now, why + (self._swapped() if state == "done" else self._asked()))
+            if state == "done":
+                self._fail(now, self._probing + self._probe_words(self._probe_answer))
+            elif not self._start_probe():
+                self._fail(now, self._probing + self._asked())
             return False
         if state == "failed":
             why = f"{self.port.path}: {session.error}"
-            if any(w in session.error for w in WRONG_DEVICE):  # is the other device on this port?
-                self._probing = why
-                self._runner = SessionRunner(self._new_probe(), self.port.write, self.port.read)
-                return False
+            if any(w in session.error for w in WRONG_DEVICE):  # the other device on this port, or this one at another rate?
+                self._probing, self._queue = why, self._probes()
+                if self._start_probe():
+                    return False
             self._fail(now, why)
             return False
         self._on_ready(session)
@@ -183,19 +199,21 @@ class Link:
         self._handshake_report.clear()
         return True
 
-    def _swapped(self) -> str:
+    def _swapped(self, found: str) -> str:
         key = f"{self.name}.port"
         if self.sibling is None:
-            return f"; it answers as {self._found()}: {key} names the wrong device's port"
+            return f"; it answers as {found}: {key} names the wrong device's port"
         other_key, other_path = self.sibling
         if other_path == self.port.path:
-            return f"; it answers as {self._found()}: {key} and {other_key} name the same port"
-        return (f"; it answers as {self._found()}: {key} and {other_key} look swapped ({other_key} = {other_path}): "
+            return f"; it answers as {found}: {key} and {other_key} name the same port"
+        return (f"; it answers as {found}: {key} and {other_key} look swapped ({other_key} = {other_path}): "
                 f"set each to its own device's path (a udev rule names them for good: README, Running on the real rig)")
 
     def _asked(self) -> str:
         return (f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}? it does not answer as "
-                f"{self.other} either)")
+                f"{self.other} either{self.other_rates})")
+
+    other_rates = ""  # what `_asked` adds of the rates the probes tried
 
     def _fail(self, now: float, why: str) -> None:
         """Close the port (the next polls reopen it with backoff) and tell the journal: a new reason at
@@ -249,12 +267,8 @@ class AhrsLink(Link):
         session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER), level=level)
         return session
 
-    def _new_probe(self) -> Session:
-        session, self._probe_answer = ssc32_probe()
-        return session
-
-    def _found(self) -> str:
-        return f"an SSC-32 does (VER: {self._probe_answer.version!r})"
+    def _probes(self):
+        return [(None, ssc32_probe, lambda ident: self._swapped(f"an SSC-32 does (VER: {ident.version!r})"))]
 
     def _on_ready(self, session: Session) -> None:
         self.info = self._ident
@@ -307,12 +321,18 @@ class ServoLink(Link):
         session, self._ident = ssc32_startup()
         return session
 
-    def _new_probe(self) -> Session:
-        session, self._probe_answer = ahrs_probe()
-        return session
+    other_rates = ", nor as an SSC-32 at another baud"
+    RATES = (9600, 115200, 38400, 2400)  # SERVO_BAUDS, the likeliest first: the SSC-32U ships at 9600
 
-    def _found(self) -> str:
-        return f"a YEI 3-Space does (firmware {self._probe_answer.firmware!r})"
+    def _probes(self):
+        yei_probe = (None, ahrs_probe, lambda ident: self._swapped(f"a YEI 3-Space does (firmware {ident.firmware!r})"))
+        return [yei_probe] + [(b, ssc32_probe, lambda ident, b=b: self._rate(b, ident.version)) for b in self.RATES
+                              if b != self.port.baud]
+
+    def _rate(self, baud: int, version: str) -> str:
+        return (f"; it answers VER at {baud} baud ({version!r}): the SSC-32 is set to {baud} and servo.baud to "
+                f"{self.port.baud}: set the board to {self.port.baud} (the SSC-32U's baud button cycles 9600, 38400 and "
+                f"115200: both LEDs lit is 115200; the SSC-32's are jumpers)")
 
     def _on_ready(self, session: Session) -> None:
         self.version = self._ident.version

@@ -52,6 +52,14 @@ class Port:
             self._backoff = min(self._backoff * 2, self.backoff_max)
             return False
 
+    def set_line_rate(self, baud: int) -> None:
+        """Talk at `baud` until the port is next opened (which takes `self.baud` again): a probe for
+        a device set to another rate than the config's."""
+        try:
+            self.ser.baudrate = baud
+        except (OSError, ValueError, serial.SerialException) as exc:
+            raise PortLost(f"{self.path}: cannot set {baud} baud: {exc}") from None
+
     def lose(self, now: float) -> None:
         if self.ser is not None:
             try:
