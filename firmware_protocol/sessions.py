@@ -37,15 +37,22 @@ OLDEST_FIRMWARE = datetime(2013, 8, 8)
 USB_TYPES = ("USB", "USB-HH", "MUSB", "MUSB-HH", "USBWT", "USBWT-HH")
 
 
+def _firmware_date(firmware: str) -> datetime | None:
+    """The `%d%b%Y` date a YEI firmware string starts with (3-Space Manual §4.3.7: `08Jan2013K25`)."""
+    try:
+        return datetime.strptime(firmware[:9], "%d%b%Y")
+    except ValueError:
+        return None
+
+
 def identity_problems(firmware: str, hardware: str) -> list[str]:
     """Why the vendor's own software would refuse these identity strings ([] when it accepts them)."""
     out = []
-    try:
-        date = datetime.strptime(firmware[:9], "%d%b%Y")
-        if date < OLDEST_FIRMWARE:
-            out.append(f"firmware {firmware!r} is dated before 08Aug2013 (the vendor API refuses it)")
-    except ValueError:
+    date = _firmware_date(firmware)
+    if date is None:
         out.append(f"firmware {firmware!r} does not start with a %d%b%Y date")
+    elif date < OLDEST_FIRMWARE:
+        out.append(f"firmware {firmware!r} is dated before 08Aug2013 (the vendor API refuses it)")
     kind = hardware[4:-8].strip() if len(hardware) >= 12 else ""
     if not hardware.startswith("TSS-") or kind not in USB_TYPES:
         out.append(f"hardware {hardware!r} is not 'TSS-<type>' with a USB type ({', '.join(USB_TYPES)}) "
@@ -286,10 +293,8 @@ def ahrs_probe(flush_s: float = 0.1) -> tuple[Session, AhrsIdentity]:
 
     def set_fw(r):
         text = r.values[0].decode("ascii", "replace").strip("\x00 ")
-        try:
-            datetime.strptime(text[:9], "%d%b%Y")
-        except ValueError:
-            raise HandshakeFailed(f"the reply to 0xDF is not a YEI firmware string: {text!r}") from None
+        if _firmware_date(text) is None:
+            raise HandshakeFailed(f"the reply to 0xDF is not a YEI firmware string: {text!r}")
         ident.firmware = text
 
     steps = [

@@ -18,7 +18,7 @@ from firmware_protocol import ssc32, yei3space as yei
 from firmware_protocol.sessions import (AhrsIdentity, ServoIdentity, Session, ahrs_probe, ahrs_startup, identity_problems,
                                         ssc32_probe, ssc32_startup)
 
-from ..config import AXES
+from ..config import AXES, SERVO_BAUDS
 from .mount import ALIGNED, MountedDecoder, platform_decoder, tilt_problem
 from .ports import Port, PortLost
 
@@ -105,6 +105,7 @@ class Link:
 
     name = "device"
     other = "device"  # what the probe looks for
+    other_rates = ""  # what `_asked` adds of the rates the probes tried
 
     def __init__(self, port: Port, log: Callable[[str], None], sibling: tuple[str, str] | None = None):
         self.port = port
@@ -144,17 +145,17 @@ class Link:
 
     def _start_probe(self) -> bool:
         """Run the next probe on the open port; False when none is left."""
-        while self._queue:
-            baud, make, self._probe_words = self._queue.pop(0)
-            session, self._probe_answer = make()
-            try:
-                if baud is not None:
-                    self.port.set_line_rate(baud)
-            except PortLost:
-                return False
-            self._runner = SessionRunner(session, self.port.write, self.port.read)
-            return True
-        return False
+        if not self._queue:
+            return False
+        baud, make, self._probe_words = self._queue.pop(0)
+        session, self._probe_answer = make()
+        try:
+            if baud is not None:
+                self.port.set_line_rate(baud)
+        except PortLost:
+            return False
+        self._runner = SessionRunner(session, self.port.write, self.port.read)
+        return True
 
     def poll(self, now: float) -> bool:
         """Open, hand-shake; True on the poll that makes the link ready."""
@@ -212,8 +213,6 @@ class Link:
     def _asked(self) -> str:
         return (f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}? it does not answer as "
                 f"{self.other} either{self.other_rates})")
-
-    other_rates = ""  # what `_asked` adds of the rates the probes tried
 
     def _fail(self, now: float, why: str) -> None:
         """Close the port (the next polls reopen it with backoff) and tell the journal: a new reason at
@@ -322,7 +321,7 @@ class ServoLink(Link):
         return session
 
     other_rates = ", nor as an SSC-32 at another baud"
-    RATES = (9600, 115200, 38400, 2400)  # SERVO_BAUDS, the likeliest first: the SSC-32U ships at 9600
+    RATES = (9600,) + tuple(b for b in reversed(SERVO_BAUDS) if b != 9600)  # the likeliest first: the SSC-32U ships at 9600
 
     def _probes(self):
         yei_probe = (None, ahrs_probe, lambda ident: self._swapped(f"a YEI 3-Space does (firmware {ident.firmware!r})"))
