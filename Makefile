@@ -30,9 +30,17 @@ build/controller.json: $(STAMP) sim/virtual.toml $(wildcard gspd/*.py gspd/desig
 	mkdir -p build
 	$(VENV)/bin/gspd design --config sim/virtual.toml --out build/controller.json
 
+# Two streams at once, so the suite takes the longer of them rather than their sum (13 min here,
+# 22 min in one stream): the HIL tests (real daemons on the virtual rig in wall time, about half a
+# core) and the rest (CPU-bound), the rest at a lower priority so the daemons keep their ticks. The
+# HIL stream's report follows the other's; either failing fails the target.
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q
+	@mkdir -p build; \
+	  $(PY) -m pytest -q -m "hil and not slow" -o cache_dir=build/.pytest_cache_hil > build/test-hil.log 2>&1 & hil=$$!; \
+	  nice -n 10 $(PY) -m pytest -q -m "not hil and not slow"; rest=$$?; \
+	  wait $$hil; h=$$?; echo "--- the HIL tests (build/test-hil.log):"; cat build/test-hil.log; \
+	  [ $$rest -eq 0 ] && [ $$h -eq 0 ]
 
 # The fast tier: unit and property tests only (no processes, no designs), in seconds.
 test-fast: $(STAMP)

@@ -17,9 +17,9 @@ from .config import Config
 from .control.pipeline import CONFIGURATIONS, Pipeline
 
 
-def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
-    """Design the mixed and the pure H∞ inner loops on the same model and weights; load them back."""
-    from .design.artifact import load_artifact, write_artifact
+def write_designs(cfg: Config, directory: Path) -> dict[str, Path]:
+    """Design the mixed and the pure H∞ inner loops on the same model and weights; the artifacts' paths."""
+    from .design.artifact import write_artifact
     from .design.rig import design_rig
 
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
@@ -27,10 +27,16 @@ def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
     for kind in ("mixed", "hinf"):
         c = type(cfg)({**cfg.raw, "design": {**cfg["design"], "kind": kind}}, cfg.source)
         rd = design_rig(c)
-        path = directory / f"controller-{kind}.json"
-        write_artifact(path, rd.K, fingerprint=c.design_fingerprint(), rig=c["rig"]["name"], kind=kind, summary=rd.summary())
-        out[kind] = load_artifact(path)
+        out[kind] = directory / f"controller-{kind}.json"
+        write_artifact(out[kind], rd.K, fingerprint=c.design_fingerprint(), rig=c["rig"]["name"], kind=kind, summary=rd.summary())
     return out
+
+
+def design_artifacts(cfg: Config, directory: Path) -> dict[str, object]:
+    """`write_designs`, loaded back."""
+    from .design.artifact import load_artifact
+
+    return {kind: load_artifact(path) for kind, path in write_designs(cfg, directory).items()}
 
 
 METRICS = ("effort_rms", "effort_rate_rms", "control_moment_rms", "power_mean", "tracking_rms", "tracking_max",

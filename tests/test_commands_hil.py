@@ -249,12 +249,8 @@ SLOW_SERVOS = "".join(f"[servos.{a}]\nnatural_freq_hz = 4.95\ndamping = 1.0\n" f
 
 
 @pytest.fixture(scope="module")
-def mixed_artifact(tmp_path_factory):
-    """`gspd design` on the defaults (the mixed design), as a lab runs it."""
-    out = tmp_path_factory.mktemp("mixed") / "controller.json"
-    r = subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    return out
+def mixed_artifact(designed_by_cli):
+    return designed_by_cli  # tests/conftest.py
 
 
 def test_pointing_a_double_loop_on_slow_servos_is_no_swing(tmp_path, mixed_artifact):

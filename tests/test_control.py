@@ -256,10 +256,8 @@ def test_hinf_estimator_is_built_from_the_same_code():
 
 
 @pytest.fixture(scope="module")
-def artifacts(tmp_path_factory):
-    from gspd.bench import design_artifacts
-
-    return design_artifacts(CFG, tmp_path_factory.mktemp("ctl"))
+def artifacts(default_designs):
+    return default_designs()  # CFG's: the defaults (tests/conftest.py)
 
 
 def test_inner_loop_is_bumpless_and_holds_its_state_when_saturated(artifacts):

@@ -119,12 +119,8 @@ def rig(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def artifact(tmp_path_factory):
-    d = tmp_path_factory.mktemp("art")
-    out = d / "controller.json"
-    r = subprocess.run([sys.executable, "-m", "gspd", "design", "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    return out
+def artifact(designed_by_cli):
+    return designed_by_cli  # tests/conftest.py
 
 
 def pulses_ok(samples) -> bool:

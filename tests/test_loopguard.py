@@ -22,10 +22,8 @@ DETUNED = config_from_dict({"estimator": {"disturbance_accel": 0.1, "gyro_noise"
 
 
 @pytest.fixture(scope="module")
-def artifacts(tmp_path_factory):
-    from gspd.bench import design_artifacts
-
-    return design_artifacts(CFG, tmp_path_factory.mktemp("guard"))
+def artifacts(default_designs):
+    return default_designs()  # CFG's: the defaults (tests/conftest.py)
 
 
 def rig(latency_s=0.004, freq_scale=1.0, pitch_deg=0.0, damping=0.8):

@@ -89,10 +89,8 @@ def test_a_settled_line_is_proposed_once_and_a_refused_one_not_again_until_it_mo
 
 
 @pytest.fixture(scope="module")
-def artifacts(tmp_path_factory):
-    from gspd.bench import design_artifacts
-
-    return design_artifacts(CFG, tmp_path_factory.mktemp("swayadopt"))
+def artifacts(default_designs):
+    return default_designs()  # CFG's: the defaults (tests/conftest.py)
 
 
 @pytest.mark.design

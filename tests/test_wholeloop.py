@@ -19,10 +19,8 @@ CFG = load_config()
 
 
 @pytest.fixture(scope="module")
-def artifacts(tmp_path_factory):
-    from gspd.bench import design_artifacts
-
-    return design_artifacts(CFG, tmp_path_factory.mktemp("wholeloop"))
+def artifacts(default_designs):
+    return default_designs()  # CFG's: the defaults (tests/conftest.py)
 
 
 class FloatLimits:
