@@ -188,6 +188,8 @@ class AhrsIdentity:
     axis_directions: int | None = None
     offset: tuple | None = None
     filter_mode: int | None = None
+    compass: int | None = None  # command 142's reading before the session set ahrs.compass
+    compass_wanted: int = 1
 
     def overridden(self) -> list[str]:
         """The committed settings this session replaced, in words ([] when they were gspd's already)."""
@@ -200,10 +202,16 @@ class AhrsIdentity:
         if self.filter_mode not in (None, KALMAN):
             mode = yei.FILTER_MODES.get(self.filter_mode, f"code {self.filter_mode}")
             out.append(f"filter mode {mode} (command 123 code {self.filter_mode}) -> Kalman (1)")
+        if self.compass not in (None, self.compass_wanted):
+            out.append(f"compass {_on_off(self.compass)} (command 109) -> {_on_off(self.compass_wanted)} (ahrs.compass)")
         if self.offset is not None and not _identity_quat(self.offset):
             out.append("an offset orientation (x, y, z, w) = (" + ", ".join(f"{v:.3f}" for v in self.offset)
                        + ") (commands 19-22) -> none")
         return out
+
+
+def _on_off(v: int) -> str:
+    return {0: "off", 1: "on"}.get(v, f"code {v}")
 
 
 def _identity_quat(q) -> bool:
@@ -211,12 +219,15 @@ def _identity_quat(q) -> bool:
 
 
 def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: int = int(yei.HEADER_GSPD),
-                 flush_s: float = 0.1, level: Callable[[tuple[float, ...]], str] | None = None) -> tuple[Session, AhrsIdentity]:
+                 flush_s: float = 0.1, level: Callable[[tuple[float, ...]], str] | None = None,
+                 compass: bool = True) -> tuple[Session, AhrsIdentity]:
     """The YEI 3-Space start-up session and the identity it fills in; `flush_s`: how long a leftover
     stream may take to stop (0.1 s on a real link). With `tare`, `level` judges the untared
     orientation (command 6: x, y, z, w, whatever the Euler order) before the tare: what it returns
-    ("" when level enough) fails the hand-shake, since a tare takes the attitude it sees as level."""
-    ident = AhrsIdentity()
+    ("" when level enough) fails the hand-shake, since a tare takes the attitude it sees as level.
+    `compass` (ahrs.compass): whether the filter takes its heading from the magnetometer (command
+    109, set before the tare and read back with command 142)."""
+    ident = AhrsIdentity(compass_wanted=int(compass))
     enc = yei.encode_command
 
     def text(v) -> str:
@@ -245,7 +256,7 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
                                       "a sensor that refuses it cannot be read as gspd reads it)")
         return on_reply
 
-    configure = (enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
+    configure = (enc(0x6D, int(compass)) + enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
                  + enc(0x10, EULER_ORDER_YXZ) + enc(0x74, NATURAL_AXES) + enc(0x14))
     if tare:
         configure += enc(0x60)
@@ -271,6 +282,7 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         Step("axis directions (0x8F)", enc(0x8F), reply=lambda: _YeiReply(0x8F, 0, set_attr("axis_directions"))),
         Step("offset orientation (0x9F)", enc(0x9F), reply=lambda: _YeiReply(0x9F, 0, set_attr("offset"))),
         Step("filter mode (0x98)", enc(0x98), reply=lambda: _YeiReply(0x98, 0, set_filter)),
+        Step("compass enabled state (0x8E)", enc(0x8E), reply=lambda: _YeiReply(0x8E, 0, set_attr("compass"))),
         *leveled,
         configure_step,
         Step("Euler decomposition order read-back (0x9C)", enc(0x9C),
@@ -281,6 +293,8 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
              reply=lambda: _YeiReply(0x9F, 0, check("offset orientation reset", _identity_quat))),
         Step("filter mode read-back (0x98)", enc(0x98),
              reply=lambda: _YeiReply(0x98, 0, check("Kalman filter mode", lambda v: int(v[0]) == KALMAN))),
+        Step("compass enabled state read-back (0x8E)", enc(0x8E),
+             reply=lambda: _YeiReply(0x8E, 0, check(f"compass {_on_off(int(compass))} (ahrs.compass)", lambda v: int(v[0]) == int(compass)))),
         Step("stream start (0x55)", enc(0x55, header=True), reply=lambda: _YeiReply(0x55, header, started)),
     ]
     return Session(steps), ident

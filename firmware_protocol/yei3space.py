@@ -142,6 +142,9 @@ COMMANDS: tuple[Command, ...] = (
     Command(0x80, "get_tare_orientation_as_quaternion", out_fmt="4f"),
     Command(0x81, "get_tare_orientation_as_rotation_matrix", out_fmt="9f"),
     Command(0x84, "get_current_update_rate", out_fmt="I"),
+    # 0x8E: not in the Manual's tables we cite; YEI's own Python API (threespace_api.py,
+    # getCompassEnabledState) reads it as one byte.
+    Command(0x8E, "get_compass_enabled_state", out_fmt="B"),
     Command(0x8F, "get_axis_directions", out_fmt="B"),
     Command(0x98, "get_filter_mode", out_fmt="B"),
     Command(0x9C, "get_euler_angle_decomposition_order", out_fmt="B"),

@@ -74,6 +74,7 @@ CONFIG = Table(
                 "port": Field(str, "/dev/gspd-imu", doc="AHRS serial device path (relative paths: to the config file)"),
                 "tare": Field(bool, False, doc="tare at start-up (the platform must be level and still)"),
                 "tare_max_tilt_deg": Field(float, 5.0, 0.0, 90.0, doc="with ahrs.tare: the start-up refuses to tare a platform tilted more than this from level (its untared attitude read through ahrs.mount): a tare takes the attitude it sees as level, and the loop would hold that tilt for the whole run; 90 = no check"),
+                "compass": Field(bool, True, doc="the AHRS filter takes its heading from the magnetometer (command 109, set and read back at start-up): true, the sensor's default, holds an earth-frame yaw without drift where the field is the earth's; false where the servos' magnets or the bench's steel pull the heading (a heading error that moves with the yaw servo is a pointing error the loop cannot see): the yaw then drifts with the gyro's bias (11 °/h, seed 003 Table 3)"),
                 "baud": Field(int, 115200, choices=(9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600), doc="AHRS baud rate"),
                 "filter_rate_hz": Field(float, 250.0, 10.0, 1300.0, doc="AHRS filter rate (≤ 250 Hz Kalman)"),
                 "latency_s": Field(float, 0.004, 0.0, 0.1, doc="AHRS sample-to-output latency, for the design model"),
@@ -326,8 +327,8 @@ class Config:
         """Hash of every parameter the design model and synthesis are built from."""
         keys = ("servos", "ahrs", "servo", "loop", "model", "design")
         # paths do not shape K, nor does how the AHRS sits (the host reads the platform through it), nor
-        # how level a tare must be
-        blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk not in ("port", "mount", "tare_max_tilt_deg")} for k in keys}
+        # how level a tare must be, nor where the AHRS takes its heading from
+        blob = {k: {kk: vv for kk, vv in self.raw[k].items() if kk not in ("port", "mount", "tare_max_tilt_deg", "compass")} for k in keys}
         blob["decouple"] = self.raw["controller"]["decouple"]  # the coupling the design sees (gspd.model.design_coupling)
         return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 

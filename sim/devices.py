@@ -51,7 +51,7 @@ _SETTERS = {
     0xE3: "sleep_mode", 0xE7: "baud", 0xE9: "usb_mode", 0xEE: "led_color",
 }
 _GETTERS = {
-    0x9C: "euler_order", 0x8F: "axis_directions", 0x98: "filter_mode", 0xC8: "led_mode", 0xDE: "header",
+    0x9C: "euler_order", 0x8E: "compass_enabled", 0x8F: "axis_directions", 0x98: "filter_mode", 0xC8: "led_mode", 0xDE: "header",
     0xE4: "sleep_mode", 0xE8: "baud", 0xEA: "usb_mode", 0xEF: "led_color",
 }
 # Allowed values of the setters; anything else fails (header success byte non-zero).
@@ -77,7 +77,8 @@ def factory_settings() -> dict:
 class VirtualYEI3Space:
     """The AHRS: filter ticks that sample the plant, polled replies, streaming, tare, settings."""
 
-    def __init__(self, cfg: dict, sample: SampleFn, rng: np.random.Generator, backlog: Callable[[], int] = lambda: 0):
+    def __init__(self, cfg: dict, sample: SampleFn, rng: np.random.Generator, backlog: Callable[[], int] = lambda: 0,
+                 joint_yaw: Callable[[], float] = lambda: 0.0):
         self.cfg = cfg
         self._sample_plant = sample
         self._rng = rng
@@ -99,12 +100,15 @@ class VirtualYEI3Space:
         committed["euler_order"] = cfg["committed_euler_order"]
         committed["axis_directions"] = cfg["committed_axis_directions"]
         committed["filter_mode"] = cfg["committed_filter_mode"]
+        committed["compass_enabled"] = int(cfg["committed_compass"])
         self.committed = committed
         mount = cfg["mount"]
         # how the sensor sits on the platform (gspd.io.mount): R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform
         self._mount = None if is_aligned(mount) else np.array(mount_matrix(mount))
         h = math.radians(cfg["heading_deg"])  # the world the sensor references its yaw to, turned by the heading
         self._heading = None if h == 0.0 else np.array(matrix_yxz(h, 0.0, 0.0))
+        self._magnet = math.radians(cfg["magnetic_yaw_error_deg"])
+        self._joint_yaw = joint_yaw  # the yaw servo's angle, rad: where the base's magnet sits from the sensor
         self.out: list[tuple[float, bytes]] = []
         self.ignored = 0  # commands the device accepts and does nothing for (bootloader, calibration)
         self.overflow_stops = 0
@@ -130,6 +134,7 @@ class VirtualYEI3Space:
         self._current = None
         self._previous = None
         self._mats: dict[tuple, np.ndarray] = {}
+        self._drift = 0.0  # the heading the filter has integrated from the gyro's bias, compass off (rad)
         self.parser = yei.DeviceParser()
 
     def power_cycle(self, t: float) -> None:
@@ -167,6 +172,9 @@ class VirtualYEI3Space:
             m, gyro = m @ self._mount, self._mount.T @ gyro
         if self._heading is not None:
             m = self._heading @ m
+        off = self._heading_error(m)
+        if off:
+            m = np.array(matrix_yxz(off, 0.0, 0.0)) @ m
         if self._k >= len(self._draws):
             self._draws, self._k = self._rng.standard_normal((1024, 6)), 0
         n = self._draws[self._k]
@@ -177,6 +185,17 @@ class VirtualYEI3Space:
         if self.settings["filter_mode"] == 0:  # IMU mode: the sensors, no orientation filter [UNCONFIRMED: held at identity]
             m, noise = np.eye(3), np.eye(3)
         self._samples.append((t + self.latency, self.timestamp_us(t), m @ noise, gyro_meas))
+
+    def _heading_error(self, m: np.ndarray) -> float:
+        """What the filter's heading is off by (rad). Compass on: the base's magnet (a servo motor's,
+        the bench's steel) read by a sensor that turns with the yaw servo, `magnetic_yaw_error_deg`
+        times sin of its angle [a model; the size is the rig's]. Compass off: nothing holds the
+        heading, so the gyro's bias about the vertical integrates from power-on."""
+        if self.settings["compass_enabled"]:
+            self._drift = 0.0
+            return self._magnet * math.sin(self._joint_yaw()) if self._magnet else 0.0
+        self._drift += float(m[1] @ self._bias) * self.period  # the world's up (Y) component of the body-frame bias
+        return self._drift
 
     def _sample(self) -> tuple:
         if self._current is None:  # before the first filter output: level, at rest

@@ -30,7 +30,8 @@ class Lockstep:
             "ahrs": Link("ahrs", self.scenario["ahrs"]["baud"], r_ahrs_link),
             "servo": Link("servo", self.scenario["servo"]["baud"], r_servo_link),
         }
-        self.ahrs = VirtualYEI3Space(self.scenario["ahrs"], self.plant.platform_matrix, r_ahrs, self.links["ahrs"].backlog)
+        self.ahrs = VirtualYEI3Space(self.scenario["ahrs"], self.plant.platform_matrix, r_ahrs, self.links["ahrs"].backlog,
+                                     joint_yaw=lambda: float(self.plant.angle[1]))
         self.ssc = VirtualSSC32(self.scenario["servo"], on_frame=self._on_frame)
         self.devices = {"ahrs": self.ahrs, "servo": self.ssc}
         self._pairs = tuple((self.links[d], self.devices[d]) for d in DEVICES)  # `step`'s loop, in the links' order

@@ -644,3 +644,27 @@ def test_a_known_sway_is_rejected_in_closed_loop(artifacts):
     (p0, r0, rms0), (p1, r1, rms1) = out["ramp"], out["sway"]
     assert p1 < 0.55 * p0 and r1 < 0.55 * r0, out  # 0.44× and 0.45× (1.05° → 0.47°, 0.55° → 0.25°)
     assert rms1 < 0.82 * rms0, out  # 0.77× (0.687° → 0.528°)
+
+
+@pytest.mark.parametrize("compass", [True, False])
+def test_a_heading_the_servos_magnet_pulls_is_a_pointing_error_and_ahrs_compass_false_takes_it_out(compass):
+    """A magnet fixed to the base (the yaw servo's motor, 10° of heading error at 90° of servo) pulls
+    the heading a compass-aided filter reports as the yaw servo turns. The vehicle turns 40°, the
+    yaw lock turns the servo back: with the compass the loop holds the heading it reads, and the
+    camera ends off by the e that solves e = 10°·sin(40° − e) (the servo turned back 40° − e): 5.6°;
+    without it the heading is the gyro's, off by its bias's drift alone (11 °/h, 3σ under 0.1° in 12 s)."""
+    sc = scenario_from_dict({"duration": 12.0, "ahrs": {"magnetic_yaw_error_deg": 10.0},
+                             "base": {"step": [{"axis": "yaw", "at": 2.0, "amplitude_deg": 40.0, "rise_s": 2.0}]}})
+    cfg = with_values(CFG, {"ahrs.compass": compass})
+    r = run(cfg, sc, Pipeline(cfg, "pid", None, reference=reference_of(sc)), 12.0)
+    end = r.t > 8.0
+    true_yaw = np.degrees(r.attitude[end, 1] - r.reference[end, 1])
+    read_yaw = np.degrees(r.measured[end, 1] - r.reference[end, 1])
+    assert abs(float(np.mean(read_yaw))) < 0.3  # the loop holds what it reads, either way
+    if compass:
+        e = 0.0
+        for _ in range(50):
+            e = 10.0 * math.sin(math.radians(40.0 - e))
+        assert abs(float(np.mean(true_yaw)) - e) < 0.3 and e > 5.0, (np.mean(true_yaw), e)
+    else:
+        assert abs(float(np.mean(true_yaw))) < 0.3, np.mean(true_yaw)

@@ -201,11 +201,12 @@ class FakeLine:
 
 def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD), committed=None, refuses=()):
     """A YEI that answers the start-up's reads; `committed`: its settings at power-on (euler_order,
-    axis_directions, offset, filter_mode); `refuses`: the settings whose set commands it ignores;
+    axis_directions, offset, filter_mode, compass); `refuses`: the settings whose set commands it ignores;
     `answer.commands`: the numbers of the commands it received, in order."""
-    settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, **(committed or {})}
-    sets = {0x10: "euler_order", 0x74: "axis_directions", 0x7B: "filter_mode"}
-    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset", 0x98: "filter_mode"}
+    settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, "compass": 1,
+                **(committed or {})}
+    sets = {0x10: "euler_order", 0x74: "axis_directions", 0x7B: "filter_mode", 0x6D: "compass"}
+    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset", 0x98: "filter_mode", 0x8E: "compass"}
     commands = []
 
     def answer(data: bytes) -> bytes:
@@ -262,7 +263,7 @@ def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_say
     device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239), "filter_mode": 0})
     session, ident = ahrs_startup(5000, tare=True, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "done", session.error
-    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1}
+    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, "compass": 1}
     assert device.commands.index(0x7B) < device.commands.index(0x60)  # the filter restarts before the tare
     said = ident.overridden()
     assert len(said) == 4 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
@@ -270,7 +271,21 @@ def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_say
     assert "0.383" in said[3]
 
 
+@pytest.mark.parametrize("committed,compass", [(1, False), (0, True)])
+def test_the_ahrs_start_up_sets_where_the_heading_comes_from_before_the_tare_and_says_what_it_replaced(committed, compass):
+    """ahrs.compass: command 109 goes out before the tare (the filter's heading source changes what
+    it takes for level's yaw) and command 142 reads it back; a committed setting it replaced is said."""
+    device = yei_device(committed={"compass": committed})
+    session, ident = ahrs_startup(5000, tare=True, slots=SLOTS, compass=compass)
+    assert drive(session, FakeLine(device)).state == "done", session.error
+    assert device.settings["compass"] == int(compass)
+    assert device.commands.index(0x6D) < device.commands.index(0x60) < len(device.commands) - device.commands[::-1].index(0x8E)
+    was, now = ("on", "off") if committed else ("off", "on")
+    assert ident.overridden() == [f"compass {was} (command 109) -> {now} (ahrs.compass)"]
+
+
 @pytest.mark.parametrize("setting,why", [
+    ("compass", "the compass on (ahrs.compass) did not take (reads back 0"),
     ("euler_order", "the Euler decomposition order YXZ did not take (reads back 3"),
     ("axis_directions", "the natural axis directions did not take (reads back 32"),
     ("offset", "the offset orientation reset did not take"),
@@ -278,7 +293,7 @@ def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_say
 ])
 def test_an_ahrs_that_will_not_take_gspds_frame_fails_the_start_up_naming_it(setting, why):
     device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239),
-                                   "filter_mode": 0}, refuses=(setting,))
+                                   "filter_mode": 0, "compass": 0}, refuses=(setting,))
     session, _ = ahrs_startup(5000, tare=False, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "failed" and why in session.error, session.error
 

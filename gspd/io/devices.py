@@ -252,9 +252,9 @@ class AhrsLink(Link):
     other = "an SSC-32"
 
     def __init__(self, port: Port, interval_us: int, tare: bool, log: Callable[[str], None], mount: dict | None = None,
-                 sibling: tuple[str, str] | None = None, max_tilt_deg: float = 90.0):
+                 sibling: tuple[str, str] | None = None, max_tilt_deg: float = 90.0, compass: bool = True):
         super().__init__(port, log, sibling)
-        self.interval_us, self.tare, self.max_tilt_deg = interval_us, tare, max_tilt_deg
+        self.interval_us, self.tare, self.max_tilt_deg, self.compass = interval_us, tare, max_tilt_deg, compass
         self.mount = mount or ALIGNED  # ahrs.mount
         self.decoder: yei.StreamDecoder | MountedDecoder | None = None
         self.pending: list[yei.Frame] = []
@@ -263,7 +263,7 @@ class AhrsLink(Link):
 
     def _new_session(self) -> Session:
         level = None if self.max_tilt_deg >= 90.0 else (lambda q: tilt_problem(q, self.mount, self.max_tilt_deg))
-        session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER), level=level)
+        session, self._ident = ahrs_startup(self.interval_us, self.tare, SLOTS, int(HEADER), level=level, compass=self.compass)
         return session
 
     def _probes(self):
@@ -360,7 +360,8 @@ def rig_links(cfg, interval_us: int, tare: bool, log: Callable[[str], None]) -> 
     back = cfg["safe"]["reopen_backoff_s"]
     paths = {d: str(cfg.path_of(cfg[d]["port"])) for d in ("ahrs", "servo")}
     ahrs = AhrsLink(Port(paths["ahrs"], cfg["ahrs"]["baud"], back), interval_us, tare, log, cfg["ahrs"]["mount"],
-                    sibling=("servo.port", paths["servo"]), max_tilt_deg=cfg["ahrs"]["tare_max_tilt_deg"])
+                    sibling=("servo.port", paths["servo"]), max_tilt_deg=cfg["ahrs"]["tare_max_tilt_deg"],
+                    compass=cfg["ahrs"]["compass"])
     servo = ServoLink(Port(paths["servo"], cfg["servo"]["baud"], back), [cfg["servos"][a]["channel"] for a in AXES], log,
                       sibling=("ahrs.port", paths["ahrs"]))
     return ahrs, servo
