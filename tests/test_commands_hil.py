@@ -121,7 +121,28 @@ def test_point_follow_and_neutral_through_commands(rig):
            "neutral: level, yaw with the vehicle (20°)")
     ev = [e for e in r.sub.decoded("event") if e["kind"] == "command"]
     assert [e["verb"] for e in ev] == ["attitude", "follow", "attitude", "neutral"]
+    assert not [e for e in r.sub.decoded("event") if e["kind"] == "heading"]  # a true compass: its heading is the gyro's
     assert pulses_ok(r.sub.decoded("telemetry"))
+
+
+def test_a_yaw_lock_on_a_compass_the_yaw_servos_magnet_pulls_is_named(tmp_path):
+    """The camera locked on an earth heading while the vehicle yaws ±25° at 0.1 Hz, so the yaw servo
+    turns it back past a magnet on the base that pulls the heading by 10°·sin(servo): the loop holds
+    the heading it reads, the camera swings by degrees, and nothing else says so. The daemon does,
+    within a swing: its heading moved beyond its gyro (a `heading` event naming ahrs.compass = false)."""
+    r = CmdRig(tmp_path, scenario="[ahrs]\nmagnetic_yaw_error_deg = 10.0\n"
+                                   "[[base.sinusoid]]\naxis = 'yaw'\namplitude_deg = 25.0\nfrequency_hz = 0.1\n")
+    try:
+        r.wait(lambda t: t["mode"] == "RUNNING", 20, "RUNNING")
+        assert send(r, "attitude", {"yaw": 0, "yaw_frame": "earth"})["result"] == "accepted"
+        locked = r.wait(lambda t: t["axis_modes"][1] == "lock", 5, "yaw locked")
+        wait_for(lambda: [e for e in r.sub.decoded("event") if e["kind"] == "heading"], 15, "a heading event", r)
+        told = [e for e in r.sub.decoded("event") if e["kind"] == "heading"]
+        assert len(told) == 1 and told[0]["t"] > locked["t"] - 1.0, told
+        assert abs(told[0]["heading_less_gyro_deg"]) > 2.0 and told[0]["yaw_servo_turn_deg"] >= 5.0, told
+        assert "ahrs.compass = false" in told[0]["advice"]
+    finally:
+        r.close()
 
 
 def test_a_target_past_the_servo_reach_is_held_at_its_edge_and_the_reply_says_why(rig):

@@ -185,9 +185,22 @@ def test_a_rig_facing_south_holds_its_yaw_across_the_heading_wrap(rig, artifact)
         yaw = [math.degrees(t["attitude"][1]) for t in tel]
         assert min(abs(y) for y in yaw) > 170.0 and max(yaw) - min(yaw) < 20.0  # across ±180°, read as one turn
         assert max(abs(math.degrees(e)) for t in tel for e in t["error"]) < 3.0
-        assert not [e for e in r.sub.decoded("event") if e["kind"] in ("resync", "unheld", "fault")
+        assert not [e for e in r.sub.decoded("event") if e["kind"] in ("resync", "unheld", "fault", "heading")
                     and e["mode"] != "STARTING"], r.sub.decoded("event")
         assert pulses_ok(tel)
+
+
+def test_ahrs_compass_false_is_set_and_the_committed_setting_it_replaced_is_said(rig):
+    """ahrs.compass = false on a sensor that has it on (the factory's): the start-up sets it off for
+    the session and the `link` event names what it replaced (the heading watch is off with it:
+    tests/test_commands_hil.py has the watch on a pulled compass)."""
+    r = rig()
+    cfg = r.tmp / "rig.toml"
+    cfg.write_text(cfg.read_text().replace('port = "run/ahrs"', 'port = "run/ahrs"\ncompass = false'))
+    r.start()
+    r.wait_mode("RUNNING", 45)
+    up = [e for e in r.sub.decoded("event") if e["kind"] == "link" and e["device"] == "ahrs" and e["state"] == "up"]
+    assert up and up[-1]["replaced"] == ["compass on (command 109) -> off (ahrs.compass)"], up
 
 
 FAULTS = """

@@ -44,6 +44,7 @@ from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
 from .supervisor import CONTROLLING, Supervisor
 from .swayadopt import Adoption, SwayAdopter, config_lines, describe as describe_sway
+from .headingwatch import HeadingWatch
 from .swaywatch import SwayWatch
 from .timing import Timing
 from .zenohlog import Refusals, ZenohLogTap
@@ -127,6 +128,7 @@ class Daemon:
         self.stabilization = Stabilization(int(round(cfg["loop"]["rate_hz"])))
         self._stab_error = np.zeros(3)
         self.sway = SwayWatch(cfg["loop"]["rate_hz"], sway_hz(cfg))
+        self.heading = HeadingWatch() if cfg["ahrs"]["compass"] else None  # a compass the servos' magnets pull
         self.sway_model = sway_hz(cfg)  # what the double loops' estimator models (Hz per axis; 0: none)
         self._sway_worker = None  # the process that checks a measured sway (gspd.design.swaycheck), while it runs
         self.adopter = SwayAdopter(self._build_sway, self.sway_model) \
@@ -434,6 +436,8 @@ class Daemon:
         self.stabilization.add(base, self._stab_error)
         if fresh and self.controlling:
             self.sway.add(self.t, base)
+            if self.heading is not None:
+                self.heading.add(self.t, g.angles, g.rates, self.pipeline.servo[1])
         self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,
                              self._pulses, self._tick_compute_us, self._tick_jitter_us)
 
@@ -588,6 +592,8 @@ class Daemon:
     def _status(self) -> None:
         for e in self.sway.update():
             self.event("sway", **e)
+        for e in self.heading.update() if self.heading is not None else ():
+            self.event("heading", **e)
         if self.adopter is not None:
             self._adopt_sway()
         p = self.pipeline
