@@ -37,6 +37,7 @@ from ..io.ports import PortLost
 from ..telemetry import SCHEMA_VERSION, Telemetry, endpoint_list, listen_conflicts, who_holds
 from .faults import UNRESPONSIVE_WINDOW_S, Observations, detect, fault_names
 from .guard import FrameGuard
+from .headingwatch import HeadingWatch
 from .injector import Injector
 from .loopguard import LoopGuard
 from .commands import CommandServer, apply as apply_command
@@ -44,7 +45,6 @@ from .reporter import Reporter, Stabilization
 from .scheduler import TickScheduler
 from .supervisor import CONTROLLING, Supervisor
 from .swayadopt import Adoption, SwayAdopter, config_lines, describe as describe_sway
-from .headingwatch import HeadingWatch
 from .swaywatch import SwayWatch
 from .timing import Timing
 from .zenohlog import Refusals, ZenohLogTap
