@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 
+from gspd.control.euler import rates_from_gyro
 from gspd.daemon.headingwatch import HeadingWatch
 
 RATE_HZ = 200.0
@@ -14,7 +15,7 @@ def watched(magnet_deg: float, seed: int = 1, pitch_deg: float = 0.0, lost: tupl
     (2-4 s) against a vehicle's turn, with the AHRS's noise (0.08° on the angles, 0.03 °/s/√Hz on
     the gyro, a bias of 11 °/h: seed 003 Table 3) and a heading pulled by `magnet_deg`·sin(servo)."""
     rng = np.random.default_rng(seed)
-    w, told = HeadingWatch(), []
+    w, told, euler = HeadingWatch(), [], np.zeros(3)
     pitch = math.radians(pitch_deg)
     sigma_rate = math.radians(0.03) * math.sqrt(RATE_HZ / 2)
     bias = math.radians(11.0 / 3600.0)
@@ -28,7 +29,8 @@ def watched(magnet_deg: float, seed: int = 1, pitch_deg: float = 0.0, lost: tupl
         heading = yaw + math.radians(magnet_deg) * math.sin(q) + rng.normal(0.0, math.radians(0.08))
         # body rates of a platform pitched by `pitch` turning about the vertical: (0, cos p, -sin p)·ψ̇
         r = yaw_rate + bias + rng.normal(0.0, sigma_rate)
-        w.add(t, (pitch, heading, 0.0), (0.0, r * math.cos(pitch), -r * math.sin(pitch)), q)
+        rates_from_gyro((pitch, heading, 0.0), (0.0, r * math.cos(pitch), -r * math.sin(pitch)), euler)  # as the pipeline does
+        w.add(t, heading, float(euler[1]), q)
         if k % int(RATE_HZ) == int(RATE_HZ) - 1:
             told += w.update()
     return told

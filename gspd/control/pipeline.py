@@ -129,7 +129,7 @@ class Pipeline:
         self._edot_in = np.zeros(3)
         self._angles = np.zeros(3)
         self._rates = np.zeros(3)
-        self._euler_rates = np.zeros(3)  # the sample's gyro rates as Euler-angle rates (gspd.control.euler)
+        self.euler_rates = np.zeros(3)  # this tick's sample's gyro rates as Euler-angle rates (gspd.control.euler), rad/s
         self._base_obs = np.zeros(3)
 
     def start(self, pulses_now: list[int], angles=None, rates=None) -> None:
@@ -144,10 +144,10 @@ class Pipeline:
         self.u[:] = self.u_real
         self.cut[:] = 0.0
         if angles is not None:
-            rates_from_gyro(angles, rates, self._euler_rates)
-            self.estimator.reset(angles, self._euler_rates, self.u_real)
+            rates_from_gyro(angles, rates, self.euler_rates)
+            self.estimator.reset(angles, self.euler_rates, self.u_real)
             self._angles[:] = angles  # the sample a status shows until the first tick (`base_observed`)
-            self._rates[:] = self._euler_rates
+            self._rates[:] = self.euler_rates
         else:
             self.estimator.ready = False
         if self.double:
@@ -186,13 +186,13 @@ class Pipeline:
             st.fresh += 1
         else:
             st.stale += 1
-        rates_from_gyro(angles, rates, self._euler_rates)
-        x = self.estimator.step(angles, self._euler_rates, self.u_real, fresh)
+        rates_from_gyro(angles, rates, self.euler_rates)
+        x = self.estimator.step(angles, self.euler_rates, self.u_real, fresh)
         # a sound sample the estimator's gate kept from its state is still what the controllers act on:
         # the estimate may be what went wrong (the daemon's frame guard judges jumps, frame to frame)
-        if self.estimator.used or (fresh and in_range(angles, self._euler_rates)):
+        if self.estimator.used or (fresh and in_range(angles, self.euler_rates)):
             self._angles[:] = angles
-            self._rates[:] = self._euler_rates
+            self._rates[:] = self.euler_rates
         else:  # no usable sample: the estimate stands in (delay-compensated, noise-free)
             for i in range(3):
                 self._angles[i] = x[4 * i] + x[4 * i + 2]
@@ -255,7 +255,7 @@ class Pipeline:
             return
         n = min(periods, COAST_MAX)
         for _ in range(n):
-            self.estimator.step(self._angles, self._euler_rates, self.u_real, False)
+            self.estimator.step(self._angles, self.euler_rates, self.u_real, False)
             self.t += self.dt
         self.stats.coasted += n
 

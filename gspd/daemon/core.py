@@ -437,7 +437,7 @@ class Daemon:
         if fresh and self.controlling:
             self.sway.add(self.t, base)
             if self.heading is not None:
-                self.heading.add(self.t, g.angles, g.rates, self.pipeline.servo[1])
+                self.heading.add(self.t, g.angles[1], self.pipeline.euler_rates[1], self.pipeline.servo[1])
         self.reporter.record(self.t, self.mode, self.supervisor.faults, fresh, g.angles, g.rates, self.pipeline,
                              self._pulses, self._tick_compute_us, self._tick_jitter_us)
 

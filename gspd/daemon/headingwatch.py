@@ -7,8 +7,8 @@ not pulled, so over a window in which the yaw servo turned, the heading's change
 integrated yaw rate; what differs (beyond the gyro's noise and bias, a few tenths of a degree in
 `WINDOW_S`) is the compass. Said once a run, as a `heading` event with the line to set.
 
-Per fresh frame the heading's step less the gyro's Euler yaw rate times the step's time adds to the
-current block's gap; each status (1 Hz) closes a block. A time gap (the AHRS lost, SAFE) starts the
+Per fresh frame the heading's step less the gyro's Euler yaw rate (the pipeline's, `Pipeline.euler_rates`)
+times the step's time adds to the current block's gap; each status (1 Hz) closes a block. A time gap (the AHRS lost, SAFE) starts the
 window again.
 """
 
@@ -16,10 +16,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-
-import numpy as np
-
-from ..control.euler import rates_from_gyro
 
 WINDOW_S = 10.0
 GAP_S = 0.5  # frames further apart than this start the window again
@@ -29,7 +25,6 @@ MIN_TURN_DEG = 5.0  # the yaw servo's travel in the window for the difference to
 
 class HeadingWatch:
     def __init__(self) -> None:
-        self._rates = np.zeros(3)
         self._last_t = -math.inf
         self._last_yaw = 0.0
         self._gap = 0.0  # rad, this block
@@ -38,21 +33,20 @@ class HeadingWatch:
         self.blocks: deque[tuple[float, float, float, float]] = deque()  # (start t, gap, servo lo, servo hi)
         self.told = False
 
-    def add(self, t: float, angles, gyro, servo_yaw: float) -> None:
-        """One fresh frame: Euler `angles` (pitch, yaw continuous, roll) and body `gyro` rates (rad,
-        rad/s) at loop time `t` (s), with the yaw servo's angle (rad). Allocation-free."""
-        if not (math.isfinite(angles[1]) and math.isfinite(gyro[0]) and math.isfinite(gyro[1]) and math.isfinite(gyro[2])):
+    def add(self, t: float, yaw: float, yaw_rate: float, servo_yaw: float) -> None:
+        """One fresh frame at loop time `t` (s): the heading `yaw` (continuous, rad), the gyro's Euler
+        yaw rate (rad/s) and the yaw servo's angle (rad). Allocation-free."""
+        if not (math.isfinite(yaw) and math.isfinite(yaw_rate)):
             return
         dt = t - self._last_t
         if dt > GAP_S:
             self.blocks.clear()
-            self._gap, self._lo, self._hi, self._t0 = 0.0, math.inf, -math.inf, t
+            self._gap, self._lo, self._hi = 0.0, math.inf, -math.inf
         else:
-            rates_from_gyro(angles, gyro, self._rates)
-            self._gap += (angles[1] - self._last_yaw) - self._rates[1] * dt
-        if self._t0 == math.inf:
+            self._gap += (yaw - self._last_yaw) - yaw_rate * dt
+        if self._t0 == math.inf or dt > GAP_S:
             self._t0 = t
-        self._last_t, self._last_yaw = t, angles[1]
+        self._last_t, self._last_yaw = t, yaw
         self._lo, self._hi = min(self._lo, servo_yaw), max(self._hi, servo_yaw)
 
     def update(self) -> list[dict]:
