@@ -24,6 +24,8 @@ A port that answers nothing its device would is probed for the other device (`ah
 
 from __future__ import annotations
 
+import re
+
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Callable
@@ -323,13 +325,19 @@ class ServoIdentity:
     version: str = ""
 
 
-VERSION_MAX = 64  # characters of a VER reply: the known ones are 12-14 (protocols.md §2.11 lists them)
+VERSION_MAX = 64  # characters of a VER reply: the known ones are 12-14 (docs/protocols.md, SSC-32, lists them)
+
+
+_FIRMWARE_NUMBER = re.compile(r"\d\.\d")  # in every VER reply known (docs/protocols.md): V2.50, 1.06, 2.07
 
 
 def _version_text(line: bytes) -> str:
-    """The VER reply's text; HandshakeFailed when it is not printable ASCII (a binary stream's CR)."""
+    """The VER reply's text; HandshakeFailed when it is not printable ASCII with a firmware number in
+    it. A YEI streaming binary frames has CR bytes in them, and now and then the bytes before one
+    are printable (a lone ":" was seen): that is no version."""
     text = ssc32.decode_version(line)
-    if not text or len(text) > VERSION_MAX or not all(" " <= c <= "~" for c in text):
+    if (not text or len(text) > VERSION_MAX or not all(" " <= c <= "~" for c in text)
+            or not _FIRMWARE_NUMBER.search(text)):
         shown = line[:16].hex(" ") + (" …" if len(line) > 16 else "")
         raise HandshakeFailed(f"the reply to VER is not an SSC-32's version text ({len(line)} bytes: {shown})")
     return text

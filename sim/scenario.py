@@ -102,7 +102,7 @@ SCENARIO = Table(
         "servo": Table(
             {
                 "baud": Field(int, 115200, choices=(2400, 9600, 38400, 115200), doc="SSC-32 line rate (§2.1)"),
-                "version": Field(str, "SSC32-V2.50USB", doc="VER reply (§2.11)"),
+                "version": Field(str, "SSC32-V2.50USB", doc="VER reply (docs/protocols.md, SSC-32; a firmware number d.d in it)"),
                 "tx_delay_us": Field(float, 600.0, 0.0, 5000.0, doc="delay before a reply (Guide p.37 default 600 µs)"),
                 "tx_pacing_us": Field(float, 70.0, 0.0, 1000.0, doc="gap between reply bytes (Guide p.37 default 70 µs)"),
                 "frame_ms": Field(float, 20.0, 5.0, 50.0, doc="servo output frame (Guide p.5: 20 ms)"),

@@ -332,6 +332,14 @@ def test_the_ssc32_session_needs_a_ver_line_of_text():
     session, ident = ssc32_startup()
     assert drive(session, FakeLine(lambda d: bytes([0x3A, 0x40, 0xB3, 0x3E, 0x0D]))).state == "failed"
     assert "is not an SSC-32's version text (5 bytes: 3a 40 b3 3e 0d)" in session.error and ident.version == ""
+    # ... and now and then the bytes before such a CR are printable: no firmware number, no version
+    for line in (b":\r", b"\x1b:>\r", b"SSC32\r"):
+        session, ident = ssc32_startup()
+        assert drive(session, FakeLine(lambda d, line=line: line)).state == "failed" and ident.version == "", line
+        assert "is not an SSC-32's version text" in session.error
+    for known in (b"SSC32-V2.50USB", b"SSC32-v2.01XE", b"SSC32-1.06XE", b"SSC32-2.01GP", b"2.07Alfa1A-EGP"):
+        session, ident = ssc32_startup()  # every VER reply docs/protocols.md lists
+        assert drive(session, FakeLine(lambda d, known=known: known + b"\r")).state == "done" and ident.version == known.decode()
 
 
 def test_the_ahrs_probe_knows_a_yei_by_its_firmware_date():
@@ -444,6 +452,36 @@ def test_ports_swapped_are_named_as_swapped_and_said_calmly(which):
     # the right device on the port: up, and nothing is left to say
     good = ServoLink(LinePort("/dev/ttyUSB1", ssc_device()), [0, 1, 2], lines.append, sibling=("ahrs.port", "/dev/ttyUSB0"))
     assert run_link(good, 1.0).ready and good.problem is None and good.version == "SSC32-V2.50USB"
+
+
+def test_a_swap_whose_symptom_varies_is_still_said_once():
+    """The YEI streaming from a session before, on the servo's port: whether VER meets one of its
+    binary frames' CR bytes (a "reply" that is no version text, its bytes each time others) or a
+    quiet moment (no reply) is chance. The reason is the swap the probe finds, said once, then
+    counted: seen in the HIL test as a second journal line a second under load."""
+    yei = yei_device()
+    frame = iter(range(10**6))
+
+    def answer(data):
+        if b"VER" in data and port.opens % 2:  # every other attempt: a frame's tail for a reply
+            return bytes([0x3A, next(frame) % 256, 0xB3, 0x3E, 0x0D])
+        return yei(data)
+
+    class Seen(ServoLink):
+        def _fail(self, now, why, same=None):
+            whys.append(why)
+            super()._fail(now, why, same)
+
+    lines, whys = [], []
+    port = LinePort("/dev/ttyUSB0", answer)
+    link = Seen(port, [0, 1, 2], lines.append, sibling=("ahrs.port", "/dev/ttyUSB1"))
+    run_link(link, 12.0)
+    assert len(whys) >= 8 and len(set(whys)) >= 5  # no reply, and a different "reply" each other time
+    assert any("no reply to VER" in w for w in whys) and any("is not an SSC-32's version text" in w for w in whys)
+    said = [ln for ln in lines if "hand-shake failed" in ln]
+    assert len(said) == 1 and "servo.port and ahrs.port look swapped" in said[0], lines
+    assert 1 <= len(lines) - 1 <= 2 and all("still fails the same way on /dev/ttyUSB0" in r for r in lines[1:]), lines
+    assert "look swapped" in link.problem
 
 
 def test_the_virtual_ahrs_reports_identity_strings_the_vendor_api_accepts():

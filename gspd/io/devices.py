@@ -84,7 +84,8 @@ class CalmReport:
         self._next = 0.0
 
     def failed(self, now: float, reason: str, first: str, again: Callable[[int], str]) -> None:
-        """`reason` is compared without its numbers: a sensor's noise in a figure is the same reason."""
+        """`reason` is compared without its numbers: a sensor's noise in a figure is the same reason.
+        A caller whose reason has a symptom that varies and a cause that does not passes the cause."""
         reason = _NUMBER.sub("#", reason)
         if reason != self.reason:
             self.log(first)
@@ -181,8 +182,9 @@ class Link:
             return False
         session, self._runner = self._runner.session, None
         if self._probing:
-            if state == "done":
-                self._fail(now, self._probing + self._probe_words(self._probe_answer))
+            if state == "done":  # the other device found: that is the reason, whichever symptom led here
+                found = self._probe_words(self._probe_answer)  # (a reply to VER or none: the load decides)
+                self._fail(now, self._probing + found, same=f"{self.port.path}{found}")
             elif not self._start_probe():
                 self._fail(now, self._probing + self._asked())
             return False
@@ -214,14 +216,15 @@ class Link:
         return (f" (is this the {self.name}'s port, at {self.name}.baud = {self.port.baud}? it does not answer as "
                 f"{self.other} either{self.other_rates})")
 
-    def _fail(self, now: float, why: str) -> None:
+    def _fail(self, now: float, why: str, same: str | None = None) -> None:
         """Close the port (the next polls reopen it with backoff) and tell the journal: a new reason at
-        once, the same one again at most every RETRY_REPORT_S with how many more attempts it failed."""
+        once, the same one again at most every RETRY_REPORT_S with how many more attempts it failed.
+        `same`: what makes two failures the same reason, when not all of `why` does."""
         self._runner, self._probing = None, ""
         self.handshake_failures += 1
         self.last_failure = why
         self.port.lose(now)
-        self._handshake_report.failed(now, why, f"gspd: {self.name} hand-shake failed: {why}",
+        self._handshake_report.failed(now, why if same is None else same, f"gspd: {self.name} hand-shake failed: {why}",
                                       lambda n: f"gspd: {self.name} hand-shake still fails the same way on {self.port.path}: "
                                                 f"{n} more attempt(s) since the last report")
 
