@@ -224,7 +224,7 @@ class Telemetry:
         # this daemon's seniority among claims of its rig name: its start, then a random tie-break; kept
         # across reconnects, so a daemon that was up keeps its name when a router comes back
         self._order = f"{time.time_ns():020d}-{os.urandom(4).hex()}"
-        self._claim: list = []  # the claim token and the subscriber that watches rival claims
+        self._claim: list = []  # the subscriber that watches rival claims, and the claim token
         self._outranked = threading.Event()
 
     def open(self) -> None:
@@ -282,16 +282,27 @@ class Telemetry:
 
         self._outranked.clear()
         claims = f"{self.prefix}/claim"
-
-        def rival(sample) -> None:  # zenoh thread
-            if sample.kind == zenoh.SampleKind.PUT and str(sample.key_expr).rsplit("/", 1)[-1] < self._order:
-                self._outranked.set()
-
-        self._claim = [session.liveliness().declare_token(f"{claims}/{self._order}"),
-                       session.liveliness().declare_subscriber(f"{claims}/*", rival, history=True)]
+        # The rivals' claims arrive in a ring this thread drains, not in a callback: a callback runs
+        # Python on zenoh's own threads, and one that came as the interpreter exited (our own claim's
+        # DELETE, as the session closes) aborted the process ("FATAL: exception not rethrown").
+        rivals = session.liveliness().declare_subscriber(f"{claims}/*", zenoh.handlers.RingChannel(64), history=True)
+        self._claim = [rivals, session.liveliness().declare_token(f"{claims}/{self._order}")]
         end = time.monotonic() + self.CLAIM_S
-        while not self._outranked.is_set() and not self._stop.is_set() and time.monotonic() < end:
-            self._outranked.wait(0.05)  # a daemon stopped meanwhile (close) is not kept waiting
+        while not self._rival_claimed() and not self._stop.is_set() and time.monotonic() < end:
+            self._stop.wait(0.05)  # a daemon stopped meanwhile (close) is not kept waiting
+        return self._outranked.is_set()
+
+    def _rival_claimed(self) -> bool:
+        """Drain the claims that arrived; whether one earlier than ours is among them (ever, this session)."""
+        import zenoh
+
+        claim = self._claim
+        try:
+            while claim and (sample := claim[0].try_recv()) is not None:
+                if sample.kind == zenoh.SampleKind.PUT and str(sample.key_expr).rsplit("/", 1)[-1] < self._order:
+                    self._outranked.set()
+        except Exception:  # noqa: BLE001 - undeclared as the session closes: nothing more arrives
+            pass
         return self._outranked.is_set()
 
     def _yield(self, session) -> None:
@@ -351,7 +362,7 @@ class Telemetry:
 
     def _publish(self) -> None:
         """Send what the loop queued until closed, or until an earlier daemon of this rig name claims it."""
-        while not self._stop.is_set() and not self._outranked.is_set():
+        while not self._stop.is_set() and not self._rival_claimed():
             self._wake.wait(0.1)
             self._wake.clear()
             while self.queue:
@@ -376,7 +387,9 @@ class Telemetry:
             time.sleep(0.01)
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout)
+        # Long enough for a liveliness query under way (CLAIM_S) to return: a daemon thread still in
+        # zenoh's native code when the interpreter exits would abort the process as it took the GIL back.
+        self._thread.join(timeout + self.CLAIM_S)
         if self._session is not None:
             self._close_quietly(self._session)
 
