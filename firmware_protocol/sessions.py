@@ -178,6 +178,9 @@ NATURAL_AXES = 0
 # loop held a still attitude while the base swung the camera. Set only when it is not Kalman already:
 # setting it restarts the filter, which must settle before a tare.
 KALMAN = 1
+# ±2000 °/s, the factory's (command 125 code 2): the servos slew at up to 375-857 °/s (seed 003 Table 2)
+# and the base adds its own, so a narrower range committed by other software clips the rates the loop reads
+GYRO_RANGE = 2
 
 
 @dataclass
@@ -192,6 +195,7 @@ class AhrsIdentity:
     filter_mode: int | None = None
     compass: int | None = None  # command 142's reading before the session set ahrs.compass
     compass_wanted: int = 1
+    gyro_range: int | None = None  # command 154's reading (a code of yei.GYRO_RANGES_DPS)
 
     def overridden(self) -> list[str]:
         """The committed settings this session replaced, in words ([] when they were gspd's already)."""
@@ -206,10 +210,16 @@ class AhrsIdentity:
             out.append(f"filter mode {mode} (command 123 code {self.filter_mode}) -> Kalman (1)")
         if self.compass not in (None, self.compass_wanted):
             out.append(f"compass {_on_off(self.compass)} (command 109) -> {_on_off(self.compass_wanted)} (ahrs.compass)")
+        if self.gyro_range not in (None, GYRO_RANGE):
+            out.append(f"gyro range {_dps(self.gyro_range)} (command 125 code {self.gyro_range}) -> {_dps(GYRO_RANGE)} ({GYRO_RANGE})")
         if self.offset is not None and not _identity_quat(self.offset):
             out.append("an offset orientation (x, y, z, w) = (" + ", ".join(f"{v:.3f}" for v in self.offset)
                        + ") (commands 19-22) -> none")
         return out
+
+
+def _dps(code: int) -> str:
+    return f"±{yei.GYRO_RANGES_DPS[code]:g} °/s" if code in yei.GYRO_RANGES_DPS else "an unknown one"
 
 
 def _on_off(v: int) -> str:
@@ -228,7 +238,8 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
     orientation (command 6: x, y, z, w, whatever the Euler order) before the tare: what it returns
     ("" when level enough) fails the hand-shake, since a tare takes the attitude it sees as level.
     `compass` (ahrs.compass): whether the filter takes its heading from the magnetometer (command
-    109, set before the tare and read back with command 142)."""
+    109, set before the tare and read back with command 142). The gyro range is set to the widest
+    (command 125, read back with command 154)."""
     ident = AhrsIdentity(compass_wanted=int(compass))
     enc = yei.encode_command
 
@@ -258,7 +269,7 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
                                       "a sensor that refuses it cannot be read as gspd reads it)")
         return on_reply
 
-    configure = (enc(0x6D, int(compass)) + enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
+    configure = (enc(0x6D, int(compass)) + enc(0x7D, GYRO_RANGE) + enc(0xDD, header) + enc(0x50, *yei.pad_slots(slots)) + enc(0x52, interval_us, 0xFFFFFFFF, 0)
                  + enc(0x10, EULER_ORDER_YXZ) + enc(0x74, NATURAL_AXES) + enc(0x14))
     if tare:
         configure += enc(0x60)
@@ -285,6 +296,7 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
         Step("offset orientation (0x9F)", enc(0x9F), reply=lambda: _YeiReply(0x9F, 0, set_attr("offset"))),
         Step("filter mode (0x98)", enc(0x98), reply=lambda: _YeiReply(0x98, 0, set_filter)),
         Step("compass enabled state (0x8E)", enc(0x8E), reply=lambda: _YeiReply(0x8E, 0, set_attr("compass"))),
+        Step("gyroscope range (0x9A)", enc(0x9A), reply=lambda: _YeiReply(0x9A, 0, set_attr("gyro_range"))),
         *leveled,
         configure_step,
         Step("Euler decomposition order read-back (0x9C)", enc(0x9C),
@@ -297,6 +309,8 @@ def ahrs_startup(interval_us: int, tare: bool, slots: tuple[int, ...], header: i
              reply=lambda: _YeiReply(0x98, 0, check("Kalman filter mode", lambda v: int(v[0]) == KALMAN))),
         Step("compass enabled state read-back (0x8E)", enc(0x8E),
              reply=lambda: _YeiReply(0x8E, 0, check(f"compass {_on_off(int(compass))} (ahrs.compass)", lambda v: int(v[0]) == int(compass)))),
+        Step("gyroscope range read-back (0x9A)", enc(0x9A),
+             reply=lambda: _YeiReply(0x9A, 0, check(f"gyro range {_dps(GYRO_RANGE)}", lambda v: int(v[0]) == GYRO_RANGE))),
         Step("stream start (0x55)", enc(0x55, header=True), reply=lambda: _YeiReply(0x55, header, started)),
     ]
     return Session(steps), ident

@@ -147,6 +147,8 @@ COMMANDS: tuple[Command, ...] = (
     Command(0x8E, "get_compass_enabled_state", out_fmt="B"),
     Command(0x8F, "get_axis_directions", out_fmt="B"),
     Command(0x98, "get_filter_mode", out_fmt="B"),
+    # 0x9A: like 0x8E, read as one byte by YEI's Python API (threespace_api.py, getGyroscopeRange).
+    Command(0x9A, "get_gyroscope_range", out_fmt="B"),
     Command(0x9C, "get_euler_angle_decomposition_order", out_fmt="B"),
     Command(0x9F, "get_offset_orientation_as_quaternion", out_fmt="4f"),
     Command(0xA5, "begin_gyroscope_autocalibration"),
@@ -185,6 +187,7 @@ STREAMABLE: frozenset[int] = frozenset(
 # Euler decomposition orders of command 16 (Manual §4.5.7).
 EULER_ORDERS: dict[int, str] = {0: "XYZ", 1: "YZX", 2: "ZXY", 3: "ZYX", 4: "XZY", 5: "YXZ"}
 FILTER_MODES: dict[int, str] = {0: "IMU (no orientation)", 1: "Kalman", 2: "Q-COMP", 3: "Q-GRAD"}  # command 123, §4.5.6
+GYRO_RANGES_DPS: dict[int, float] = {0: 250.0, 1: 500.0, 2: 2000.0}  # command 125's codes, ±°/s (§4.5.7; 2 the default)
 
 
 def command(ref: int | str | Command) -> Command:

@@ -27,7 +27,7 @@ from .io.devices import SLOTS, SessionRunner
 from .io.mount import MountedDecoder, platform_decoder
 
 SERVO_CENTRE_S = 0.05  # rig time of the centring move
-LOOP_START_S = 0.11  # rig time of the first tick (flush 0.049 s: the stream starts at 0.10 s, as it did)
+LOOP_START_S = 0.11  # rig time of the first tick (flush 0.043 s: the stream starts at 0.10 s, as it did)
 
 
 class ScenarioReference:
@@ -87,7 +87,7 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder | MountedDecoder
     """The daemon's hand-shake in simulated time: centre the servos, then the very AHRS start-up
     session the daemon drives (no tare: the virtual sensor's frame is the world's, its base moves)."""
     centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
-    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.049,
+    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.043,
                               compass=cfg["ahrs"]["compass"])
 
     def write(data: bytes) -> int:

@@ -51,7 +51,7 @@ _SETTERS = {
     0xE3: "sleep_mode", 0xE7: "baud", 0xE9: "usb_mode", 0xEE: "led_color",
 }
 _GETTERS = {
-    0x9C: "euler_order", 0x8E: "compass_enabled", 0x8F: "axis_directions", 0x98: "filter_mode", 0xC8: "led_mode", 0xDE: "header",
+    0x9C: "euler_order", 0x8E: "compass_enabled", 0x9A: "gyro_range", 0x8F: "axis_directions", 0x98: "filter_mode", 0xC8: "led_mode", 0xDE: "header",
     0xE4: "sleep_mode", 0xE8: "baud", 0xEA: "usb_mode", 0xEF: "led_color",
 }
 # Allowed values of the setters; anything else fails (header success byte non-zero).
@@ -101,6 +101,7 @@ class VirtualYEI3Space:
         committed["axis_directions"] = cfg["committed_axis_directions"]
         committed["filter_mode"] = cfg["committed_filter_mode"]
         committed["compass_enabled"] = int(cfg["committed_compass"])
+        committed["gyro_range"] = cfg["committed_gyro_range"]
         self.committed = committed
         mount = cfg["mount"]
         # how the sensor sits on the platform (gspd.io.mount): R_sensor = R_platform·M, ω_sensor = Mᵀ·ω_platform
@@ -233,6 +234,11 @@ class VirtualYEI3Space:
                 out[idx] = -out[idx]
         return tuple(float(x) for x in out)
 
+    def _clipped(self, gyro: np.ndarray) -> np.ndarray:
+        """The rates as the gyro's range (command 125) lets it read them."""
+        lim = math.radians(yei.GYRO_RANGES_DPS[self.settings["gyro_range"]])
+        return np.clip(gyro, -lim, lim) if max(abs(float(w)) for w in gyro) > lim else gyro
+
     def output(self, number: int) -> tuple:
         """Values of a data command (a streamable one), from the newest filter sample."""
         _, _, untared, gyro = self._sample()
@@ -259,6 +265,7 @@ class VirtualYEI3Space:
             return tuple(float(x) for x in Rotation.from_matrix(prev.T @ m, assume_valid=True).as_quat())
         accel = m.T @ _UP  # specific force at rest: +1 g up, in the sensor frame
         north = m.T @ _NORTH
+        gyro = self._clipped(gyro)
         if number in (0x21, 0x26):
             return self._axes(gyro)
         if number == 0x22:

@@ -83,6 +83,7 @@ SCENARIO = Table(
                 "committed_euler_order": Field(int, 5, 0, 5, doc="Euler decomposition order committed earlier (command 16: 0 XYZ … 5 YXZ, the default)"),
                 "committed_filter_mode": Field(int, 1, 0, 3, doc="filter mode committed earlier (command 123: 0 IMU, which outputs no orientation [UNCONFIRMED: modelled as the orientation held at power-on's], 1 Kalman, the default, 2 Q-COMP, 3 Q-GRAD)"),
                 "committed_compass": Field(bool, True, doc="compass enabled as committed earlier (command 109; on by default)"),
+                "committed_gyro_range": Field(int, 2, 0, 2, doc="gyroscope range committed earlier (command 125: 0 ±250, 1 ±500, 2 ±2000 °/s, the default); the rates it reports clip at it [the orientation is not modelled as suffering from it]"),
                 "magnetic_yaw_error_deg": Field(float, 0.0, 0.0, 90.0, doc="with the compass on, the heading is off by this times sin(the yaw servo's angle): a magnet fixed to the base (a servo motor's, the bench's steel) read by a sensor that turns with the platform [a model; 0 = the earth's field alone]. With it off, the heading drifts with the gyro's bias about the vertical"),
                 "committed_axis_directions": Field(int, 0, 0, 0x3F, doc="axis directions committed earlier (command 116: axis order, bits 0x08/0x10/0x20 negate Z/Y/X)"),
                 "mount": MOUNT,  # how the virtual sensor sits on the platform: the config's ahrs.mount must say the same

@@ -201,12 +201,13 @@ class FakeLine:
 
 def yei_device(firmware=b"21Aug2014A00", header_reads_back=int(yei.HEADER_GSPD), committed=None, refuses=()):
     """A YEI that answers the start-up's reads; `committed`: its settings at power-on (euler_order,
-    axis_directions, offset, filter_mode, compass); `refuses`: the settings whose set commands it ignores;
+    axis_directions, offset, filter_mode, compass, gyro_range); `refuses`: the settings whose set commands it ignores;
     `answer.commands`: the numbers of the commands it received, in order."""
     settings = {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, "compass": 1,
-                **(committed or {})}
-    sets = {0x10: "euler_order", 0x74: "axis_directions", 0x7B: "filter_mode", 0x6D: "compass"}
-    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset", 0x98: "filter_mode", 0x8E: "compass"}
+                "gyro_range": 2, **(committed or {})}
+    sets = {0x10: "euler_order", 0x74: "axis_directions", 0x7B: "filter_mode", 0x6D: "compass", 0x7D: "gyro_range"}
+    reads = {0x9C: "euler_order", 0x8F: "axis_directions", 0x9F: "offset", 0x98: "filter_mode", 0x8E: "compass",
+             0x9A: "gyro_range"}
     commands = []
 
     def answer(data: bytes) -> bytes:
@@ -260,15 +261,18 @@ def test_the_ahrs_start_up_session_sets_the_frame_it_reads_the_sensor_in_and_say
     negated or swapped axes, an offset orientation. Read as gspd reads it, the double loops swung by
     36-44 deg RMS (one axis negated, the compare scenario), and one left in IMU mode (no orientation
     filter) by 12-27 deg; the session sets gspd's and reads them back."""
-    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239), "filter_mode": 0})
+    device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239), "filter_mode": 0,
+                                   "gyro_range": 0})
     session, ident = ahrs_startup(5000, tare=True, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "done", session.error
-    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, "compass": 1}
+    assert device.settings == {"euler_order": 5, "axis_directions": 0, "offset": (0.0, 0.0, 0.0, 1.0), "filter_mode": 1, "compass": 1,
+                               "gyro_range": 2}
     assert device.commands.index(0x7B) < device.commands.index(0x60)  # the filter restarts before the tare
     said = ident.overridden()
-    assert len(said) == 4 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
+    assert len(said) == 5 and "Euler decomposition ZYX (command 16 code 3) -> YXZ" in said[0]
     assert "axis directions 0x20" in said[1] and "filter mode IMU (no orientation) (command 123 code 0) -> Kalman (1)" in said[2]
-    assert "0.383" in said[3]
+    assert said[3] == "gyro range ±250 °/s (command 125 code 0) -> ±2000 °/s (2)"  # it clips a servo's slew
+    assert "0.383" in said[4]
 
 
 @pytest.mark.parametrize("committed,compass", [(1, False), (0, True)])
@@ -290,10 +294,11 @@ def test_the_ahrs_start_up_sets_where_the_heading_comes_from_before_the_tare_and
     ("axis_directions", "the natural axis directions did not take (reads back 32"),
     ("offset", "the offset orientation reset did not take"),
     ("filter_mode", "the Kalman filter mode did not take (reads back 0"),
+    ("gyro_range", "the gyro range ±2000 °/s did not take (reads back 1"),
 ])
 def test_an_ahrs_that_will_not_take_gspds_frame_fails_the_start_up_naming_it(setting, why):
     device = yei_device(committed={"euler_order": 3, "axis_directions": 0x20, "offset": (0.0, 0.0, 0.3827, 0.9239),
-                                   "filter_mode": 0, "compass": 0}, refuses=(setting,))
+                                   "filter_mode": 0, "compass": 0, "gyro_range": 1}, refuses=(setting,))
     session, _ = ahrs_startup(5000, tare=False, slots=SLOTS)
     assert drive(session, FakeLine(device)).state == "failed" and why in session.error, session.error
 

@@ -193,14 +193,16 @@ def test_a_rig_facing_south_holds_its_yaw_across_the_heading_wrap(rig, artifact)
 def test_ahrs_compass_false_is_set_and_the_committed_setting_it_replaced_is_said(rig):
     """ahrs.compass = false on a sensor that has it on (the factory's): the start-up sets it off for
     the session and the `link` event names what it replaced (the heading watch is off with it:
-    tests/test_commands_hil.py has the watch on a pulled compass)."""
-    r = rig()
+    tests/test_commands_hil.py has the watch on a pulled compass). So with a gyro range another
+    program committed (±250 °/s, which the servos' 375–857 °/s slew passes): gspd's ±2000 for the session."""
+    r = rig(scenario="[ahrs]\ncommitted_gyro_range = 0\n")
     cfg = r.tmp / "rig.toml"
     cfg.write_text(cfg.read_text().replace('port = "run/ahrs"', 'port = "run/ahrs"\ncompass = false'))
     r.start()
     r.wait_mode("RUNNING", 45)
     up = [e for e in r.sub.decoded("event") if e["kind"] == "link" and e["device"] == "ahrs" and e["state"] == "up"]
-    assert up and up[-1]["replaced"] == ["compass on (command 109) -> off (ahrs.compass)"], up
+    assert up and up[-1]["replaced"] == ["compass on (command 109) -> off (ahrs.compass)",
+                                         "gyro range ±250 °/s (command 125 code 0) -> ±2000 °/s (2)"], up
 
 
 FAULTS = """

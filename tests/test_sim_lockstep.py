@@ -138,6 +138,22 @@ def test_tared_euler_reads_zero_then_follows_base():
     assert Rotation.from_quat(q).magnitude() == pytest.approx(math.radians(10), abs=1e-6)
 
 
+def test_the_gyro_reads_its_rates_within_the_range_set_and_the_committed_one_clips_them():
+    """Command 125's range: a ±250 °/s committed by other software clips a fast base's yaw rate
+    (peak 565 °/s here) where gspd's ±2000 °/s does not; command 154 reads the code back."""
+    r = rig(ahrs={"committed_gyro_range": 0, "gyro_noise_dps_rthz": 0.0, "gyro_bias_dph": 0.0},
+            base={"sinusoid": [{"axis": "yaw", "amplitude_deg": 60.0, "frequency_hz": 1.5, "phase_deg": 0.0}]})
+
+    def peak_dps():
+        return math.degrees(max(max(abs(v) for v in ask(r, 0x26, wait=0.013).values) for _ in range(60)))
+
+    assert ask(r, 0x9A).values == (0,)
+    assert peak_dps() == pytest.approx(250.0, abs=1e-3)
+    r.write("ahrs", y.encode_command(0x7D, 2))
+    assert ask(r, 0x9A).values == (2,)
+    assert 500.0 < peak_dps() < 570.0
+
+
 def test_euler_order_is_yxz_pitch_yaw_roll():
     r = rig(ahrs={"euler_noise_deg": 0.0},
             base={"step": [{"axis": "yaw", "at": 0.0, "amplitude_deg": 20.0, "rise_s": 0.01},
