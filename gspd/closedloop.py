@@ -27,7 +27,9 @@ from .io.devices import SLOTS, SessionRunner
 from .io.mount import MountedDecoder, platform_decoder
 
 SERVO_CENTRE_S = 0.05  # rig time of the centring move
-LOOP_START_S = 0.11  # rig time of the first tick (flush 0.043 s: the stream starts at 0.10 s, as it did)
+STREAM_START_S = 0.10  # rig time the stream is started, whatever the session before took (a committed setting
+                       # it replaced adds bytes to it): the frames' phase against the ticks is the same on every rig
+LOOP_START_S = 0.11  # rig time of the first tick
 
 
 class ScenarioReference:
@@ -87,10 +89,15 @@ def host_setup(rig: Lockstep, cfg: Config) -> yei.StreamDecoder | MountedDecoder
     """The daemon's hand-shake in simulated time: centre the servos, then the very AHRS start-up
     session the daemon drives (no tare: the virtual sensor's frame is the world's, its base moves)."""
     centre = {cfg["servos"][a]["channel"]: int(round(cfg["servos"][a]["center_us"])) for a in AXES}
-    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.043,
+    session, _ = ahrs_startup(int(round(1e6 / cfg["loop"]["rate_hz"])), False, SLOTS, flush_s=0.04,
                               compass=cfg["ahrs"]["compass"])
+    start = yei.encode_command(0x55, header=True)
 
     def write(data: bytes) -> int:
+        if data == start:
+            if rig.t > STREAM_START_S + 1e-9:
+                raise RuntimeError(f"the AHRS start-up took until {rig.t:.3f} s, past the stream's start at {STREAM_START_S} s")
+            rig.run_until(STREAM_START_S)
         rig.write("ahrs", data)
         return len(data)
 
