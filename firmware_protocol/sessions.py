@@ -25,7 +25,6 @@ A port that answers nothing its device would is probed for the other device (`ah
 from __future__ import annotations
 
 import re
-
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Callable
