@@ -237,7 +237,7 @@ class VirtualYEI3Space:
     def _clipped(self, gyro: np.ndarray) -> np.ndarray:
         """The rates as the gyro's range (command 125) lets it read them."""
         lim = math.radians(yei.GYRO_RANGES_DPS[self.settings["gyro_range"]])
-        return np.clip(gyro, -lim, lim) if max(abs(float(w)) for w in gyro) > lim else gyro
+        return np.clip(gyro, -lim, lim)
 
     def output(self, number: int) -> tuple:
         """Values of a data command (a streamable one), from the newest filter sample."""

@@ -7,9 +7,9 @@ not pulled, so over a window in which the yaw servo turned, the heading's change
 integrated yaw rate; what differs (beyond the gyro's noise and bias, a few tenths of a degree in
 `WINDOW_S`) is the compass. Said once a run, as a `heading` event with the line to set.
 
-Per fresh frame the heading's step less the gyro's Euler yaw rate (the pipeline's, `Pipeline.euler_rates`)
-times the step's time adds to the current block's gap; each status (1 Hz) closes a block. A time gap (the AHRS lost, SAFE) starts the
-window again.
+Per fresh frame the heading's step less the gyro's Euler yaw rate (the pipeline's,
+`Pipeline.euler_rates`) times the step's time adds to the current block's gap; each status (1 Hz)
+closes a block. A time gap (the AHRS lost, SAFE) starts the window again.
 """
 
 from __future__ import annotations
