@@ -77,10 +77,9 @@ def _task(args) -> tuple[int, str, dict, float]:
 def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, workers: int, amplitude: float,
              progress: bool = True) -> dict:
     """The nominal rig (the scenario's plant) and `rigs` from the set, every row on each."""
-    from .robust import RobustError, _results, rig_scenario, sample_rigs
+    from .robust import _results, check_workers, rig_scenario, sample_rigs
 
-    if workers < 1:
-        raise RobustError(f"--workers must be at least 1, got {workers}")
+    check_workers(workers)
     samples = [dict(r, operating_pitch_deg=0.0) for r in sample_rigs(cfg, rigs, seed)] if rigs else []
     scenarios = [sweep_scenario(scenario, amplitude)] + [rig_scenario(cfg, sweep_scenario(scenario, amplitude), r) for r in samples]
     fixed = fixed_of(cfg)
@@ -132,12 +131,16 @@ def main(args) -> int:
     from .bench import design_artifacts
     from .cli import UsageError, out_dir, out_file
     from .config import load_config
-    from .robust import RobustError
+    from .robust import RobustError, check_workers
 
     if not 10.0 <= args.amplitude <= 75.0:
         raise UsageError(f"--amplitude must be in [10, 75] degrees, got {args.amplitude:g}")
     if args.rigs < 0:
         raise UsageError(f"--rigs must be at least 0, got {args.rigs}")
+    try:
+        check_workers(args.workers)  # before the design, not after it
+    except RobustError as exc:
+        raise UsageError(str(exc), exc.code) from None
     cfg, widened = wide_pitch(load_config(args.config), args.amplitude)
     sc = load_scenario(args.scenario or SCENARIO_DIR / "compare.toml")
     json_out = out_file(args.json, "--json") if args.json else None

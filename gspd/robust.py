@@ -50,6 +50,12 @@ class SchedulerError(RobustError):
     code = 69  # sysexits.h EX_UNAVAILABLE
 
 
+def check_workers(workers: int) -> None:
+    """`--workers` names a count of processes: at least one."""
+    if workers < 1:
+        raise RobustError(f"--workers must be at least 1, got {workers}")
+
+
 def _dask_client(address: str):
     """A dask.distributed client on `address` (the optional `cluster` extra)."""
     try:
@@ -292,8 +298,7 @@ def campaign(cfg: Config, scenario, *, samples: int, workers: int, seed: int, du
     from .bench import design_artifacts
     from .control.pipeline import CONFIGURATIONS
 
-    if workers < 1:
-        raise RobustError(f"--workers must be at least 1, got {workers}")
+    check_workers(workers)
     rigs = sample_rigs(cfg, samples, seed)
     cnr = corner_rigs(cfg) if corners else []
     if scheduler:

@@ -239,6 +239,14 @@ def test_bench_robust_refuses_bad_campaigns_in_one_line(tmp_path, args, code, wo
     assert r.returncode == code and len(lines) == 1 and words in lines[0], r.stderr
 
 
+def test_bench_pitch_refuses_no_workers_before_designing(tmp_path):
+    """A count of 0 workers is said at once, not after the inner loops' design (it was, 6 s later)."""
+    r = gspd("bench", "pitch", "--workers", "0", "--rigs", "1", "--workdir", tmp_path / "w")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 64 and lines == ["gspd bench: --workers must be at least 1, got 0"], r.stderr
+    assert "designing" not in r.stdout and not (tmp_path / "w").exists()
+
+
 @pytest.mark.parametrize("script,args,words", [
     ("bench_daemon.py", ["--seconds", "nan"], "--seconds: must be at least 5"),
     ("bench_commands.py", ["--blocks", "0"], "--blocks: must be at least 1"),
