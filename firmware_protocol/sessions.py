@@ -112,6 +112,7 @@ class Step:
     settle_s: float = 0.0  # after sending, wait this long and discard what arrives
     reply: Callable[[], _Reply] | None = None  # a fresh parser of the expected reply
     timeout_s: float = 0.5
+    on_silence: Callable[[], None] | None = None  # no reply is no failure: this is called and the session goes on
 
 
 @dataclass
@@ -149,6 +150,10 @@ class Session:
 
     def expire(self) -> None:
         """The driver saw the step's timeout pass with no whole reply."""
+        if self.step.on_silence is not None:
+            self.step.on_silence()
+            self._advance(b"")
+            return
         self.fail(f"no reply to {self.step.what} within {self.step.timeout_s} s")
 
     def fail(self, reason: str) -> None:
@@ -336,6 +341,30 @@ def ahrs_probe(flush_s: float = 0.1) -> tuple[Session, AhrsIdentity]:
 @dataclass
 class ServoIdentity:
     version: str = ""
+    enable: int | None = None  # R0, the SSC-32U's start-up enable register (None: not read)
+    offsets_us: dict[int, int] = field(default_factory=dict)  # channel -> its start-up pulse offset (R32 + ch), where enabled
+    unread: str = ""  # why the start-up registers were not read, where the board has them
+
+
+# The SSC-32U's V2 firmware (VER "SSC32-V2.50USB") has the start-up registers (ssc32.R_ENABLE); the
+# original SSC-32's (VER "SSC32-v2.01XE", ...) has none. A start-up pulse offset shifts every pulse the
+# board outputs from what it is sent (PO, Guide p.26).
+REGISTER_FIRMWARE = re.compile(r"USB", re.IGNORECASE)
+
+
+def offset_problem(ident: ServoIdentity, names: dict[int, str]) -> str:
+    """Why the board's start-up pulse offsets forbid driving it ("" when there are none): each
+    would move every pulse on its channel past the limits the config checks."""
+    moved = {ch: us for ch, us in ident.offsets_us.items() if us}
+    if not moved:
+        return ""
+    each = ", ".join(f"{names.get(ch, f'channel {ch}')} (channel {ch}, R{ssc32.R_OFFSET0 + ch}) {us:+d} µs"
+                     for ch, us in sorted(moved.items()))
+    fix = " and ".join(f"R{ssc32.R_OFFSET0 + ch}=0" for ch in sorted(moved))
+    return (f"the SSC-32U adds start-up pulse offsets (R0 = {ident.enable}, bit 2): {each}; every pulse there "
+            f"would leave the board that far from what gspd sends and checks against the servos' pulse limits: "
+            f"clear them ({fix}, or R0 without bit 2, at the board's baud), then power-cycle it "
+            f"(trim a centre with servos.<axis>.center_us instead)")
 
 
 VERSION_MAX = 64  # characters of a VER reply: the known ones are 12-14 (docs/protocols.md, SSC-32, lists them)
@@ -356,12 +385,44 @@ def _version_text(line: bytes) -> str:
     return text
 
 
-def ssc32_startup(flush_s: float = 0.02) -> tuple[Session, ServoIdentity]:
-    """Flush; ESC (a partly sent line is discarded), then `VER` must answer a line of text."""
+def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None) -> tuple[Session, ServoIdentity]:
+    """Flush; ESC (a partly sent line is discarded), then `VER` must answer a line of text. With
+    `channels` (channel -> its name in errors), an SSC-32U's start-up pulse offsets on them are read
+    (R0, then R32 + ch where bit 2 enables them) and any that is not 0 fails the hand-shake
+    (`offset_problem`). A board that does not answer a register read is driven, and `unread` says so."""
     ident = ServoIdentity()
+    channels = channels or {}
+
+    def register(r: int, what: str, then: Callable[[int], None]) -> Step:
+        def parsed(line: bytes) -> None:
+            try:
+                value = ssc32.decode_register(line)
+            except ValueError:
+                raise HandshakeFailed(f"the reply to R{r} ({what}) is not a number: {line[:16]!r}") from None
+            then(value)
+
+        def silent() -> None:
+            ident.unread = ident.unread or f"no reply to R{r} ({what}): its start-up pulse offsets are not known"
+        return Step(f"R{r} ({what})", ssc32.encode_read_register(r), reply=lambda: _LineReply(ssc32.CR, parsed),
+                    on_silence=silent)
+
+    def set_offset(ch: int) -> Callable[[int], None]:
+        def then(value: int) -> None:
+            ident.offsets_us[ch] = value
+            if ch == max(channels) and (problem := offset_problem(ident, channels)):
+                raise HandshakeFailed(problem)
+        return then
+
+    def set_enable(value: int) -> None:
+        ident.enable = value
+        if value & ssc32.ENABLE_OFFSETS and not value & ssc32.ENABLE_NONE:
+            steps.extend(register(ssc32.R_OFFSET0 + ch, f"{channels[ch]}'s start-up pulse offset", set_offset(ch))
+                         for ch in sorted(channels))
 
     def set_version(line: bytes) -> None:
         ident.version = _version_text(line)
+        if channels and REGISTER_FIRMWARE.search(ident.version):
+            steps.append(register(ssc32.R_ENABLE, "the start-up enable register", set_enable))
 
     steps = [
         Step("flush", b"", settle_s=flush_s),

@@ -24,6 +24,10 @@ PULSE_MIN_US = 500  # documented pulse range (Guide p.24)
 PULSE_MAX_US = 2500
 PULSE_CENTER_US = 1500
 OFFSET_MAX_US = 100  # PO range ±100 µs (Guide p.26)
+# SSC-32U registers (User Guide p.37, V2 firmware): R0 enables the start-up settings, bit 2 the start-up
+# pulse offsets R32 + channel (as if PO were sent at power-on), bit 15 disables them all
+R_ENABLE, R_OFFSET0 = 0, 32
+ENABLE_OFFSETS, ENABLE_NONE = 1 << 2, 1 << 15
 TIME_MAX_MS = 65535  # T field maximum (Guide p.24)
 QP_RESOLUTION_US = 10  # QP replies pulse/10 in one byte (Guide p.33)
 DIGITAL_PINS = "ABCDEF"  # E, F exist on the SSC-32U only
@@ -127,6 +131,13 @@ def encode_version() -> bytes:
     return b"VER" + CR
 
 
+def encode_read_register(register: int) -> bytes:
+    """`R<r>\\r`: the register's value as ASCII digits and CR (SSC-32U User Guide p.37, V2 firmware)."""
+    if not 0 <= register <= 255:
+        raise LocalProtocolError(f"register {register} (0..255)")
+    return f"R{register}".encode("ascii") + CR
+
+
 def encode_read_digital(pins: str, *, latching: bool = False) -> bytes:
     """`A B…\\r` (or `AL BL…`): one ASCII '0'/'1' per pin, no CR (Guide p.33)."""
     _check_pins(pins, DIGITAL_PINS)
@@ -175,6 +186,14 @@ def decode_version(reply: bytes) -> str:
     if not text.endswith("\r"):
         raise ValueError(f"VER reply must end with CR, got {reply!r}")
     return text.rstrip("\r").split("\r")[-1]
+
+
+def decode_register(reply: bytes) -> int:
+    """`R<r>` reply, CR-terminated: the value (ValueError when it is not a signed integer)."""
+    text = reply.decode("ascii", "replace").rstrip("\r").split("\r")[-1].strip()
+    if not re.fullmatch(r"[-+]?\d{1,6}", text):
+        raise ValueError(f"register reply must be a signed integer and CR, got {reply!r}")
+    return int(text)
 
 
 def decode_digital(reply: bytes) -> list[bool]:

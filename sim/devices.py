@@ -19,6 +19,8 @@ from firmware_protocol.yei3space import Request
 from gspd.control.euler import euler_yxz, matrix_yxz
 from gspd.io.mount import is_aligned, mount_matrix
 
+from .scenario import registers_of
+
 SampleFn = Callable[[], tuple[np.ndarray, np.ndarray]]  # (attitude matrix world<-body, body rate rad/s)
 
 
@@ -491,9 +493,12 @@ class VirtualSSC32:
         self.frame = cfg["frame_ms"] * 1e-3
         self.on_frame = on_frame
         self.out: list[tuple[float, bytes]] = []
-        self.registers: dict[int, int] = {}
+        self.registers = self._factory() | registers_of(cfg["committed_registers"])  # the EEPROM: kept across power-offs
         self.frames = 0
         self._power_on(0.0)
+
+    def _factory(self) -> dict[int, int]:
+        return {4: self.cfg["baud"] // 10}
 
     def _power_on(self, t: float) -> None:
         self.parser = ssc32.DeviceParser(ssc32.DeviceParserOptions(
@@ -504,7 +509,11 @@ class VirtualSSC32:
         self._frame_index = math.floor(t / self.frame + 1e-9) + 1  # frames at integer multiples of 20 ms
         self._next_frame = self._frame_index * self.frame
         self._analog_read: set[str] = set()
-        self.registers = {4: self.cfg["baud"] // 10}
+        enable = self.registers.get(ssc32.R_ENABLE, 0)
+        if enable & ssc32.ENABLE_OFFSETS and not enable & ssc32.ENABLE_NONE:  # start-up pulse offsets (Guide p.37)
+            for ch, c in enumerate(self.channels):
+                off = self.registers.get(ssc32.R_OFFSET0 + ch, 0)
+                c.offset = max(-ssc32.OFFSET_MAX_US, min(ssc32.OFFSET_MAX_US, off))
 
     def power_cycle(self, t: float) -> None:
         """Brown-out or power loss: positions, offsets and first-move state are gone (forum reports)."""
@@ -598,7 +607,7 @@ class VirtualSSC32:
         elif isinstance(ev, ssc32.ReadRegister):
             data = f"{self.registers.get(ev.register, 0)}\r".encode("ascii")
         else:  # RDFLT: "OK" after more than a second (Guide p.37)
-            self.registers = {4: self.cfg["baud"] // 10}
+            self.registers = self._factory()
             self.out.append((t + 1.2, b"OK\r"))
             return
         delay, pace = self.cfg["tx_delay_us"] * 1e-6, self.cfg["tx_pacing_us"] * 1e-6

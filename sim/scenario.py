@@ -6,6 +6,8 @@ Defaults model the paper's KNTU rig (seed 003, Tables 2–3) and the devices' do
 
 from __future__ import annotations
 
+import re
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,6 +112,7 @@ SCENARIO = Table(
                 "high_channels": Field(str, "alias", choices=("alias", "ignore"), doc="channels > 31 [UNCONFIRMED]"),
                 "mixed_groups": Field(str, "ignore", choices=("ignore", "first"), doc="lines mixing command types [UNCONFIRMED]"),
                 "offset_mode": Field(str, "set", choices=("set", "additive"), doc="repeated PO [UNCONFIRMED]"),
+                "committed_registers": Field(str, "", doc="EEPROM registers at power-on, as the writes that set them, e.g. 'R0=4,R34=-50' (SSC-32U User Guide p.37: R0 bit 2 enables the start-up pulse offsets R32 + channel, µs); '' = factory (R4 = baud/10 only)"),
                 "analog_volts": Field(float, 0.0, 0.0, 4.98, doc="voltage the analog inputs VA–VH read"),
             }
         ),
@@ -178,7 +181,22 @@ class Scenario:
         return Scenario(validate(raw, SCENARIO, self.source), self.source)
 
 
+def registers_of(text: str) -> dict[int, int]:
+    """`servo.committed_registers`: 'R0=4,R34=-50' -> {0: 4, 34: -50} (ValueError naming what is wrong)."""
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        m = re.fullmatch(r"[Rr](\d{1,3})\s*=\s*([-+]?\d{1,6})", item)
+        if m is None or int(m.group(1)) > 255:
+            raise ValueError(f"{item!r} is not a register write R<0..255>=<integer>")
+        out[int(m.group(1))] = int(m.group(2))
+    return out
+
+
 def _check(raw: dict[str, Any], source: str) -> dict[str, Any]:
+    try:
+        registers_of(raw["servo"]["committed_registers"])
+    except ValueError as exc:
+        raise ConfigError(source, "servo.committed_registers", f"{exc} (e.g. 'R0=4,R34=-50')") from None
     slots = raw["ahrs"]["committed_slots"]
     if slots:
         try:

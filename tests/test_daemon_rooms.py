@@ -312,13 +312,15 @@ def test_the_ahrs_start_up_session_fails_naming_the_step(device, why):
     assert drive(session, FakeLine(device)).state == "failed" and why in session.error
 
 
-def ssc_device(version=b"SSC32-V2.50USB"):
-    """An SSC-32 that answers VER (its own line parser: ESC and CR as the firmware takes them)."""
+def ssc_device(version=b"SSC32-V2.50USB", registers=True):
+    """An SSC-32 that answers VER (its own line parser: ESC and CR as the firmware takes them) and,
+    with `registers`, a register read with 0 (a factory SSC-32U's start-up registers)."""
     parser = ssc32.DeviceParser()
+    replies = {ssc32.QueryVersion: version + b"\r", ssc32.ReadRegister: b"0\r" if registers else b""}
 
     def answer(data: bytes) -> bytes:
         parser.receive_data(data)
-        return b"".join(version + b"\r" for ev in parser.events() if isinstance(ev, ssc32.QueryVersion))
+        return b"".join(replies.get(type(ev), b"") for ev in parser.events())
     return answer
 
 
@@ -345,6 +347,85 @@ def test_the_ssc32_session_needs_a_ver_line_of_text():
     for known in (b"SSC32-V2.50USB", b"SSC32-v2.01XE", b"SSC32-1.06XE", b"SSC32-2.01GP", b"2.07Alfa1A-EGP"):
         session, ident = ssc32_startup()  # every VER reply docs/protocols.md lists
         assert drive(session, FakeLine(lambda d, known=known: known + b"\r")).state == "done" and ident.version == known.decode()
+
+
+def virtual_ssc(**servo):
+    """The virtual SSC-32 (sim.devices) as a FakeLine answer; `servo`: scenario [servo] keys."""
+    from sim.devices import VirtualSSC32
+
+    board = VirtualSSC32(load_scenario().with_overrides(servo=servo)["servo"])
+
+    def answer(data: bytes) -> bytes:
+        board.receive(data, 0.0)
+        out, board.out = b"".join(b for _, b in sorted(board.out, key=lambda x: x[0])), []
+        return out
+    answer.board = board
+    return answer
+
+
+NAMES = {0: "servos.pitch", 1: "servos.yaw", 2: "servos.roll"}
+
+
+def test_an_ssc32u_whose_start_up_pulse_offsets_move_the_pulses_is_refused_naming_them():
+    """R0 bit 2 makes an SSC-32U add R32 + ch to every pulse it outputs (User Guide p.37): a roll
+    servo sent gspd's 2100 µs limit would get 2150. The hand-shake reads them and refuses, naming each
+    channel, its offset and the fix; it writes nothing (the registers are the lab's)."""
+    dev = virtual_ssc(committed_registers="R0=4,R34=50,R32=-20,R40=30")
+    dev(ssc32.encode_pulses({2: 2100}))
+    dev.board.tick(0.02)
+    assert dev.board.pulses()[2] == 2150  # the hazard: the board's output is not what was sent
+    session, ident = ssc32_startup(channels=NAMES)
+    line = FakeLine(dev)
+    assert drive(session, line).state == "failed"
+    assert ident.enable == 4 and ident.offsets_us == {0: -20, 1: 0, 2: 50}  # channel 8's (R40) is no servo of ours
+    assert ("start-up pulse offsets (R0 = 4, bit 2): servos.pitch (channel 0, R32) -20 µs, servos.roll (channel 2, R34) "
+            "+50 µs" in session.error and "clear them (R32=0 and R34=0, or R0 without bit 2" in session.error), session.error
+    assert not any(b"=" in w for w in line.written)  # read, never written
+    assert not any(w in session.error for w in ("no reply to", "is not an SSC-32's"))  # no probe for another device
+
+
+@pytest.mark.parametrize("registers,reads", [
+    ("", [b"R0\r"]),  # factory: R0 = 0, nothing enabled
+    ("R0=4", [b"R0\r", b"R32\r", b"R33\r", b"R34\r"]),  # enabled, every offset 0
+    ("R0=32772,R34=50", [b"R0\r"]),  # bit 15: every start-up setting disabled
+])
+def test_an_ssc32u_whose_offsets_leave_the_pulses_alone_is_driven(registers, reads):
+    session, ident = ssc32_startup(channels=NAMES)
+    line = FakeLine(virtual_ssc(committed_registers=registers))
+    assert drive(session, line).state == "done", session.error
+    assert line.written[1:] == reads and ident.unread == ""
+
+
+def test_an_ssc32_without_registers_is_not_asked_and_one_that_does_not_answer_is_said():
+    """The original SSC-32 (VER without USB) has no registers: nothing is asked. An SSC-32U that does
+    not answer R0 is driven, and the link's journal says what is not known."""
+    session, ident = ssc32_startup(channels=NAMES)
+    line = FakeLine(ssc_device(b"SSC32-v2.01XE"))
+    assert drive(session, line).state == "done" and len(line.written) == 1 and ident.enable is None
+    said = []
+    link = run_link(ServoLink(LinePort("/dev/ttyUSB1", ssc_device(registers=False)), [0, 1, 2], said.append), 2.0)
+    assert link.ready and link.version == "SSC32-V2.50USB"
+    assert said == ["gspd: servo: /dev/ttyUSB1: no reply to R0 (the start-up enable register): its start-up pulse "
+                    "offsets are not known (SSC-32U V2 firmware answers it: an older one may not have them)"], said
+    bad = FakeLine(lambda d: b"SSC32-V2.50USB\r" if d.endswith(b"VER\r") else b"?\r")
+    session, _ = ssc32_startup(channels=NAMES)
+    assert drive(session, bad).state == "failed" and "the reply to R0 (the start-up enable register) is not a number" in session.error
+
+
+def test_a_link_on_a_board_with_offsets_stays_down_and_says_so_once():
+    said = []
+    link = ServoLink(LinePort("/dev/ttyUSB1", virtual_ssc(committed_registers="R0=4,R33=-7")), [0, 1, 2], said.append)
+    run_link(link, 12.0)
+    assert not link.ready and "servos.yaw (channel 1, R33) -7 µs" in link.problem
+    assert len([s for s in said if "R33" in s]) == 1, said
+
+
+def test_committed_registers_in_a_scenario_are_checked():
+    from gspd.tomlschema import ConfigError
+    from sim.scenario import scenario_from_dict
+
+    with pytest.raises(ConfigError, match="servo.committed_registers.*'R34:50' is not a register write"):
+        scenario_from_dict({"servo": {"committed_registers": "R0=4,R34:50"}})
 
 
 def test_the_ahrs_probe_knows_a_yei_by_its_firmware_date():

@@ -314,6 +314,24 @@ def test_an_ssc32_at_its_factory_9600_baud_is_named_with_the_fix(rig):
                                     and e.get("state") == "up"]
 
 
+def test_an_ssc32u_with_start_up_pulse_offsets_is_not_driven_and_the_journal_says_which(rig):
+    """An SSC-32U whose EEPROM adds +50 µs to the roll channel (R0 bit 2, R34 = 50): every pulse gspd
+    keeps within servos.roll's limits would reach the servo 50 µs further. The daemon reads the
+    registers at the hand-shake and does not drive the board: no pulse, the journal names the channel,
+    the register and the fix, once."""
+    r = rig(scenario="[servo]\ncommitted_registers = 'R0=4,R34=50'\n", sim_s=40.0)
+    r.start(duration=6.0)
+    _, err = r.daemon.communicate(timeout=40)
+    assert r.daemon.returncode == 0, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("gspd: servo hand-shake")]
+    assert lines and "servos.roll (channel 2, R34) +50 µs" in lines[0] and "R34=0" in lines[0], err
+    assert len([ln for ln in err.splitlines() if "R34" in ln]) == 1, err
+    assert not [e for e in r.sub.decoded("event") if e["kind"] == "link" and e.get("device") == "servo" and e.get("state") == "up"]
+    status = r.sub.decoded("status")
+    assert status and all(m["mode"] != "RUNNING" for m in status)
+    assert any("R34" in str(m.get("servo") or m) for m in status), status[-1]  # the status says why too
+
+
 def test_a_tare_on_a_tilted_platform_is_refused_and_a_level_one_runs(rig):
     """ahrs.tare takes the attitude at start-up for level. On a base tilted 8° in roll the loop would
     have held the camera 8° off for the whole run (the tare had made it 0); now the start-up reads the

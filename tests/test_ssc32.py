@@ -196,3 +196,27 @@ def test_device_parser_reads_byte_by_byte_however_the_bytes_arrive(data, max_lin
 @given(st.lists(st.integers(0, 2550), min_size=1, max_size=32))
 def test_pulse_reply_round_trip_to_10us(pulses):
     assert s.decode_pulses(s.encode_pulse_reply(pulses)) == [p // 10 * 10 if p < 2560 else 2550 for p in pulses]
+
+
+def test_register_read_example():
+    """Guide p.37: `R32\\r` -> `-50\\r` (a start-up pulse offset), `R0\\r` -> `1023\\r`."""
+    assert s.encode_read_register(32) == b"R32\r" and parse(b"R32\r")[0] == [s.ReadRegister(32)]
+    assert s.decode_register(b"-50\r") == -50 and s.decode_register(b"1023\r") == 1023
+    with pytest.raises(LocalProtocolError):
+        s.encode_read_register(256)
+
+
+@given(st.integers(0, 255), st.integers(-99999, 999999))
+def test_a_register_read_round_trips_through_the_device_parser(register, value):
+    evs, _ = parse(s.encode_read_register(register) + f"R{register}={value}\r".encode())
+    assert evs == [s.ReadRegister(register), s.WriteRegister(register, value)]
+    assert s.decode_register(f"{value}\r".encode()) == value
+
+
+@given(st.binary(max_size=24))
+def test_a_register_reply_is_a_number_or_a_value_error(reply):
+    try:
+        v = s.decode_register(reply)
+    except ValueError:
+        return
+    assert isinstance(v, int) and str(v) in reply.decode("ascii", "replace")

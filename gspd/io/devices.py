@@ -320,7 +320,8 @@ class ServoLink(Link):
         self._ident = ServoIdentity()
 
     def _new_session(self) -> Session:
-        session, self._ident = ssc32_startup()
+        # the channels in AXES order (rig_links), named as the config names them for the offsets' check
+        session, self._ident = ssc32_startup(channels={ch: f"servos.{a}" for ch, a in zip(self.channels, AXES)})
         return session
 
     other_rates = ", nor as an SSC-32 at another baud"
@@ -339,6 +340,9 @@ class ServoLink(Link):
     def _on_ready(self, session: Session) -> None:
         self.version = self._ident.version
         self._fragment = False
+        if self._ident.unread:
+            self.log(f"gspd: servo: {self.port.path}: {self._ident.unread} (SSC-32U V2 firmware answers it: "
+                     "an older one may not have them)")
 
     def send(self, pulses) -> bool:
         """One group move; False when the output buffer took none of it (dropped, counted)."""
