@@ -343,7 +343,7 @@ class ServoIdentity:
     version: str = ""
     enable: int | None = None  # R0, the SSC-32U's start-up enable register (None: not read)
     offsets_us: dict[int, int] = field(default_factory=dict)  # channel -> its start-up pulse offset (R32 + ch), where enabled
-    unread: str = ""  # why the start-up registers were not read, where the board has them
+    notes: list[str] = field(default_factory=list)  # what the journal should hear of its start-up settings
 
 
 # The SSC-32U's V2 firmware (VER "SSC32-V2.50USB") has the start-up registers (ssc32.R_ENABLE); the
@@ -389,7 +389,8 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
     """Flush; ESC (a partly sent line is discarded), then `VER` must answer a line of text. With
     `channels` (channel -> its name in errors), an SSC-32U's start-up pulse offsets on them are read
     (R0, then R32 + ch where bit 2 enables them) and any that is not 0 fails the hand-shake
-    (`offset_problem`). A board that does not answer a register read is driven, and `unread` says so."""
+    (`offset_problem`). A board that does not answer a register read is driven, and `notes` says so, as
+    it says what else the board does at power-on before gspd drives it."""
     ident = ServoIdentity()
     channels = channels or {}
 
@@ -402,7 +403,9 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
             then(value)
 
         def silent() -> None:
-            ident.unread = ident.unread or f"no reply to R{r} ({what}): its start-up pulse offsets are not known"
+            if not ident.notes:
+                ident.notes.append(f"no reply to R{r} ({what}): its start-up pulse offsets are not known (SSC-32U "
+                                   "V2 firmware answers it: an older one may not have them)")
         return Step(f"R{r} ({what})", ssc32.encode_read_register(r), reply=lambda: _LineReply(ssc32.CR, parsed),
                     on_silence=silent)
 
@@ -415,7 +418,14 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
 
     def set_enable(value: int) -> None:
         ident.enable = value
-        if value & ssc32.ENABLE_OFFSETS and not value & ssc32.ENABLE_NONE:
+        if value & ssc32.ENABLE_NONE:
+            return
+        does = [w for bit, w in ((ssc32.ENABLE_STRING, "runs its start-up string (bit 0)"),
+                                 (ssc32.ENABLE_PULSES, "outputs its stored initial pulse widths (bit 3)")) if value & bit]
+        if does:
+            ident.notes.append(f"the SSC-32U {' and '.join(does)} at power-on (R0 = {value}): after a reset (a "
+                               "brown-out under the servos' load) the servos go there until gspd's next string")
+        if value & ssc32.ENABLE_OFFSETS:
             steps.extend(register(ssc32.R_OFFSET0 + ch, f"{channels[ch]}'s start-up pulse offset", set_offset(ch))
                          for ch in sorted(channels))
 

@@ -24,10 +24,11 @@ PULSE_MIN_US = 500  # documented pulse range (Guide p.24)
 PULSE_MAX_US = 2500
 PULSE_CENTER_US = 1500
 OFFSET_MAX_US = 100  # PO range ±100 µs (Guide p.26)
-# SSC-32U registers (User Guide p.37, V2 firmware): R0 enables the start-up settings, bit 2 the start-up
-# pulse offsets R32 + channel (as if PO were sent at power-on), bit 15 disables them all
+# SSC-32U registers (User Guide p.37, V2 firmware): R0 enables the start-up settings: bit 0 the start-up
+# string, bit 2 the start-up pulse offsets R32 + channel (as if PO were sent at power-on), bit 3 the
+# initial pulse widths; bit 15 disables them all
 R_ENABLE, R_OFFSET0 = 0, 32
-ENABLE_OFFSETS, ENABLE_NONE = 1 << 2, 1 << 15
+ENABLE_STRING, ENABLE_OFFSETS, ENABLE_PULSES, ENABLE_NONE = 1 << 0, 1 << 2, 1 << 3, 1 << 15
 TIME_MAX_MS = 65535  # T field maximum (Guide p.24)
 QP_RESOLUTION_US = 10  # QP replies pulse/10 in one byte (Guide p.33)
 DIGITAL_PINS = "ABCDEF"  # E, F exist on the SSC-32U only

@@ -393,7 +393,7 @@ def test_an_ssc32u_whose_offsets_leave_the_pulses_alone_is_driven(registers, rea
     session, ident = ssc32_startup(channels=NAMES)
     line = FakeLine(virtual_ssc(committed_registers=registers))
     assert drive(session, line).state == "done", session.error
-    assert line.written[1:] == reads and ident.unread == ""
+    assert line.written[1:] == reads and ident.notes == []
 
 
 def test_an_ssc32_without_registers_is_not_asked_and_one_that_does_not_answer_is_said():
@@ -410,6 +410,15 @@ def test_an_ssc32_without_registers_is_not_asked_and_one_that_does_not_answer_is
     bad = FakeLine(lambda d: b"SSC32-V2.50USB\r" if d.endswith(b"VER\r") else b"?\r")
     session, _ = ssc32_startup(channels=NAMES)
     assert drive(session, bad).state == "failed" and "the reply to R0 (the start-up enable register) is not a number" in session.error
+
+
+def test_what_an_ssc32u_does_at_power_on_before_gspd_drives_it_is_said():
+    said = []
+    link = run_link(ServoLink(LinePort("/dev/ttyUSB1", virtual_ssc(committed_registers="R0=13")), [0, 1, 2], said.append), 2.0)
+    assert link.ready and said == [
+        "gspd: servo: /dev/ttyUSB1: the SSC-32U runs its start-up string (bit 0) and outputs its stored initial pulse "
+        "widths (bit 3) at power-on (R0 = 13): after a reset (a brown-out under the servos' load) the servos go there "
+        "until gspd's next string"], said  # 13 = bits 0, 2, 3: the offsets on, all of them 0
 
 
 def test_a_link_on_a_board_with_offsets_stays_down_and_says_so_once():

@@ -340,9 +340,8 @@ class ServoLink(Link):
     def _on_ready(self, session: Session) -> None:
         self.version = self._ident.version
         self._fragment = False
-        if self._ident.unread:
-            self.log(f"gspd: servo: {self.port.path}: {self._ident.unread} (SSC-32U V2 firmware answers it: "
-                     "an older one may not have them)")
+        for note in self._ident.notes:
+            self.log(f"gspd: servo: {self.port.path}: {note}")
 
     def send(self, pulses) -> bool:
         """One group move; False when the output buffer took none of it (dropped, counted)."""
