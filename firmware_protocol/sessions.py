@@ -112,7 +112,8 @@ class Step:
     settle_s: float = 0.0  # after sending, wait this long and discard what arrives
     reply: Callable[[], _Reply] | None = None  # a fresh parser of the expected reply
     timeout_s: float = 0.5
-    on_silence: Callable[[], None] | None = None  # no reply is no failure: this is called and the session goes on
+    # no reply is no failure: this is called, and the session goes on unless it returns a reason to fail
+    on_silence: Callable[[], str] | None = None
 
 
 @dataclass
@@ -151,8 +152,11 @@ class Session:
     def expire(self) -> None:
         """The driver saw the step's timeout pass with no whole reply."""
         if self.step.on_silence is not None:
-            self.step.on_silence()
-            self._advance(b"")
+            why = self.step.on_silence()
+            if why:
+                self.fail(why)
+            else:
+                self._advance(b"")
             return
         self.fail(f"no reply to {self.step.what} within {self.step.timeout_s} s")
 
@@ -394,26 +398,28 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
     ident = ServoIdentity()
     channels = channels or {}
 
-    def register(r: int, what: str, then: Callable[[int], None]) -> Step:
+    def register(r: int, what: str, then: Callable[[int], None], last: bool = False) -> Step:
+        """Read R<r> into `then`; `last`: the final offset read, after which the offsets are judged
+        (whether it answered or not)."""
         def parsed(line: bytes) -> None:
             try:
                 value = ssc32.decode_register(line)
             except ValueError:
                 raise HandshakeFailed(f"the reply to R{r} ({what}) is not a number: {line[:16]!r}") from None
             then(value)
+            if last and (problem := offset_problem(ident, channels)):
+                raise HandshakeFailed(problem)
 
-        def silent() -> None:
-            if not ident.notes:
-                ident.notes.append(f"no reply to R{r} ({what}): its start-up pulse offsets are not known (SSC-32U "
-                                   "V2 firmware answers it: an older one may not have them)")
+        def silent() -> str:
+            ident.notes.append(f"no reply to R{r} ({what}): {'that' if r != ssc32.R_ENABLE else 'its'} start-up pulse "
+                               "offset is not known (SSC-32U V2 firmware answers it: an older one may not)")
+            return offset_problem(ident, channels) if last else ""
         return Step(f"R{r} ({what})", ssc32.encode_read_register(r), reply=lambda: _LineReply(ssc32.CR, parsed),
                     on_silence=silent)
 
     def set_offset(ch: int) -> Callable[[int], None]:
         def then(value: int) -> None:
             ident.offsets_us[ch] = value
-            if ch == max(channels) and (problem := offset_problem(ident, channels)):
-                raise HandshakeFailed(problem)
         return then
 
     def set_enable(value: int) -> None:
@@ -426,8 +432,8 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
             ident.notes.append(f"the SSC-32U {' and '.join(does)} at power-on (R0 = {value}): after a reset (a "
                                "brown-out under the servos' load) the servos go there until gspd's next string")
         if value & ssc32.ENABLE_OFFSETS:
-            steps.extend(register(ssc32.R_OFFSET0 + ch, f"{channels[ch]}'s start-up pulse offset", set_offset(ch))
-                         for ch in sorted(channels))
+            steps.extend(register(ssc32.R_OFFSET0 + ch, f"{channels[ch]}'s start-up pulse offset", set_offset(ch),
+                                  last=ch == max(channels)) for ch in sorted(channels))
 
     def set_version(line: bytes) -> None:
         ident.version = _version_text(line)

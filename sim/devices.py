@@ -516,7 +516,8 @@ class VirtualSSC32:
                 c.offset = max(-ssc32.OFFSET_MAX_US, min(ssc32.OFFSET_MAX_US, off))
 
     def power_cycle(self, t: float) -> None:
-        """Brown-out or power loss: positions, offsets and first-move state are gone (forum reports)."""
+        """Brown-out or power loss: positions, PO offsets and first-move state are gone (forum reports);
+        the EEPROM's start-up offsets apply again."""
         self._power_on(t)
 
     def pulses(self) -> list[float]:

@@ -406,7 +406,14 @@ def test_an_ssc32_without_registers_is_not_asked_and_one_that_does_not_answer_is
     link = run_link(ServoLink(LinePort("/dev/ttyUSB1", ssc_device(registers=False)), [0, 1, 2], said.append), 2.0)
     assert link.ready and link.version == "SSC32-V2.50USB"
     assert said == ["gspd: servo: /dev/ttyUSB1: no reply to R0 (the start-up enable register): its start-up pulse "
-                    "offsets are not known (SSC-32U V2 firmware answers it: an older one may not have them)"], said
+                    "offset is not known (SSC-32U V2 firmware answers it: an older one may not)"], said
+    # an offset read that goes unanswered does not hide the ones that did answer
+    regs = {b"R0\r": b"4\r", b"R32\r": b"-20\r", b"R33\r": b"0\r"}
+    session, ident = ssc32_startup(channels=NAMES)
+    half = FakeLine(lambda d: b"SSC32-V2.50USB\r" if d.endswith(b"VER\r") else regs.get(d, b""))
+    assert drive(session, half).state == "failed" and "servos.pitch (channel 0, R32) -20 µs" in session.error
+    assert ident.notes == ["no reply to R34 (servos.roll's start-up pulse offset): that start-up pulse offset is not known "
+                           "(SSC-32U V2 firmware answers it: an older one may not)"]
     bad = FakeLine(lambda d: b"SSC32-V2.50USB\r" if d.endswith(b"VER\r") else b"?\r")
     session, _ = ssc32_startup(channels=NAMES)
     assert drive(session, bad).state == "failed" and "the reply to R0 (the start-up enable register) is not a number" in session.error
