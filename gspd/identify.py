@@ -155,8 +155,7 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
     while not (ahrs.ready and servo.ready):
         now = time.monotonic()
         if now > end:
-            why = ", ".join(f"{link.name}: {link.port.path} ({link.port.last_error or link.last_failure or 'no hand-shake'})"
-                            for link in (ahrs, servo) if not link.ready)
+            why = "; ".join(f"{link.name}: {link.problem}" for link in (ahrs, servo) if not link.ready)
             raise IdentifyError(f"the rig's devices are not ready after {connect_s:g} s: {why}")
         ahrs.poll(now)
         servo.poll(now)
