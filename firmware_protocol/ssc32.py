@@ -181,17 +181,21 @@ def decode_pulses(reply: bytes) -> list[int]:
     return [b * QP_RESOLUTION_US for b in reply]
 
 
+def _last_line(reply: bytes) -> str:
+    """The text of a CR-terminated reply's last line (what came before it on the line is stale)."""
+    return reply.decode("ascii", "replace").rstrip("\r").split("\r")[-1]
+
+
 def decode_version(reply: bytes) -> str:
     """VER reply, CR-terminated, no LF (Guide; forum reports): the version text."""
-    text = reply.decode("ascii", "replace")
-    if not text.endswith("\r"):
+    if not reply.endswith(CR):
         raise ValueError(f"VER reply must end with CR, got {reply!r}")
-    return text.rstrip("\r").split("\r")[-1]
+    return _last_line(reply)
 
 
 def decode_register(reply: bytes) -> int:
     """`R<r>` reply, CR-terminated: the value (ValueError when it is not a signed integer)."""
-    text = reply.decode("ascii", "replace").rstrip("\r").split("\r")[-1].strip()
+    text = _last_line(reply).strip()
     if not re.fullmatch(r"[-+]?\d{1,6}", text):
         raise ValueError(f"register reply must be a signed integer and CR, got {reply!r}")
     return int(text)

@@ -6,8 +6,6 @@ Defaults model the paper's KNTU rig (seed 003, Tables 2–3) and the devices' do
 
 from __future__ import annotations
 
-import re
-
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -182,13 +180,18 @@ class Scenario:
 
 
 def registers_of(text: str) -> dict[int, int]:
-    """`servo.committed_registers`: 'R0=4,R34=-50' -> {0: 4, 34: -50} (ValueError naming what is wrong)."""
+    """`servo.committed_registers`: 'R0=4,R34=-50' -> {0: 4, 34: -50}, each write read by the board's
+    own parser (firmware_protocol.ssc32) as it would take it from a terminal (ValueError naming what is wrong)."""
+    from firmware_protocol import ssc32
+
     out = {}
     for item in filter(None, (x.strip() for x in text.split(","))):
-        m = re.fullmatch(r"[Rr](\d{1,3})\s*=\s*([-+]?\d{1,6})", item)
-        if m is None or int(m.group(1)) > 255:
+        parser = ssc32.DeviceParser()
+        parser.receive_data(item.encode("ascii", "replace") + ssc32.CR)
+        evs = parser.events()
+        if len(evs) != 1 or not isinstance(evs[0], ssc32.WriteRegister) or not 0 <= evs[0].register <= 255:
             raise ValueError(f"{item!r} is not a register write R<0..255>=<integer>")
-        out[int(m.group(1))] = int(m.group(2))
+        out[evs[0].register] = evs[0].value
     return out
 
 

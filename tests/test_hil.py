@@ -329,7 +329,7 @@ def test_an_ssc32u_with_start_up_pulse_offsets_is_not_driven_and_the_journal_say
     assert not [e for e in r.sub.decoded("event") if e["kind"] == "link" and e.get("device") == "servo" and e.get("state") == "up"]
     status = r.sub.decoded("status")
     assert status and all(m["mode"] != "RUNNING" for m in status)
-    assert any("R34" in str(m.get("servo") or m) for m in status), status[-1]  # the status says why too
+    assert "R34" in (status[-1]["link_problems"]["servo"] or ""), status[-1]  # the status says why too
 
 
 def test_a_tare_on_a_tilted_platform_is_refused_and_a_level_one_runs(rig):
