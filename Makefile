@@ -3,15 +3,27 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+EXTRAS := test,peers,cluster,foxglove
 ARGS   ?=
 
-.PHONY: run test test-fast soak bench clean sim
+.PHONY: run test test-fast soak bench clean sim lock
 
-$(STAMP): pyproject.toml
+# The releases in constraints.txt: the set the suite and the figures in docs/ were measured with
+# (pyproject.toml keeps the ranges a plain `pip install` takes).
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,peers,cluster,foxglove]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[$(EXTRAS)]'
 	touch $(STAMP)
+
+# constraints.txt anew: the newest releases pyproject.toml's ranges admit, installed into a scratch
+# venv and frozen. Run `make test` on it before committing it.
+lock:
+	rm -rf build/lock && mkdir -p build && $(PYTHON) -m venv build/lock
+	build/lock/bin/python -m pip install --quiet --upgrade pip
+	build/lock/bin/python -m pip install --quiet '.[$(EXTRAS)]'
+	{ sed -n '/^#/p' constraints.txt; build/lock/bin/python -m pip freeze --exclude gspd; } > build/constraints.txt
+	mv build/constraints.txt constraints.txt && rm -rf build/lock
 
 # The virtual rig on ptys (build/run/ahrs, build/run/servo) plus the daemon with the designed
 # controller. The rig runs in its own session (setsid): Ctrl-C reaches the daemon alone, which parks
