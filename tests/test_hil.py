@@ -475,11 +475,11 @@ amplitude_deg = 4.0
 frequency_hz = 0.9
 [[base.step]]
 axis = "pitch"
-at = 10.0
+at = 14.0
 amplitude_deg = 10.0
 rise_s = 1.0
 [[faults]]
-at = 8.0
+at = 12.0
 duration = 8.0
 device = "servo"
 kind = "unpowered"
@@ -494,18 +494,20 @@ def test_after_the_servos_supply_was_off_the_loop_comes_back(rig, artifact):
     them (a `resync` event naming the servos' supply), and the loop stabilizes again. Before, the
     estimator's gate rejected every sample from then on: the base estimate ran away and the gimbal
     stayed at its travel stops for good."""
-    r = rig(scenario=VS_OFF, configuration="idmpc/mixed", artifact=artifact, sim_s=40.0)
+    r = rig(scenario=VS_OFF, configuration="idmpc/mixed", artifact=artifact, sim_s=44.0)
     r.start()
     running = r.wait_mode("RUNNING", 45)
     t_run = r.sim_time()
-    assert t_run < 7.0, "daemon too slow to start for the fault schedule"
-    time.sleep(max(0.0, 34.0 - r.sim_time()))
+    # the fault at 12 s of rig time: a daemon RUNNING by then (2-3 s here; 9.7 s beside two CPU hogs)
+    # has its loop settled before the supply goes
+    assert t_run < 11.0, f"daemon RUNNING at {t_run:.1f} s of rig time: too late for the fault schedule"
+    time.sleep(max(0.0, 38.0 - r.sim_time()))
     offset = t_run - running["t"]  # sim time − daemon time
     events = r.sub.decoded("event")
     resyncs = [e for e in events if e["kind"] == "resync"]
-    assert resyncs and all(8.0 <= e["t"] + offset <= 20.0 for e in resyncs), [e["t"] + offset for e in resyncs]
+    assert resyncs and all(12.0 <= e["t"] + offset <= 24.0 for e in resyncs), [e["t"] + offset for e in resyncs]
     assert "their supply VS off" in resyncs[0]["reason"]
-    tel = [m for m in r.sub.decoded("telemetry") if 26.0 <= m["t"] + offset <= 33.5]
+    tel = [m for m in r.sub.decoded("telemetry") if 30.0 <= m["t"] + offset <= 37.5]
     assert len(tel) > 100 and all(m["mode"] in ("RUNNING", "DEGRADED") for m in tel)
     err = [math.degrees(abs(m["error"][i])) for m in tel for i in (0, 2)]  # pitch and roll (yaw follows the base)
     assert math.sqrt(sum(e * e for e in err) / len(err)) < 1.5 and max(err) < 6.0, max(err)
