@@ -42,9 +42,22 @@ build/controller.json: $(STAMP) sim/virtual.toml $(wildcard gspd/*.py gspd/desig
 	mkdir -p build
 	$(VENV)/bin/gspd design --config sim/virtual.toml --out build/controller.json
 
+# Two streams at once, so the suite takes the longer of them rather than their sum (23 min in one
+# stream): the HIL tests (real daemons on the virtual rig in wall time, about half a core each), then
+# the CPU-bound modules of HIL_TAIL so the streams end together, beside the rest (CPU-bound) at the
+# lowest priority, so the daemons keep their ticks. The HIL stream's report follows the other's
+# (and stays in build/test-hil.log); either failing fails the target.
+HIL_TAIL := tests/test_identify.py tests/test_paper.py
+
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q
+	@mkdir -p build; \
+	  ( $(PY) -m pytest -q -m "hil and not slow" -o cache_dir=build/.pytest_cache_hil; a=$$?; \
+	    $(PY) -m pytest -q -m "not hil and not slow" -o cache_dir=build/.pytest_cache_hil $(HIL_TAIL); b=$$?; \
+	    [ $$a -eq 0 ] && [ $$b -eq 0 ] ) > build/test-hil.log 2>&1 & hil=$$!; \
+	  nice -n 19 $(PY) -m pytest -q -m "not hil and not slow" $(addprefix --ignore=,$(HIL_TAIL)); rest=$$?; \
+	  wait $$hil; h=$$?; echo "--- the HIL stream (build/test-hil.log):"; cat build/test-hil.log; \
+	  [ $$rest -eq 0 ] && [ $$h -eq 0 ]
 
 # The fast tier: unit and property tests only (no processes, no designs), in seconds.
 test-fast: $(STAMP)
