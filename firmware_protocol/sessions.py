@@ -401,19 +401,22 @@ def ssc32_startup(flush_s: float = 0.02, channels: dict[int, str] | None = None)
     def register(r: int, what: str, then: Callable[[int], None], last: bool = False) -> Step:
         """Read R<r> into `then`; `last`: the final offset read, after which the offsets are judged
         (whether it answered or not)."""
+        def judged() -> str:
+            return offset_problem(ident, channels) if last else ""
+
         def parsed(line: bytes) -> None:
             try:
                 value = ssc32.decode_register(line)
             except ValueError:
                 raise HandshakeFailed(f"the reply to R{r} ({what}) is not a number: {line[:16]!r}") from None
             then(value)
-            if last and (problem := offset_problem(ident, channels)):
+            if problem := judged():
                 raise HandshakeFailed(problem)
 
         def silent() -> str:
             ident.notes.append(f"no reply to R{r} ({what}): {'that' if r != ssc32.R_ENABLE else 'its'} start-up pulse "
                                "offset is not known (SSC-32U V2 firmware answers it: an older one may not)")
-            return offset_problem(ident, channels) if last else ""
+            return judged()
         return Step(f"R{r} ({what})", ssc32.encode_read_register(r), reply=lambda: _LineReply(ssc32.CR, parsed),
                     on_silence=silent)
 

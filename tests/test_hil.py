@@ -498,8 +498,8 @@ def test_after_the_servos_supply_was_off_the_loop_comes_back(rig, artifact):
     r.start()
     running = r.wait_mode("RUNNING", 45)
     t_run = r.sim_time()
-    # the fault at 12 s of rig time: a daemon RUNNING by then (2-3 s here; 9.7 s beside two CPU hogs)
-    # has its loop settled before the supply goes
+    # the fault at 12 s of rig time: a daemon RUNNING by then (it was at 9.7 s beside two CPU hogs,
+    # past the 8 s the fault came at before) has its loop settled before the supply goes
     assert t_run < 11.0, f"daemon RUNNING at {t_run:.1f} s of rig time: too late for the fault schedule"
     time.sleep(max(0.0, 38.0 - r.sim_time()))
     offset = t_run - running["t"]  # sim time − daemon time
