@@ -19,6 +19,7 @@ when it is stable, ≤ 1.0× the PID and within 10° on every one.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -85,7 +86,9 @@ def _results(tasks: list, workers: int, scheduler: str | None, fn=None):
         finally:
             client.close()
         return
-    pool = ProcessPoolExecutor(max_workers=workers)
+    # forkserver on every Python: the default (fork) until 3.14 copies a parent that has threads (tqdm's
+    # monitor, BLAS pools), which can deadlock a child, and 3.12+ warns of it; 3.14 defaults to it.
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"))
     try:
         for fut in as_completed([pool.submit(fn, t) for t in tasks]):
             yield fut.result()
