@@ -20,7 +20,7 @@ one gspd.delays models: half a frame, the servo string, the AHRS latency.
 The rig is the config's serial ports (the real rig, or `gspd sim`'s ptys), in wall-clock time, or
 with `--scenario` the lockstep virtual rig in simulated time (values the tool is not told). Refused,
 with the reason: an axis that does not follow its commands (a servo unplugged), a base that moves during
-the run, a stalled AHRS.
+the run, a stalled AHRS, an attitude reading its own gyro contradicts (a compass a magnet pulls).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ class Record:
     y: np.ndarray  # (n, 3) measured attitude, rad
     t_sensor: np.ndarray  # the frames' own timestamps (the AHRS's clock, s): when each was sampled
     truth: dict | None = None  # the virtual rig's own timing (its frame phase, each frame's sample time): benches only
+    gyro: np.ndarray | None = None  # (n, 3) the frames' corrected gyro (x, y, z), rad/s (None: a recording from before it was kept)
 
 
 def step_size(servo: dict, travel_rad: float) -> float:
@@ -62,6 +63,7 @@ def step_size(servo: dict, travel_rad: float) -> float:
     return min(3.0 * math.radians(servo["slew_deg_s"]) / wn, 0.8 * travel_rad)
 
 
+MULTISINE_S = (4.5, 14.5)  # the excitation's multisine, s from the run's start: after the hold and the steps
 DEADBAND_STAIRS = 12  # 1 µs stairs, 0.25 s each: where the servo first moves is its dead band
 
 
@@ -104,7 +106,7 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
                    pulse_rad=1.0 / s["us_per_rad"])
     channels = [cfg["servos"][a]["channel"] for a in AXES]
     t0 = rig.t
-    t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
+    t_cmd, sent, t_meas, ys, ts, gs = [], [], [], [], [], []
     per_tick = int(round(1.0 / rate / READ_DT))
     last_frame = t0
     for k, angle in enumerate(u):
@@ -119,6 +121,7 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
             for f in dec.feed(rig.read("ahrs")):
                 t_meas.append(rig.t - t0)
                 ys.append(f.slots[0])
+                gs.append(f.slots[1])
                 ts.append(f.timestamp_us)
                 last_frame = rig.t
             if rig.t - last_frame > 0.1:
@@ -133,7 +136,8 @@ def run(cfg: Config, scenario, axis: int, progress=lambda frac: None, step_rad: 
     ts_start = rig.ahrs.timestamp_us(t0)
     truth = {"frame_phase_s": (-t0) % (cfg["servo"]["frame_ms"] * 1e-3),
              "sample_t": np.array([((x - ts_start + 2 ** 31) % 2 ** 32 - 2 ** 31) * 1e-6 for x in ts])}
-    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor, truth)
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor, truth,
+                  np.array(gs, dtype=float))
 
 
 def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: float | None = None,
@@ -164,7 +168,7 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
     travel = min(abs(lim.angle_of(axis, lim.hi[axis])), abs(lim.angle_of(axis, lim.lo[axis])), math.radians(s["travel_deg"]))
     u = excitation(rate, math.radians(s["slew_deg_s"]), step_rad=min(step_rad, 0.8 * travel) if step_rad else step_size(s, travel),
                    pulse_rad=1.0 / s["us_per_rad"])
-    t_cmd, sent, t_meas, ys, ts = [], [], [], [], []
+    t_cmd, sent, t_meas, ys, ts, gs = [], [], [], [], [], []
     t0 = time.monotonic()
     last_frame = t0
     try:
@@ -175,6 +179,7 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
                     for f in ahrs.take():
                         t_meas.append(now - t0)
                         ys.append(f.slots[0])
+                        gs.append(f.slots[1])
                         ts.append(f.timestamp_us)
                         last_frame = now
                 time.sleep(READ_DT / 2)
@@ -202,7 +207,8 @@ def run_ports(cfg: Config, axis: int, progress=lambda frac: None, step_rad: floa
     if not ts or any(x is None for x in ts):
         raise IdentifyError("the AHRS frames carry no timestamp: the start-up session must program the timestamp header")
     sensor = np.unwrap(np.array(ts, dtype=float), period=2.0 ** 32) * 1e-6
-    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor)
+    return Record(axis, np.array(t_cmd), np.array(sent), np.array(t_meas), np.unwrap(np.array(ys, dtype=float), axis=0), sensor,
+                  gyro=np.array(gs, dtype=float))
 
 
 def deadband_from_stairs(rec: Record, us_per_rad: float) -> tuple[float, float]:
@@ -263,6 +269,58 @@ def check(rec: Record, cfg: Config) -> None:
                             f"{'roll' if a == 'pitch' else 'pitch'} axis turns the other way too, it is the AHRS that sits "
                             "turned half round about the up axis (ahrs.mount.yaw_deg 180 from what the config says). "
                             "The daemon would run such an axis away to its travel stop")
+    check_reading(rec, cfg)
+
+
+READING_GYRO_TOL = 0.05  # the excited axis's reading may turn within ±5 % of what the AHRS's own gyro integrates
+#                          (the virtual rig's: within 0.1 %; 3° of magnet at the yaw servo reads 1.05, 10° 1.17)
+
+
+def reading_per_gyro(rec: Record) -> float | None:
+    """How far the excited axis's angle turned per radian that its rate from the gyro integrates
+    (gspd.control.euler; a constant bias fitted out) over the multisine: 1 where the orientation
+    filter follows its gyro. The multisine, not the steps: integrated across a step's 30 ms rate
+    pulse sampled every 4-8 ms, the gyro read the yaw turn 1.5 % short; across the multisine within
+    0.3 %. None for a recording without the gyro."""
+    from .control.euler import rates_from_gyro
+
+    if rec.gyro is None or len(rec.gyro) != len(rec.t_sensor):
+        return None
+    keep = (rec.t_meas >= MULTISINE_S[0]) & (rec.t_meas < MULTISINE_S[1])
+    if keep.sum() < 100:
+        return None
+    out = [0.0, 0.0, 0.0]
+    r = np.empty(int(keep.sum()))
+    for k, (ang, w) in enumerate(zip(rec.y[keep].tolist(), rec.gyro[keep].tolist())):
+        rates_from_gyro(ang, w, out)
+        r[k] = out[rec.axis]
+    t = rec.t_sensor[keep] - rec.t_sensor[keep][0]
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * np.diff(t))])
+    coef, *_ = np.linalg.lstsq(np.column_stack([integral, np.ones_like(t), t]), rec.y[keep, rec.axis], rcond=None)
+    return float(coef[0])
+
+
+def check_reading(rec: Record, cfg: Config) -> None:
+    """Refuse a run whose attitude reading turned otherwise than the AHRS's own gyro says: with the
+    compass on, a magnet that stays with the base while the sensor turns past it (a servo motor's,
+    the bench's steel) pulls the heading by an amount that grows with the yaw servo's angle, and the
+    fit would take that pull for the servo (10° of it read yaw 1.17× the gyro's turn: its natural frequency,
+    damping and slew then describe the magnet as much as the servo)."""
+    ratio = reading_per_gyro(rec)
+    if ratio is None or abs(ratio - 1.0) <= READING_GYRO_TOL:
+        return
+    a = AXES[rec.axis]
+    seen = f"{a}: the AHRS's {a} turned {ratio:.2f}× what its own gyro measured over the run"
+    if a == "yaw" and cfg["ahrs"]["compass"]:
+        why = ("its heading is pulled: with the compass on (ahrs.compass = true) a magnet the sensor turns past, a servo "
+               "motor's or the bench's steel, moves the heading with the yaw servo's angle. Identify with "
+               "ahrs.compass = false (the heading then follows the gyro for the run), or move the sensor away from the "
+               "motor; the loop would see the same pull as a pointing error (docs/daemon.md, `ahrs.compass`)")
+    else:
+        why = ("its orientation filter does not follow its gyro (a filter mode other than Kalman, a sensor still "
+               "calibrating, or an accelerometer or compass reference that is off): check the AHRS's settings, then "
+               "identify again")
+    raise IdentifyError(f"{seen}: {why}")
 
 
 MOUNT_TILT_DEG = 30.0  # the platform read as tilted by more, at the servos' centres, on a base that must be still
@@ -623,7 +681,9 @@ SCHEMAS = {
     "frame": {"title": "gspd.identify.frame", "type": "object", "required": ["t", "attitude", "t_sensor"],
               "properties": {"t": {"type": "number", "description": "arrival at the host, s from the run's start"},
                              "attitude": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
-                             "t_sensor": {"type": "number", "description": "the frame's own timestamp, s (the AHRS's clock)"}}},
+                             "t_sensor": {"type": "number", "description": "the frame's own timestamp, s (the AHRS's clock)"},
+                             "gyro": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
+                                      "description": "the corrected gyro (x, y, z), rad/s"}}},
 }
 
 
@@ -642,8 +702,10 @@ def save(rec: Record, path, rig: str = "rig") -> None:
             sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
             ch[kind] = w.register_channel(topic=f"gspd/{rig}/identify/{kind}", message_encoding="json", schema_id=sid)
         msgs = [(t, "command", {"t": float(t), "axis": AXES[rec.axis], "angle": float(a)}) for t, a in zip(rec.t_cmd, rec.u)]
-        msgs += [(t, "frame", {"t": float(t), "attitude": [float(v) for v in y], "t_sensor": float(ts)})
-                 for t, y, ts in zip(rec.t_meas, rec.y, rec.t_sensor)]
+        gyro = rec.gyro if rec.gyro is not None else [None] * len(rec.t_meas)
+        msgs += [(t, "frame", {"t": float(t), "attitude": [float(v) for v in y], "t_sensor": float(ts)}
+                  | ({} if g is None else {"gyro": [float(v) for v in g]}))
+                 for t, y, ts, g in zip(rec.t_meas, rec.y, rec.t_sensor, gyro)]
         for seq, (t, kind, body) in enumerate(sorted(msgs, key=lambda m: m[0])):
             ns = int(round(t * 1e9))
             w.add_message(ch[kind], log_time=ns, data=json.dumps(body).encode(), publish_time=ns, sequence=seq)
@@ -678,7 +740,8 @@ def load(path) -> Record:
         raise IdentifyError(f"{path}: the commands name {sorted(axes)}: one axis per recording")
     return Record(AXES.index(axes.pop()), np.array([c["t"] for c in cmds]), np.array([c["angle"] for c in cmds]),
                   np.array([f["t"] for f in frames]), np.unwrap(np.array([f["attitude"] for f in frames], dtype=float), axis=0),
-                  np.array([f["t_sensor"] for f in frames]))
+                  np.array([f["t_sensor"] for f in frames]),
+                  gyro=np.array([f["gyro"] for f in frames], dtype=float) if all("gyro" in f for f in frames) else None)
 
 
 def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -52,6 +52,7 @@ def test_each_axis_within_the_issue_figures(identified):
         assert all(math.isfinite(v) and v > 0 for v in f.ci.values())
         assert f.deadband_ci_us[0] <= 4.0 < f.deadband_ci_us[1]  # the scenario's dead band (Hitec: a few µs)
         assert rec.t_cmd[-1] <= 60.0  # one axis in at most a minute of rig time
+        assert idn.reading_per_gyro(rec) == pytest.approx(1.0, abs=0.005), a  # the reading follows the gyro
 
 
 def test_the_excitation_never_leaves_the_pulse_limits(identified):
@@ -139,6 +140,36 @@ def test_a_heading_across_180_is_one_turn():
     assert abs(np.degrees(rec.y[0, 1])) > 179.0
     assert abs(np.degrees(np.ptp(rec.y[:, 1]) - np.ptp(level.y[:, 1]))) < 1.0  # 360° more, wrapped
     idn.check(rec, cfg)
+
+
+def test_a_compass_pulled_by_a_magnet_is_refused_naming_the_key():
+    """With the compass on, 10° of magnet at the yaw servo (the virtual sensor's model) moves the
+    heading with the servo's angle: the yaw reads 1.17× what the AHRS's gyro turned, which the fit
+    would take for the servo. Refused, naming ahrs.compass; with the compass off the same rig is
+    identified within the issue's figures. Pitch, which the magnet does not pull, passes."""
+    sc = scenario(ahrs={"latency_s": LATENCY, "magnetic_yaw_error_deg": 10.0})
+    on = load_config()
+    rec = idn.run(on, sc, 1)
+    assert idn.reading_per_gyro(rec) == pytest.approx(1.17, abs=0.02)
+    with pytest.raises(idn.IdentifyError, match=r"yaw turned 1\.1\d× what its own gyro measured.*ahrs\.compass = false"):
+        idn.check(rec, on)
+    idn.check(idn.run(on, sc, 0), on)
+    off = config_from_dict({"ahrs": {"compass": False}})
+    _, f = idn.identify_axis(off, sc, 1)
+    wn, z, slew = TRUE["yaw"]
+    assert f.natural_freq_hz == pytest.approx(wn, rel=0.05) and f.damping == pytest.approx(z, rel=0.10)
+
+
+def test_the_gyro_is_kept_in_the_recording_and_one_without_it_still_fits(tmp_path, identified):
+    _, out = identified
+    rec, _ = out["pitch"]
+    idn.save(rec, tmp_path / "p.mcap")
+    back = idn.load(tmp_path / "p.mcap")
+    assert back.gyro is not None and np.array_equal(back.gyro, rec.gyro)
+    old = idn.Record(rec.axis, rec.t_cmd, rec.u, rec.t_meas, rec.y, rec.t_sensor)  # a recording from before
+    idn.save(old, tmp_path / "old.mcap")
+    assert idn.load(tmp_path / "old.mcap").gyro is None and idn.reading_per_gyro(old) is None
+    idn.check(old, load_config())
 
 
 def test_a_moving_base_is_refused():
