@@ -566,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--duration", type=number(float, 0.0, above=True), default=None, help="seconds (default: until Ctrl-C)")
     mo.add_argument("--plot", action="store_true", help="also a live matplotlib window")
     mo.set_defaults(func=_cmd_monitor)
-    idf = sub.add_parser("identify", help="measure each servo (natural frequency, damping, slew) and the loop delay on the "
+    idf = sub.add_parser("identify", help="measure each servo (natural frequency, damping, slew, µs per rad) and the loop delay on the "
                          "rig, with intervals, and write the design model's numbers (a config fragment)")
     idf.add_argument("--config", type=Path, default=None, help="gspd config TOML: the pulse mapping and the start values (default: built-in defaults)")
     idf.add_argument("--scenario", type=Path, default=None, help="identify this virtual rig in simulated time (its servo and latency "

@@ -34,7 +34,7 @@ def servo_table(channel: int, slew_deg_s: float, doc: str) -> Table:
             "damping": Field(float, 0.8, 0.05, 5.0, doc="servo position loop damping ratio (assumed)"),
             "deadband_us": Field(float, 4.0, 0.0, 50.0, doc="servo dead band (Hitec: a few µs)"),
             "center_us": Field(float, 1500.0, 900.0, 2100.0, doc="pulse width at 0 rad"),
-            "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos"),
+            "us_per_rad": Field(float, 1000.0 / (math.pi / 2), 100.0, 5000.0, doc="≈1000 µs per 90° on Hitec servos (a round figure: `gspd identify` measures the servo's own)"),
             "direction": Field(int, 1, -1, 1, choices=(-1, 1), doc="+1 or -1: sign of angle per µs"),
             "travel_deg": Field(float, 90.0, 5.0, 180.0, doc="mechanical travel either side of centre"),
             "pulse_min_us": Field(float, 900.0, 500.0, 2500.0, doc="lowest pulse gspd ever sends on this channel"),

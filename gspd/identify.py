@@ -9,8 +9,8 @@ every millisecond and each frame stamped with its arrival.
 
 The fit, per axis, by nonlinear least squares (scipy) on the simulated response: the commands held
 by the SSC-32's frames (the frame period from the config, its phase searched), the servo's
-θ̈ = ωn²(u − θ) − 2ζωn θ̇ with |θ̇| ≤ slew at 1 kHz, and a pure delay from the servo to the host's
-attitude. Intervals are
+θ̈ = ωn²(g·u − θ) − 2ζωn θ̇ with |θ̇| ≤ slew at 1 kHz (g: the servo's own turn per commanded angle,
+so its µs per rad is the config's ÷ g), and a pure delay from the servo to the host's attitude. Intervals are
 ±1.96 σ from the Jacobian at the optimum (the residuals are coloured: they are optimistic, and
 said so in the report). The frames' own timestamps say when each was sampled: the fit puts those
 instants on the host's clock, so the AHRS latency (sample to arrival at the host: filter output,
@@ -63,6 +63,10 @@ def step_size(servo: dict, travel_rad: float) -> float:
     return min(3.0 * math.radians(servo["slew_deg_s"]) / wn, 0.8 * travel_rad)
 
 
+# The servo's turn per commanded angle the fit may find: hobby servos turn 0.08-0.12 °/µs (Hitec's
+# 1000 µs per 90° is ≈ 0.09), so a config within 3× of its servo; beyond, the pulse-to-angle scale
+# (or the servo) is wrong, and the fit says so at its bound.
+SCALE_BOUNDS = (0.3, 3.0)
 MULTISINE_S = (4.5, 14.5)  # the excitation's multisine, s from the run's start: after the hold and the steps
 DEADBAND_STAIRS = 12  # 1 µs stairs, 0.25 s each: where the servo first moves is its dead band
 
@@ -415,9 +419,10 @@ def _mount_hint(axis: int, turn_axis: np.ndarray, up: np.ndarray, cfg: Config) -
 
 
 def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, phase_s: float, serial_s: float,
-             deadband_us: float, us_per_rad: float, dt: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+             deadband_us: float, us_per_rad: float, scale: float = 1.0, dt: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
     """The servo angle at 1 kHz for the record's commands: frames, dead band (compared in µs, as a
-    servo's electronics see pulse widths), second order, slew."""
+    servo's electronics see pulse widths), second order toward `scale` × the commanded angle (the
+    servo's own turn per µs against `us_per_rad`'s), slew."""
     n = int(math.ceil((rec.t_meas[-1] + 0.1) / dt))
     t = np.arange(n) * dt
     arrive = rec.t_cmd + serial_s
@@ -427,14 +432,15 @@ def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, p
     which = np.searchsorted(frames, t, side="right") - 1
     goal_per_step = np.where(which >= 0, held[np.maximum(which, 0)], 0.0)
     th = [0.0] * n
-    a = r = target = 0.0
+    a = r = held = target = 0.0
     # Python floats, not numpy scalars (the fit's parameters are): the fit calls this ~1000 times, and
     # the same IEEE arithmetic on floats runs several times faster
-    wn, zeta, slew, dt, deadband_us, us_per_rad = map(float, (wn, zeta, slew, dt, deadband_us, us_per_rad))
+    wn, zeta, slew, dt, deadband_us, us_per_rad, scale = map(float, (wn, zeta, slew, dt, deadband_us, us_per_rad, scale))
     w2, c = wn * wn, 2.0 * zeta * wn
     for k, g in enumerate(goal_per_step.tolist()):
-        if abs(g - target) * us_per_rad > deadband_us:
-            target = g
+        if abs(g - held) * us_per_rad > deadband_us:
+            held = g
+            target = scale * g
         r += (w2 * (target - a) - c * r) * dt
         r = slew if r > slew else (-slew if r < -slew else r)
         a += r * dt
@@ -463,6 +469,7 @@ class Fit:
     slew_reached: bool = True  # False: the steps never drove the servo to its slew limit: slew_deg_s is a lower bound
     deadband_us: float = math.nan
     deadband_ci_us: tuple[float, float] = (math.nan, math.nan)  # [lo, hi): between the last still and the first moving stair
+    scale: float = 1.0  # the servo's turn per commanded angle: its own µs per rad is servos.<axis>.us_per_rad ÷ this
 
     def design_latency_s(self, cfg: Config) -> float:
         """ahrs.latency_s for the design model, whose delay is half a frame + the string + this
@@ -481,15 +488,16 @@ def fit(rec: Record, cfg: Config) -> Fit:
     # Each frame's sample instant on the host's clock is t_sensor + c: the response fits c, and the
     # AHRS latency is then what is left between that instant and the frame's arrival (c0 − c).
     c0 = float(np.mean(rec.t_meas - rec.t_sensor))
-    x0 = np.array([s["natural_freq_hz"], s["damping"], s["slew_deg_s"] / 100.0, cfg["ahrs"]["latency_s"] * 100.0])
-    lo, hi = np.array([0.5, 0.05, 0.1, 0.0]), np.array([100.0, 5.0, 50.0, 10.0])
+    # (ωn Hz, ζ, slew in 100 °/s, AHRS latency in 10 ms, the servo's turn per commanded angle)
+    x0 = np.array([s["natural_freq_hz"], s["damping"], s["slew_deg_s"] / 100.0, cfg["ahrs"]["latency_s"] * 100.0, 1.0])
+    lo, hi = np.array([0.5, 0.05, 0.1, 0.0, SCALE_BOUNDS[0]]), np.array([100.0, 5.0, 50.0, 10.0, SCALE_BOUNDS[1]])
     x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
     period = 1.0 / cfg["loop"]["rate_hz"]
 
     def solve(phase: float, x_start: np.ndarray):
         def resid(x):
             t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2] * 100.0), frame_s, phase, serial_s,
-                             s["deadband_us"], s["us_per_rad"])
+                             s["deadband_us"], s["us_per_rad"], x[4])
             return np.interp(rec.t_sensor + c0 - x[3] / 100.0, t, th) - y
 
         return scipy.optimize.least_squares(resid, x_start, bounds=(lo, hi), diff_step=1e-3, x_scale="jac", max_nfev=60)
@@ -513,7 +521,7 @@ def fit(rec: Record, cfg: Config) -> Fit:
     dof = max(1, len(r) - len(res.x))
     s2 = float(r @ r) / dof
     JtJ = res.jac.T @ res.jac
-    half = np.full(4, math.inf)  # a parameter the data does not move has no interval
+    half = np.full(len(res.x), math.inf)  # a parameter the data does not move has no interval
     live = np.abs(np.diag(JtJ)) > 1e-12 * max(1.0, float(np.max(np.abs(np.diag(JtJ)))))
     if live.any():
         try:
@@ -521,27 +529,30 @@ def fit(rec: Record, cfg: Config) -> Fit:
             half[live] = 1.96 * np.sqrt(np.clip(np.diag(cov), 0, None))
         except np.linalg.LinAlgError:
             pass
-    scale = np.array([1.0, 1.0, 100.0, 0.01])
-    x, h = res.x * scale, half * scale
+    units = np.array([1.0, 1.0, 100.0, 0.01, 1.0])
+    x, h = res.x * units, half * units
     total = command_wait(rec.t_cmd, serial_s, frame_s, phase) + float(x[3])
     # did the fitted servo run at its slew limit long enough to pin it (≥ 10 ms on each of ≥ 2 steps)?
     # A model that only grazes the limit fits a servo that never reached it as well: a lower bound then.
-    t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2]), frame_s, phase, serial_s, s["deadband_us"], s["us_per_rad"])
+    t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2]), frame_s, phase, serial_s, s["deadband_us"], s["us_per_rad"],
+                     x[4])
     at = np.abs(np.diff(th)) / (t[1] - t[0]) >= 0.999 * math.radians(x[2])
     edges = np.flatnonzero(np.diff(np.concatenate([[0], at.astype(int), [0]])))
     runs = (edges[1::2] - edges[::2]) * (t[1] - t[0])
     reached = int(np.sum(runs >= 0.010)) >= 2
-    if not reached:
-        h[2] = math.inf
-    for i, (name, unit) in enumerate((("natural frequency", "Hz"), ("damping", ""))):
+    if not reached:  # the fastest the fitted servo turned: the fit's slew itself is free above it
+        x[2], h[2] = min(float(x[2]), math.degrees(float(np.max(np.abs(np.diff(th)))) / (t[1] - t[0]))), math.inf
+    for i, (name, unit) in ((0, ("natural frequency", "Hz")), (1, ("damping", "")),
+                            (4, ("turn per commanded angle", "× the config's servos." + a + ".us_per_rad"))):
         if min(res.x[i] - lo[i], hi[i] - res.x[i]) <= 1e-3 * (hi[i] - lo[i]):  # the search stopped at its bound, not a minimum
             raise IdentifyError(f"{a}: the fit ended at the bound of its {name} ({x[i]:g}{' ' + unit if unit else ''}; "
                                 f"residual {np.degrees(np.sqrt(np.mean(r ** 2))):.2f}° RMS): a second-order servo does not "
                                 "describe this axis's response; check the servo, its linkage and its supply")
     return Fit(a, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
-               {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3])},
+               {"natural_freq_hz": float(h[0]), "damping": float(h[1]), "slew_deg_s": float(h[2]), "ahrs_latency_s": float(h[3]),
+                "scale": float(h[4])},
                float(np.degrees(np.sqrt(np.mean(r ** 2)))), phase * 1e3, total, reached, db,
-               (float(inside.min()), float(inside.max())))
+               (float(inside.min()), float(inside.max())), float(x[4]))
 
 
 def identify_axis(cfg: Config, scenario, axis: int, progress=lambda frac: None) -> tuple[Record, Fit]:
@@ -578,7 +589,9 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
         lines += [f"[servos.{f.axis}]",
                   f"natural_freq_hz = {f.natural_freq_hz:.3f}  # ± {f.ci['natural_freq_hz']:.3f}",
                   f"deadband_us = {f.deadband_us:.1f}  # in [{f.deadband_ci_us[0]:.0f}, {f.deadband_ci_us[1]:.0f}) µs (1 µs stairs)",
-                  f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}; fit residual {f.residual_rms_deg:.3f}° RMS"]
+                  f"damping = {f.damping:.3f}  # ± {f.ci['damping']:.3f}; fit residual {f.residual_rms_deg:.3f}° RMS",
+                  f"us_per_rad = {cfg['servos'][f.axis]['us_per_rad'] / f.scale:.1f}  # the servo turned {f.scale:.4f} ± "
+                  f"{f.ci['scale']:.4f}× the config's {cfg['servos'][f.axis]['us_per_rad']:.1f} µs/rad said"]
         if f.slew_reached:
             lines.append(f"slew_deg_s = {f.slew_deg_s:.1f}  # ± {f.ci['slew_deg_s']:.1f}")
         else:
@@ -751,7 +764,7 @@ def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, n
     frame_s = cfg["servo"]["frame_ms"] * 1e-3
     serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
     t, th = simulate(rec, 2 * math.pi * fit_.natural_freq_hz, fit_.damping, math.radians(fit_.slew_deg_s), frame_s,
-                     fit_.frame_phase_ms * 1e-3, serial_s, fit_.deadband_us, s["us_per_rad"])
+                     fit_.frame_phase_ms * 1e-3, serial_s, fit_.deadband_us, s["us_per_rad"], fit_.scale)
     c0 = float(np.mean(rec.t_meas - rec.t_sensor))
     grid = np.arange(rec.t_cmd[0], rec.t_cmd[-1], 1.0 / cfg["loop"]["rate_hz"])
     sample = rec.t_sensor + c0 - fit_.ahrs_latency_s  # each frame's sample instant, host clock
@@ -788,7 +801,7 @@ def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
         frame_s = cfg["servo"]["frame_ms"] * 1e-3
         serial_s = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
         t, th = simulate(rec, 2 * math.pi * f.natural_freq_hz, f.damping, math.radians(f.slew_deg_s), frame_s,
-                         f.frame_phase_ms * 1e-3, serial_s, f.deadband_us, s["us_per_rad"])
+                         f.frame_phase_ms * 1e-3, serial_s, f.deadband_us, s["us_per_rad"], f.scale)
         c0 = float(np.mean(rec.t_meas - rec.t_sensor))
         model = np.interp(rec.t_sensor + c0 - f.ahrs_latency_s, t, th)
         ax[0, 1].plot(rec.t_cmd, np.degrees(rec.u), "k:", lw=0.8, label="command")
@@ -839,7 +852,7 @@ def main(args) -> int:
         out_file(applied_path(args.config), "--apply")
     out = out_dir(args.out, "--out")
     axes = list(AXES) if args.axis == "all" else [args.axis]
-    recs = []
+    recs, fitted = [], []  # fitted: the run's own fit (identify_axis checks and fits), None to fit here
     if args.from_:
         src = Path(args.from_)
         paths = sorted(src.glob("*.mcap")) if src.is_dir() else [src]
@@ -847,6 +860,7 @@ def main(args) -> int:
             raise UsageError(f"--from {src}: no identification recordings (*.mcap) there", 66)
         recs = [load(p) for p in paths]
         recs = [r for r in recs if AXES[r.axis] in axes]
+        fitted = [None] * len(recs)
         if not recs:
             raise UsageError(f"--from {src}: no record of {', '.join(axes)}", 66)
     else:
@@ -864,10 +878,12 @@ def main(args) -> int:
             print()
             save(rec, out / f"{a}.mcap", cfg["rig"]["name"])
             recs.append(rec)
+            fitted.append(f)
     fits = []
-    for rec in recs:
-        check(rec, cfg)
-        f = fit(rec, cfg)
+    for rec, f in zip(recs, fitted):
+        if f is None:
+            check(rec, cfg)
+            f = fit(rec, cfg)
         fits.append(f)
         share, worst = late_share(rec)
         if share > LATE_WARN_SHARE:
@@ -876,7 +892,8 @@ def main(args) -> int:
                   "below are less sure than their intervals say: run again on a quiet host", flush=True)
         print(f"{f.axis:5s} ωn {f.natural_freq_hz:6.3f} ± {f.ci['natural_freq_hz']:.3f} Hz  ζ {f.damping:5.3f} ± "
               f"{f.ci['damping']:.3f}  slew {'' if f.slew_reached else '≥ '}{f.slew_deg_s:6.1f} ± {f.ci['slew_deg_s']:.1f} °/s  total delay "
-              f"{f.total_delay_s * 1e3:5.2f} ms  dead band {f.deadband_us:.1f} µs  residual {f.residual_rms_deg:.3f}°")
+              f"{f.total_delay_s * 1e3:5.2f} ms  dead band {f.deadband_us:.1f} µs  {cfg['servos'][f.axis]['us_per_rad'] / f.scale:.1f} "
+              f"µs/rad ({f.scale:.3f}× the config's turn)  residual {f.residual_rms_deg:.3f}°")
     frag = fragment(fits, cfg)
     atomicfile.write_text(out / "identified.toml", frag)
     report(recs, fits, cfg, out)

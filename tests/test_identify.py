@@ -53,6 +53,7 @@ def test_each_axis_within_the_issue_figures(identified):
         assert f.deadband_ci_us[0] <= 4.0 < f.deadband_ci_us[1]  # the scenario's dead band (Hitec: a few µs)
         assert rec.t_cmd[-1] <= 60.0  # one axis in at most a minute of rig time
         assert idn.reading_per_gyro(rec) == pytest.approx(1.0, abs=0.005), a  # the reading follows the gyro
+        assert f.scale == pytest.approx(1.0, abs=0.002) and 0 < f.ci["scale"] < 0.002, a  # the config's µs per rad
 
 
 def test_the_excitation_never_leaves_the_pulse_limits(identified):
@@ -142,6 +143,22 @@ def test_a_heading_across_180_is_one_turn():
     idn.check(rec, cfg)
 
 
+@pytest.mark.parametrize("k", [0.9, 1.15])
+def test_a_servo_that_turns_more_or_less_per_us_than_the_config_says_is_measured(k):
+    """A hobby servo's turn per µs is approximate (Hitec's "1000 µs per 90°"). One whose µs per rad
+    is 10 % under or 15 % over the config's: the fit measures its turn per commanded angle, and the
+    fragment gives the µs per rad. Fitted at the config's scale, as before, roll's ωn came out 15 %
+    low and 23 % high (yaw's 49 % low and 270 % high), and nothing said why."""
+    cfg = load_config()
+    us = cfg["servos"]["roll"]["us_per_rad"] * k
+    sc = scenario(servos={"roll": {"natural_freq_hz": 8.5, "damping": 0.5, "slew_deg_s": 420.0, "us_per_rad": us}})
+    _, f = idn.identify_axis(cfg, sc, 2)
+    assert f.scale == pytest.approx(1 / k, rel=0.002)
+    assert f.natural_freq_hz == pytest.approx(8.5, rel=0.05) and f.damping == pytest.approx(0.5, rel=0.10)
+    assert f.slew_reached and f.slew_deg_s == pytest.approx(420.0, rel=0.10)
+    assert tomllib.loads(idn.fragment([f], cfg))["servos"]["roll"]["us_per_rad"] == pytest.approx(us, rel=0.002)
+
+
 def test_a_compass_pulled_by_a_magnet_is_refused_naming_the_key():
     """With the compass on, 10° of magnet at the yaw servo (the virtual sensor's model) moves the
     heading with the servo's angle: the yaw reads 1.17× what the AHRS's gyro turned, which the fit
@@ -192,6 +209,7 @@ def test_cli_run_from_and_apply(tmp_path):
     assert frag["servos"]["roll"]["natural_freq_hz"] == pytest.approx(8.5, rel=0.05)
     new = load_config(tmp_path / "rig.identified.toml")
     assert new["servos"]["roll"]["slew_deg_s"] == pytest.approx(420, rel=0.1) and new["rig"]["name"] == "lab"
+    assert new["servos"]["roll"]["us_per_rad"] == pytest.approx(1000.0 / (math.pi / 2), rel=0.002)  # the rig's own
     assert (tmp_path / "rig.toml").read_text() == '[rig]\nname = "lab"\n'  # never written over
     # the knobs were tuned for other servos: the run says to re-tune for the identified ones
     assert f"gspd tune --config {tmp_path / 'rig.identified.toml'}" in r.stdout and "gspd tune --pid" in r.stdout
@@ -233,13 +251,18 @@ def test_a_recording_without_the_identify_channels_is_refused(tmp_path):
         idn.load(path)
 
 
-def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number():
+@pytest.mark.parametrize("k", [1.0, 0.88])
+def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number(k):
     """A slow servo with a fast slew (6 Hz, 1100 °/s): no step within the travel drives it to its
-    slew limit, so the fit says so and the fragment keeps the config's value."""
+    slew limit, so the fit says so and the fragment keeps the config's value. The bound is the
+    fastest the fitted servo turned: the fit's slew is free above it, and with the servo's turn
+    per µs fitted too (at 0.88× the config's µs per rad) it wandered to 4264 °/s."""
     cfg = load_config()
-    sc = scenario_from_dict({"seed": 2, "servos": {"pitch": {"natural_freq_hz": 6.0, "damping": 0.75, "slew_deg_s": 1100.0}}})
+    us = cfg["servos"]["pitch"]["us_per_rad"] * k
+    sc = scenario_from_dict({"seed": 2, "servos": {"pitch": {"natural_freq_hz": 6.0, "damping": 0.75, "slew_deg_s": 1100.0,
+                                                             "us_per_rad": us}}})
     rec, f = idn.identify_axis(cfg, sc, 0)
-    assert not f.slew_reached and f.slew_deg_s < 1100 and math.isinf(f.ci["slew_deg_s"])
+    assert not f.slew_reached and 300 < f.slew_deg_s < 1100 and math.isinf(f.ci["slew_deg_s"])
     assert f.natural_freq_hz == pytest.approx(6.0, rel=0.05)
     frag = tomllib.loads(idn.fragment([f], cfg))
     assert "slew_deg_s" not in frag["servos"]["pitch"]
