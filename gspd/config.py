@@ -200,6 +200,7 @@ CONFIG = Table(
                 "extra_delay_s": Field(tuple, (0.0, 0.005), 0.0, 0.1, doc="unmodelled transport delay, added to the AHRS latency on the virtual rig (a delay anywhere in the loop acts alike)"),
                 "noise_scale": Field(tuple, (0.5, 3.0), 0.0, 100.0, doc="AHRS angle and gyro noise, × the datasheet figures (seed 003 Table 3)"),
                 "operating_pitch_deg": Field(tuple, (-45.0, 45.0), -80.0, 80.0, doc="pitch the camera is pointed at (a reference step at t = 0 over 1 s): the axis coupling changes with it"),
+                "servo_scale": Field(tuple, (1.0, 1.0), 0.2, 5.0, doc="each servo's turn per µs, × what servos.<axis>.us_per_rad says: a loop-gain factor at every vertex and rig. 1 where `gspd identify` measured it (to 0.03 %); a config on a round figure, as the default's, has a range to cover: a servo turning 6 % more per µs already swings ID-MPC/H2-H∞ on the set's slow, lightly damped, late corner (docs/control.md § The servo's turn per µs). A point adds no dimension to `gspd bench robust`'s hypercube"),
             },
             doc="the set of rigs a controller must work on: `gspd bench robust` samples it",
         ),

@@ -610,6 +610,7 @@ def fragment(fits: list[Fit], cfg: Config) -> str:
               f"servo_damping = [{max(0.05, z_lo):.3f}, {z_hi:.3f}]",
               f"slew_scale = [{1 - w_s:.3f}, {1 + w_s:.3f}]",
               f"ahrs_latency_s = [{max(0.0, lat - 0.002):.4f}, {lat + 0.002:.4f}]",
+              "servo_scale = [1.0, 1.0]  # the servos' turn per µs: the us_per_rad above are their own",
               f"# AHRS angle noise (the fits' residual RMS): {noise:.3f}° (design.noise_deg is {cfg['design']['noise_deg']:g}°)", ""]
     return "\n".join(lines)
 

@@ -37,6 +37,9 @@ PARAMS = (
 )
 DOUBLE_LOOPS = ("mpc/hinf", "idmpc/hinf", "mpc/mixed", "idmpc/mixed")
 BASELINE = "pid"
+# Dimensions the hypercube takes only where their interval is not a point, so a set without them
+# draws the rigs it drew before they existed
+OPTIONAL_PARAMS = (("servo_scale", True),)
 
 
 class RobustError(ValueError):
@@ -104,12 +107,15 @@ def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
     if n < 1:
         raise RobustError(f"--samples must be at least 1, got {n}")
     unc = cfg["uncertainty"]
-    dims = sum(3 if per_axis else 1 for _, per_axis in PARAMS)
+    drawn = PARAMS + tuple((name, per_axis) for name, per_axis in OPTIONAL_PARAMS if unc[name][0] < unc[name][1])
+    dims = sum(3 if per_axis else 1 for _, per_axis in drawn)
     u = qmc.LatinHypercube(d=dims, seed=seed).random(n)
     rigs = []
     for row in u:
         k, rig = 0, {}
-        for name, per_axis in PARAMS:
+        for name, per_axis in OPTIONAL_PARAMS:  # a point, unless drawn below
+            rig[name] = dict.fromkeys(AXES, float(unc[name][0])) if per_axis else float(unc[name][0])
+        for name, per_axis in drawn:
             lo, hi = unc[name]
             if per_axis:
                 rig[name] = {a: float(lo + (hi - lo) * row[k + i]) for i, a in enumerate(AXES)}
@@ -125,12 +131,12 @@ def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
 # alike, the AHRS latency and the extra delay together; the slew at its slower end. The Latin
 # hypercube rarely comes near a corner, and a knob can win the samples and swing a corner
 # (docs/control.md § "The H∞ rows' outer knobs": the slow, lightly damped, late corner).
-CORNER_AXES = ("servo_freq_scale", "servo_damping", "delay", "noise_scale", "operating_pitch_deg")
+CORNER_AXES = ("servo_freq_scale", "servo_damping", "delay", "noise_scale", "operating_pitch_deg", "servo_scale")
 
 
 def corner_rigs(cfg: Config) -> list[dict]:
-    """The set's corners along CORNER_AXES (2⁵ = 32 with the defaults; fewer where an interval is a
-    point), in the sample format of `sample_rigs`."""
+    """The set's corners along CORNER_AXES (2⁵ = 32 with the defaults, whose servo_scale is a point;
+    fewer where an interval is a point), in the sample format of `sample_rigs`."""
     import itertools
 
     unc = cfg["uncertainty"]
@@ -143,7 +149,8 @@ def corner_rigs(cfg: Config) -> list[dict]:
                "slew_scale": dict.fromkeys(AXES, unc["slew_scale"][0]),
                "ahrs_latency_s": end("ahrs_latency_s", c["delay"]), "extra_delay_s": end("extra_delay_s", c["delay"]),
                "noise_scale": end("noise_scale", c["noise_scale"]),
-               "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"])}
+               "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"]),
+               "servo_scale": dict.fromkeys(AXES, end("servo_scale", c["servo_scale"]))}
         key = json.dumps(rig, sort_keys=True)
         if key not in seen:
             seen.add(key)
@@ -158,8 +165,10 @@ def describe_rig(rig: dict) -> str:
         v = rig[key]
         vals = {fmt.format(x) for x in v.values()}
         return vals.pop() if len(vals) == 1 else "/".join(fmt.format(v[a]) for a in AXES)
+    turn = rig.get("servo_scale")
+    turn = "" if turn is None or all(v == 1.0 for v in turn.values()) else f", turn {each('servo_scale', '{:.2f}')}× per µs"
     return (f"servos {each('servo_freq_scale', '{:.2f}')}×, ζ {each('servo_damping', '{:.2f}')}, slew "
-            f"{each('slew_scale', '{:.2f}')}×; {1e3 * rig['ahrs_latency_s']:.0f} + {1e3 * rig['extra_delay_s']:.0f} ms; "
+            f"{each('slew_scale', '{:.2f}')}×{turn}; {1e3 * rig['ahrs_latency_s']:.0f} + {1e3 * rig['extra_delay_s']:.0f} ms; "
             f"noise {rig['noise_scale']:.2g}×; pitch {rig['operating_pitch_deg']:+.0f}°")
 
 
@@ -174,6 +183,7 @@ def rig_scenario(cfg: Config, base, rig: dict):
         s["natural_freq_hz"] *= rig["servo_freq_scale"][a]
         s["damping"] = rig["servo_damping"][a]
         s["slew_deg_s"] *= rig["slew_scale"][a]
+        s["us_per_rad"] /= rig.get("servo_scale", {}).get(a, 1.0)  # turns more per µs: fewer µs per rad
         raw["servos"][a] = s
     ahrs = dict(base["ahrs"])
     ahrs["latency_s"] = rig["ahrs_latency_s"] + rig["extra_delay_s"]
@@ -354,7 +364,8 @@ def plot(c: Campaign, path: Path) -> Path:
     plt = _plt()
     fig, axes = plt.subplots(2, 4, figsize=(16, 7), sharey=True)
     names = list(c.results[0])
-    for k, (param, per_axis) in enumerate(PARAMS):
+    drawn = PARAMS + tuple(p for p in OPTIONAL_PARAMS if all(p[0] in r for r in c.rigs))
+    for k, (param, per_axis) in enumerate(drawn):
         ax = axes.flat[k]
         x = np.array([np.mean(list(r[param].values())) if per_axis else r[param] for r in c.rigs])
         for name in names:
@@ -364,7 +375,8 @@ def plot(c: Campaign, path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes.flat[0].set_ylabel("tracking RMS (deg)")
     axes.flat[4].set_ylabel("tracking RMS (deg)")
-    axes.flat[7].axis("off")
+    for ax in axes.flat[len(drawn):]:
+        ax.axis("off")
     axes.flat[0].legend(fontsize=8)
     fig.suptitle(f"gspd bench robust: {len(c.rigs)} rigs from the uncertainty set, tracking RMS per configuration")
     return _save(fig, path)

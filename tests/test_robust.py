@@ -43,6 +43,29 @@ def test_a_sampled_rig_is_the_plant_of_the_scenario():
     assert base["servos"]["pitch"]["natural_freq_hz"] == 7.2  # the campaign's base scenario is not changed
 
 
+def test_the_servos_turn_per_us_is_drawn_only_when_the_set_has_a_range():
+    """uncertainty.servo_scale at its default point adds no dimension to the hypercube, so the rigs
+    are the ones drawn before it existed; with a range each axis draws its own, the scenario's servo
+    takes it as fewer µs per rad, and the corners double."""
+    from scipy.stats import qmc
+
+    rigs = sample_rigs(CFG, 20, 1)
+    u = qmc.LatinHypercube(d=sum(3 if per_axis else 1 for _, per_axis in PARAMS), seed=1).random(20)
+    lo, hi = CFG["uncertainty"]["servo_freq_scale"]
+    assert [r["servo_freq_scale"]["pitch"] for r in rigs] == pytest.approx(list(lo + (hi - lo) * u[:, 0]))
+    assert all(r["servo_scale"] == dict.fromkeys(AXES, 1.0) for r in rigs) and len(corner_rigs(CFG)) == 32
+    wide = config_from_dict({"uncertainty": {"servo_scale": [0.85, 1.15]}})
+    rigs = sample_rigs(wide, 20, 1)
+    for a in AXES:
+        v = [r["servo_scale"][a] for r in rigs]
+        assert 0.85 <= min(v) < 0.9 and 1.1 < max(v) <= 1.15
+    assert len(corner_rigs(wide)) == 64 and {c["servo_scale"]["yaw"] for c in corner_rigs(wide)} == {0.85, 1.15}
+    sc = rig_scenario(wide, load_scenario(SCENARIO_DIR / "compare.toml"), rigs[0])
+    for a in AXES:
+        assert sc["servos"][a]["us_per_rad"] == pytest.approx(CFG["servos"][a]["us_per_rad"] / rigs[0]["servo_scale"][a])
+    assert "turn " in describe_rig(rigs[0]) and "turn " not in describe_rig(sample_rigs(CFG, 1, 1)[0])
+
+
 def test_stability_judges_growth_and_size():
     t = np.linspace(0, 10, 2000)
     assert stable(2.0 * np.sin(6 * t))

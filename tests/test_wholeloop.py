@@ -193,6 +193,24 @@ def test_the_set_check_reports_every_axis(artifacts):
     assert f"disturbance H-inf {w['disturbance_hinf']:.3g}, delay margin" in lines[1]
 
 
+def test_the_servos_turn_per_us_is_a_gain_of_the_set(artifacts):
+    """uncertainty.servo_scale multiplies each vertex (a point: one, as before) and each sampled rig;
+    past the worst vertex's gain margin (×1.19 with the defaults: the slow, lightly damped, late one)
+    the check finds the set unstable."""
+    c = wl.controllers(CFG, artifacts["mixed"])[0]
+    worst = min(wl.gain_margin(c, p)[1] for p in wl.vertex_plants(CFG, "pitch"))
+    assert 1.1 < worst < 1.3
+    for hi, holds in ((0.98 * worst, True), (1.02 * worst, False)):
+        cfg = config_from_dict({"uncertainty": {"servo_scale": [0.85, hi]}})
+        verts = wl.vertex_plants(cfg, "pitch")
+        assert len(verts) == 16 and {p.scale for p in verts} == {0.85, hi}
+        chk = wl.check(cfg, artifacts["mixed"], samples=3, seed=1)["axes"]["pitch"]
+        assert (chk["vertices_stable"] == chk["vertices"]) is holds, (hi, chk["vertices_stable"])
+    assert all(p.scale == 1.0 for p in wl.sampled_plants(CFG, "pitch", 3, 1))
+    cfg = config_from_dict({"uncertainty": {"servo_scale": [0.85, 1.15]}})
+    assert all(0.85 <= p.scale <= 1.15 for p in wl.sampled_plants(cfg, "pitch", 5, 1))
+
+
 @pytest.mark.cli
 def test_design_refuses_a_loop_unstable_in_the_set_when_asked(tmp_path):
     """verify.require_set_stable (the default): exit 65, one line naming why, nothing written; without

@@ -39,6 +39,7 @@ class AxisPlant:
     damping: float
     delay_s: float  # transport delay from command to measurement, excluding the loop's own ZOH
     gain: float = 1.0  # platform angle per servo angle (the coupling's diagonal at the operating pitch)
+    scale: float = 1.0  # the servo's turn per commanded angle (uncertainty.servo_scale): the loop's gain is gain × scale
 
 
 def nominal_plant(cfg: Config, axis: str) -> AxisPlant:
@@ -135,7 +136,7 @@ def tick_maps(c: Controller, p: AxisPlant) -> tuple[list[np.ndarray], list[np.nd
         r[L[name].start + k] = 1.0
         return r
 
-    g = p.gain
+    g = p.gain * p.scale
     th, om = unit("x", 0), unit("x", 1)
     w, na, ng = (_exogenous(n, j) for j in range(len(EXOGENOUS)))
     y = np.vstack([g * th + w + na, g * om + (w - unit("dprev")) / c.dt + ng])  # [angle, rate] rows as measured
@@ -302,7 +303,8 @@ def analyse(c: Controller, p: AxisPlant, axis: str, full: bool = True) -> AxisRe
 def vertex_plants(cfg: Config, axis: str) -> list[AxisPlant]:
     """The uncertainty set's vertices for one axis: servo frequency and damping, the transport delay
     (the config's frame hold and serial plus the AHRS latency and extra delay ranges), and the gain of
-    the operating pitch's range (1 at level, 1/cos θ on roll at the widest pitch)."""
+    the operating pitch's range (1 at level, 1/cos θ on roll at the widest pitch), and the servo's
+    turn per µs (`servo_scale`: one where its interval is a point)."""
     unc = cfg["uncertainty"]
     d = loop_delay(cfg)
     s = cfg["servos"][axis]
@@ -316,7 +318,8 @@ def vertex_plants(cfg: Config, axis: str) -> list[AxisPlant]:
         for z in unc["servo_damping"]:
             for delay in (fixed + lat[0] + ext[0], fixed + lat[1] + ext[1]):
                 for g in gains:
-                    out.append(AxisPlant(s["natural_freq_hz"] * fs, z, delay, g))
+                    for k in sorted(set(unc["servo_scale"])):
+                        out.append(AxisPlant(s["natural_freq_hz"] * fs, z, delay, g, k))
     return out
 
 
@@ -331,7 +334,8 @@ def sampled_plants(cfg: Config, axis: str, n: int, seed: int) -> list[AxisPlant]
         pitch = math.radians(rig["operating_pitch_deg"])
         g = 1.0 / math.cos(pitch) if axis == "roll" and not cfg["controller"]["decouple"] else 1.0
         out.append(AxisPlant(s["natural_freq_hz"] * rig["servo_freq_scale"][axis], rig["servo_damping"][axis],
-                             d.frame_hold + d.serial + rig["ahrs_latency_s"] + rig["extra_delay_s"], g))
+                             d.frame_hold + d.serial + rig["ahrs_latency_s"] + rig["extra_delay_s"], g,
+                             rig["servo_scale"][axis]))
     return out
 
 
@@ -378,7 +382,8 @@ def describe(chk: dict) -> list[str]:
         else:
             lines.append(f"{axis:5s} whole loop, nominal: UNSTABLE (spectral radius {n['spectral_radius']:.5f})")
         w = a["worst_vertex"]
-        at = (f"servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay {1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}")
+        at = (f"servo {w['natural_freq_hz']:.2f} Hz ζ {w['damping']:.2f}, delay {1e3 * w['delay_s']:.1f} ms, gain {w['gain']:.2f}"
+              + (f", turn ×{w['scale']:.2f} per µs" if w.get("scale", 1.0) != 1.0 else ""))
         edge = (f"worst vertex {at}: disturbance H-inf {w['disturbance_hinf']:.3g}, delay margin {1e3 * w['delay_margin_s']:.1f} ms"
                 if w.get("disturbance_hinf") is not None else f"worst vertex {at}: UNSTABLE (spectral radius {w['spectral_radius']:.5f})")
         lines.append(f"{'':5s} uncertainty set: {a['vertices_stable']}/{a['vertices']} vertices and {a['sampled_stable']}/{chk['samples']} "
@@ -423,9 +428,10 @@ def pid_tick_maps(c: PIDController, p: AxisPlant):
 
     th, om = unit("x", 0), unit("x", 1)
     w, na, ng = (_exogenous(n, j) for j in range(len(EXOGENOUS)))
-    e = p.gain * th + w  # the true error; the PID acts on the measured one
+    g = p.gain * p.scale
+    e = g * th + w  # the true error; the PID acts on the measured one
     e_m = e + na
-    rate = p.gain * om + (w - unit("dprev")) / c.dt + ng
+    rate = g * om + (w - unit("dprev")) / c.dt + ng
     edot = a * unit("edot") + (1 - a) * rate
     xi = unit("xi") + c.dt * e_m
     u = -(c.kp * e_m + c.ki * xi + c.kd * edot)
