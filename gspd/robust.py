@@ -364,7 +364,11 @@ def plot(c: Campaign, path: Path) -> Path:
     plt = _plt()
     fig, axes = plt.subplots(2, 4, figsize=(16, 7), sharey=True)
     names = list(c.results[0])
-    drawn = PARAMS + tuple(p for p in OPTIONAL_PARAMS if all(p[0] in r for r in c.rigs))
+    def varies(name: str, per_axis: bool) -> bool:
+        vals = {x for r in c.rigs if name in r for x in (r[name].values() if per_axis else [r[name]])}
+        return len(vals) > 1
+
+    drawn = PARAMS + tuple(p for p in OPTIONAL_PARAMS if varies(*p))  # a point has no panel
     for k, (param, per_axis) in enumerate(drawn):
         ax = axes.flat[k]
         x = np.array([np.mean(list(r[param].values())) if per_axis else r[param] for r in c.rigs])
