@@ -63,9 +63,9 @@ def step_size(servo: dict, travel_rad: float) -> float:
     return min(3.0 * math.radians(servo["slew_deg_s"]) / wn, 0.8 * travel_rad)
 
 
-# The servo's turn per commanded angle the fit may find: hobby servos turn 0.08-0.12 °/µs (Hitec's
-# 1000 µs per 90° is ≈ 0.09), so a config within 3× of its servo; beyond, the pulse-to-angle scale
-# (or the servo) is wrong, and the fit says so at its bound.
+# The servo's turn per commanded angle the fit may find (× what us_per_rad says): wide on purpose,
+# so only a pulse-to-angle figure off by 3× or more (or a servo that barely turns) ends at a bound,
+# which the fit refuses.
 SCALE_BOUNDS = (0.3, 3.0)
 MULTISINE_S = (4.5, 14.5)  # the excitation's multisine, s from the run's start: after the hold and the steps
 DEADBAND_STAIRS = 12  # 1 µs stairs, 0.25 s each: where the servo first moves is its dead band
