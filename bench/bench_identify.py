@@ -37,14 +37,13 @@ def main() -> None:
                     help="each servo's µs per rad drawn within ± this share of the config's (a hobby servo's is ≈)")
     ap.add_argument("--budget", type=number(int, 1, 100000), default=150, help="whole-loop evaluations of the double loop's re-tuning")
     a = ap.parse_args()
-    from firmware_protocol import ssc32
     from gspd import identify as idn
     from gspd.config import AXES, config_from_dict, load_config
     from sim.scenario import scenario_from_dict
 
     cfg = load_config()
     u = cfg["uncertainty"]
-    serial = len(ssc32.encode_pulses({cfg["servos"][x]["channel"]: 1500 for x in AXES})) * 10 / cfg["servo"]["baud"]
+    serial = idn.string_time_s(cfg)
     worst = {"wn": 0.0, "zeta": 0.0, "slew": 0.0, "delay_ms": 0.0, "scale": 0.0}
     t0 = time.perf_counter()
     for seed in range(a.seeds):

@@ -67,7 +67,9 @@ def step_size(servo: dict, travel_rad: float) -> float:
 # so only a pulse-to-angle figure off by 3× or more (or a servo that barely turns) ends at a bound,
 # which the fit refuses.
 SCALE_BOUNDS = (0.3, 3.0)
-MULTISINE_S = (4.5, 14.5)  # the excitation's multisine, s from the run's start: after the hold and the steps
+STEP_HOLDS_S = (0.5, 1.0, 1.0, 1.0, 1.0)  # the excitation's hold, +step, back, −step, back
+MULTISINE_PERIOD_S = 5.0  # its multisine's period (lines on the 0.2 Hz grid), two periods run
+MULTISINE_S = (sum(STEP_HOLDS_S), sum(STEP_HOLDS_S) + 2 * MULTISINE_PERIOD_S)  # s from the run's start
 DEADBAND_STAIRS = 12  # 1 µs stairs, 0.25 s each: where the servo first moves is its dead band
 
 
@@ -77,8 +79,8 @@ def excitation(rate_hz: float, slew_rad_s: float, *, step_rad: float, pulse_rad:
     dt = 1.0 / rate_hz
     step_deg = math.degrees(step_rad)
     seg = lambda v, s: np.full(int(round(s / dt)), math.radians(v))  # noqa: E731
-    steps = np.concatenate([seg(0, 0.5), seg(step_deg, 1.0), seg(0, 1.0), seg(-step_deg, 1.0), seg(0, 1.0)])
-    T = 5.0
+    steps = np.concatenate([seg(v, h) for v, h in zip((0, step_deg, 0, -step_deg, 0), STEP_HOLDS_S)])
+    T = MULTISINE_PERIOD_S
     f = np.unique(np.round(np.geomspace(0.2, 20.0, 30) * T) / T)  # lines on the 0.2 Hz grid
     a = 1.0 / np.maximum(1.0, f / 2.0)
     phase = -np.pi * np.arange(1, len(f) + 1) * np.arange(len(f)) / len(f)  # Schroeder: a low crest factor
@@ -448,6 +450,17 @@ def simulate(rec: Record, wn: float, zeta: float, slew: float, frame_s: float, p
     return t, np.array(th)
 
 
+def string_time_s(cfg: Config) -> float:
+    """The time one tick's SSC-32 string takes on the line, s."""
+    return len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
+
+
+def fitted_response(rec: Record, f: "Fit", cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The fitted servo's angle at 1 kHz for the record's commands (`simulate` at the fit's values)."""
+    return simulate(rec, 2 * math.pi * f.natural_freq_hz, f.damping, math.radians(f.slew_deg_s), cfg["servo"]["frame_ms"] * 1e-3,
+                    f.frame_phase_ms * 1e-3, string_time_s(cfg), f.deadband_us, cfg["servos"][f.axis]["us_per_rad"], f.scale)
+
+
 def command_wait(t_cmd: np.ndarray, serial_s: float, frame_s: float, phase_s: float) -> float:
     """Mean time from a command's issue to the SSC-32 frame that takes it (string, then the next frame)."""
     arrive = t_cmd + serial_s
@@ -483,7 +496,7 @@ def fit(rec: Record, cfg: Config) -> Fit:
     a = AXES[rec.axis]
     s = cfg["servos"][a]
     frame_s = cfg["servo"]["frame_ms"] * 1e-3
-    serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
+    serial = string_time_s(cfg)
     y = rec.y[:, rec.axis]
     # Each frame's sample instant on the host's clock is t_sensor + c: the response fits c, and the
     # AHRS latency is then what is left between that instant and the frame's arrival (c0 − c).
@@ -496,7 +509,7 @@ def fit(rec: Record, cfg: Config) -> Fit:
 
     def solve(phase: float, x_start: np.ndarray):
         def resid(x):
-            t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2] * 100.0), frame_s, phase, serial_s,
+            t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2] * 100.0), frame_s, phase, serial,
                              s["deadband_us"], s["us_per_rad"], x[4])
             return np.interp(rec.t_sensor + c0 - x[3] / 100.0, t, th) - y
 
@@ -531,10 +544,10 @@ def fit(rec: Record, cfg: Config) -> Fit:
             pass
     units = np.array([1.0, 1.0, 100.0, 0.01, 1.0])
     x, h = res.x * units, half * units
-    total = command_wait(rec.t_cmd, serial_s, frame_s, phase) + float(x[3])
+    total = command_wait(rec.t_cmd, serial, frame_s, phase) + float(x[3])
     # did the fitted servo run at its slew limit long enough to pin it (≥ 10 ms on each of ≥ 2 steps)?
     # A model that only grazes the limit fits a servo that never reached it as well: a lower bound then.
-    t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2]), frame_s, phase, serial_s, s["deadband_us"], s["us_per_rad"],
+    t, th = simulate(rec, 2 * math.pi * x[0], x[1], math.radians(x[2]), frame_s, phase, serial, s["deadband_us"], s["us_per_rad"],
                      x[4])
     at = np.abs(np.diff(th)) / (t[1] - t[0]) >= 0.999 * math.radians(x[2])
     edges = np.flatnonzero(np.diff(np.concatenate([[0], at.astype(int), [0]])))
@@ -758,26 +771,22 @@ def load(path) -> Record:
                   gyro=np.array([f["gyro"] for f in frames], dtype=float) if all("gyro" in f for f in frames) else None)
 
 
-def bode(rec: Record, fit_: Fit, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Measured and model frequency response of the multisine part: (f, measured H, model H)."""
-    a = AXES[rec.axis]
-    s = cfg["servos"][a]
-    frame_s = cfg["servo"]["frame_ms"] * 1e-3
-    serial_s = len(ssc32.encode_pulses({cfg["servos"][ax]["channel"]: 1500 for ax in AXES})) * 10 / cfg["servo"]["baud"]
-    t, th = simulate(rec, 2 * math.pi * fit_.natural_freq_hz, fit_.damping, math.radians(fit_.slew_deg_s), frame_s,
-                     fit_.frame_phase_ms * 1e-3, serial_s, fit_.deadband_us, s["us_per_rad"], fit_.scale)
+def bode(rec: Record, fit_: Fit, cfg: Config, response: tuple[np.ndarray, np.ndarray] | None = None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Measured and model frequency response of the multisine part: (f, measured H, model H);
+    `response`: the fitted servo's (`fitted_response`), when the caller has it already."""
+    t, th = response or fitted_response(rec, fit_, cfg)
     c0 = float(np.mean(rec.t_meas - rec.t_sensor))
     grid = np.arange(rec.t_cmd[0], rec.t_cmd[-1], 1.0 / cfg["loop"]["rate_hz"])
     sample = rec.t_sensor + c0 - fit_.ahrs_latency_s  # each frame's sample instant, host clock
-    ms0, T = 5.0, 10.0  # the multisine: after the steps (4.5 s) and one settling period
-    keep = (grid >= ms0 + 4.5) & (grid < ms0 + 4.5 + 5.0)
+    # the multisine's second period: the first one settles
+    keep = (grid >= MULTISINE_S[0] + MULTISINE_PERIOD_S) & (grid < MULTISINE_S[1])
     u = np.interp(grid, rec.t_cmd, rec.u)[keep]
     y_meas = np.interp(grid, sample, rec.y[:, rec.axis])[keep]
     y_mod = np.interp(grid, t, th)[keep]
     f = np.fft.rfftfreq(len(u), grid[1] - grid[0])
     U = np.fft.rfft(u - u.mean())
     lines = np.abs(U) > 0.05 * np.abs(U).max()
-    del T
     return f[lines], (np.fft.rfft(y_meas - y_meas.mean()) / U)[lines], (np.fft.rfft(y_mod - y_mod.mean()) / U)[lines]
 
 
@@ -789,7 +798,8 @@ def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
     files = []
     for rec, f in zip(recs, fits):
         fig, ax = plt.subplots(2, 2, figsize=(12, 7))
-        fr, Hm, Hmod = bode(rec, f, cfg)
+        t, th = fitted_response(rec, f, cfg)
+        fr, Hm, Hmod = bode(rec, f, cfg, (t, th))
         ax[0, 0].semilogx(fr, 20 * np.log10(np.abs(Hm)), "o", ms=3, label="measured")
         ax[0, 0].semilogx(fr, 20 * np.log10(np.abs(Hmod)), "-", label="model")
         ax[0, 0].set_ylabel("gain (dB)")
@@ -798,11 +808,6 @@ def report(recs: list[Record], fits: list[Fit], cfg: Config, out) -> list:
         ax[1, 0].semilogx(fr, np.degrees(np.unwrap(np.angle(Hmod))), "-")
         ax[1, 0].set_ylabel("phase (deg)")
         ax[1, 0].set_xlabel("Hz (servo only: the AHRS latency is taken out)")
-        s = cfg["servos"][f.axis]
-        frame_s = cfg["servo"]["frame_ms"] * 1e-3
-        serial_s = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
-        t, th = simulate(rec, 2 * math.pi * f.natural_freq_hz, f.damping, math.radians(f.slew_deg_s), frame_s,
-                         f.frame_phase_ms * 1e-3, serial_s, f.deadband_us, s["us_per_rad"], f.scale)
         c0 = float(np.mean(rec.t_meas - rec.t_sensor))
         model = np.interp(rec.t_sensor + c0 - f.ahrs_latency_s, t, th)
         ax[0, 1].plot(rec.t_cmd, np.degrees(rec.u), "k:", lw=0.8, label="command")

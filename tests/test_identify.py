@@ -10,7 +10,6 @@ import tomllib
 import numpy as np
 import pytest
 
-from firmware_protocol import ssc32
 from gspd import identify as idn
 from gspd.config import AXES, config_from_dict, load_config
 from gspd.io.mount import mount_matrix
@@ -39,7 +38,7 @@ def identified():
 
 def test_each_axis_within_the_issue_figures(identified):
     cfg, out = identified
-    serial = len(ssc32.encode_pulses({cfg["servos"][a]["channel"]: 1500 for a in AXES})) * 10 / cfg["servo"]["baud"]
+    serial = idn.string_time_s(cfg)
     for a, (rec, f) in out.items():
         wn, z, slew = TRUE[a]
         assert f.natural_freq_hz == pytest.approx(wn, rel=0.05), a
