@@ -108,21 +108,54 @@ def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, wo
             "sampled": results[1:], "labels": labels, "wall_s": time.perf_counter() - t0, "cpu_s": cpu, "workers": workers}
 
 
+TARGET_RATIO = 0.7  # issue 12: the schedule's tracking at |pitch| ≥ ¾A, ÷ the fixed design's
+SWUNG_DEG = 10.0  # a run whose peak error passes this swung (the campaign's "max ≤ 10°")
+
+
+def ratios(sched: np.ndarray, fixed: np.ndarray) -> dict:
+    """Scheduled ÷ fixed over the rigs (the nominal first): on the nominal plant, the medians', the
+    worst rigs' (each design's own worst), the set's pooled RMS, and per rig (median, range, how many
+    at most TARGET_RATIO). Judged over the set, as `gspd bench robust` judges: the worst and the
+    pooled figures are where a design that swings on some rigs shows."""
+    per = sched / fixed
+    pooled = float(np.sqrt(np.mean(sched ** 2)) / np.sqrt(np.mean(fixed ** 2)))
+    return {"nominal_rms": float(per[0]), "median_rms": float(np.median(sched) / np.median(fixed)),
+            "worst_rms": float(sched.max() / fixed.max()), "pooled_rms": pooled,
+            "per_rig": {"median": float(np.median(per)), "min": float(per.min()), "max": float(per.max()),
+                        "at_most_target": int(np.sum(per <= TARGET_RATIO)), "rigs": len(per)}}
+
+
 def summary(c: dict) -> dict:
     """Per row: nominal RMS, the set's median and worst RMS, how many rigs swung (peak > 10°); per
-    double loop the scheduled ÷ fixed ratios."""
+    double loop the scheduled ÷ fixed ratios (`ratios`)."""
     out = {}
     every = [c["nominal"]] + c["sampled"]
     for label in c["labels"]:
         rms = np.array([r[label]["rms"] for r in every])
         peak = np.array([r[label]["peak"] for r in every])
         out[label] = {"nominal_rms": float(rms[0]), "median_rms": float(np.median(rms)), "worst_rms": float(rms.max()),
-                      "swung": int(np.sum(peak > 10.0)), "rigs": len(every),
-                      "pulses_in_limits": all(r[label]["pulses_in_limits"] for r in every)}
+                      "pooled_rms": float(np.sqrt(np.mean(rms ** 2))), "swung": int(np.sum(peak > SWUNG_DEG)),
+                      "rigs": len(every), "pulses_in_limits": all(r[label]["pulses_in_limits"] for r in every)}
     for name in DOUBLE:
-        s, f = out[f"{name} scheduled"], out[f"{name} fixed"]
-        out[f"{name} scheduled"]["ratio_to_fixed"] = {k: s[k] / f[k] for k in ("nominal_rms", "median_rms", "worst_rms")}
+        rms = {k: np.array([r[f"{name} {k}"]["rms"] for r in every]) for k in ("scheduled", "fixed")}
+        out[f"{name} scheduled"]["ratio_to_fixed"] = ratios(rms["scheduled"], rms["fixed"])
     return out
+
+
+def verdicts(s: dict) -> list[str]:
+    """One line per double loop: the schedule against the fixed design over the set."""
+    lines = []
+    for name in DOUBLE:
+        sch, fix = s[f"{name} scheduled"], s[f"{name} fixed"]
+        r = sch["ratio_to_fixed"]
+        held = r["worst_rms"] <= TARGET_RATIO and sch["swung"] == 0
+        lines.append(
+            f"{name}: over the set, scheduled ÷ fixed {r['worst_rms']:.2f} worst, {r['pooled_rms']:.2f} pooled "
+            f"({'≤' if held else 'not ≤'} {TARGET_RATIO:g}; swung {sch['swung']}/{sch['rigs']} against the fixed "
+            f"design's {fix['swung']}/{fix['rigs']}); per rig {r['per_rig']['median']:.2f} at the median "
+            f"({r['per_rig']['min']:.2f}–{r['per_rig']['max']:.2f}, ≤ {TARGET_RATIO:g} on {r['per_rig']['at_most_target']}"
+            f"/{r['per_rig']['rigs']}), {r['nominal_rms']:.2f} on the nominal plant")
+    return lines
 
 
 def main(args) -> int:
@@ -156,13 +189,15 @@ def main(args) -> int:
     except RobustError as exc:
         raise UsageError(str(exc), exc.code) from None
     s = summary(c)
-    print(f"tracking RMS at |pitch| ≥ {0.75 * args.amplitude:g}° (degrees), {len(c['sampled'])} rigs of the set besides "
+    print(f"tracking RMS at |pitch| ≥ {0.75 * args.amplitude:g}° (degrees), {len(c['sampled'])} rig{'' if len(c['sampled']) == 1 else 's'} of the set besides "
           f"the nominal, in {c['wall_s']:.0f} s on {c['workers']} worker(s)")
     print(f"{'row':24s} {'nominal':>8s} {'median':>8s} {'worst':>8s} {'swung':>6s}  scheduled ÷ fixed (nominal, median, worst)")
     for label, r in s.items():
         ratio = r.get("ratio_to_fixed")
         tail = "" if ratio is None else f"  {ratio['nominal_rms']:.2f}, {ratio['median_rms']:.2f}, {ratio['worst_rms']:.2f}"
         print(f"{label:24s} {r['nominal_rms']:7.2f}° {r['median_rms']:7.2f}° {r['worst_rms']:7.2f}° {r['swung']:3d}/{r['rigs']}{tail}")
+    for line in verdicts(s):
+        print(line)
     if json_out:
         json_out.write_text(json.dumps({**c, "summary": s, "widened_pitch_pulses": widened}, indent=1, default=float))
         print(f"wrote {json_out}")

@@ -13,7 +13,7 @@ from gspd.config import AXES, config_from_dict
 from gspd.control.pipeline import Pipeline
 from gspd.design import schedule
 from gspd.design.artifact import ArtifactError, artifact_for, write_artifact
-from gspd.pitch_sweep import fixed_of, high_pitch_rms, sweep_scenario, wide_pitch
+from gspd.pitch_sweep import DOUBLE, fixed_of, high_pitch_rms, summary, sweep_scenario, verdicts, wide_pitch
 from gspd.robust import rig_scenario
 from sim.scenario import SCENARIO_DIR, load_scenario
 
@@ -133,3 +133,34 @@ def test_a_pitch_sweep_to_60_deg_holds_with_the_schedule_where_the_fixed_design_
     assert pulses_in_limits(sched, CFG) and pulses_in_limits(fixed, FIXED)
     assert f_peak > 20.0 and s_peak < 10.0, (f_peak, s_peak)
     assert s < 2.5 and s <= 0.7 * f, (s, f)
+
+
+def _campaign(sched: list[float], fixed: list[float], fixed_peaks: list[float]) -> dict:
+    """A `gspd bench pitch` campaign's results, the nominal rig first, every double loop alike."""
+    def m(rms: float, peak: float) -> dict:
+        return {"rms": rms, "peak": peak, "pulses_in_limits": True}
+    labels = ["pid"] + [f"{n} {k}" for n in DOUBLE for k in ("scheduled", "fixed")]
+    rigs = []
+    for s, f, fp in zip(sched, fixed, fixed_peaks):
+        rigs.append({"pid": m(1.2, 5.0), **{f"{n} scheduled": m(s, 4.0) for n in DOUBLE},
+                     **{f"{n} fixed": m(f, fp) for n in DOUBLE}})
+    return {"nominal": rigs[0], "sampled": rigs[1:], "labels": labels}
+
+
+def test_the_pitch_bench_judges_the_schedule_over_the_set_and_says_where_it_loses():
+    """Worst rig and pooled RMS ÷ the fixed design's, per-rig median and count, and the nominal plant's:
+    a fixed design that swings on one rig of four loses over the set while it wins on the others."""
+    s = summary(_campaign([0.9, 0.9, 1.0, 0.9], [0.8, 0.8, 6.0, 0.8], [3.0, 3.0, 30.0, 3.0]))
+    r = s["idmpc/mixed scheduled"]["ratio_to_fixed"]
+    assert r["nominal_rms"] == pytest.approx(0.9 / 0.8)
+    assert r["worst_rms"] == pytest.approx(1.0 / 6.0)
+    assert r["pooled_rms"] == pytest.approx(np.sqrt((3 * 0.81 + 1.0) / (3 * 0.64 + 36.0)))
+    assert r["per_rig"] == {"median": pytest.approx(0.9 / 0.8), "min": pytest.approx(1 / 6), "max": pytest.approx(0.9 / 0.8),
+                            "at_most_target": 1, "rigs": 4}
+    assert s["idmpc/mixed fixed"]["swung"] == 1 and s["idmpc/mixed scheduled"]["swung"] == 0
+    line = verdicts(s)[0]
+    assert line.startswith("idmpc/mixed: over the set, scheduled ÷ fixed 0.17 worst") and "(≤ 0.7;" in line
+    assert "≤ 0.7 on 1/4" in line and "1.12 on the nominal plant" in line
+    # where the fixed design never swings the schedule's worst rig is no better: not ≤ 0.7
+    line = verdicts(summary(_campaign([0.9] * 4, [0.8] * 4, [3.0] * 4)))[0]
+    assert "(not ≤ 0.7;" in line and "swung 0/4 against the fixed design's 0/4" in line
