@@ -683,6 +683,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="local worker processes")
     sw.add_argument("--json", type=Path, default=None, help="write every rig's results as JSON here")
     sw.add_argument("--workdir", default="build/bench", help="where the designed controllers are written (created if missing)")
+    sw.add_argument("--corners", action="store_true", help="the set's corners too (16 with the defaults: servo speed, damping, "
+                    "delay and noise at their ends), judged with the rigs in a table of their own")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.set_defaults(func=lambda a: __import__("gspd.pitch_sweep", fromlist=["x"]).main(a))
     pp = bsub.add_parser("paper", help="seed 003's Table 1 and Fig. 9 on the paper's own gyro-platform model (its five "

@@ -75,13 +75,15 @@ def _task(args) -> tuple[int, str, dict, float]:
 
 
 def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, workers: int, amplitude: float,
-             progress: bool = True) -> dict:
-    """The nominal rig (the scenario's plant) and `rigs` from the set, every row on each."""
+             progress: bool = True, corners: bool = False) -> dict:
+    """The nominal rig (the scenario's plant) and `rigs` from the set, every row on each; with
+    `corners`, the set's corners too (`corner_rigs`, level: the sweep sets the pitch)."""
     from .robust import _results, check_workers, rig_scenario, sample_rigs
 
     check_workers(workers)
     samples = [dict(r, operating_pitch_deg=0.0) for r in sample_rigs(cfg, rigs, seed)] if rigs else []
-    scenarios = [sweep_scenario(scenario, amplitude)] + [rig_scenario(cfg, sweep_scenario(scenario, amplitude), r) for r in samples]
+    cnr = level_corners(cfg) if corners else []
+    scenarios = [sweep_scenario(scenario, amplitude)] + [rig_scenario(cfg, sweep_scenario(scenario, amplitude), r) for r in samples + cnr]
     fixed = fixed_of(cfg)
     rows = [("pid", cfg, "pid", None)]
     for name in DOUBLE:
@@ -105,7 +107,23 @@ def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, wo
         bar.close()
     labels = [r[0] for r in rows]
     return {"amplitude_deg": amplitude, "seed": seed, "rigs": samples, "nominal": results[0],
-            "sampled": results[1:], "labels": labels, "wall_s": time.perf_counter() - t0, "cpu_s": cpu, "workers": workers}
+            "sampled": results[1:1 + len(samples)], "corner_rigs": cnr, "corners": results[1 + len(samples):],
+            "labels": labels, "wall_s": time.perf_counter() - t0, "cpu_s": cpu, "workers": workers}
+
+
+def level_corners(cfg: Config) -> list[dict]:
+    """The set's corners (`gspd.robust.corner_rigs`) without their pitch, which the sweep sets: 16
+    with the defaults."""
+    from .robust import corner_rigs
+
+    out, seen = [], set()
+    for r in corner_rigs(cfg):
+        r = dict(r, operating_pitch_deg=0.0)
+        key = json.dumps(r, sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    return out
 
 
 TARGET_RATIO = 0.7  # issue 12: the schedule's tracking at |pitch| ≥ ¾A, ÷ the fixed design's
@@ -125,11 +143,12 @@ def ratios(sched: np.ndarray, fixed: np.ndarray) -> dict:
                         "at_most_target": int(np.sum(per <= TARGET_RATIO)), "rigs": len(per)}}
 
 
-def summary(c: dict) -> dict:
+def summary(c: dict, with_corners: bool = False) -> dict:
     """Per row: nominal RMS, the set's median and worst RMS, how many rigs swung (peak > 10°); per
-    double loop the scheduled ÷ fixed ratios (`ratios`)."""
+    double loop the scheduled ÷ fixed ratios (`ratios`). Over the nominal and the sampled rigs, and
+    the corners too `with_corners`."""
     out = {}
-    every = [c["nominal"]] + c["sampled"]
+    every = [c["nominal"]] + c["sampled"] + (c.get("corners", []) if with_corners else [])
     for label in c["labels"]:
         rms = np.array([r[label]["rms"] for r in every])
         peak = np.array([r[label]["peak"] for r in every])
@@ -180,25 +199,33 @@ def main(args) -> int:
     if widened:
         print(f"gspd bench pitch: the config's pitch pulses do not reach ±{args.amplitude + 10:g}°: the sweep runs with "
               f"servos.pitch.pulse_min_us/pulse_max_us = {WIDE_PULSES[0]:g}/{WIDE_PULSES[1]:g} (the SSC-32's range)")
-    print(f"gspd bench pitch: designing the inner loops; then the nominal plant and {args.rigs} rigs of the set × "
-          f"{1 + 2 * len(DOUBLE)} rows, {sweep_scenario(sc, args.amplitude)['duration']:g} s each")
+    print(f"gspd bench pitch: designing the inner loops; then the nominal plant and {args.rigs} rigs of the set"
+          + (f" and its {len(level_corners(cfg))} corners" if args.corners else "")
+          + f" × {1 + 2 * len(DOUBLE)} rows, {sweep_scenario(sc, args.amplitude)['duration']:g} s each")
     arts = design_artifacts(cfg, out_dir(args.workdir, "--workdir"))
     try:
         c = campaign(cfg, sc, arts, rigs=args.rigs, seed=args.seed, workers=args.workers, amplitude=args.amplitude,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, corners=args.corners)
     except RobustError as exc:
         raise UsageError(str(exc), exc.code) from None
-    s = summary(c)
-    print(f"tracking RMS at |pitch| ≥ {0.75 * args.amplitude:g}° (degrees), {len(c['sampled'])} rig{'' if len(c['sampled']) == 1 else 's'} of the set besides "
-          f"the nominal, in {c['wall_s']:.0f} s on {c['workers']} worker(s)")
-    print(f"{'row':24s} {'nominal':>8s} {'median':>8s} {'worst':>8s} {'swung':>6s}  scheduled ÷ fixed (nominal, median, worst)")
-    for label, r in s.items():
-        ratio = r.get("ratio_to_fixed")
-        tail = "" if ratio is None else f"  {ratio['nominal_rms']:.2f}, {ratio['median_rms']:.2f}, {ratio['worst_rms']:.2f}"
-        print(f"{label:24s} {r['nominal_rms']:7.2f}° {r['median_rms']:7.2f}° {r['worst_rms']:7.2f}° {r['swung']:3d}/{r['rigs']}{tail}")
-    for line in verdicts(s):
-        print(line)
+    n = len(c["sampled"])
+    print(f"tracking RMS at |pitch| ≥ {0.75 * args.amplitude:g}° (degrees), in {c['wall_s']:.0f} s on {c['workers']} worker(s)")
+    tables = [(f"the nominal plant and {n} rig{'' if n == 1 else 's'} of the set", summary(c))]
+    if args.corners:
+        tables.append((f"the same and the set's {len(c['corners'])} corners", summary(c, with_corners=True)))
+    for title, s in tables:
+        print(f"{title}:")
+        print(f"{'row':24s} {'nominal':>8s} {'median':>8s} {'worst':>8s} {'swung':>6s}  scheduled ÷ fixed (nominal, median, worst)")
+        for label, r in s.items():
+            ratio = r.get("ratio_to_fixed")
+            tail = "" if ratio is None else f"  {ratio['nominal_rms']:.2f}, {ratio['median_rms']:.2f}, {ratio['worst_rms']:.2f}"
+            print(f"{label:24s} {r['nominal_rms']:7.2f}° {r['median_rms']:7.2f}° {r['worst_rms']:7.2f}° {r['swung']:3d}/{r['rigs']}{tail}")
+        for line in verdicts(s):
+            print(line)
     if json_out:
-        json_out.write_text(json.dumps({**c, "summary": s, "widened_pitch_pulses": widened}, indent=1, default=float))
+        out = {**c, "summary": tables[0][1], "widened_pitch_pulses": widened}
+        if args.corners:
+            out["summary_with_corners"] = tables[1][1]
+        json_out.write_text(json.dumps(out, indent=1, default=float))
         print(f"wrote {json_out}")
     return 0

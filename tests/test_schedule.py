@@ -161,6 +161,13 @@ def test_the_pitch_bench_judges_the_schedule_over_the_set_and_says_where_it_lose
     line = verdicts(s)[0]
     assert line.startswith("idmpc/mixed: over the set, scheduled ÷ fixed 0.17 worst") and "(≤ 0.7;" in line
     assert "≤ 0.7 on 1/4" in line and "1.12 on the nominal plant" in line
+    # the corners count only where asked
+    c = _campaign([0.9] * 4, [0.8] * 4, [3.0] * 4)
+    c["corners"] = _campaign([0.9, 1.5], [0.8, 9.0], [3.0, 40.0])["sampled"]
+    assert summary(c)["idmpc/mixed fixed"]["rigs"] == 4 and summary(c)["idmpc/mixed fixed"]["swung"] == 0
+    s = summary(c, with_corners=True)
+    assert s["idmpc/mixed fixed"]["rigs"] == 5 and s["idmpc/mixed fixed"]["swung"] == 1
+    assert s["idmpc/mixed scheduled"]["ratio_to_fixed"]["worst_rms"] == pytest.approx(1.5 / 9.0)
     # where the fixed design never swings the schedule's worst rig is no better: not ≤ 0.7
     line = verdicts(summary(_campaign([0.9] * 4, [0.8] * 4, [3.0] * 4)))[0]
     assert "(not ≤ 0.7;" in line and "swung 0/4 against the fixed design's 0/4" in line
