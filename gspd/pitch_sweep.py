@@ -77,12 +77,12 @@ def _task(args) -> tuple[int, str, dict, float]:
 def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, workers: int, amplitude: float,
              progress: bool = True, corners: bool = False) -> dict:
     """The nominal rig (the scenario's plant) and `rigs` from the set, every row on each; with
-    `corners`, the set's corners too (`corner_rigs`, level: the sweep sets the pitch)."""
-    from .robust import _results, check_workers, rig_scenario, sample_rigs
+    `corners`, the set's corners too (`corner_rigs`, level: the sweep sets the pitch; 16 with the defaults)."""
+    from .robust import _results, check_workers, corner_rigs, rig_scenario, sample_rigs
 
     check_workers(workers)
     samples = [dict(r, operating_pitch_deg=0.0) for r in sample_rigs(cfg, rigs, seed)] if rigs else []
-    cnr = level_corners(cfg) if corners else []
+    cnr = corner_rigs(cfg, pitch_deg=0.0) if corners else []
     scenarios = [sweep_scenario(scenario, amplitude)] + [rig_scenario(cfg, sweep_scenario(scenario, amplitude), r) for r in samples + cnr]
     fixed = fixed_of(cfg)
     rows = [("pid", cfg, "pid", None)]
@@ -109,21 +109,6 @@ def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, wo
     return {"amplitude_deg": amplitude, "seed": seed, "rigs": samples, "nominal": results[0],
             "sampled": results[1:1 + len(samples)], "corner_rigs": cnr, "corners": results[1 + len(samples):],
             "labels": labels, "wall_s": time.perf_counter() - t0, "cpu_s": cpu, "workers": workers}
-
-
-def level_corners(cfg: Config) -> list[dict]:
-    """The set's corners (`gspd.robust.corner_rigs`) without their pitch, which the sweep sets: 16
-    with the defaults."""
-    from .robust import corner_rigs
-
-    out, seen = [], set()
-    for r in corner_rigs(cfg):
-        r = dict(r, operating_pitch_deg=0.0)
-        key = json.dumps(r, sort_keys=True)
-        if key not in seen:
-            seen.add(key)
-            out.append(r)
-    return out
 
 
 TARGET_RATIO = 0.7  # issue 12: the schedule's tracking at |pitch| ≥ ¾A, ÷ the fixed design's
@@ -183,7 +168,7 @@ def main(args) -> int:
     from .bench import design_artifacts
     from .cli import UsageError, out_dir, out_file
     from .config import load_config
-    from .robust import RobustError, check_workers
+    from .robust import RobustError, check_workers, corner_rigs
 
     if not 10.0 <= args.amplitude <= 75.0:
         raise UsageError(f"--amplitude must be in [10, 75] degrees, got {args.amplitude:g}")
@@ -200,7 +185,7 @@ def main(args) -> int:
         print(f"gspd bench pitch: the config's pitch pulses do not reach ±{args.amplitude + 10:g}°: the sweep runs with "
               f"servos.pitch.pulse_min_us/pulse_max_us = {WIDE_PULSES[0]:g}/{WIDE_PULSES[1]:g} (the SSC-32's range)")
     print(f"gspd bench pitch: designing the inner loops; then the nominal plant and {args.rigs} rigs of the set"
-          + (f" and its {len(level_corners(cfg))} corners" if args.corners else "")
+          + (f" and its {len(corner_rigs(cfg, pitch_deg=0.0))} corners" if args.corners else "")
           + f" × {1 + 2 * len(DOUBLE)} rows, {sweep_scenario(sc, args.amplitude)['duration']:g} s each")
     arts = design_artifacts(cfg, out_dir(args.workdir, "--workdir"))
     try:

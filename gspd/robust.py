@@ -134,9 +134,10 @@ def sample_rigs(cfg: Config, n: int, seed: int) -> list[dict]:
 CORNER_AXES = ("servo_freq_scale", "servo_damping", "delay", "noise_scale", "operating_pitch_deg", "servo_scale")
 
 
-def corner_rigs(cfg: Config) -> list[dict]:
+def corner_rigs(cfg: Config, pitch_deg: float | None = None) -> list[dict]:
     """The set's corners along CORNER_AXES (2⁵ = 32 with the defaults, whose servo_scale is a point;
-    fewer where an interval is a point), in the sample format of `sample_rigs`."""
+    fewer where an interval is a point), in the sample format of `sample_rigs`; with `pitch_deg`,
+    every corner at that operating pitch instead of the set's ends (16 with the defaults)."""
     import itertools
 
     unc = cfg["uncertainty"]
@@ -149,7 +150,7 @@ def corner_rigs(cfg: Config) -> list[dict]:
                "slew_scale": dict.fromkeys(AXES, unc["slew_scale"][0]),
                "ahrs_latency_s": end("ahrs_latency_s", c["delay"]), "extra_delay_s": end("extra_delay_s", c["delay"]),
                "noise_scale": end("noise_scale", c["noise_scale"]),
-               "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"]),
+               "operating_pitch_deg": end("operating_pitch_deg", c["operating_pitch_deg"]) if pitch_deg is None else pitch_deg,
                "servo_scale": dict.fromkeys(AXES, end("servo_scale", c["servo_scale"]))}
         key = json.dumps(rig, sort_keys=True)
         if key not in seen:

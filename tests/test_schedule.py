@@ -14,7 +14,7 @@ from gspd.control.pipeline import Pipeline
 from gspd.design import schedule
 from gspd.design.artifact import ArtifactError, artifact_for, write_artifact
 from gspd.pitch_sweep import DOUBLE, fixed_of, high_pitch_rms, summary, sweep_scenario, verdicts, wide_pitch
-from gspd.robust import rig_scenario
+from gspd.robust import corner_rigs, rig_scenario
 from sim.scenario import SCENARIO_DIR, load_scenario
 
 # The pitch servo's pulse range must reach ±60° and the base's sway on top (±54° at 900–2100 µs).
@@ -161,7 +161,9 @@ def test_the_pitch_bench_judges_the_schedule_over_the_set_and_says_where_it_lose
     line = verdicts(s)[0]
     assert line.startswith("idmpc/mixed: over the set, scheduled ÷ fixed 0.17 worst") and "(≤ 0.7;" in line
     assert "≤ 0.7 on 1/4" in line and "1.12 on the nominal plant" in line
-    # the corners count only where asked
+    # the corners count only where asked; the sweep's corners are the campaign's without their pitch
+    level = corner_rigs(CFG, pitch_deg=0.0)
+    assert len(level) == len(corner_rigs(CFG)) // 2 == 16 and {r["operating_pitch_deg"] for r in level} == {0.0}
     c = _campaign([0.9] * 4, [0.8] * 4, [3.0] * 4)
     c["corners"] = _campaign([0.9, 1.5], [0.8, 9.0], [3.0, 40.0])["sampled"]
     assert summary(c)["idmpc/mixed fixed"]["rigs"] == 4 and summary(c)["idmpc/mixed fixed"]["swung"] == 0
