@@ -666,10 +666,14 @@ def test_control_starts_with_the_zenoh_router_down_and_telemetry_connects_later(
         assert any("telemetry down" in ln for ln in lines), "".join(lines)  # said once, with zenoh's reason
         sub = Subscriber("down", listen=f"tcp/127.0.0.1:{port}")
         end = time.monotonic() + 20
-        while time.monotonic() < end and not sub.decoded("telemetry"):
+        # What the loop queued while the router was down comes first (from STARTING on), in order; the
+        # check waits for a RUNNING record, not for the first to arrive (it caught a lone STARTING one).
+        while time.monotonic() < end and not any(t["mode"] == "RUNNING" for t in sub.decoded("telemetry")):
             time.sleep(0.2)
         tel = sub.decoded("telemetry")
-        assert tel and tel[-1]["mode"] == "RUNNING"
+        assert tel and tel[-1]["mode"] == "RUNNING", tel[-3:]
+        seqs = [t["seq"] for t in tel]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), seqs[:20]
         time.sleep(1.5)
         assert any(e["kind"] == "telemetry" and e["state"] == "up" for e in sub.decoded("event"))
         assert sub.decoded("status")[-1]["telemetry"]["state"] == "up"
