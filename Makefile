@@ -47,7 +47,7 @@ build/controller.json: $(STAMP) sim/virtual.toml $(wildcard gspd/*.py gspd/desig
 # the CPU-bound modules of HIL_TAIL so the streams end together, beside the rest (CPU-bound) at the
 # lowest priority, so the daemons keep their ticks. The HIL stream's report follows the other's
 # (and stays in build/test-hil.log); either failing fails the target.
-HIL_TAIL := tests/test_identify.py tests/test_paper.py
+HIL_TAIL := tests/test_identify.py tests/test_paper.py tests/test_sway.py
 
 test: $(STAMP)
 	$(PY) -m ruff check .
