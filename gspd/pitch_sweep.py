@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from .config import AXES, Config, with_values
+from .robust import MAX_DEG
 
 DOUBLE = ("idmpc/mixed", "mpc/hinf")
 HOLD_S, MOVE_S, SETTLE_S = 4.0, 1.0, 0.25
@@ -112,7 +113,6 @@ def campaign(cfg: Config, scenario, artifacts: dict, *, rigs: int, seed: int, wo
 
 
 TARGET_RATIO = 0.7  # issue 12: the schedule's tracking at |pitch| ≥ ¾A, ÷ the fixed design's
-SWUNG_DEG = 10.0  # a run whose peak error passes this swung (the campaign's "max ≤ 10°")
 
 
 def ratios(sched: np.ndarray, fixed: np.ndarray) -> dict:
@@ -134,15 +134,14 @@ def summary(c: dict, with_corners: bool = False) -> dict:
     the corners too `with_corners`."""
     out = {}
     every = [c["nominal"]] + c["sampled"] + (c.get("corners", []) if with_corners else [])
-    for label in c["labels"]:
-        rms = np.array([r[label]["rms"] for r in every])
+    rms = {label: np.array([r[label]["rms"] for r in every]) for label in c["labels"]}
+    for label, x in rms.items():
         peak = np.array([r[label]["peak"] for r in every])
-        out[label] = {"nominal_rms": float(rms[0]), "median_rms": float(np.median(rms)), "worst_rms": float(rms.max()),
-                      "pooled_rms": float(np.sqrt(np.mean(rms ** 2))), "swung": int(np.sum(peak > SWUNG_DEG)),
+        out[label] = {"nominal_rms": float(x[0]), "median_rms": float(np.median(x)), "worst_rms": float(x.max()),
+                      "pooled_rms": float(np.sqrt(np.mean(x ** 2))), "swung": int(np.sum(peak > MAX_DEG)),
                       "rigs": len(every), "pulses_in_limits": all(r[label]["pulses_in_limits"] for r in every)}
     for name in DOUBLE:
-        rms = {k: np.array([r[f"{name} {k}"]["rms"] for r in every]) for k in ("scheduled", "fixed")}
-        out[f"{name} scheduled"]["ratio_to_fixed"] = ratios(rms["scheduled"], rms["fixed"])
+        out[f"{name} scheduled"]["ratio_to_fixed"] = ratios(rms[f"{name} scheduled"], rms[f"{name} fixed"])
     return out
 
 

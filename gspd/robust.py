@@ -40,6 +40,7 @@ BASELINE = "pid"
 # Dimensions the hypercube takes only where their interval is not a point, so a set without them
 # draws the rigs it drew before they existed
 OPTIONAL_PARAMS = (("servo_scale", True),)
+MAX_DEG = 10.0  # issue 10: the tracking error's maximum on every rig; a run past it swung
 
 
 class RobustError(ValueError):
@@ -252,7 +253,7 @@ def summarize(results: list[dict]) -> dict:
                "tracking_max_worst": float(mx.max()), "ratio_to_pid_median": float(np.median(ratio)),
                "ratio_to_pid_worst": float(ratio.max()), "worst_rig": int(np.argmax(ratio)),
                "le_0p6_pid_pct": 100 * float(np.mean(ratio <= 0.6)), "le_1p0_pid_pct": 100 * float(np.mean(ratio <= 1.0)),
-               "max_le_10deg_pct": 100 * float(np.mean(mx <= 10.0)),
+               "max_le_10deg_pct": 100 * float(np.mean(mx <= MAX_DEG)),
                "pulses_in_limits": bool(all(r[name]["pulses_in_limits"] for r in results)),
                "guard_tripped_pct": 100 * float(np.mean([r[name]["guard_trip_s"] is not None for r in results])),
                "control_moment_median": float(np.median([r[name]["control_moment_rms"] for r in results])),

@@ -271,7 +271,7 @@ def test_a_slew_the_travel_cannot_reach_is_a_lower_bound_not_a_number(k):
 def test_identify_on_the_ports_of_gspd_sim(tmp_path):
     """As deployed: the virtual rig behind ptys, the daemon's links and hand-shakes, wall-clock time;
     its roll servo turns 1.1× per µs what the config says."""
-    us = 1000.0 / (math.pi / 2) / 1.1
+    us = config_from_dict({})["servos"]["roll"]["us_per_rad"] / 1.1
     (tmp_path / "sc.toml").write_text(f"[servos.roll]\nnatural_freq_hz = 8.5\ndamping = 0.5\nslew_deg_s = 420.0\nus_per_rad = {us!r}\n")
     sim = subprocess.Popen([sys.executable, "-m", "gspd", "sim", "--scenario", str(tmp_path / "sc.toml"), "--run-dir",
                             str(tmp_path / "run"), "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
