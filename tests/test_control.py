@@ -319,9 +319,9 @@ def test_the_observer_antiwindup_is_stable_per_axis_and_needs_the_cut(artifacts,
 def test_the_loop_comes_off_a_travel_stop_the_base_sway_keeps_hitting(artifacts):
     """Pointed 40° down on slow servos (0.6×), the compare scenario's 10° move and the base's 4° pitch
     sway press the pitch servo on its 54° stop every cycle. Conditional, the pure H∞ K's slow modes
-    held its output wound past the stop ≈ 0.2 s after the error had turned, and it overshot ≈ 5.6°
-    leaving it, worse than the PID (1.22° RMS against 1.17°); the observer form comes off at once
-    (0.86°, H∞; 0.90°, mixed)."""
+    held its output wound past the stop ≈ 0.2 s after the error had turned, and it overshot ≈ 5.7°
+    leaving it (1.08° RMS, the PID 1.17°; 1.22° before the estimator started the base at rest rate);
+    the observer form comes off at once (0.77°, H∞; 0.85°, mixed; peaks under 3°)."""
     from gspd.robust import rig_scenario
 
     sample = {"servo_freq_scale": dict.fromkeys(AXES, 0.6), "servo_damping": dict.fromkeys(AXES, 0.8),
@@ -338,10 +338,10 @@ def test_the_loop_comes_off_a_travel_stop_the_base_sway_keeps_hitting(artifacts)
 
     pid, _ = track("pid")
     held, held_peak = track("mpc/hinf", "conditional")
-    assert held > pid and held_peak > 4.5, (held, held_peak, pid)  # what the test guards against
+    assert held_peak > 4.5, (held, held_peak, pid)  # what the test guards against
     for name in ("mpc/hinf", "idmpc/mixed"):
         rms, peak = track(name)
-        assert rms < 0.85 * pid and peak < 3.5, (name, rms, peak, pid)
+        assert rms < 0.85 * pid and rms < 0.9 * held and peak < 3.5, (name, rms, peak, held, pid)
 
 
 @pytest.mark.parametrize("name", ["idmpc/mixed", "mpc/hinf", "pid"])
@@ -642,8 +642,43 @@ def test_a_known_sway_is_rejected_in_closed_loop(artifacts):
         err, t = np.degrees(r.attitude - r.reference)[keep], r.t[keep]
         out[name] = (line_amplitude(t, err[:, 0], 1.2), line_amplitude(t, err[:, 2], 0.8), float(np.sqrt(np.mean(err ** 2))))
     (p0, r0, rms0), (p1, r1, rms1) = out["ramp"], out["sway"]
-    assert p1 < 0.55 * p0 and r1 < 0.55 * r0, out  # 0.44× and 0.45× (1.05° → 0.47°, 0.55° → 0.25°)
-    assert rms1 < 0.82 * rms0, out  # 0.77× (0.687° → 0.528°)
+    assert p1 < 0.6 * p0 and r1 < 0.55 * r0, out  # 0.55× and 0.45× (1.11° → 0.61°, 0.55° → 0.25°)
+    assert rms1 < 0.85 * rms0, out  # 0.80× (0.699° → 0.558°)
+
+
+def test_the_estimator_starts_the_base_at_rest_rate_and_the_delay_line_at_the_sample():
+    """Started from a sample, the base's rate state ḋ is zero (the slow drift the model tracks, not
+    the sway's instantaneous rate), while the delay line holds the sample as measured."""
+    est = Estimator(CFG)
+    angles, rates, servo = [0.05, -0.2, 0.1], [0.4, -0.3, 0.2], [0.01, 0.0, -0.02]
+    est.reset(angles, rates, servo)
+    assert np.allclose(est.x[0::4], servo) and np.allclose(est.x[2::4], np.subtract(angles, servo))
+    assert np.all(est.x[1::4] == 0.0) and np.all(est.x[3::4] == 0.0)
+    for i, f in enumerate(est.filters):
+        xi = est.xi[est._starts[i]:est._starts[i + 1]]
+        n = f.L.shape[0]
+        assert np.allclose(xi[n::2], angles[i]) and np.allclose(xi[n + 1::2], rates[i])
+
+
+def window_rms(r, axis: int, start: float, stop: float) -> float:
+    keep = (r.t >= start) & (r.t < stop)
+    return float(np.sqrt(np.mean(np.degrees(r.attitude - r.reference)[keep, axis] ** 2)))
+
+
+def test_a_double_loop_started_on_a_swaying_base_tracks_from_its_first_second(artifacts):
+    """The base already swaying when the loop starts (4° at 1.2 Hz on pitch, 20 °/s at the start):
+    the error from 1 s to 3 s is the error after (started from the gyro's rate, the estimate carried
+    the sway's rate as a ramp: 1.23× for 2 s), and a base turning steadily at the start (7.5 °/s of
+    yaw) is learnt within 2.5 s, where the PID goes on lagging it."""
+    sway = scenario_from_dict({"duration": 10.0, "base": {"sinusoid": [{"axis": "pitch", "amplitude_deg": 4.0, "frequency_hz": 1.2}]}})
+    r = run(CFG, sway, Pipeline(CFG, "idmpc/mixed", artifacts["mixed"], reference=reference_of(sway)), 10.0)
+    early, late = window_rms(r, 0, 1.0, 3.0), window_rms(r, 0, 3.0, 10.0)
+    assert early <= 1.06 * late, (early, late)
+    turn = scenario_from_dict({"duration": 4.0, "base": {"sinusoid": [{"axis": "yaw", "amplitude_deg": 60.0, "frequency_hz": 0.02}]}})
+    lag = {name: window_rms(run(CFG, turn, Pipeline(CFG, name, artifacts["mixed"] if "/" in name else None,
+                                                    reference=reference_of(turn)), 4.0), 1, 2.5, 4.0)
+           for name in ("idmpc/mixed", "pid")}
+    assert lag["idmpc/mixed"] < 0.5 * lag["pid"] and lag["idmpc/mixed"] < 0.15, lag
 
 
 @pytest.mark.parametrize("compass", [True, False])

@@ -246,7 +246,10 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
     rejected every one for good and the controllers acted on the estimate: on 3 of these 4 schedules
     the gimbal stayed at its travel stops, 50–54° RMS off, long after the supply was back. Now the
     controllers act on every sound sample and the estimate restarts from the samples (a resync):
-    5 s after the supply is back the platform tracks at 0.5–0.55° RMS, as without the fault."""
+    5 s after the supply is back the platform tracks at 0.5–0.55° RMS, as without the fault. Where
+    the guard hands over 75 ms before the supply is back (5.0-5.0-2.0), the hand-over's own restart
+    is the one the fallback needs: with the base's rate started at zero no resync follows (one did
+    when it started at the gyro's)."""
     from sim.scenario import scenario_from_dict
 
     sc = scenario_from_dict({"base": {"sinusoid": [{"axis": "roll", "amplitude_deg": 4.0, "frequency_hz": 0.9}],
@@ -259,7 +262,9 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
     back = r.t > off_at + off_s + 5.0
     err = np.degrees(r.attitude - r.reference)[back][:, [0, 2]]  # pitch and roll (the base moves those)
     assert float(np.sqrt(np.mean(err ** 2))) < 0.8 and float(np.abs(err).max()) < 3.0, (np.sqrt(np.mean(err ** 2)), np.abs(err).max())
-    assert 1 <= r.stats["estimator"].resyncs <= 5
+    trip_t = r.stats["guard_trip"][0]
+    assert off_at <= trip_t <= off_at + off_s  # the fallback's estimate restarted from the sample at the hand-over
+    assert (1 if trip_t < off_at + off_s - 0.1 else 0) <= r.stats["estimator"].resyncs <= 5
     assert np.all(r.pulses >= 900) and np.all(r.pulses <= 2100)
 
 

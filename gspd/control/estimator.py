@@ -101,12 +101,20 @@ class EstimatorStats:
 def axis_start(xi: np.ndarray, angle: float, rate: float, servo: float = 0.0, n: int = 4) -> None:
     """One axis's filter state (in place; `n` model states before the delay line) started from a
     measurement: the servo at rest where it was commanded, the rest of the angle read as base
-    attitude (none of it as sway), the delay line full of the sample (the whole-loop model starts the
-    same way: gspd.design.wholeloop.response)."""
+    attitude (none of it as sway), the base's rate ḋ at zero, the delay line full of the sample (the
+    whole-loop model starts the same way: gspd.design.wholeloop.response).
+
+    ḋ is the slow drift the base model tracks (a double integrator on a small acceleration density),
+    not the rate the gyro reads this instant: on a swaying base that is the sway's (20 °/s at the
+    compare scenario's start), and started there the filter carried it as a ramp for about 2 s
+    (ID-MPC/H2-H∞ on the compare scenario: 0.91° RMS from 1 s to 3 s against 0.69° after; from zero,
+    0.64°). A base that does turn steadily is learnt in about 2 s (7.5 °/s of yaw: 0.5° of error
+    at 1 s, within 0.1° from 2.2 s on; the PID lags it by 0.3°). With a sway modelled, zero too (the
+    rate given to ḣ instead, 0.66° from 1 s to 10 s against 0.61°): docs/control.md § The start on
+    a swaying base."""
     xi[:] = 0.0
     xi[0] = servo
     xi[2] = angle - servo
-    xi[3] = rate
     xi[n::2] = angle
     xi[n + 1::2] = rate
 
