@@ -9,6 +9,7 @@ import pytest
 
 from gspd.closedloop import reference_of, run
 from gspd.config import AXES, config_from_dict, load_config
+from gspd.control.estimator import RESYNC_S
 from gspd.control.pipeline import Pipeline, guard_fallback
 from gspd.daemon.loopguard import LoopGuard
 from gspd.design.guardbounds import guard_bounds
@@ -264,7 +265,8 @@ def test_the_loop_comes_back_after_the_servos_supply_was_off(artifacts, off_at, 
     assert float(np.sqrt(np.mean(err ** 2))) < 0.8 and float(np.abs(err).max()) < 3.0, (np.sqrt(np.mean(err ** 2)), np.abs(err).max())
     trip_t = r.stats["guard_trip"][0]
     assert off_at <= trip_t <= off_at + off_s  # the fallback's estimate restarted from the sample at the hand-over
-    assert (1 if trip_t < off_at + off_s - 0.1 else 0) <= r.stats["estimator"].resyncs <= 5
+    # handed over longer than RESYNC_S before the supply is back, the fallback's estimate leaves the rig and must resync
+    assert (1 if trip_t < off_at + off_s - RESYNC_S else 0) <= r.stats["estimator"].resyncs <= 5
     assert np.all(r.pulses >= 900) and np.all(r.pulses <= 2100)
 
 
